@@ -1,0 +1,1 @@
+"""BMS adapters behind one small protocol (see :mod:`adapters.base`)."""

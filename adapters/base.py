@@ -1,0 +1,108 @@
+"""The one interface the control loop depends on.
+
+An adapter reads every configured zone, writes guarded setpoints and can hand
+control back to the BMS's own logic. The loop never imports a protocol library
+(bacpypes3, pyenergyplus): it only sees these dataclasses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Protocol, Sequence, runtime_checkable
+
+
+class AdapterError(RuntimeError):
+    """The BMS could not be read or written as a whole (not one zone)."""
+
+
+class SimulationFinished(AdapterError):
+    """A simulated building reached the end of its run period."""
+
+
+@dataclass(frozen=True, slots=True)
+class ZoneReading:
+    """One zone's points at one instant. Missing points are ``None``, never invented."""
+
+    zone_id: str
+    zone_air_temp_c: float | None
+    zone_rh_pct: float | None
+    supply_airflow_cfm: float | None
+    supply_air_temp_c: float | None
+    occupancy_people: float | None
+    heating_setpoint_c: float | None
+    cooling_setpoint_c: float | None
+    # The VAV box minimum airflow currently in force (the writable airflow point).
+    supply_airflow_setpoint_cfm: float | None
+    # Electric reheat of the terminal, when the BMS exposes it.
+    reheat_power_w: float | None = None
+    # When the value was sampled (site-local, naive); ``None`` means "with the site reading".
+    sampled_at: datetime | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class SiteReading:
+    """Everything one read returns: site weather, each zone, metered energy since the last read."""
+
+    timestamp: datetime  # site-local time the reading represents (naive)
+    outdoor_air_temp_c: float | None
+    outdoor_rh_pct: float | None
+    zones: dict[str, ZoneReading]
+    # Metered HVAC energy over the interval that ended at ``timestamp`` (evaluation only:
+    # never fed to a policy). ``None`` where the BMS has no meter.
+    hvac_electricity_kwh: float | None = None
+    hvac_gas_kwh: float | None = None
+    # zone id -> why it could not be read (timeouts, unknown object, ...).
+    zone_errors: dict[str, str] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class ZoneCommand:
+    """A guarded setpoint for one zone.
+
+    The thermostat pair written is ``zone_temp_setpoint_c ∓ deadband_c / 2``.
+    """
+
+    zone_id: str
+    zone_temp_setpoint_c: float
+    deadband_c: float
+    supply_airflow_setpoint_cfm: float
+
+    @property
+    def heating_setpoint_c(self) -> float:
+        return self.zone_temp_setpoint_c - self.deadband_c / 2.0
+
+    @property
+    def cooling_setpoint_c(self) -> float:
+        return self.zone_temp_setpoint_c + self.deadband_c / 2.0
+
+
+@dataclass(frozen=True, slots=True)
+class WriteResult:
+    """Per-zone outcome of a write: zones written, zones refused and why."""
+
+    written: tuple[str, ...] = ()
+    failed: dict[str, str] = field(default_factory=dict)
+    # Zones where a higher-priority command is active (BACnet): not written, not fought.
+    outranked: dict[str, str] = field(default_factory=dict)
+
+
+@runtime_checkable
+class BMSAdapter(Protocol):
+    """Read zones, write setpoints, relinquish. That is all the loop needs."""
+
+    def read_zones(self) -> SiteReading:
+        """Read every zone. A simulated building advances one tick here."""
+        ...
+
+    def write_setpoints(self, commands: Sequence[ZoneCommand]) -> WriteResult:
+        """Write guarded commands; only the zones named are touched."""
+        ...
+
+    def relinquish(self, zone_ids: Sequence[str] | None = None) -> None:
+        """Hand the zones (all when ``None``) back to the BMS's own control."""
+        ...
+
+    def close(self) -> None:
+        """Release connections, threads and temporary files."""
+        ...

@@ -1,0 +1,1 @@
+"""Alembic migrations for the Regula store (``regula db upgrade``)."""

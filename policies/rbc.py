@@ -1,0 +1,84 @@
+"""The rule-based controller of algorithm 4 (dissertation ch. 4), vectorized over zones.
+
+Per zone, starting from the setpoints currently in force:
+  * seasonal comfort band: summer (June 1 - September 30) 23-26 degC, otherwise 20-23.5 degC;
+  * zone air temperature >= band max: heating and cooling setpoints both 1 degC lower;
+    zone air temperature < band min: both 1 degC higher;
+  * Saturday, Sunday, and 22:00-06:00 every day: setback pair (18.33, 23.33) degC.
+The public reference code treats only Sunday as weekend and writes ``range(22, 6)`` (empty),
+skipping the night setback; both are done correctly here.
+
+The pair keeps at least the site's deadband (a narrow pair in summer makes the reheat coils
+fight cold supply air). Airflow rule: ``"hold"`` keeps the box's current VAV minimum (raised to
+the safe floor if it is below); ``"safe_floor"`` sets it to the safe floor (10 L/s per design
+occupant, the reduced-minimum practice of ASHRAE Guideline 36).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from policies.features import STATE_INDEX, normalize_actions
+
+SUMMER_BAND_C = (23.0, 26.0)
+WINTER_BAND_C = (20.0, 23.5)
+SETBACK_PAIR_C = (18.33, 23.33)
+NUDGE_C = 1.0
+
+
+@dataclass(frozen=True)
+class RBCConfig:
+    min_deadband_c: float = 3.0  # the model's own 21/24 degC split
+    airflow_mode: Literal["hold", "safe_floor"] = "hold"
+    summer_months: tuple[int, ...] = (6, 7, 8, 9)
+
+
+def is_setback_time(hour: np.ndarray, weekday: np.ndarray) -> np.ndarray:
+    """Saturday/Sunday (weekday 5, 6) or 22:00-06:00."""
+    return (weekday >= 5) | (hour >= 22.0) | (hour < 6.0)
+
+
+def rbc_actions(states_raw: np.ndarray, config: RBCConfig = RBCConfig()) -> np.ndarray:
+    """Algorithm 4 on raw (un-normalized) states (N, STATE_DIM) -> physical actions (N, 3).
+
+    Columns of the result: zone_temp_setpoint_c, deadband_c, supply_airflow_setpoint_cfm.
+    """
+    s = np.atleast_2d(np.asarray(states_raw, dtype=np.float64))
+    iat = s[:, STATE_INDEX["zone_air_temp_c"]]
+    heat = s[:, STATE_INDEX["heating_setpoint_c"]].copy()
+    cool = s[:, STATE_INDEX["cooling_setpoint_c"]].copy()
+    hour = s[:, STATE_INDEX["hour"]]
+    weekday = s[:, STATE_INDEX["weekday"]]
+    month = s[:, STATE_INDEX["month"]]
+
+    summer = np.isin(month.astype(int), config.summer_months)
+    band_lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
+    band_hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+
+    too_warm = iat >= band_hi
+    too_cold = iat < band_lo
+    heat = heat - NUDGE_C * too_warm + NUDGE_C * too_cold
+    cool = cool - NUDGE_C * too_warm + NUDGE_C * too_cold
+
+    setback = is_setback_time(hour, weekday)
+    heat = np.where(setback, SETBACK_PAIR_C[0], heat)
+    cool = np.where(setback, SETBACK_PAIR_C[1], cool)
+
+    centre = 0.5 * (heat + cool)
+    deadband = np.maximum(cool - heat, config.min_deadband_c)
+
+    floor = s[:, STATE_INDEX["safe_airflow_floor_cfm"]]
+    if config.airflow_mode == "safe_floor":
+        airflow = floor.copy()
+    else:
+        airflow = np.maximum(s[:, STATE_INDEX["supply_airflow_setpoint_cfm"]], floor)
+    return np.stack([centre, deadband, airflow], axis=1)
+
+
+def rbc_actions_normalized(states_raw: np.ndarray, config: RBCConfig = RBCConfig()) -> np.ndarray:
+    """Algorithm 4 in the policies' [-1, 1] action space (what RUBICON regularizes toward)."""
+    s = np.atleast_2d(np.asarray(states_raw, dtype=np.float64))
+    return normalize_actions(rbc_actions(s, config), s[:, STATE_INDEX["supply_airflow_max_cfm"]])

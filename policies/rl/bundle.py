@@ -1,0 +1,266 @@
+"""Policy bundles: a directory a trained policy is deployed from.
+
+Layout (every file's SHA-256 is in the manifest)::
+
+    manifest.json   algorithm, version, hyper-parameters, feature/action spec, normalization,
+                    data SHA-256, training metrics, OOD method + threshold, created time, torch
+                    version, onnx status, {file: sha256}
+    actor.pt        TorchScript: RAW states (N, STATE_DIM) -> actions in [-1, 1] (N, 3);
+                    the saved state normalization is applied inside
+    ood.pt          TorchScript: (RAW states, actions) -> OOD score (N,); higher = less familiar
+    actor.onnx      the same actor as ONNX, when torch.onnx.export works without extra packages
+    curves.csv/png  learning curves (written by policies.rl.train)
+
+:func:`load_bundle` needs only torch, numpy, json and :mod:`policies.features` - it never imports
+the training code (the algorithms live in sibling modules that this file does not import).
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
+
+FORMAT = "regula-policy-bundle/1"
+MANIFEST = "manifest.json"
+ACTOR_FILE = "actor.pt"
+OOD_FILE = "ood.pt"
+ONNX_FILE = "actor.onnx"
+REQUIRED_FILES = (ACTOR_FILE, OOD_FILE)
+REQUIRED_KEYS = ("format", "algorithm", "version", "spec", "state_dim", "action_dim", "ood", "files",
+                 "created_utc", "torch_version", "hyperparameters", "data")
+
+
+class BundleError(RuntimeError):
+    """A policy bundle is missing, truncated, tampered with, or built for another feature spec."""
+
+
+# ----------------------------------------------------------------------------------- export wrappers
+
+
+class RawPolicy(nn.Module):
+    """RAW states -> actions in [-1, 1]; s_n = (s - mean) / std with the training data's statistics."""
+
+    def __init__(self, policy: nn.Module, mean: np.ndarray, std: np.ndarray):
+        super().__init__()
+        self.policy = policy
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(np.asarray(std), dtype=torch.float32).clone())
+
+    def forward(self, states_raw: torch.Tensor) -> torch.Tensor:
+        s = (states_raw.to(torch.float32) - self.mean) / self.std
+        return self.policy(s).clamp(-1.0, 1.0)
+
+
+class RawScorer(nn.Module):
+    """(RAW states, actions in [-1, 1]) -> OOD score (N,); normalization inside."""
+
+    def __init__(self, scorer: nn.Module, mean: np.ndarray, std: np.ndarray):
+        super().__init__()
+        self.scorer = scorer
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean), dtype=torch.float32).clone())
+        self.register_buffer("std", torch.as_tensor(np.asarray(std), dtype=torch.float32).clone())
+
+    def forward(self, states_raw: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        s = (states_raw.to(torch.float32) - self.mean) / self.std
+        return self.scorer(s, actions.to(torch.float32))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _canon(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"))
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if math.isfinite(f) else None
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, torch.Tensor):
+        return _jsonable(obj.detach().cpu().tolist())
+    return obj
+
+
+def script_modules(policy: nn.Module, scorer: nn.Module, mean: np.ndarray, std: np.ndarray):
+    """TorchScript copies (eval mode, no grad) of the RAW-state actor and OOD scorer."""
+    pol = RawPolicy(copy.deepcopy(policy), mean, std).eval()
+    sco = RawScorer(copy.deepcopy(scorer), mean, std).eval()
+    for m in (pol, sco):
+        for p in m.parameters():
+            p.requires_grad_(False)
+    return torch.jit.script(pol), torch.jit.script(sco)
+
+
+def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, scorer: nn.Module,
+                mean: np.ndarray, std: np.ndarray, ood_threshold: float, ood_info: dict,
+                hyperparameters: dict, data: dict, training: dict, extra_files: tuple[str, ...] = (),
+                state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
+                spec: dict | None = None) -> Path:
+    """Write a bundle. ``policy`` maps normalized states -> [-1, 1]; ``scorer`` (normalized s, a) -> (N,).
+
+    ``extra_files`` are names of files already in ``out_dir`` to checksum (e.g. learning curves).
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    actor_ts, ood_ts = script_modules(policy, scorer, mean, std)
+    actor_ts.save(str(out / ACTOR_FILE))
+    ood_ts.save(str(out / OOD_FILE))
+    onnx_status: dict[str, Any]
+    try:  # optional: needs the `onnx` package (and onnxscript for the dynamo exporter)
+        example = torch.zeros(2, state_dim)
+        torch.onnx.export(RawPolicy(copy.deepcopy(policy), mean, std).eval(), (example,), str(out / ONNX_FILE),
+                          input_names=["states_raw"], output_names=["actions"],
+                          dynamic_axes={"states_raw": {0: "n"}, "actions": {0: "n"}}, dynamo=False)
+        onnx_status = {"exported": True, "file": ONNX_FILE}
+    except Exception as e:  # noqa: BLE001 - any exporter failure only skips ONNX, recorded below
+        (out / ONNX_FILE).unlink(missing_ok=True)
+        onnx_status = {"exported": False, "reason": f"{type(e).__name__}: {e}"[:300]}
+    names = [ACTOR_FILE, OOD_FILE] + ([ONNX_FILE] if onnx_status["exported"] else []) + list(extra_files)
+    files = {n: _sha256(out / n) for n in names}
+    created = datetime.now(timezone.utc)
+    version = f"{algorithm}-{created:%Y%m%dT%H%M%SZ}-{files[ACTOR_FILE][:8]}"
+    try:
+        from service import __version__ as regula_version
+    except Exception:  # noqa: BLE001
+        regula_version = "unknown"
+    manifest = {
+        "format": FORMAT,
+        "algorithm": algorithm,
+        "version": version,
+        "regula_version": regula_version,
+        "hyperparameters": _jsonable(hyperparameters),
+        "spec": spec if spec is not None else FeatureSpec().to_dict(),
+        "state_dim": int(state_dim),
+        "action_dim": int(action_dim),
+        "normalization": {"mean": _jsonable(np.asarray(mean)), "std": _jsonable(np.asarray(std)),
+                          "formula": "(s - mean) / std, std = data std + 1e-3"},
+        "data": _jsonable(data),
+        "training": _jsonable(training),
+        "ood": _jsonable({**ood_info, "threshold": float(ood_threshold)}),
+        "onnx": onnx_status,
+        "created_utc": created.isoformat(),
+        "torch_version": torch.__version__,
+        "files": files,
+    }
+    (out / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n")
+    return out
+
+
+# ----------------------------------------------------------------------------------- loading
+
+
+class PolicyBundle:
+    """A verified bundle. ``act`` is deterministic: one batched forward pass of actor and scorer."""
+
+    def __init__(self, path: Path, manifest: dict, actor: torch.jit.ScriptModule, ood: torch.jit.ScriptModule):
+        self.path = path
+        self.manifest = manifest
+        self.algorithm: str = manifest["algorithm"]
+        self.version: str = manifest["version"]
+        self.ood_threshold: float = float(manifest["ood"]["threshold"])
+        self.state_dim: int = int(manifest["state_dim"])
+        self._actor = actor
+        self._ood = ood
+
+    def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """RAW states (N, STATE_DIM) -> (actions in [-1, 1] (N, 3) float64, OOD score (N,) float64)."""
+        s = np.asarray(states_raw, dtype=np.float32)
+        if s.ndim == 1:
+            s = s[None, :]
+        if s.ndim != 2 or s.shape[1] != self.state_dim:
+            raise ValueError(f"states must be (N, {self.state_dim}), got {tuple(np.shape(states_raw))}")
+        with torch.inference_mode():
+            x = torch.from_numpy(np.ascontiguousarray(s))
+            a = self._actor(x)
+            score = self._ood(x, a)
+        return a.to(torch.float64).numpy().copy(), score.to(torch.float64).numpy().reshape(-1).copy()
+
+    def is_ood(self, scores: np.ndarray) -> np.ndarray:
+        return np.asarray(scores) > self.ood_threshold
+
+    def __repr__(self) -> str:
+        return f"PolicyBundle({self.algorithm!r}, version={self.version!r}, path='{self.path}')"
+
+
+def load_bundle(path: str | Path) -> PolicyBundle:
+    """Load and verify a bundle; raise :class:`BundleError` on any mismatch, tamper or truncation."""
+    p = Path(path)
+    if not p.is_dir():
+        raise BundleError(f"policy bundle {p} is not a directory")
+    mpath = p / MANIFEST
+    if not mpath.is_file():
+        raise BundleError(f"policy bundle {p} has no {MANIFEST}")
+    try:
+        manifest = json.loads(mpath.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise BundleError(f"{mpath} is truncated or not valid JSON: {e}") from e
+    if not isinstance(manifest, dict):
+        raise BundleError(f"{mpath} is not a JSON object")
+    missing = [k for k in REQUIRED_KEYS if k not in manifest]
+    if missing:
+        raise BundleError(f"{mpath} lacks required keys {missing}")
+    if manifest["format"] != FORMAT:
+        raise BundleError(f"bundle format {manifest['format']!r} is not {FORMAT!r}")
+    files = manifest["files"]
+    if not isinstance(files, dict):
+        raise BundleError("manifest 'files' must map file name -> sha256")
+    for req in REQUIRED_FILES:
+        if req not in files:
+            raise BundleError(f"manifest lists no {req} (required)")
+    for name, digest in files.items():
+        fp = p / name
+        if Path(name).name != name:
+            raise BundleError(f"manifest file name {name!r} is not a plain file name")
+        if not fp.is_file():
+            raise BundleError(f"bundle file {name} is missing")
+        actual = _sha256(fp)
+        if actual != digest:
+            raise BundleError(f"bundle file {name} fails its SHA-256 check (tampered or truncated): "
+                              f"expected {digest[:12]}..., got {actual[:12]}...")
+    current = FeatureSpec().to_dict()
+    if _canon(manifest["spec"]) != _canon(current):
+        raise BundleError("bundle feature/action spec differs from this build's policies.features.FeatureSpec "
+                          "(retrain or use a matching Regula version)")
+    if int(manifest["state_dim"]) != STATE_DIM or int(manifest["action_dim"]) != ACTION_DIM:
+        raise BundleError(f"bundle dims ({manifest['state_dim']}, {manifest['action_dim']}) != "
+                          f"({STATE_DIM}, {ACTION_DIM})")
+    thr = manifest["ood"].get("threshold") if isinstance(manifest["ood"], dict) else None
+    if not isinstance(thr, (int, float)) or not math.isfinite(float(thr)):
+        raise BundleError("manifest ood.threshold is missing or not finite")
+    try:
+        actor = torch.jit.load(str(p / ACTOR_FILE), map_location="cpu")
+        ood = torch.jit.load(str(p / OOD_FILE), map_location="cpu")
+    except Exception as e:  # noqa: BLE001
+        raise BundleError(f"bundle TorchScript files do not load: {type(e).__name__}: {e}") from e
+    actor.eval()
+    ood.eval()
+    bundle = PolicyBundle(p, manifest, actor, ood)
+    try:  # smoke test: shapes and finiteness on one state
+        a, sc = bundle.act(np.zeros((1, STATE_DIM)))
+    except Exception as e:  # noqa: BLE001
+        raise BundleError(f"bundle modules fail on a test state: {type(e).__name__}: {e}") from e
+    if a.shape != (1, ACTION_DIM) or sc.shape != (1,):
+        raise BundleError(f"bundle actor/scorer return shapes {a.shape}, {sc.shape}; expected (1, 3), (1,)")
+    return bundle

@@ -1,0 +1,397 @@
+"""Shared pieces of the offline-RL algorithms (CORL / CleanRL style: written once, used by each file).
+
+* :func:`set_seed`, :func:`make_adam`, :func:`soft_update` - seeding, fast Adam, Polyak averaging;
+* :class:`MLP`, :class:`EnsembleMLP` (the twin critics fused into one batched matmul per layer),
+  :class:`VAE` (BCQ's conditional VAE, also BC's model and the OOD scorer);
+* :class:`Dataset` / :func:`load_dataset` (Regula's ``.npz`` export with its feature spec, or a
+  D4RL/Minari-style dict/npz without one) and :class:`ReplayBuffer` (torch tensors, states
+  normalized with mean/std from the data, indices sampled on-device with its own generator).
+
+Nothing here calls ``.item()`` inside a training step; metrics stay tensors until logged.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import random
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from policies.features import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES
+
+NORM_EPS = 1e-3  # TD3+BC's state-normalization epsilon: s' = (s - mean) / (std + eps)
+
+EvalFn = Callable[[Callable[[np.ndarray], np.ndarray]], Mapping[str, float]]
+
+
+# ----------------------------------------------------------------------------------- seeding
+
+
+def set_seed(seed: int, deterministic: bool = True) -> torch.Generator:
+    """Seed python, numpy and torch; return a torch generator for the algorithm's own sampling."""
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+    if deterministic:
+        torch.use_deterministic_algorithms(True, warn_only=True)
+    g = torch.Generator(device="cpu")
+    g.manual_seed(seed)
+    return g
+
+
+def make_adam(params, lr: float) -> torch.optim.Optimizer:
+    """Adam with the fused (single kernel) implementation where available, else foreach."""
+    params = list(params)
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # pragma: no cover - older torch
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+@torch.no_grad()
+def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
+    """theta' <- tau * theta + (1 - tau) * theta'  (one foreach kernel for all tensors)."""
+    torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+# ----------------------------------------------------------------------------------- networks
+
+
+class MLP(nn.Module):
+    """Linear-ReLU stack; ``out_act`` in {"none", "tanh"}."""
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], out_act: str = "none"):
+        super().__init__()
+        layers: list[nn.Module] = []
+        d = in_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ReLU()]
+            d = h
+        layers.append(nn.Linear(d, out_dim))
+        if out_act == "tanh":
+            layers.append(nn.Tanh())
+        self.net = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.net(x)
+
+
+class EnsembleMLP(nn.Module):
+    """``n`` independent MLPs evaluated with one ``baddbmm`` per layer (stacked weights).
+
+    Weights are (n, in, out), biases (n, 1, out), initialised like ``nn.Linear``. ``forward``
+    takes (B, in) (shared input) or (n, B, in) and returns (n, B, out).
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, hidden: tuple[int, ...], n: int = 2):
+        super().__init__()
+        dims = (in_dim, *hidden, out_dim)
+        self.n = n
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / math.sqrt(a)
+            self.weights.append(nn.Parameter(torch.empty(n, a, b).uniform_(-bound, bound)))
+            self.biases.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(0).expand(self.n, -1, -1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b, x, w)
+            if i < last:
+                x = F.relu(x)
+        return x
+
+    def member(self, x: torch.Tensor, k: int = 0, detach: bool = False) -> torch.Tensor:
+        """Member ``k`` alone on (B, in) -> (B, out); ``detach`` keeps autograd off its weights
+        (the actor's Q1(s, pi(s)) then costs no weight gradients for the critic)."""
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            wk, bk = w[k], b[k]
+            if detach:
+                wk, bk = wk.detach(), bk.detach()
+            x = torch.addmm(bk, x, wk)
+            if i < last:
+                x = F.relu(x)
+        return x
+
+    def export_member(self, k: int = 0) -> MLP:
+        """A plain :class:`MLP` copy of member ``k`` (for TorchScript bundles)."""
+        hidden = tuple(w.shape[2] for w in self.weights[:-1])
+        m = MLP(self.weights[0].shape[1], self.weights[-1].shape[2], hidden)
+        lins = [l for l in m.net if isinstance(l, nn.Linear)]
+        with torch.no_grad():
+            for lin, w, b in zip(lins, self.weights, self.biases):
+                lin.weight.copy_(w[k].t())
+                lin.bias.copy_(b[k, 0])
+        return m
+
+
+class VAE(nn.Module):
+    """BCQ's conditional VAE: E(s, a) -> (mu, std), D(s, z) -> a in [-1, 1] (tanh).
+
+    Latent vectors sampled from the prior are clipped to ``latent_clip`` (table B.12: (-0.5, 0.5)).
+    """
+
+    def __init__(self, state_dim: int, action_dim: int, latent_dim: int, hidden: tuple[int, ...] = (750, 750),
+                 latent_clip: float = 0.5):
+        super().__init__()
+        self.latent_dim = latent_dim
+        self.latent_clip = latent_clip
+        self.encoder = MLP(state_dim + action_dim, 2 * latent_dim, hidden)
+        self.decoder = MLP(state_dim + latent_dim, action_dim, hidden, out_act="tanh")
+
+    def encode(self, s: torch.Tensor, a: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.encoder(torch.cat([s, a], -1))
+        mu, log_std = h.chunk(2, -1)
+        return mu, log_std.clamp(-4.0, 15.0).exp()
+
+    def decode(self, s: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(torch.cat([s, z], -1))
+
+    def sample_z(self, n: int, generator: torch.Generator | None = None) -> torch.Tensor:
+        z = torch.randn(n, self.latent_dim, generator=generator)
+        return z.clamp(-self.latent_clip, self.latent_clip)
+
+    def loss(self, s: torch.Tensor, a: torch.Tensor, eps: torch.Tensor, kl_weight: float = 0.5) -> torch.Tensor:
+        """L_VAE = L_recon + lambda_KL * L_KL (section 2.x; lambda_KL = 0.5 as in BCQ's code)."""
+        mu, std = self.encode(s, a)
+        z = mu + std * eps  # reparameterisation, eps ~ N(0, 1)
+        recon = self.decode(s, z)
+        recon_loss = F.mse_loss(recon, a)
+        kl = -0.5 * (1.0 + torch.log(std.pow(2)) - mu.pow(2) - std.pow(2)).mean()
+        return recon_loss + kl_weight * kl
+
+
+class VAEScore(nn.Module):
+    """Deterministic negative ELBO of (s, a): ||D(s, mu(s, a)) - a||^2 + 0.5 * KL(N(mu, std) || N(0, 1)).
+
+    Summed over action / latent dimensions; scriptable (used inside the bundle's OOD scorer).
+    """
+
+    def __init__(self, vae: VAE):
+        super().__init__()
+        self.encoder = vae.encoder
+        self.decoder = vae.decoder
+        self.latent_dim = vae.latent_dim
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        h = self.encoder(torch.cat([s, a], -1))
+        mu = h[:, : self.latent_dim]
+        log_std = h[:, self.latent_dim:].clamp(-4.0, 15.0)
+        std = log_std.exp()
+        recon = self.decoder(torch.cat([s, mu], -1))
+        rec = (recon - a).pow(2).sum(-1)
+        kl = -0.5 * (1.0 + 2.0 * log_std - mu.pow(2) - std.pow(2)).sum(-1)
+        return rec + 0.5 * kl
+
+
+# ----------------------------------------------------------------------------------- data
+
+_KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
+
+
+class DatasetError(ValueError):
+    """The dataset is malformed or was exported with a different feature spec."""
+
+
+@dataclass
+class Dataset:
+    observations: np.ndarray  # (N, obs_dim) raw
+    actions: np.ndarray  # (N, act_dim) in [-1, 1]
+    rewards: np.ndarray  # (N,)
+    next_observations: np.ndarray  # (N, obs_dim) raw
+    terminals: np.ndarray  # (N,) float 0/1
+    timeouts: np.ndarray | None = None
+    spec: dict | None = None  # FeatureSpec().to_dict() of a Regula export, None for D4RL-style
+    sha256: str = ""
+    source: str = "<memory>"
+    extra: dict = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.observations.shape[0])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.observations.shape[1])
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    @property
+    def is_regula(self) -> bool:
+        """True when the states are Regula's STATE_NAMES (an export with spec, or STATE_DIM wide)."""
+        return self.spec is not None or self.obs_dim == STATE_DIM
+
+
+def _hash_arrays(d: Mapping[str, Any]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(d):
+        v = np.ascontiguousarray(np.asarray(d[k]))
+        h.update(k.encode())
+        h.update(str(v.dtype).encode() + str(v.shape).encode())
+        h.update(v.tobytes())
+    return h.hexdigest()
+
+
+def _parse_spec(raw: Any) -> dict:
+    arr = np.asarray(raw)
+    if arr.dtype == np.uint8:
+        text = arr.tobytes().decode("utf-8")
+    else:
+        text = str(arr.reshape(-1)[0]) if arr.size == 1 else "".join(str(x) for x in arr.reshape(-1))
+    try:
+        spec = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise DatasetError(f"dataset 'spec' is not valid JSON: {e}") from e
+    if isinstance(spec, list) and len(spec) == 1 and isinstance(spec[0], (dict, str)):
+        spec = spec[0] if isinstance(spec[0], dict) else json.loads(spec[0])
+    if not isinstance(spec, dict):
+        raise DatasetError("dataset 'spec' must be the JSON of FeatureSpec().to_dict()")
+    return spec
+
+
+def check_spec(spec: dict) -> None:
+    """Refuse a dataset whose state/action feature names differ from this build's spec."""
+    try:
+        names = tuple(f["name"] for f in spec["state_features"])
+    except (KeyError, TypeError) as e:
+        raise DatasetError("dataset spec has no 'state_features' list of {name, unit}") from e
+    if names != STATE_NAMES:
+        missing = [n for n in STATE_NAMES if n not in names]
+        extra = [n for n in names if n not in STATE_NAMES]
+        raise DatasetError(
+            "dataset state features do not match policies.features.STATE_NAMES "
+            f"(dataset has {len(names)}, expected {len(STATE_NAMES)}; missing {missing}, unexpected {extra}"
+            + ("; same names in a different order" if not missing and not extra else "") + ")"
+        )
+    act = spec.get("action_features")
+    if act is not None and tuple(f["name"] for f in act) != ACTION_NAMES:
+        raise DatasetError(f"dataset action features {[f['name'] for f in act]} != {list(ACTION_NAMES)}")
+
+
+def load_dataset(data: "str | os.PathLike | Mapping[str, Any] | Dataset") -> Dataset:
+    """Load Regula's ``.npz`` export (with ``spec``, checked) or a D4RL/Minari-style dict/npz."""
+    if isinstance(data, Dataset):
+        return data
+    source = "<memory>"
+    if isinstance(data, (str, os.PathLike)):
+        path = Path(data)
+        if not path.exists():
+            raise DatasetError(f"dataset file not found: {path}")
+        sha = hashlib.sha256(path.read_bytes()).hexdigest()
+        with np.load(path, allow_pickle=False) as z:
+            d = {k: z[k] for k in z.files}
+        source = str(path)
+    else:
+        d = dict(data)
+        sha = _hash_arrays({k: v for k, v in d.items() if k != "spec"})
+    missing = [k for k in _KEYS if k not in d]
+    if missing:
+        raise DatasetError(f"dataset lacks required arrays {missing} (has {sorted(d)})")
+    spec = _parse_spec(d["spec"]) if "spec" in d and d["spec"] is not None else None
+    if spec is not None:
+        check_spec(spec)
+    obs = np.asarray(d["observations"], dtype=np.float32)
+    act = np.asarray(d["actions"], dtype=np.float32)
+    rew = np.asarray(d["rewards"], dtype=np.float32).reshape(-1)
+    nobs = np.asarray(d["next_observations"], dtype=np.float32)
+    term = np.asarray(d["terminals"]).astype(np.float32).reshape(-1)
+    n = obs.shape[0]
+    if obs.ndim != 2 or act.ndim != 2 or nobs.shape != obs.shape or rew.shape[0] != n or term.shape[0] != n \
+            or act.shape[0] != n:
+        raise DatasetError(
+            f"inconsistent shapes: observations {obs.shape}, actions {act.shape}, rewards {rew.shape}, "
+            f"next_observations {nobs.shape}, terminals {term.shape}")
+    if spec is not None and (obs.shape[1] != STATE_DIM or act.shape[1] != ACTION_DIM):
+        raise DatasetError(f"Regula export must have {STATE_DIM} state and {ACTION_DIM} action columns, "
+                           f"got {obs.shape[1]} and {act.shape[1]}")
+    for name, arr in (("observations", obs), ("actions", act), ("rewards", rew), ("next_observations", nobs)):
+        if not np.isfinite(arr).all():
+            raise DatasetError(f"dataset '{name}' contains NaN/inf")
+    if np.abs(act).max(initial=0.0) > 1.0 + 1e-4:
+        raise DatasetError("dataset actions must already be in [-1, 1] (policies.features.normalize_actions)")
+    to = np.asarray(d["timeouts"]).astype(np.float32).reshape(-1) if "timeouts" in d else None
+    return Dataset(obs, act, rew, nobs, term, to, spec, sha, source)
+
+
+class ReplayBuffer:
+    """The whole dataset as torch tensors; states normalized with the data's mean/std.
+
+    ``not_done`` = 1 - terminals (timeouts only end an episode, they keep the bootstrap).
+    ``rbc`` holds pi_rbc(s) in [-1, 1] (precomputed once) when asked for.
+    """
+
+    def __init__(self, ds: Dataset, generator: torch.Generator, with_rbc: bool = False, eps: float = NORM_EPS):
+        self.mean = ds.observations.mean(0).astype(np.float32)
+        self.std = (ds.observations.std(0) + eps).astype(np.float32)  # eps folded in: s_n = (s-mean)/std
+        self.g = generator
+        self.n = len(ds)
+        mean_t, std_t = torch.from_numpy(self.mean), torch.from_numpy(self.std)
+        self.obs = (torch.from_numpy(ds.observations) - mean_t) / std_t
+        self.next_obs = (torch.from_numpy(ds.next_observations) - mean_t) / std_t
+        self.act = torch.from_numpy(ds.actions).clamp(-1.0, 1.0)
+        self.rew = torch.from_numpy(ds.rewards).unsqueeze(-1)
+        self.not_done = 1.0 - torch.from_numpy(ds.terminals).unsqueeze(-1)
+        self.rbc: torch.Tensor | None = None
+        if with_rbc:
+            if ds.obs_dim != STATE_DIM:
+                raise DatasetError(f"RUBICON needs Regula states ({STATE_DIM} columns, STATE_NAMES) to run the "
+                                   f"RBC of algorithm 4; this dataset has {ds.obs_dim}")
+            from policies.rbc import rbc_actions_normalized
+
+            rbc = rbc_actions_normalized(ds.observations.astype(np.float64))
+            self.rbc = torch.from_numpy(np.clip(rbc, -1.0, 1.0).astype(np.float32))
+
+    def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
+        idx = torch.randint(self.n, (batch_size,), generator=self.g)
+        b = {"obs": self.obs[idx], "act": self.act[idx], "rew": self.rew[idx],
+             "next_obs": self.next_obs[idx], "not_done": self.not_done[idx]}
+        if self.rbc is not None:
+            b["rbc"] = self.rbc[idx]
+        return b
+
+
+# ----------------------------------------------------------------------------------- export modules
+
+
+class MeanLatentDecoder(nn.Module):
+    """BC's deterministic action: D(s, z = 0), the VAE's decode at the prior's mean."""
+
+    def __init__(self, vae: VAE):
+        super().__init__()
+        self.decoder = vae.decoder
+        self.latent_dim = vae.latent_dim
+
+    def forward(self, s: torch.Tensor) -> torch.Tensor:
+        z = torch.zeros(s.shape[0], self.latent_dim, dtype=s.dtype, device=s.device)
+        return self.decoder(torch.cat([s, z], -1))
+
+
+def fit_vae(buf: ReplayBuffer, steps: int, batch_size: int = 256, hidden: tuple[int, ...] = (256, 256),
+            lr: float = 1e-3, generator: torch.Generator | None = None) -> VAE:
+    """A small (s, a) VAE fitted on the data: the OOD scorer of TD3+BC / RUBICON bundles."""
+    g = generator if generator is not None else buf.g
+    act_dim = buf.act.shape[1]
+    vae = VAE(buf.obs.shape[1], act_dim, 2 * act_dim, hidden)
+    opt = make_adam(vae.parameters(), lr)
+    for _ in range(steps):
+        idx = torch.randint(buf.n, (batch_size,), generator=g)
+        eps = torch.randn(batch_size, 2 * act_dim, generator=g)
+        loss = vae.loss(buf.obs[idx], buf.act[idx], eps)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+    return vae.eval()

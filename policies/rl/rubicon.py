@@ -1,0 +1,57 @@
+"""RUBICON - rule-based-control-regularized TD3+BC (dissertation ch. 4, eq. 4.3-4.4, algorithm 3).
+
+Critic exactly as TD3+BC. Actor (every ``policy_freq`` steps):
+
+    pi = argmax_pi E_s [ lambda Q(s, pi(s)) - xi (pi(s) - pi_Qmax(s))^2 ]                 (4.3)
+    pi_Qmax(s) = argmax over {pi_b, pi_rbc} of the mini-batch means
+                 Qbar(s, pi_b(s)), Qbar(s, pi_rbc(s))                                       (4.4)
+
+pi_b(s) is the buffer action, pi_rbc(s) the RBC of algorithm 4 (policies.rbc, precomputed on the
+raw states by the replay buffer, clipped to [-1, 1]); Qbar is Q_theta1 averaged over the batch.
+Offline (table B.9): alpha 2.5, xi = 1. Online (``online=True``): alpha 1, the regularization
+target is pi_rbc and xi = 0 if Qbar(s, pi_b) >= Qbar(s, pi_rbc) else 1 (plain TD3 step or
+RBC-regularized). ``rbc_chosen`` (1 when pi_rbc was the target) is logged per actor step.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from policies.rl.td3bc import TD3BC, TD3BCConfig
+
+
+@dataclass(frozen=True)
+class RUBICONConfig(TD3BCConfig):
+    alpha: float = 2.5  # table B.9: RUBICON offline alpha (online: 1)
+    xi: float = 1.0  # table B.9: RUBICON offline xi
+    online: bool = False  # table B.9's online variant (alpha forced to online_alpha)
+    online_alpha: float = 1.0  # table B.9: RUBICON online alpha
+
+
+class RUBICON(TD3BC):
+    name = "rubicon"
+    Config = RUBICONConfig
+    actor_keys = ("actor_loss", "bc_lambda", "rbc_chosen", "q_buffer", "q_rbc")
+
+    def actor_loss(self, batch: dict[str, torch.Tensor]):
+        c = self.cfg
+        s, a_b, a_rbc = batch["obs"], batch["act"], batch["rbc"]
+        with torch.no_grad():  # eq. 4.4: mean Q_theta1 over the mini-batch for both reference policies
+            q_ref = self.critic.member(torch.cat([torch.cat([s, a_b], -1), torch.cat([s, a_rbc], -1)], 0), 0)
+            q_b, q_rbc = q_ref.view(2, -1).mean(1)
+            rbc_better = q_rbc > q_b  # 0-d bool tensor, no host sync
+        pi = self.actor(s)
+        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True)
+        alpha = c.online_alpha if c.online else c.alpha
+        lmbda = alpha / q.abs().mean().detach()  # eq. 4.2
+        if c.online:
+            target = a_rbc
+            xi = rbc_better.to(q.dtype)  # 0 if Qbar(pi_b) >= Qbar(pi_rbc) else 1
+        else:
+            target = torch.where(rbc_better, a_rbc, a_b)  # pi_Qmax(s), eq. 4.4
+            xi = torch.as_tensor(c.xi, dtype=q.dtype)
+        loss = -lmbda * q.mean() + xi * (pi - target).pow(2).mean()  # eq. 4.3 (negated)
+        return loss, {"bc_lambda": lmbda.detach(), "rbc_chosen": rbc_better.to(torch.float32),
+                      "q_buffer": q_b, "q_rbc": q_rbc}

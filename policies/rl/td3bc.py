@@ -1,0 +1,111 @@
+"""TD3+BC (Fujimoto & Gu 2021), dissertation ch. 4, eq. 4.1-4.2; hyper-parameters table B.9.
+
+Critic: TD3's clipped double-Q with target policy smoothing (algorithm 3, lines "a~ <- ...",
+"y <- ..."). Actor (every ``policy_freq`` steps): maximise lambda Q_1(s, pi(s)) - (pi(s) - a)^2
+with lambda = alpha / mean|Q| (eq. 4.1, 4.2). States are normalized by the replay buffer.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from policies.rl.common import MLP, EnsembleMLP, make_adam, soft_update
+
+
+@dataclass(frozen=True)
+class TD3BCConfig:
+    actor_lr: float = 3e-4  # table B.9
+    critic_lr: float = 3e-4  # table B.9
+    batch_size: int = 256  # table B.9
+    gamma: float = 0.99  # table B.9
+    tau: float = 5e-3  # table B.9
+    policy_noise: float = 0.2  # table B.9
+    noise_clip: float = 0.5  # table B.9: (-0.5, 0.5)
+    policy_freq: int = 2  # table B.9
+    alpha: float = 2.5  # table B.9, TD3+BC alpha
+    hidden: tuple[int, ...] = (256, 256)  # table B.9: 2 x 256 ReLU, actor and critic
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+class TD3BC:
+    name = "td3bc"
+    Config = TD3BCConfig
+    actor_keys: tuple[str, ...] = ("actor_loss", "bc_lambda")
+
+    def __init__(self, state_dim: int, action_dim: int, cfg: TD3BCConfig, generator: torch.Generator):
+        self.cfg, self.g = cfg, generator
+        self.state_dim, self.action_dim = state_dim, action_dim
+        self.actor = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
+        self.actor_target = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
+        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.critic = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)  # Q_theta1, Q_theta2 fused
+        self.critic_target = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
+        self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
+        self.step = 0
+        # the actor's metrics repeat between its delayed updates (NaN until the first one)
+        self._last_actor: dict[str, torch.Tensor] = {k: torch.tensor(float("nan")) for k in self.actor_keys}
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"actor": self.actor, "actor_target": self.actor_target,
+                "critic": self.critic, "critic_target": self.critic_target}
+
+    def state_dict(self) -> dict:
+        return {k: m.state_dict() for k, m in self.modules().items()}
+
+    @torch.no_grad()
+    def compute_target(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
+        c = self.cfg
+        # a~ <- pi_phi'(s') + eps, eps ~ clip(N(0, sigma~), -c, c)
+        eps = (noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
+        next_a = (self.actor_target(batch["next_obs"]) + eps).clamp(-1.0, 1.0)
+        # y <- r + gamma min_j Q_theta'_j(s', a~)
+        q_next = self.critic_target(torch.cat([batch["next_obs"], next_a], -1)).min(0).values
+        return batch["rew"] + batch["not_done"] * c.gamma * q_next
+
+    def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        s, a = batch["obs"], batch["act"]
+        pi = self.actor(s)
+        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True)  # Q_theta1(s, pi(s))
+        lmbda = self.cfg.alpha / q.abs().mean().detach()  # eq. 4.2
+        loss = -lmbda * q.mean() + F.mse_loss(pi, a)  # eq. 4.1 (negated: minimised)
+        return loss, {"bc_lambda": lmbda.detach()}
+
+    def update(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        c = self.cfg
+        s, a = batch["obs"], batch["act"]
+        if noise is None:
+            noise = torch.randn(a.shape, generator=self.g)
+        self.step += 1
+        # critics: theta_j <- argmin N^-1 sum (y - Q_theta_j(s, a))^2, both in one batched pass
+        y = self.compute_target(batch, noise)
+        q = self.critic(torch.cat([s, a], -1))  # (2, B, 1)
+        critic_loss = F.mse_loss(q, y.unsqueeze(0).expand_as(q), reduction="none").mean(dim=(1, 2)).sum()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        # delayed policy update (every d steps) and target networks
+        if self.step % c.policy_freq == 0:
+            loss, info = self.actor_loss(batch)
+            self.actor_opt.zero_grad(set_to_none=True)
+            loss.backward()
+            self.actor_opt.step()
+            soft_update(self.critic_target, self.critic, c.tau)
+            soft_update(self.actor_target, self.actor, c.tau)
+            self._last_actor = {"actor_loss": loss.detach(), **info}
+        return {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean(), **self._last_actor}
+
+    def export_policy(self) -> nn.Module:
+        return self.actor
+
+    def export_scorer(self) -> nn.Module | None:
+        return None  # train.py fits a separate (s, a) VAE: see bundle notes

@@ -1,0 +1,37 @@
+"""The HTTP side of the daemon: health, readiness and metrics (the API routers mount here)."""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING
+
+from fastapi import FastAPI, Response
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+
+from service import __version__
+
+if TYPE_CHECKING:
+    from service.daemon import Daemon
+
+
+def create_app(daemon: "Daemon") -> FastAPI:
+    app = FastAPI(title="Regula", version=__version__, docs_url="/docs", redoc_url=None)
+    app.state.daemon = daemon
+
+    @app.get("/healthz", tags=["health"], summary="The process is alive")
+    def healthz() -> dict:
+        return {"status": "ok", "version": __version__}
+
+    @app.get("/readyz", tags=["health"], summary="The store answers and ticks are running",
+             responses={503: {"description": "Not ready"}})
+    def readyz() -> JSONResponse:
+        checks = daemon.readiness()
+        ok = all(c["ok"] for c in checks.values())
+        return JSONResponse({"ready": ok, "checks": checks, "time": time.time()}, status_code=200 if ok else 503)
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=Response)
+    def metrics() -> Response:
+        return Response(generate_latest(daemon.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    return app

@@ -1,0 +1,180 @@
+"""The ``regula`` command line."""
+
+from __future__ import annotations
+
+import json
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+from service.settings import Settings
+from service.site import SiteFileError, load_site
+
+app = typer.Typer(help="Regula: supervisory HVAC control with offline-RL policies behind a safety guard.",
+                  no_args_is_help=True, add_completion=False)
+db_app = typer.Typer(help="The store's schema.", no_args_is_help=True)
+app.add_typer(db_app, name="db")
+console = Console(stderr=True)
+
+
+def _mount_optional(module: str, name: str, help_: str) -> None:
+    """Sub-apps other parts of the project provide."""
+    try:
+        mod = __import__(module, fromlist=["app"])
+    except ImportError:  # pragma: no cover - only while a part is missing
+        return
+    if hasattr(mod, "app"):
+        app.add_typer(mod.app, name=name, help=help_)
+    if hasattr(mod, "register"):
+        mod.register(app)
+
+
+def _settings(site_file: Optional[Path]) -> Settings:
+    s = Settings()
+    if site_file is not None:
+        s.site_file = site_file
+    return s
+
+
+def _load_site_or_exit(path: Path):
+    try:
+        return load_site(path)
+    except SiteFileError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+
+
+def progress() -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TimeRemainingColumn(), console=console)
+
+
+@app.callback()
+def _main(log_level: str = typer.Option("WARNING", envvar="REGULA_LOG_LEVEL", help="Python log level")) -> None:
+    logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@app.command()
+def run(
+    site_file: Optional[Path] = typer.Option(None, "--site", help="Site TOML (default REGULA_SITE_FILE)"),
+    accelerated: Optional[bool] = typer.Option(None, "--accelerated/--wall-clock", help="Ticks back to back in simulated time"),
+    max_ticks: Optional[int] = typer.Option(None, min=1, help="Stop ticking after this many ticks"),
+    exit_when_done: bool = typer.Option(False, help="Exit when the simulated run period (or --max-ticks) ends"),
+    host: Optional[str] = typer.Option(None, help="API bind address (default REGULA_API_HOST)"),
+    port: Optional[int] = typer.Option(None, help="API port (default REGULA_API_PORT)"),
+) -> None:
+    """Run the daemon: the control loop on its scheduler, and the HTTP server."""
+    from service.daemon import serve
+
+    s = _settings(site_file)
+    if accelerated is not None:
+        s.accelerated = accelerated
+    if host:
+        s.api_host = host
+    if port is not None:
+        s.api_port = port
+    _load_site_or_exit(s.site_file)
+    serve(s, max_ticks=max_ticks, exit_when_done=exit_when_done)
+
+
+@app.command()
+def simulate(
+    days: float = typer.Option(7.0, min=0.01, max=366, help="Simulated days"),
+    controller: str = typer.Option("rbc", help="native | rbc | rbc_min_airflow | policy:BUNDLE"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the KPIs here"),
+    site_file: Optional[Path] = typer.Option(None, "--site"),
+    weather: Optional[str] = typer.Option(None, help="EPW file (name in the EnergyPlus package, or a path)"),
+    start_month: Optional[int] = typer.Option(None, min=1, max=12),
+    start_day: Optional[int] = typer.Option(None, min=1, max=31),
+    seed: int = typer.Option(0, help="Seed of the simulation (sensor noise, behaviour variability)"),
+    run_name: Optional[str] = typer.Option(None, help="Run name in the store (same name resumes); default <site> <controller>"),
+    no_store: bool = typer.Option(False, "--no-store", help="Keep nothing in the database"),
+    comfort_kind: Optional[str] = typer.Option(None, "--comfort", help="gbdt | iso (default: the site's)"),
+) -> None:
+    """Closed-loop control of the simulated building as fast as possible; prints and writes KPIs."""
+    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.store.db import Store
+
+    s = _settings(site_file)
+    site = _load_site_or_exit(s.site_file)
+    try:
+        ctl = Controller.parse(controller)
+    except ValueError as exc:
+        console.print(f"[red]{exc}[/red]")
+        raise typer.Exit(2) from None
+    store = None
+    if not no_store:
+        store = Store(s.database_url)
+        store.upgrade()
+    from policies.comfort_gbdt import load_default_comfort
+
+    if comfort_kind not in (None, "gbdt", "iso"):
+        console.print("[red]--comfort must be gbdt or iso[/red]")
+        raise typer.Exit(2)
+    comfort, reason = load_default_comfort(s.model_dir, comfort_kind or site.site.comfort_model)
+    if reason:
+        console.print(f"[yellow]comfort model: falling back to ISO PMV ({reason})[/yellow]")
+    total = int(round(days * ticks_per_day(site)))
+    with progress() as prog:
+        task = prog.add_task(f"simulate {ctl}", total=total)
+        kpis = run_simulation(site, ctl, days=days, store=store, comfort=comfort, weather=weather,
+                              start_month=start_month, start_day=start_day, seed=seed,
+                              run_name=run_name or f"{site.site.name} [{ctl}]",
+                              on_tick=lambda r: prog.advance(task))
+    if store is not None:
+        store.close()
+    text = json.dumps(kpis, indent=2, sort_keys=True)
+    print(text)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+
+
+@app.command()
+def export(
+    out: Path = typer.Option(..., "--out", help="Dataset file (.npz)"),
+    run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: all)"),
+) -> None:
+    """Transitions in the store -> an offline-RL dataset with its feature and action spec."""
+    from service.export import export_dataset
+    from service.store.db import Store
+
+    s = Settings()
+    store = Store(s.database_url)
+    try:
+        store.check_schema()
+        site_id = None
+        if run_name:
+            site_id = store.site_id(run_name)
+            if site_id is None:
+                console.print(f"[red]no run named {run_name!r} in the store[/red]")
+                raise typer.Exit(2)
+        info = export_dataset(store, out, site_id=site_id)
+    finally:
+        store.close()
+    print(json.dumps(info, indent=2))
+
+
+@db_app.command("upgrade")
+def db_upgrade() -> None:
+    """Apply the Alembic migrations to REGULA_DATABASE_URL."""
+    from service.store.db import upgrade
+
+    s = Settings()
+    upgrade(s.database_url)
+    console.print(f"schema at head on {s.database_url.split('@')[-1]}")
+
+
+_mount_optional("service.cli_comfort", "comfort", "Comfort model: train and evaluate.")
+_mount_optional("service.cli_train", "train-policy", "Offline RL training.")
+_mount_optional("service.cli_dataset", "dataset", "Offline datasets from the simulated building.")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    app()

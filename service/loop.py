@@ -1,0 +1,561 @@
+"""One control tick: read -> validate -> comfort -> reward -> decide -> override -> guard ->
+write -> persist.
+
+One bad zone never blocks the rest: a zone whose reading is missing, NaN, stale, physically
+impossible or jumps impossibly is *degraded* and holds its last safe values (nothing is written
+to it). Every command that reaches the adapter has passed the guard, and is checked again by
+:meth:`SafetyGuard.is_safe` right before the write.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from datetime import datetime, timedelta
+from typing import Callable, Protocol, Sequence
+
+import numpy as np
+
+from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand, ZoneReading
+from policies.comfort import ComfortModel, IsoPmvComfort, comfort_inputs
+from policies.features import STATE_DIM, STATE_INDEX, calendar_features, denormalize_actions, normalize_actions
+from policies.guard import SafetyGuard
+from policies.power import PowerModel
+from policies.rbc import RBCConfig, rbc_actions
+from policies.reward import episode_done, reward
+from service.metrics import Metrics
+from service.site import SiteConfig, ZoneConfig
+from service.store.db import Store, TickBatch
+
+log = logging.getLogger(__name__)
+
+REQUIRED_FIELDS = (
+    "zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
+    "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm",
+)
+# Physically possible ranges of each reading; outside them a sensor is broken, not the room.
+PLAUSIBLE = {
+    "zone_air_temp_c": (-20.0, 60.0),
+    "zone_rh_pct": (0.0, 100.0),
+    "supply_air_temp_c": (-10.0, 95.0),  # EnergyPlus reheat discharges up to ~80 degC at warm-up
+    "heating_setpoint_c": (0.0, 45.0),
+    "cooling_setpoint_c": (0.0, 50.0),
+    "occupancy_people": (0.0, 1e5),
+}
+MAX_TEMP_JUMP_C_PER_TICK = 8.0
+
+CONTROL_MODES = ("auto", "rbc", "hold", "relinquish")
+SOURCES = ("policy", "rbc", "override", "hold", "native", "relinquish")
+
+
+class Policy(Protocol):
+    """What the loop needs of a loaded policy bundle (policies.rl.bundle.PolicyBundle)."""
+
+    algorithm: str
+    version: str
+    ood_threshold: float
+
+    def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+@dataclass
+class Pending:
+    """(s_t, a_t) waiting for s_{t+1}."""
+
+    tick_time: datetime
+    state: np.ndarray
+    action_raw: np.ndarray | None  # None for native: taken from the next reading
+    source: str
+    policy_version: str | None
+
+
+@dataclass
+class ZoneOutcome:
+    zone_id: str
+    valid: bool
+    reason: str | None
+    source: str
+    command: ZoneCommand | None
+    clamps: tuple[str, ...] = ()
+    written: bool = False
+
+
+@dataclass
+class TickReport:
+    tick_time: datetime
+    outcome: str
+    duration_s: float
+    zone_ids: list[str]
+    valid: np.ndarray
+    comfort_index: np.ndarray
+    iso_pmv: np.ndarray
+    occupancy_people: np.ndarray
+    zone_air_temp_c: np.ndarray
+    power_estimate_w: np.ndarray
+    month: int
+    tick_hours: float
+    hvac_electricity_kwh: float | None
+    hvac_gas_kwh: float | None
+    outcomes: list[ZoneOutcome] = field(default_factory=list)
+    transitions: int = 0
+    rewards: list[float] = field(default_factory=list)
+    unsafe_writes: int = 0
+
+
+class ControlLoop:
+    def __init__(
+        self,
+        site: SiteConfig,
+        adapter: BMSAdapter,
+        store: Store | None,
+        *,
+        site_id: int | None = None,
+        comfort: ComfortModel | None = None,
+        controller: str = "auto",
+        policies: Callable[[str], Policy | None] | None = None,
+        modes: Callable[[], dict[str, str]] | None = None,
+        rbc_config: RBCConfig | None = None,
+        power_model: PowerModel | None = None,
+        metrics: Metrics | None = None,
+        iso_comfort: ComfortModel | None = None,
+    ):
+        if controller not in ("auto", "rbc", "rbc_min_airflow", "native", "policy"):
+            raise ValueError(f"unknown controller {controller!r}")
+        self.site = site
+        self.adapter = adapter
+        self.store = store
+        self.site_id = site_id
+        self.controller = controller
+        self.comfort = comfort or IsoPmvComfort()
+        self.iso = iso_comfort or IsoPmvComfort()
+        self.policies = policies or (lambda group: None)
+        self.modes = modes or (lambda: {})
+        self.rbc_config = rbc_config or RBCConfig(
+            min_deadband_c=site.site.deadband_c,
+            airflow_mode="safe_floor" if controller == "rbc_min_airflow" else "hold",
+            summer_months=site.site.summer_months,
+        )
+        self.power = power_model or PowerModel()
+        self.metrics = metrics or Metrics()
+        self.zones: dict[str, ZoneConfig] = {z.id: z for z in site.zones}
+        self.zone_ids = list(self.zones)
+        self.guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
+        self.pending: dict[str, Pending] = {}
+        self.last_temp: dict[str, float] = {}
+        self.tick_period = timedelta(minutes=site.site.tick_minutes)
+        self.seq = 0
+        self.relinquished: set[str] = set()
+        # tick_time -> {zone_id: stored decision} for resuming a simulated run.
+        self.replay: dict[datetime, dict[str, object]] = {}
+        self._floor = np.array([self.zones[z].safe_airflow_floor_cfm for z in self.zone_ids])
+        self._maxflow = np.array([self.zones[z].supply_airflow_max_cfm for z in self.zone_ids])
+        self._area = np.array([self.zones[z].area_m2 for z in self.zone_ids])
+        self._height = np.array([self.zones[z].height_m for z in self.zone_ids])
+
+    # ------------------------------------------------------------------ validation
+    def _validate(self, zid: str, r: ZoneReading | None, ts: datetime, error: str | None) -> str | None:
+        if r is None:
+            return f"missing:{error}" if error else "missing"
+        for f in REQUIRED_FIELDS:
+            v = getattr(r, f)
+            if v is None:
+                return f"missing:{f}"
+            if not math.isfinite(v):
+                return f"non_finite:{f}"
+        for f, (lo, hi) in PLAUSIBLE.items():
+            v = getattr(r, f)
+            if not lo <= v <= hi:
+                return f"impossible:{f}"
+        zone = self.zones[zid]
+        if r.supply_airflow_cfm < 0 or r.supply_airflow_cfm > 3 * zone.supply_airflow_max_cfm:
+            return "impossible:supply_airflow_cfm"
+        if r.supply_airflow_setpoint_cfm < 0:
+            return "impossible:supply_airflow_setpoint_cfm"
+        if r.sampled_at is not None and ts - r.sampled_at > 2 * self.tick_period:
+            return "stale"
+        prev = self.last_temp.get(zid)
+        if prev is not None and abs(r.zone_air_temp_c - prev) > MAX_TEMP_JUMP_C_PER_TICK:
+            return "jump:zone_air_temp_c"
+        return None
+
+    # ------------------------------------------------------------------ the tick
+    def tick(self) -> TickReport:
+        t0 = time.perf_counter()
+        started_at = datetime.utcnow()
+        try:
+            with self.metrics.bms_latency.labels("read").time():
+                reading = self.adapter.read_zones()
+        except SimulationFinished:
+            raise
+        except AdapterError as exc:
+            self.metrics.bms_errors.labels("read").inc()
+            log.error("BMS read failed, nothing written this tick: %s", exc)
+            self.metrics.ticks.labels("read_failed").inc()
+            raise
+        return self._process(reading, t0, started_at)
+
+    def _process(self, reading: SiteReading, t0: float, started_at: datetime) -> TickReport:
+        ts = reading.timestamp
+        n = len(self.zone_ids)
+        hour, weekday, month, hsin, hcos = calendar_features(ts)
+        outdoor_ok = all(v is not None and math.isfinite(v) for v in (reading.outdoor_air_temp_c, reading.outdoor_rh_pct))
+
+        valid = np.zeros(n, dtype=bool)
+        reasons: list[str | None] = [None] * n
+        raw = np.full((n, len(REQUIRED_FIELDS)), np.nan)
+        reheat = np.full(n, np.nan)
+        for i, zid in enumerate(self.zone_ids):
+            r = reading.zones.get(zid)
+            reason = "outdoor_invalid" if not outdoor_ok else self._validate(zid, r, ts, reading.zone_errors.get(zid))
+            if r is not None:
+                raw[i] = [getattr(r, f) if getattr(r, f) is not None else np.nan for f in REQUIRED_FIELDS]
+                if r.reheat_power_w is not None:
+                    reheat[i] = r.reheat_power_w
+            reasons[i] = reason
+            valid[i] = reason is None
+            if reason is None:
+                self.last_temp[zid] = r.zone_air_temp_c
+            else:
+                self.metrics.degraded.labels(reason.split(":")[0]).inc()
+        col = {f: raw[:, j] for j, f in enumerate(REQUIRED_FIELDS)}
+
+        # Comfort for every zone (NaN where the reading is unusable); the site's model and ISO PMV.
+        comfort_index = np.full(n, np.nan)
+        iso_pmv = np.full(n, np.nan)
+        if valid.any():
+            v = valid
+            inputs = comfort_inputs(col["zone_air_temp_c"][v], col["zone_rh_pct"][v], col["supply_airflow_cfm"][v],
+                                    self._area[v], self._height[v], month, self.site.site.summer_months)
+            comfort_index[v] = self.comfort.predict(**inputs)
+            iso_pmv[v] = comfort_index[v] if self.comfort.name == self.iso.name else self.iso.predict(**inputs)
+        power_w = self.power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"], reheat)
+
+        states = np.full((n, STATE_DIM), np.nan)
+        for f in REQUIRED_FIELDS:
+            states[:, STATE_INDEX[f]] = col[f]
+        states[:, STATE_INDEX["outdoor_air_temp_c"]] = reading.outdoor_air_temp_c if outdoor_ok else np.nan
+        states[:, STATE_INDEX["outdoor_rh_pct"]] = reading.outdoor_rh_pct if outdoor_ok else np.nan
+        states[:, STATE_INDEX["comfort_index"]] = comfort_index
+        states[:, STATE_INDEX["hour"]] = hour
+        states[:, STATE_INDEX["weekday"]] = weekday
+        states[:, STATE_INDEX["month"]] = month
+        states[:, STATE_INDEX["hour_sin"]] = hsin
+        states[:, STATE_INDEX["hour_cos"]] = hcos
+        states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = self._floor
+        states[:, STATE_INDEX["supply_airflow_max_cfm"]] = self._maxflow
+
+        if self.seq == 0:
+            # Rate limits start from what the BMS has in force now.
+            for i in np.flatnonzero(valid):
+                zid = self.zone_ids[i]
+                h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
+                self.guard.seed_last_safe(ZoneCommand(zid, (h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]))
+
+        # ---- transitions of the previous step (reward eq. 2.1/A.1 on its outcome)
+        occupied = np.nan_to_num(col["occupancy_people"]) > 0
+        rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], self._floor, occupied, self.site.reward)
+        dones = episode_done(comfort_index, occupied, self.site.reward)
+        transitions: list[dict] = []
+        for i, zid in enumerate(self.zone_ids):
+            p = self.pending.pop(zid, None)
+            if p is None or not valid[i] or ts - p.tick_time > 1.5 * self.tick_period:
+                continue
+            a_raw = p.action_raw
+            if a_raw is None:  # the BMS's own action: what was in force over the step
+                h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
+                a_raw = np.array([(h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]])
+            a_unit = normalize_actions(a_raw[None, :], self._maxflow[i : i + 1])[0]
+            transitions.append(dict(
+                site_id=self.site_id, zone_id=zid, tick_time=p.tick_time, next_tick_time=ts,
+                state=[float(x) for x in p.state], action=[float(x) for x in a_unit],
+                action_raw=[float(x) for x in a_raw], reward=float(rewards[i]),
+                next_state=[float(x) for x in states[i]], done=bool(dones[i]),
+                source=p.source, policy_version=p.policy_version,
+            ))
+
+        # ---- decide
+        outcomes = self._decide(ts, states, valid, reasons, col)
+
+        # ---- write (guarded; checked once more right here)
+        to_write = [o.command for o in outcomes if o.command is not None and o.source not in ("hold", "native", "relinquish")]
+        unsafe = [c for c in to_write if not self.guard.is_safe(c)]
+        if unsafe:  # cannot happen unless the guard is broken; refuse the whole write then
+            log.critical("guard post-check failed for %s; nothing written", [c.zone_id for c in unsafe])
+            to_write = []
+        write_failed: dict[str, str] = {}
+        if to_write:
+            try:
+                with self.metrics.bms_latency.labels("write").time():
+                    result = self.adapter.write_setpoints(to_write)
+                write_failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+            except AdapterError as exc:
+                self.metrics.bms_errors.labels("write").inc()
+                write_failed = {c.zone_id: f"write_error:{exc}" for c in to_write}
+            if write_failed:
+                self.metrics.bms_errors.labels("write").inc(len(write_failed))
+            written_ids = {c.zone_id for c in to_write} - set(write_failed)
+            for o in outcomes:
+                if o.zone_id in written_ids:
+                    o.written = True
+                    self.guard.last_safe[o.zone_id] = o.command
+
+        # ---- pending (s_t, a_t) for the next tick's transitions
+        for i, o in enumerate(outcomes):
+            if not valid[i]:
+                continue
+            if o.source == "native" or o.source == "relinquish":
+                a_raw = None
+            elif o.written:
+                c = o.command
+                a_raw = np.array([c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm])
+            else:
+                continue  # nothing known to be in force: no transition for this step
+            self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, o.source, self._versions.get(o.zone_id))
+
+        duration = time.perf_counter() - t0
+        n_valid = int(valid.sum())
+        outcome = "ok" if n_valid == n else ("degraded" if n_valid else "all_degraded")
+        report = TickReport(
+            tick_time=ts, outcome=outcome, duration_s=duration, zone_ids=self.zone_ids, valid=valid,
+            comfort_index=comfort_index, iso_pmv=iso_pmv, occupancy_people=col["occupancy_people"],
+            zone_air_temp_c=col["zone_air_temp_c"], power_estimate_w=power_w, month=int(month),
+            tick_hours=self.tick_period.total_seconds() / 3600.0,
+            hvac_electricity_kwh=reading.hvac_electricity_kwh, hvac_gas_kwh=reading.hvac_gas_kwh,
+            outcomes=outcomes, transitions=len(transitions), rewards=[t["reward"] for t in transitions],
+            unsafe_writes=len(unsafe),
+        )
+
+        # ---- persist: one transaction, one batched insert per table
+        if self.store is not None and ts not in self.replay:
+            batch = self._batch(reading, report, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
+                                write_failed, transitions)
+            t_store = time.perf_counter()
+            try:
+                self.store.write_tick(batch)
+                self.metrics.transitions_written.inc(len(transitions))
+            except Exception:
+                self.metrics.store_failures.inc()
+                raise
+            finally:
+                self.metrics.store_latency.observe(time.perf_counter() - t_store)
+        self.seq += 1
+        self._observe(report, col)
+        return report
+
+    # ------------------------------------------------------------------ decide
+    def _mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
+        return modes.get(zone.group) or modes.get("site") or "auto"
+
+    def _decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None], col) -> list[ZoneOutcome]:
+        n = len(self.zone_ids)
+        self._versions: dict[str, str | None] = {}
+        outcomes: list[ZoneOutcome | None] = [None] * n
+        proposed = np.full((n, 3), np.nan)
+        source = ["hold"] * n
+        fallback: list[str | None] = [None] * n
+        ood = np.full(n, np.nan)
+
+        replay = self.replay.get(ts)
+        if replay is not None:
+            return self._replayed(replay, valid, reasons)
+
+        modes = self.modes() if self.controller == "auto" else {}
+        for i, zid in enumerate(self.zone_ids):
+            if not valid[i]:
+                outcomes[i] = ZoneOutcome(zid, False, reasons[i], "hold", None)
+        live = [i for i in range(n) if outcomes[i] is None]
+
+        # Relinquish: hand zones back to the BMS (once), then only observe them.
+        to_release = []
+        for i in list(live):
+            zone = self.zones[self.zone_ids[i]]
+            mode = self._mode(zone, modes)
+            if self.controller == "native" or mode == "relinquish":
+                if self.controller != "native" and zone.id not in self.relinquished:
+                    to_release.append(zone.id)
+                outcomes[i] = ZoneOutcome(zone.id, True, None, "native" if self.controller == "native" else "relinquish", None)
+                live.remove(i)
+            elif mode == "hold":
+                outcomes[i] = ZoneOutcome(zone.id, True, None, "hold", None)
+                live.remove(i)
+            elif zone.id in self.relinquished:
+                self.relinquished.discard(zone.id)
+        if to_release:
+            try:
+                self.adapter.relinquish(to_release)
+                self.relinquished.update(to_release)
+            except AdapterError as exc:
+                self.metrics.bms_errors.labels("relinquish").inc()
+                log.error("relinquish failed: %s", exc)
+
+        # Policy per zone group (one batched forward pass per group), RBC otherwise.
+        if self.controller in ("auto", "policy") and live:
+            groups: dict[str, list[int]] = {}
+            for i in live:
+                zone = self.zones[self.zone_ids[i]]
+                if self._mode(zone, modes) == "auto":
+                    groups.setdefault(zone.group, []).append(i)
+            for group, idx in groups.items():
+                policy = self.policies(group)
+                if policy is None:
+                    continue
+                try:
+                    a_unit, score = policy.act(states[idx])
+                    a_raw = _denorm(a_unit, self._maxflow[idx])
+                except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
+                    log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
+                    for i in idx:
+                        fallback[i] = f"policy_error:{type(exc).__name__}"
+                    continue
+                for k, i in enumerate(idx):
+                    ood[i] = score[k]
+                    if not np.all(np.isfinite(a_raw[k])):
+                        fallback[i] = "non_finite_action"
+                    elif not np.isfinite(score[k]) or score[k] > policy.ood_threshold:
+                        fallback[i] = "out_of_distribution"
+                    else:
+                        proposed[i] = a_raw[k]
+                        source[i] = "policy"
+                        self._versions[self.zone_ids[i]] = f"{policy.algorithm}:{policy.version}"
+        for reason in fallback:
+            if reason:
+                self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
+
+        rbc_idx = [i for i in live if source[i] != "policy"]
+        if rbc_idx:
+            proposed[rbc_idx] = rbc_actions(states[rbc_idx], self.rbc_config)
+            for i in rbc_idx:
+                source[i] = "rbc"
+
+        overrides = self._overrides(ts)
+        for i in live:
+            zid = self.zone_ids[i]
+            ov = overrides.get(zid)
+            if ov is not None:
+                proposed[i] = [
+                    ov.zone_temp_setpoint_c if ov.zone_temp_setpoint_c is not None else proposed[i, 0],
+                    ov.deadband_c if ov.deadband_c is not None else proposed[i, 1],
+                    ov.supply_airflow_setpoint_cfm if ov.supply_airflow_setpoint_cfm is not None else proposed[i, 2],
+                ]
+                source[i] = "override"
+            cmd = ZoneCommand(zid, *map(float, proposed[i]))
+            res = self.guard.check(cmd)
+            for c in res.clamps:
+                self.metrics.guard_clamps.labels(c).inc()
+            o = ZoneOutcome(zid, True, fallback[i], source[i], res.command, res.clamps)
+            o.proposed = cmd  # type: ignore[attr-defined]
+            o.ood_score = ood[i]  # type: ignore[attr-defined]
+            outcomes[i] = o
+        return outcomes  # type: ignore[return-value]
+
+    def _replayed(self, replay: dict[str, object], valid: np.ndarray, reasons) -> list[ZoneOutcome]:
+        """Resume: re-apply exactly what the stored run decided at this tick."""
+        out = []
+        for i, zid in enumerate(self.zone_ids):
+            d = replay.get(zid)
+            if d is None or not valid[i]:
+                out.append(ZoneOutcome(zid, bool(valid[i]), reasons[i], "hold", None))
+                continue
+            cmd = None
+            if d.temp_setpoint_c is not None:
+                cmd = ZoneCommand(zid, d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm)
+            self._versions[zid] = d.policy_version
+            out.append(ZoneOutcome(zid, True, d.fallback_reason, d.source, cmd, tuple(d.clamps or ())))
+        return out
+
+    def _overrides(self, ts: datetime) -> dict:
+        if self.store is None or self.site_id is None:
+            return {}
+        try:
+            ov = self.store.active_overrides(self.site_id, ts)
+        except Exception:  # noqa: BLE001 - the store being down must not stop control
+            log.warning("overrides unavailable this tick (store error)")
+            return {}
+        self.metrics.active_overrides.set(len(ov))
+        return ov
+
+    # ------------------------------------------------------------------ persistence rows
+    def _batch(self, reading, report, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
+               write_failed, transitions) -> TickBatch:
+        ts = reading.timestamp
+        sid = self.site_id
+
+        def f(x):
+            return None if x is None or not np.isfinite(x) else float(x)
+
+        obs = []
+        for i, zid in enumerate(self.zone_ids):
+            obs.append(dict(
+                site_id=sid, zone_id=zid, tick_time=ts,
+                **{k: f(col[k][i]) for k in REQUIRED_FIELDS},
+                outdoor_air_temp_c=f(reading.outdoor_air_temp_c), outdoor_rh_pct=f(reading.outdoor_rh_pct),
+                comfort_index=f(comfort_index[i]), iso_pmv=f(iso_pmv[i]), power_estimate_w=f(power_w[i]),
+                valid=bool(report.valid[i]), degraded_reason=reasons[i],
+            ))
+        decs = []
+        for o in report.outcomes:
+            c = o.command
+            p = getattr(o, "proposed", None)
+            decs.append(dict(
+                site_id=sid, zone_id=o.zone_id, tick_time=ts, source=o.source,
+                policy_version=self._versions.get(o.zone_id),
+                proposed_temp_setpoint_c=p.zone_temp_setpoint_c if p else None,
+                proposed_deadband_c=p.deadband_c if p else None,
+                proposed_airflow_setpoint_cfm=p.supply_airflow_setpoint_cfm if p else None,
+                temp_setpoint_c=c.zone_temp_setpoint_c if c else None,
+                deadband_c=c.deadband_c if c else None,
+                airflow_setpoint_cfm=c.supply_airflow_setpoint_cfm if c else None,
+                clamps=list(o.clamps), fallback_reason=o.reason,
+                ood_score=f(getattr(o, "ood_score", None)) if getattr(o, "ood_score", None) is not None else None,
+                written=o.written, write_error=(write_failed.get(o.zone_id) or None) and write_failed[o.zone_id][:300],
+            ))
+        tick = dict(
+            site_id=sid, tick_time=ts, seq=self.seq, started_at=started_at, duration_s=report.duration_s,
+            outcome=report.outcome, zones_ok=int(report.valid.sum()), zones_degraded=int((~report.valid).sum()),
+            outdoor_air_temp_c=f(reading.outdoor_air_temp_c),
+            hvac_electricity_kwh=f(reading.hvac_electricity_kwh) if reading.hvac_electricity_kwh is not None else None,
+            hvac_gas_kwh=f(reading.hvac_gas_kwh) if reading.hvac_gas_kwh is not None else None,
+        )
+        return TickBatch(tick=tick, observations=obs, decisions=decs, transitions=transitions)
+
+    def _observe(self, report: TickReport, col) -> None:
+        m = self.metrics
+        m.tick_duration.labels(report.outcome).observe(report.duration_s)
+        m.ticks.labels(report.outcome).inc()
+        m.last_success.set(time.time())
+        m.zones_controlled.set(int(report.valid.sum()))
+        m.zones_degraded.set(int((~report.valid).sum()))
+        for o in report.outcomes:
+            m.decisions.labels(o.source).inc()
+        if report.hvac_electricity_kwh:
+            m.hvac_energy.labels("electricity").inc(report.hvac_electricity_kwh)
+        if report.hvac_gas_kwh:
+            m.hvac_energy.labels("natural_gas").inc(report.hvac_gas_kwh)
+        if len(self.zone_ids) <= 1000:  # per-zone series only where the cardinality is sane
+            for i, zid in enumerate(self.zone_ids):
+                if not report.valid[i]:
+                    continue
+                m.zone_air_temp.labels(zid).set(col["zone_air_temp_c"][i])
+                m.zone_heating_sp.labels(zid).set(col["heating_setpoint_c"][i])
+                m.zone_cooling_sp.labels(zid).set(col["cooling_setpoint_c"][i])
+                m.zone_airflow.labels(zid).set(col["supply_airflow_cfm"][i])
+                m.zone_airflow_sp.labels(zid).set(col["supply_airflow_setpoint_cfm"][i])
+                m.zone_safe_airflow.labels(zid).set(self._floor[i])
+                m.zone_comfort.labels(zid).set(report.comfort_index[i])
+                m.zone_power.labels(zid).set(report.power_estimate_w[i])
+
+    # ------------------------------------------------------------------ resume
+    def load_replay(self) -> int:
+        """For a simulated building: the stored decisions of this run, to re-apply on resume."""
+        if self.store is None or self.site_id is None:
+            return 0
+        times = self.store.stored_tick_times(self.site_id)
+        for t in times:
+            self.replay[t] = {d.zone_id: d for d in self.store.decisions_at(self.site_id, t)}
+        return len(times)
+
+
+def _denorm(a_unit: np.ndarray, maxflow: np.ndarray) -> np.ndarray:
+    return denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow)

@@ -1,0 +1,41 @@
+"""Process settings from ``REGULA_*`` environment variables (one pydantic-settings class)."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_SITE_FILE = REPO_ROOT / "sites" / "medium-office-chicago.toml"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="REGULA_", extra="ignore")
+
+    data_dir: Path = Field(default=Path("data"), description="Where the SQLite store, spool and models live")
+    database_url: str = Field(default="", description="SQLAlchemy URL; default sqlite:///<data_dir>/regula.db")
+    model_dir: Path | None = Field(default=None, description="Policy bundles and the comfort model; default <data_dir>/models")
+    site_file: Path = Field(default=DEFAULT_SITE_FILE, description="The site TOML file")
+    api_host: str = "127.0.0.1"
+    api_port: int = Field(default=8080, ge=0, le=65535)
+    # Ticks back to back in simulated time instead of every tick period of wall time.
+    accelerated: bool = False
+    # Torch intra-op threads in the daemon: 1 keeps inference latency steady beside other work.
+    torch_threads: int = Field(default=1, ge=1, le=64)
+    log_level: str = "INFO"
+
+    @model_validator(mode="after")
+    def _derive(self) -> "Settings":
+        if not self.database_url:
+            self.database_url = f"sqlite:///{(self.data_dir / 'regula.db').as_posix()}"
+        if self.model_dir is None:
+            self.model_dir = self.data_dir / "models"
+        return self
+
+
+@lru_cache(maxsize=1)
+def get_settings() -> Settings:
+    return Settings()

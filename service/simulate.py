@@ -1,0 +1,103 @@
+"""Closed-loop runs on the simulated building, as fast as possible, with KPIs.
+
+A run is identified in the store by its name; running the same name again resumes it: the
+stored decisions are re-applied to the (deterministic) simulator up to the last stored tick,
+then control continues - no gap, no duplicate.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from adapters.base import SimulationFinished
+from adapters.factory import make_adapter, with_adapter_options
+from service.kpi import KpiAccumulator
+from service.loop import ControlLoop, TickReport
+from service.site import SiteConfig
+from service.store.db import Store
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Controller:
+    """``native`` | ``rbc`` | ``rbc_min_airflow`` | ``policy:PATH``."""
+
+    kind: str
+    bundle_path: Path | None = None
+
+    @classmethod
+    def parse(cls, spec: str) -> "Controller":
+        if spec in ("native", "rbc", "rbc_min_airflow"):
+            return cls(spec)
+        if spec.startswith("policy:") and len(spec) > len("policy:"):
+            return cls("policy", Path(spec.split(":", 1)[1]))
+        raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow or policy:PATH")
+
+    def __str__(self) -> str:
+        return f"policy:{self.bundle_path}" if self.kind == "policy" else self.kind
+
+
+def ticks_per_day(site: SiteConfig) -> int:
+    return int(round(24 * 60 / site.site.tick_minutes))
+
+
+def run_simulation(
+    site: SiteConfig,
+    controller: Controller,
+    *,
+    days: float,
+    store: Store | None,
+    run_name: str | None = None,
+    weather: str | None = None,
+    start_month: int | None = None,
+    start_day: int | None = None,
+    seed: int | None = None,
+    comfort=None,
+    on_tick: Callable[[TickReport], None] | None = None,
+    stop_after_ticks: int | None = None,
+) -> dict:
+    """Run ``days`` of closed-loop control; returns the KPI dict."""
+    import math
+
+    n_days = max(1, math.ceil(days))
+    site = with_adapter_options(site, days=n_days, weather=weather, start_month=start_month,
+                                start_day=start_day, seed=seed)
+    policies = None
+    if controller.kind == "policy":
+        from policies.rl.bundle import load_bundle
+
+        bundle = load_bundle(controller.bundle_path)
+        policies = lambda group: bundle  # noqa: E731 - one bundle serves every group
+    site_id = None
+    if store is not None:
+        site_id = store.ensure_site(site, controller=str(controller), name=run_name)
+    adapter = make_adapter(site)
+    try:
+        loop = ControlLoop(site, adapter, store, site_id=site_id, comfort=comfort,
+                           controller="policy" if controller.kind == "policy" else controller.kind,
+                           policies=policies)
+        resumed = loop.load_replay()
+        if resumed:
+            log.info("resuming run %r: re-applying %d stored ticks", run_name or site.site.name, resumed)
+        kpi = KpiAccumulator(len(site.zones), {z.id: z.safe_airflow_floor_cfm for z in site.zones}, site.site.summer_months)
+        total = int(round(days * ticks_per_day(site)))
+        for k in range(total):
+            if stop_after_ticks is not None and k >= stop_after_ticks:
+                break
+            try:
+                report = loop.tick()
+            except SimulationFinished:
+                break
+            kpi.add(report)
+            if on_tick:
+                on_tick(report)
+        result = kpi.result()
+        result.update({"controller": str(controller), "days": days, "resumed_ticks": resumed,
+                       "comfort_model": loop.comfort.name})
+        return result
+    finally:
+        adapter.close()

@@ -1,0 +1,173 @@
+"""The site file: one TOML document describing the site, its adapter and every zone.
+
+Validated by pydantic; every error names the file, the field and the allowed range.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+# 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
+SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
+
+
+class SiteFileError(ValueError):
+    """A site file that cannot be used; the message says which file and field, and why."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class ZoneConfig(_Strict):
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    floor: int = Field(ge=-10, le=200)
+    area_m2: float = Field(gt=0, le=100_000)
+    height_m: float = Field(gt=0, le=50)
+    design_occupancy_people: float = Field(ge=0, le=10_000)
+    setpoint_min_c: float = Field(default=15.5, ge=5, le=35)
+    setpoint_max_c: float = Field(default=28.0, ge=5, le=35)
+    supply_airflow_min_cfm: float = Field(default=0.0, ge=0, le=1_000_000)
+    supply_airflow_max_cfm: float = Field(gt=0, le=1_000_000)
+    # The lowest flow the VAV box can control (hardware); the guard never goes below it.
+    box_min_airflow_cfm: float = Field(default=0.0, ge=0, le=1_000_000)
+    # Adapter point names for this zone (keys depend on the adapter).
+    points: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _ranges(self) -> "ZoneConfig":
+        if self.setpoint_min_c >= self.setpoint_max_c:
+            raise ValueError(
+                f"setpoint_min_c ({self.setpoint_min_c}) must be below setpoint_max_c ({self.setpoint_max_c})"
+            )
+        if self.supply_airflow_min_cfm > self.supply_airflow_max_cfm:
+            raise ValueError("supply_airflow_min_cfm must not exceed supply_airflow_max_cfm")
+        if self.safe_airflow_floor_cfm > self.supply_airflow_max_cfm:
+            raise ValueError(
+                f"the safe airflow floor ({self.safe_airflow_floor_cfm:.1f} cfm for "
+                f"{self.design_occupancy_people} people) exceeds supply_airflow_max_cfm "
+                f"({self.supply_airflow_max_cfm}): this zone cannot be ventilated safely"
+            )
+        return self
+
+    @property
+    def safe_airflow_floor_cfm(self) -> float:
+        """max(box minimum, configured minimum, 10 L/s per design occupant)."""
+        return max(
+            self.box_min_airflow_cfm,
+            self.supply_airflow_min_cfm,
+            SAFE_AIRFLOW_CFM_PER_PERSON * self.design_occupancy_people,
+        )
+
+    @property
+    def group(self) -> str:
+        """The zone group a policy serves: the floor."""
+        return f"floor-{self.floor}"
+
+
+class GuardConfig(_Strict):
+    max_temp_step_c_per_tick: float = Field(default=2.0, gt=0, le=20)
+    max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
+    min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
+    max_deadband_c: float = Field(default=12.0, ge=1, le=20)
+
+
+class RewardConfig(_Strict):
+    """Weights of eq. 2.1 / A.1: r = -alpha*ReLU(|TC|-TC_c) - beta*P - delta*ReLU(A_safe - airflow)."""
+
+    alpha: float = Field(default=1.0, ge=0)
+    beta_per_kw: float = Field(default=0.1, ge=0)
+    delta_per_cfm: float = Field(default=0.01, ge=0)
+    comfort_threshold: float = Field(default=0.5, ge=0, le=3)
+    # eq. 2.1 uses |TC| itself; eq. A.1 uses ReLU(|TC| - TC_c). "band" selects A.1.
+    comfort_term: Literal["abs", "band"] = "band"
+
+
+class SiteSection(_Strict):
+    name: str = Field(min_length=1, max_length=200)
+    timezone: str = "UTC"
+    tick_minutes: float = Field(default=9.0, gt=0, le=120)
+    deadband_c: float = Field(default=3.0, ge=0.5, le=12)
+    comfort_model: Literal["gbdt", "iso"] = "gbdt"
+    # Season for clothing insulation in the comfort model: clo 0.5 in these months, else 1.0.
+    summer_months: tuple[int, ...] = (6, 7, 8, 9)
+
+    @field_validator("timezone")
+    @classmethod
+    def _tz(cls, v: str) -> str:
+        from zoneinfo import ZoneInfo
+
+        try:
+            ZoneInfo(v)
+        except Exception as exc:  # noqa: BLE001 - any lookup failure is a config error
+            raise ValueError(f"unknown timezone {v!r}") from exc
+        return v
+
+
+class AdapterConfig(_Strict):
+    kind: Literal["energyplus", "bacnet"] = "energyplus"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+class SiteConfig(_Strict):
+    site: SiteSection
+    adapter: AdapterConfig = AdapterConfig()
+    guard: GuardConfig = GuardConfig()
+    reward: RewardConfig = RewardConfig()
+    zones: tuple[ZoneConfig, ...] = Field(min_length=1, max_length=100_000)
+
+    @model_validator(mode="after")
+    def _unique_zones(self) -> "SiteConfig":
+        seen: set[str] = set()
+        for z in self.zones:
+            if z.id in seen:
+                raise ValueError(f"duplicate zone id {z.id!r}")
+            seen.add(z.id)
+        return self
+
+    def zone(self, zone_id: str) -> ZoneConfig:
+        for z in self.zones:
+            if z.id == zone_id:
+                return z
+        raise KeyError(zone_id)
+
+    @property
+    def zone_ids(self) -> tuple[str, ...]:
+        return tuple(z.id for z in self.zones)
+
+
+def _format_errors(path: Path, err: ValidationError) -> str:
+    lines = [f"{path}: {err.error_count()} error(s) in the site file"]
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(root)"
+        ctx = e.get("ctx") or {}
+        bound = ", ".join(f"{k} {v}" for k, v in ctx.items() if k in {"gt", "ge", "lt", "le", "min_length", "max_length", "expected"})
+        got = e.get("input")
+        got_s = "" if isinstance(got, dict) else f" (got {got!r})"
+        lines.append(f"  {loc}: {e['msg']}{' [allowed: ' + bound + ']' if bound else ''}{got_s}")
+    return "\n".join(lines)
+
+
+def parse_site(data: dict[str, Any], path: Path | str = "<site>") -> SiteConfig:
+    path = Path(path)
+    try:
+        return SiteConfig.model_validate(data)
+    except ValidationError as err:
+        raise SiteFileError(_format_errors(path, err)) from None
+
+
+def load_site(path: Path | str) -> SiteConfig:
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise SiteFileError(f"{path}: cannot read the site file: {exc.strerror}") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise SiteFileError(f"{path}: not valid TOML: {exc}") from None
+    return parse_site(data, path)

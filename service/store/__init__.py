@@ -1,0 +1,1 @@
+"""The replay store: SQLAlchemy 2.0 models, Alembic-managed schema, batched idempotent writes."""

@@ -1,0 +1,211 @@
+"""Engine, Alembic upgrade, and the batched, idempotent writes of one tick.
+
+Every row a tick writes has a natural key (site, zone, tick time), and every insert is
+``ON CONFLICT DO NOTHING`` on it: a retried or replayed tick never duplicates anything.
+One transaction per tick, one multi-row INSERT per table.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from datetime import datetime
+from importlib import resources
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from alembic import command
+from alembic.config import Config
+from sqlalchemy import Engine, create_engine, event, func, select, text
+from sqlalchemy.dialects import postgresql, sqlite
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.site import SiteConfig
+from service.store.models import (
+    Base,
+    Decision,
+    Observation,
+    Override,
+    Site,
+    Tick,
+    Transition,
+    Zone,
+)
+
+
+class StoreError(RuntimeError):
+    """The store is unusable for this request (schema missing, conflicting run, ...)."""
+
+
+def make_engine(url: str) -> Engine:
+    kwargs: dict[str, Any] = {"future": True}
+    if url.startswith("sqlite"):
+        path = url.split("///", 1)[-1]
+        if path and path != ":memory:":
+            Path(path).parent.mkdir(parents=True, exist_ok=True)
+        kwargs["connect_args"] = {"timeout": 30}
+    else:
+        kwargs["pool_pre_ping"] = True
+    engine = create_engine(url, **kwargs)
+    if engine.dialect.name == "sqlite":
+
+        @event.listens_for(engine, "connect")
+        def _sqlite_pragmas(dbapi_conn, _record):  # pragma: no cover - trivial
+            cur = dbapi_conn.cursor()
+            cur.execute("PRAGMA journal_mode=WAL")
+            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA foreign_keys=ON")
+            cur.close()
+
+    return engine
+
+
+def alembic_config(url: str) -> Config:
+    script_location = str(resources.files("migrations"))
+    cfg = Config()
+    cfg.set_main_option("script_location", script_location)
+    cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
+    return cfg
+
+
+def upgrade(url: str) -> None:
+    """Bring the schema to head (the only way the schema ever changes)."""
+    store = Store(url)
+    try:
+        store.upgrade()
+    finally:
+        store.close()
+
+
+def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
+    if not rows:
+        return
+    dialect = session.get_bind().dialect.name
+    if dialect == "postgresql":
+        stmt = postgresql.insert(model).on_conflict_do_nothing(index_elements=list(keys))
+    elif dialect == "sqlite":
+        stmt = sqlite.insert(model).on_conflict_do_nothing(index_elements=list(keys))
+    else:  # pragma: no cover - only the two supported backends
+        raise StoreError(f"unsupported database dialect {dialect!r}")
+    session.execute(stmt, list(rows))
+
+
+@dataclass
+class TickBatch:
+    """Everything one tick persists, written in one transaction."""
+
+    tick: dict[str, Any]
+    observations: list[dict[str, Any]] = field(default_factory=list)
+    decisions: list[dict[str, Any]] = field(default_factory=list)
+    transitions: list[dict[str, Any]] = field(default_factory=list)
+
+
+class Store:
+    def __init__(self, url: str):
+        self.url = url
+        self.engine = make_engine(url)
+        self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+
+    def close(self) -> None:
+        self.engine.dispose()
+
+    # -- schema -----------------------------------------------------------------------------
+    def upgrade(self) -> None:
+        with self.engine.begin() as conn:
+            cfg = alembic_config(self.url)
+            cfg.attributes["connection"] = conn
+            command.upgrade(cfg, "head")
+
+    def check_schema(self) -> None:
+        with self.engine.connect() as conn:
+            try:
+                rev = conn.execute(text("SELECT version_num FROM alembic_version")).scalar()
+            except Exception as exc:  # noqa: BLE001 - missing table, wrong db, ...
+                raise StoreError("the store has no schema: run `regula db upgrade`") from exc
+        if rev is None:
+            raise StoreError("the store has no schema: run `regula db upgrade`")
+
+    def ping(self) -> bool:
+        try:
+            with self.engine.connect() as conn:
+                conn.execute(text("SELECT 1"))
+            return True
+        except Exception:  # noqa: BLE001 - readiness only reports
+            return False
+
+    # -- site and zones ---------------------------------------------------------------------
+    def ensure_site(self, site: SiteConfig, controller: str, name: str | None = None, now: datetime | None = None) -> int:
+        """The site's row (created on first use). A different controller under the same name
+        is refused: resuming one run's history with another controller would mix them."""
+        name = name or site.site.name
+        now = now or datetime.utcnow()
+        with self.sessions.begin() as s:
+            row = s.scalar(select(Site).where(Site.name == name))
+            if row is None:
+                row = Site(name=name, timezone=site.site.timezone, tick_minutes=site.site.tick_minutes,
+                           controller=controller, created_at=now)
+                s.add(row)
+                s.flush()
+            elif row.controller != controller:
+                raise StoreError(
+                    f"run {name!r} in the store was made with controller {row.controller!r}, not "
+                    f"{controller!r}: choose another run name or database"
+                )
+            site_id = row.id
+            _insert_ignore(s, Zone, [
+                dict(site_id=site_id, zone_id=z.id, floor=z.floor, area_m2=z.area_m2, height_m=z.height_m,
+                     design_occupancy_people=z.design_occupancy_people,
+                     safe_airflow_floor_cfm=z.safe_airflow_floor_cfm, supply_airflow_max_cfm=z.supply_airflow_max_cfm)
+                for z in site.zones
+            ], ("site_id", "zone_id"))
+        return site_id
+
+    # -- the tick ---------------------------------------------------------------------------
+    def write_tick(self, batch: TickBatch) -> None:
+        with self.sessions.begin() as s:
+            _insert_ignore(s, Tick, [batch.tick], ("site_id", "tick_time"))
+            _insert_ignore(s, Observation, batch.observations, ("site_id", "zone_id", "tick_time"))
+            _insert_ignore(s, Decision, batch.decisions, ("site_id", "zone_id", "tick_time"))
+            _insert_ignore(s, Transition, batch.transitions, ("site_id", "zone_id", "tick_time"))
+
+    def last_tick(self, site_id: int) -> Tick | None:
+        with self.sessions() as s:
+            return s.scalar(select(Tick).where(Tick.site_id == site_id).order_by(Tick.tick_time.desc()).limit(1))
+
+    def stored_tick_times(self, site_id: int) -> list[datetime]:
+        with self.sessions() as s:
+            return list(s.scalars(select(Tick.tick_time).where(Tick.site_id == site_id).order_by(Tick.tick_time)))
+
+    def decisions_at(self, site_id: int, tick_time: datetime) -> list[Decision]:
+        with self.sessions() as s:
+            return list(s.scalars(select(Decision).where(Decision.site_id == site_id, Decision.tick_time == tick_time)))
+
+    def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
+        """The newest active override per zone (a later one supersedes an earlier one)."""
+        with self.sessions() as s:
+            rows = s.scalars(
+                select(Override)
+                .where(Override.site_id == site_id, Override.cancelled_at.is_(None),
+                       Override.starts_at <= now, Override.expires_at > now)
+                .order_by(Override.created_at, Override.id)
+            )
+            return {o.zone_id: o for o in rows}
+
+    def count(self, model: type[Base], site_id: int) -> int:
+        with self.sessions() as s:
+            return int(s.scalar(select(func.count()).select_from(model).where(model.site_id == site_id)) or 0)
+
+    def transitions(self, site_id: int | None = None, since: datetime | None = None,
+                    until: datetime | None = None) -> Iterable[Transition]:
+        with self.sessions() as s:
+            q = select(Transition).order_by(Transition.site_id, Transition.zone_id, Transition.tick_time)
+            if site_id is not None:
+                q = q.where(Transition.site_id == site_id)
+            if since is not None:
+                q = q.where(Transition.tick_time >= since)
+            if until is not None:
+                q = q.where(Transition.tick_time < until)
+            yield from s.scalars(q.execution_options(yield_per=5000))
+
+    def site_id(self, name: str) -> int | None:
+        with self.sessions() as s:
+            return s.scalar(select(Site.id).where(Site.name == name))

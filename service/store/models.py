@@ -1,0 +1,177 @@
+"""SQLAlchemy 2.0 typed models. The schema changes only through an Alembic migration."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Any
+
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, Index
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class Site(Base):
+    __tablename__ = "sites"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    name: Mapped[str] = mapped_column(String(200), unique=True)
+    timezone: Mapped[str] = mapped_column(String(64))
+    tick_minutes: Mapped[float] = mapped_column(Float)
+    # What decides here: "auto" for a live daemon, or the simulate controller ("native", "rbc", ...).
+    controller: Mapped[str] = mapped_column(String(300))
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+
+
+class Zone(Base):
+    __tablename__ = "zones"
+    __table_args__ = (UniqueConstraint("site_id", "zone_id", name="uq_zones_site_zone"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    floor: Mapped[int] = mapped_column(Integer)
+    area_m2: Mapped[float] = mapped_column(Float)
+    height_m: Mapped[float] = mapped_column(Float)
+    design_occupancy_people: Mapped[float] = mapped_column(Float)
+    safe_airflow_floor_cfm: Mapped[float] = mapped_column(Float)
+    supply_airflow_max_cfm: Mapped[float] = mapped_column(Float)
+
+
+class Tick(Base):
+    __tablename__ = "ticks"
+    __table_args__ = (UniqueConstraint("site_id", "tick_time", name="uq_ticks_site_time"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    seq: Mapped[int] = mapped_column(Integer)
+    started_at: Mapped[datetime] = mapped_column(DateTime)
+    duration_s: Mapped[float] = mapped_column(Float)
+    outcome: Mapped[str] = mapped_column(String(32))
+    zones_ok: Mapped[int] = mapped_column(Integer)
+    zones_degraded: Mapped[int] = mapped_column(Integer)
+    outdoor_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    hvac_electricity_kwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+    hvac_gas_kwh: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class Observation(Base):
+    __tablename__ = "observations"
+    __table_args__ = (UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_obs_site_zone_time"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    zone_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    zone_rh_pct: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_airflow_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    occupancy_people: Mapped[float | None] = mapped_column(Float, nullable=True)
+    heating_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    cooling_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_airflow_setpoint_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    outdoor_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    outdoor_rh_pct: Mapped[float | None] = mapped_column(Float, nullable=True)
+    comfort_index: Mapped[float | None] = mapped_column(Float, nullable=True)
+    iso_pmv: Mapped[float | None] = mapped_column(Float, nullable=True)
+    power_estimate_w: Mapped[float | None] = mapped_column(Float, nullable=True)
+    valid: Mapped[bool] = mapped_column(Boolean)
+    degraded_reason: Mapped[str | None] = mapped_column(String(200), nullable=True)
+
+
+class Decision(Base):
+    __tablename__ = "decisions"
+    __table_args__ = (UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_dec_site_zone_time"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    # policy / rbc / override / hold / native
+    source: Mapped[str] = mapped_column(String(16))
+    policy_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    proposed_temp_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    proposed_deadband_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    proposed_airflow_setpoint_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    temp_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    deadband_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    airflow_setpoint_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    clamps: Mapped[list[Any]] = mapped_column(JSON)
+    fallback_reason: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    ood_score: Mapped[float | None] = mapped_column(Float, nullable=True)
+    written: Mapped[bool] = mapped_column(Boolean)
+    write_error: Mapped[str | None] = mapped_column(String(300), nullable=True)
+
+
+class Transition(Base):
+    __tablename__ = "transitions"
+    __table_args__ = (
+        UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_tr_site_zone_time"),
+        Index("ix_tr_site_time", "site_id", "tick_time"),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)  # time of s_t
+    next_tick_time: Mapped[datetime] = mapped_column(DateTime)
+    state: Mapped[list[Any]] = mapped_column(JSON)
+    action: Mapped[list[Any]] = mapped_column(JSON)  # in [-1, 1] (policies.features)
+    action_raw: Mapped[list[Any]] = mapped_column(JSON)  # physical units
+    reward: Mapped[float] = mapped_column(Float)
+    next_state: Mapped[list[Any]] = mapped_column(JSON)
+    done: Mapped[bool] = mapped_column(Boolean)
+    source: Mapped[str] = mapped_column(String(16))
+    policy_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
+
+
+class Override(Base):
+    __tablename__ = "overrides"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    zone_temp_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    deadband_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_airflow_setpoint_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    reason: Mapped[str] = mapped_column(Text)
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+    starts_at: Mapped[datetime] = mapped_column(DateTime)
+    expires_at: Mapped[datetime] = mapped_column(DateTime)
+    cancelled_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class ControlMode(Base):
+    __tablename__ = "control_modes"
+    __table_args__ = (UniqueConstraint("site_id", "scope", name="uq_modes_site_scope"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    scope: Mapped[str] = mapped_column(String(64))  # "site" or "floor-<n>"
+    mode: Mapped[str] = mapped_column(String(16))  # auto / rbc / hold / relinquish
+    updated_at: Mapped[datetime] = mapped_column(DateTime)
+    updated_by: Mapped[str] = mapped_column(String(200))
+
+
+class ModelRecord(Base):
+    __tablename__ = "models"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int | None] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"), nullable=True)
+    kind: Mapped[str] = mapped_column(String(16))  # policy / comfort
+    algorithm: Mapped[str] = mapped_column(String(32))
+    version: Mapped[str] = mapped_column(String(200))
+    path: Mapped[str] = mapped_column(Text)
+    sha256: Mapped[str] = mapped_column(String(64))
+    zone_group: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    status: Mapped[str] = mapped_column(String(16))  # registered / promoted / retired
+    metrics: Mapped[dict[str, Any]] = mapped_column(JSON)
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+    promoted_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+
+
+class AuditRecord(Base):
+    __tablename__ = "audit"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    at: Mapped[datetime] = mapped_column(DateTime)
+    actor: Mapped[str] = mapped_column(String(200))
+    action: Mapped[str] = mapped_column(String(64))
+    target: Mapped[str] = mapped_column(String(200))
+    before: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    after: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

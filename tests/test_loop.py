@@ -1,0 +1,118 @@
+"""The tick end to end on the EnergyPlus office: degraded zones, guarded writes, transitions."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from adapters.base import SiteReading, WriteResult
+from adapters.factory import make_adapter
+from policies.comfort import IsoPmvComfort
+from service.loop import ControlLoop
+from service.store.db import Store
+from service.store.models import Decision, Observation, Transition
+from tests.conftest import short_site
+
+
+class RecordingFaults:
+    """Wraps the real simulated building: injects bad readings, records every write."""
+
+    def __init__(self, inner, faults=None):
+        self.inner = inner
+        self.faults = faults or {}  # tick index -> {zone_id: {field: value}} or "drop"
+        self.k = -1
+        self.writes = []
+
+    def read_zones(self) -> SiteReading:
+        r = self.inner.read_zones()
+        self.k += 1
+        zones = dict(r.zones)
+        for zid, patch in self.faults.get(self.k, {}).items():
+            if patch == "drop":
+                zones.pop(zid)
+            else:
+                zones[zid] = dataclasses.replace(zones[zid], **patch)
+        return dataclasses.replace(r, zones=zones)
+
+    def write_setpoints(self, commands) -> WriteResult:
+        self.writes.append((self.k, list(commands)))
+        return self.inner.write_setpoints(commands)
+
+    def relinquish(self, zone_ids=None):
+        return self.inner.relinquish(zone_ids)
+
+    def close(self):
+        self.inner.close()
+
+
+@pytest.fixture
+def sqlite_store(tmp_path):
+    s = Store(f"sqlite:///{tmp_path / 'loop.db'}")
+    s.upgrade()
+    yield s
+    s.close()
+
+
+def test_nan_missing_and_impossible_readings_degrade_only_that_zone(example_site, sqlite_store):
+    site = short_site(example_site, days=1)
+    faults = {
+        3: {"core_bot": {"zone_air_temp_c": math.nan}},
+        4: {"perim_bot_1": "drop"},
+        5: {"core_mid": {"zone_rh_pct": 140.0}},
+        6: {"core_top": {"supply_airflow_cfm": None}},
+    }
+    adapter = RecordingFaults(make_adapter(site), faults)
+    sid = sqlite_store.ensure_site(site, controller="rbc")
+    loop = ControlLoop(site, adapter, sqlite_store, site_id=sid, comfort=IsoPmvComfort(), controller="rbc")
+    try:
+        reports = [loop.tick() for _ in range(10)]
+    finally:
+        adapter.close()
+    expected = {3: ("core_bot", "non_finite:zone_air_temp_c"), 4: ("perim_bot_1", "missing"),
+                5: ("core_mid", "impossible:zone_rh_pct"), 6: ("core_top", "missing:supply_airflow_cfm")}
+    for k, (zid, reason) in expected.items():
+        out = {o.zone_id: o for o in reports[k].outcomes}
+        assert out[zid].source == "hold" and not out[zid].valid and out[zid].reason == reason
+        assert not out[zid].written
+        assert sum(o.written for o in reports[k].outcomes) == 14  # the other zones go on
+        written_now = [c.zone_id for kk, cmds in adapter.writes if kk == k for c in cmds]
+        assert zid not in written_now
+    # Every command that reached the adapter passed the guard.
+    assert all(loop.guard.is_safe(c) for _, cmds in adapter.writes for c in cmds)
+    assert sqlite_store.count(Observation, sid) == 150
+    assert sqlite_store.count(Decision, sid) == 150
+    # 9 steps x 15 zones, less the steps touching a degraded reading (one per fault as s', one as s).
+    assert sqlite_store.count(Transition, sid) == 9 * 15 - 2 * 4
+    with sqlite_store.sessions() as s:
+        degraded = s.query(Observation).filter_by(valid=False).all()
+        assert {(o.zone_id, o.degraded_reason) for o in degraded} == set(expected.values())
+
+
+def test_transitions_carry_state_action_reward(example_site, sqlite_store):
+    site = short_site(example_site, days=1)
+    adapter = make_adapter(site)
+    sid = sqlite_store.ensure_site(site, controller="rbc")
+    loop = ControlLoop(site, adapter, sqlite_store, site_id=sid, comfort=IsoPmvComfort(), controller="rbc")
+    try:
+        for _ in range(5):
+            loop.tick()
+    finally:
+        adapter.close()
+    rows = list(sqlite_store.transitions(site_id=sid))
+    assert len(rows) == 4 * 15
+    r = rows[0]
+    assert len(r.state) == len(r.next_state) == 18 and len(r.action) == 3
+    assert all(-1.0 <= a <= 1.0 for a in r.action)
+    assert (r.next_tick_time - r.tick_time).total_seconds() == 9 * 60
+    assert np.isfinite(r.reward) and r.reward <= 0
+    assert r.source == "rbc"
+
+
+def test_unknown_zone_in_point_map_is_a_clear_error(example_site):
+    bad_zone = example_site.zones[0].model_copy(update={"points": {"zone": "No_Such_Zone"}})
+    site = example_site.model_copy(update={"zones": (bad_zone, *example_site.zones[1:])})
+    with pytest.raises(ValueError, match="No_Such_Zone"):
+        make_adapter(short_site(site, days=1))
