@@ -41,12 +41,17 @@ def _settings(site_file: Optional[Path]) -> Settings:
     return s
 
 
+def fail(message: str, code: int = 2) -> None:
+    """Print an error (no markup: messages carry brackets) and exit."""
+    console.print(message, style="red", markup=False, highlight=False, soft_wrap=True)
+    raise typer.Exit(code)
+
+
 def _load_site_or_exit(path: Path):
     try:
         return load_site(path)
     except SiteFileError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from None
+        fail(str(exc))
 
 
 def progress() -> Progress:
@@ -106,8 +111,7 @@ def simulate(
     try:
         ctl = Controller.parse(controller)
     except ValueError as exc:
-        console.print(f"[red]{exc}[/red]")
-        raise typer.Exit(2) from None
+        fail(str(exc))
     store = None
     if not no_store:
         store = Store(s.database_url)
@@ -115,8 +119,7 @@ def simulate(
     from policies.comfort_gbdt import load_default_comfort
 
     if comfort_kind not in (None, "gbdt", "iso"):
-        console.print("[red]--comfort must be gbdt or iso[/red]")
-        raise typer.Exit(2)
+        fail("--comfort must be gbdt or iso")
     comfort, reason = load_default_comfort(s.model_dir, comfort_kind or site.site.comfort_model)
     if reason:
         console.print(f"[yellow]comfort model: falling back to ISO PMV ({reason})[/yellow]")
@@ -153,8 +156,7 @@ def export(
         if run_name:
             site_id = store.site_id(run_name)
             if site_id is None:
-                console.print(f"[red]no run named {run_name!r} in the store[/red]")
-                raise typer.Exit(2)
+                fail(f"no run named {run_name!r} in the store")
         info = export_dataset(store, out, site_id=site_id)
     finally:
         store.close()
