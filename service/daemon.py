@@ -19,6 +19,8 @@ from adapters.base import AdapterError, SimulationFinished
 from adapters.factory import make_adapter
 from service.loop import ControlLoop
 from service.metrics import Metrics
+from service.modes import MODES, ModeStore
+from service.registry import PolicyRegistry
 from service.settings import Settings
 from service.site import SiteConfig, load_site
 from service.store.db import Store, StoreError
@@ -36,6 +38,8 @@ class Daemon:
         self.site_id: int | None = None
         self.loop: ControlLoop | None = None
         self.adapter = None
+        self.registry: PolicyRegistry | None = None
+        self.modes: ModeStore | None = None
         self.scheduler: BackgroundScheduler | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
@@ -56,9 +60,12 @@ class Daemon:
         self.store.check_schema()
         self.site_id = self.store.ensure_site(self.site, controller="auto")
         comfort = self._load_comfort()
+        self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
+        self.modes = ModeStore(self.store, self.site_id)
         self.adapter = make_adapter(self.site)
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
-                                controller="auto", metrics=self.metrics)
+                                controller="auto", metrics=self.metrics, modes=self._modes_for_tick,
+                                policy_snapshot=self.registry.snapshot)
         if self.settings.accelerated:
             self._worker = threading.Thread(target=self._run_accelerated, name="regula-ticks", daemon=True)
             self._worker.start()
@@ -78,6 +85,17 @@ class Daemon:
             self.metrics.comfort_fallback.inc()
             log.error("comfort model fell back to ISO PMV: %s", reason)
         return model
+
+    def _policy_refused(self, group: str, reason: str) -> None:
+        self.metrics.policy_load_failures.inc()
+
+    def _modes_for_tick(self) -> dict[str, str]:
+        modes = self.modes.current()
+        for scope in {"site", *(z.group for z in self.site.zones)}:
+            in_force = modes.get(scope) or ("auto" if scope == "site" else modes.get("site", "auto"))
+            for m in MODES:
+                self.metrics.control_mode.labels(scope, m).set(1.0 if m == in_force else 0.0)
+        return modes
 
     def stop(self) -> None:
         self._stop.set()

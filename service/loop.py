@@ -115,6 +115,7 @@ class ControlLoop:
         comfort: ComfortModel | None = None,
         controller: str = "auto",
         policies: Callable[[str], Policy | None] | None = None,
+        policy_snapshot: Callable[[], Callable[[str], Policy | None]] | None = None,
         modes: Callable[[], dict[str, str]] | None = None,
         rbc_config: RBCConfig | None = None,
         power_model: PowerModel | None = None,
@@ -131,6 +132,8 @@ class ControlLoop:
         self.comfort = comfort or IsoPmvComfort()
         self.iso = iso_comfort or IsoPmvComfort()
         self.policies = policies or (lambda group: None)
+        # Called once at the start of every tick: a promotion never lands mid-tick.
+        self.policy_snapshot = policy_snapshot
         self.modes = modes or (lambda: {})
         self.rbc_config = rbc_config or RBCConfig(
             min_deadband_c=site.site.deadband_c,
@@ -346,7 +349,10 @@ class ControlLoop:
 
     # ------------------------------------------------------------------ decide
     def _mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
-        return modes.get(zone.group) or modes.get("site") or "auto"
+        mode = modes.get(zone.group) or modes.get("site") or "auto"
+        if self.controller in ("rbc", "rbc_min_airflow") and mode == "auto":
+            return "rbc"
+        return mode
 
     def _decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None], col) -> list[ZoneOutcome]:
         n = len(self.zone_ids)
@@ -362,6 +368,7 @@ class ControlLoop:
             return self._replayed(replay, valid, reasons)
 
         modes = self.modes() if self.controller == "auto" else {}
+        policy_for = self.policy_snapshot() if self.policy_snapshot is not None else self.policies
         for i, zid in enumerate(self.zone_ids):
             if not valid[i]:
                 outcomes[i] = ZoneOutcome(zid, False, reasons[i], "hold", None)
@@ -398,7 +405,7 @@ class ControlLoop:
                 if self._mode(zone, modes) == "auto":
                     groups.setdefault(zone.group, []).append(i)
             for group, idx in groups.items():
-                policy = self.policies(group)
+                policy = policy_for(group)
                 if policy is None:
                     continue
                 try:
