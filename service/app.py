@@ -1,4 +1,4 @@
-"""The HTTP side of the daemon: health, readiness and metrics (the API routers mount here)."""
+"""The HTTP side of the daemon: health, readiness, metrics, the operator API and the console."""
 
 from __future__ import annotations
 
@@ -34,4 +34,9 @@ def create_app(daemon: "Daemon") -> FastAPI:
     def metrics() -> Response:
         return Response(generate_latest(daemon.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
+    # The operator API (/api/v1: bearer tokens with roles, one error shape, body size limit, CORS
+    # closed unless REGULA_API_CORS_ORIGINS) and the console (/console).
+    from service.api import mount
+
+    mount(app, daemon)
     return app

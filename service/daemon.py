@@ -22,8 +22,10 @@ from service.metrics import Metrics
 from service.modes import MODES, ModeStore
 from service.registry import PolicyRegistry
 from service.settings import Settings
-from service.site import SiteConfig, load_site
-from service.store.db import Store, StoreError
+from service.site import SiteConfig, SiteFileError, load_site
+from service.persist import SpoolPersister
+from service.spool import Spool
+from service.store.db import Store
 
 log = logging.getLogger(__name__)
 
@@ -51,21 +53,30 @@ class Daemon:
         self.comfort_fallback_reason: str | None = None
 
     # ---------------------------------------------------------------- lifecycle
-    def start(self, *, upgrade: bool = True) -> None:
+    def start(self, *, upgrade: bool = True, schedule: bool = True) -> None:
+        """Start ticking. The store may be down: the daemon starts anyway, spools, and reports
+        not-ready until the store answers."""
         import torch
 
         torch.set_num_threads(self.settings.torch_threads)
-        if upgrade:
-            self.store.upgrade()
-        self.store.check_schema()
-        self.site_id = self.store.ensure_site(self.site, controller="auto")
+        self._upgrade = upgrade
+        self.spool = Spool(self.settings.data_dir / "spool" / "ticks.jsonl", max_bytes=self.settings.spool_max_bytes)
+        self.persister = SpoolPersister(self.store, self.spool, self.metrics, self.resolve_site_id)
+        try:
+            self.resolve_site_id()
+        except Exception as exc:  # noqa: BLE001 - keep controlling; readiness says why
+            self.last_error = f"store unavailable at start: {exc}"
+            log.error("store unavailable at start, spooling locally: %s", exc)
         comfort = self._load_comfort()
-        self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
-        self.modes = ModeStore(self.store, self.site_id)
         self.adapter = make_adapter(self.site)
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
                                 controller="auto", metrics=self.metrics, modes=self._modes_for_tick,
-                                policy_snapshot=self.registry.snapshot)
+                                policy_snapshot=self._policy_snapshot, persister=self.persister)
+        if self.site_id is not None:
+            self.persister.drain()  # a previous process's unconfirmed ticks land first
+            self._resume()
+        if not schedule:
+            return  # the caller drives tick_once() (tests, tools)
         if self.settings.accelerated:
             self._worker = threading.Thread(target=self._run_accelerated, name="regula-ticks", daemon=True)
             self._worker.start()
@@ -75,6 +86,36 @@ class Daemon:
                                    next_run_time=datetime.now(self.scheduler.timezone) + timedelta(seconds=1),
                                    max_instances=1, coalesce=True, id="tick", misfire_grace_time=None)
             self.scheduler.start()
+
+    def resolve_site_id(self) -> int:
+        """The site's row in the store, creating the schema and row on first contact."""
+        if self.site_id is None:
+            if self._upgrade:
+                self.store.upgrade()
+            self.store.check_schema()
+            self.site_id = self.store.ensure_site(self.site, controller="auto")
+            self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
+            self.modes = ModeStore(self.store, self.site_id)
+            if self.loop is not None:
+                self.loop.site_id = self.site_id
+        return self.site_id
+
+    def _resume(self) -> None:
+        """A simulated building restarts from its first day: re-apply the stored decisions
+        (deterministic replay). A live BMS goes on in real time: restore (s_t, a_t)."""
+        if self.site.adapter.kind == "energyplus":
+            n = self.loop.load_replay()
+            if n:
+                log.warning("resuming: re-applying %d stored ticks to the simulated building", n)
+        else:
+            n = self.loop.restore_pending()
+            if n:
+                log.warning("resuming: restored the pending step of %d zones", n)
+
+    def _policy_snapshot(self):
+        if self.registry is None:
+            return lambda group: None
+        return self.registry.snapshot()
 
     def _load_comfort(self):
         from policies.comfort_gbdt import load_default_comfort
@@ -90,7 +131,7 @@ class Daemon:
         self.metrics.policy_load_failures.inc()
 
     def _modes_for_tick(self) -> dict[str, str]:
-        modes = self.modes.current()
+        modes = self.modes.current() if self.modes is not None else {}
         for scope in {"site", *(z.group for z in self.site.zones)}:
             in_force = modes.get(scope) or ("auto" if scope == "site" else modes.get("site", "auto"))
             for m in MODES:
@@ -112,6 +153,8 @@ class Daemon:
                 self.adapter.close()
                 self.adapter = None
         self.store.close()
+        if getattr(self, "spool", None) is not None:
+            self.spool.close()
 
     # ---------------------------------------------------------------- ticks
     def tick_once(self) -> bool:
@@ -144,16 +187,35 @@ class Daemon:
                     break
                 self._stop.wait(1.0)  # back off after a failure
 
+    def reload_site(self) -> tuple[bool, str]:
+        """Re-read the site file (SIGHUP). A file with an error is refused with the reason and the
+        running configuration stays; zones and adapter cannot change without a restart."""
+        try:
+            new = load_site(self.settings.site_file)
+        except SiteFileError as exc:
+            log.error("site reload refused: %s", exc)
+            return False, str(exc)
+        if new.zone_ids != self.site.zone_ids or new.adapter != self.site.adapter:
+            msg = "site reload refused: zones or adapter changed; restart the daemon to apply that"
+            log.error(msg)
+            return False, msg
+        with self._tick_lock:
+            self.site = new
+            if self.loop is not None:
+                self.loop.apply_site(new)
+        log.warning("site file reloaded")
+        return True, "reloaded"
+
     # ---------------------------------------------------------------- readiness
     def readiness(self) -> dict:
-        store_ok = self.store.ping()
+        store_ok = self.store.ping() and self.site_id is not None and self.persister.store_ok
         period_s = self.site.site.tick_minutes * 60
         if self.settings.accelerated:
             ticking = self.last_tick_ok_at is not None or self.finished.is_set()
         else:
             ticking = self.last_tick_ok_at is not None and time.time() - self.last_tick_ok_at < 3 * period_s
         return {
-            "store": {"ok": store_ok},
+            "store": {"ok": store_ok, "spooled_bytes": self.spool.size_bytes(), "spool_filling": self.spool.filling},
             "ticks": {"ok": bool(ticking), "done": self.ticks_done, "last_error": self.last_error},
             "comfort_model": {"ok": True, "fallback_reason": self.comfort_fallback_reason},
         }
@@ -167,9 +229,12 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
     daemon = Daemon(settings, max_ticks=max_ticks)
     try:
         daemon.start(upgrade=upgrade)
-    except (StoreError, AdapterError) as exc:
+    except AdapterError as exc:
         daemon.store.close()
         raise SystemExit(f"regula: cannot start: {exc}") from None
+    import signal
+
+    signal.signal(signal.SIGHUP, lambda *_: daemon.reload_site())
     app = create_app(daemon)
     config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="info")
     server = uvicorn.Server(config)

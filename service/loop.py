@@ -27,6 +27,7 @@ from policies.rbc import RBCConfig, rbc_actions
 from policies.reward import episode_done, reward
 from service.metrics import Metrics
 from service.site import SiteConfig, ZoneConfig
+from service.persist import DirectPersister, Persister
 from service.store.db import Store, TickBatch
 
 log = logging.getLogger(__name__)
@@ -111,6 +112,7 @@ class ControlLoop:
         adapter: BMSAdapter,
         store: Store | None,
         *,
+        persister: "Persister | None" = None,
         site_id: int | None = None,
         comfort: ComfortModel | None = None,
         controller: str = "auto",
@@ -128,6 +130,7 @@ class ControlLoop:
         self.adapter = adapter
         self.store = store
         self.site_id = site_id
+
         self.controller = controller
         self.comfort = comfort or IsoPmvComfort()
         self.iso = iso_comfort or IsoPmvComfort()
@@ -142,6 +145,8 @@ class ControlLoop:
         )
         self.power = power_model or PowerModel()
         self.metrics = metrics or Metrics()
+        # Where the rows go: the spool then the store (daemon), or straight to the store.
+        self.persister = persister or (DirectPersister(store, self.metrics) if store is not None else None)
         self.zones: dict[str, ZoneConfig] = {z.id: z for z in site.zones}
         self.zone_ids = list(self.zones)
         self.guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
@@ -150,12 +155,29 @@ class ControlLoop:
         self.tick_period = timedelta(minutes=site.site.tick_minutes)
         self.seq = 0
         self.relinquished: set[str] = set()
+        self.fail_streak: dict[str, int] = {}
         # tick_time -> {zone_id: stored decision} for resuming a simulated run.
         self.replay: dict[datetime, dict[str, object]] = {}
+        self._zone_arrays()
+
+    def _zone_arrays(self) -> None:
         self._floor = np.array([self.zones[z].safe_airflow_floor_cfm for z in self.zone_ids])
         self._maxflow = np.array([self.zones[z].supply_airflow_max_cfm for z in self.zone_ids])
         self._area = np.array([self.zones[z].area_m2 for z in self.zone_ids])
         self._height = np.array([self.zones[z].height_m for z in self.zone_ids])
+
+    def apply_site(self, site: SiteConfig) -> None:
+        """A reloaded site file with the same zones: new bounds, guard, reward, RBC settings."""
+        if site.zone_ids != self.site.zone_ids:
+            raise ValueError("apply_site: the zones differ; a restart is needed")
+        self.site = site
+        self.zones = {z.id: z for z in site.zones}
+        last_safe = self.guard.last_safe
+        self.guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
+        self.guard.last_safe = last_safe
+        self.rbc_config = RBCConfig(min_deadband_c=site.site.deadband_c, airflow_mode=self.rbc_config.airflow_mode,
+                                    summer_months=site.site.summer_months)
+        self._zone_arrays()
 
     # ------------------------------------------------------------------ validation
     def _validate(self, zid: str, r: ZoneReading | None, ts: datetime, error: str | None) -> str | None:
@@ -202,7 +224,7 @@ class ControlLoop:
     def _process(self, reading: SiteReading, t0: float, started_at: datetime) -> TickReport:
         ts = reading.timestamp
         n = len(self.zone_ids)
-        hour, weekday, month, hsin, hcos = calendar_features(ts)
+        month = ts.month
         outdoor_ok = all(v is not None and math.isfinite(v) for v in (reading.outdoor_air_temp_c, reading.outdoor_rh_pct))
 
         valid = np.zeros(n, dtype=bool)
@@ -235,19 +257,9 @@ class ControlLoop:
             iso_pmv[v] = comfort_index[v] if self.comfort.name == self.iso.name else self.iso.predict(**inputs)
         power_w = self.power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"], reheat)
 
-        states = np.full((n, STATE_DIM), np.nan)
-        for f in REQUIRED_FIELDS:
-            states[:, STATE_INDEX[f]] = col[f]
-        states[:, STATE_INDEX["outdoor_air_temp_c"]] = reading.outdoor_air_temp_c if outdoor_ok else np.nan
-        states[:, STATE_INDEX["outdoor_rh_pct"]] = reading.outdoor_rh_pct if outdoor_ok else np.nan
-        states[:, STATE_INDEX["comfort_index"]] = comfort_index
-        states[:, STATE_INDEX["hour"]] = hour
-        states[:, STATE_INDEX["weekday"]] = weekday
-        states[:, STATE_INDEX["month"]] = month
-        states[:, STATE_INDEX["hour_sin"]] = hsin
-        states[:, STATE_INDEX["hour_cos"]] = hcos
-        states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = self._floor
-        states[:, STATE_INDEX["supply_airflow_max_cfm"]] = self._maxflow
+        states = build_states(col, reading.outdoor_air_temp_c if outdoor_ok else np.nan,
+                              reading.outdoor_rh_pct if outdoor_ok else np.nan, comfort_index, ts,
+                              self._floor, self._maxflow)
 
         if self.seq == 0:
             # Rate limits start from what the BMS has in force now.
@@ -281,8 +293,16 @@ class ControlLoop:
         # ---- decide
         outcomes = self._decide(ts, states, valid, reasons, col)
 
-        # ---- write (guarded; checked once more right here)
+        # ---- the rows of this tick go to the spool (fsync'd) before anything reaches the BMS
         to_write = [o.command for o in outcomes if o.command is not None and o.source not in ("hold", "native", "relinquish")]
+        persist = self.persister is not None and ts not in self.replay
+        batch = None
+        if persist:
+            batch = self._batch(reading, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
+                                outcomes, transitions, valid)
+            self.persister.begin(batch)
+
+        # ---- write (guarded; checked once more right here)
         unsafe = [c for c in to_write if not self.guard.is_safe(c)]
         if unsafe:  # cannot happen unless the guard is broken; refuse the whole write then
             log.critical("guard post-check failed for %s; nothing written", [c.zone_id for c in unsafe])
@@ -294,15 +314,20 @@ class ControlLoop:
                     result = self.adapter.write_setpoints(to_write)
                 write_failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
             except AdapterError as exc:
-                self.metrics.bms_errors.labels("write").inc()
                 write_failed = {c.zone_id: f"write_error:{exc}" for c in to_write}
             if write_failed:
                 self.metrics.bms_errors.labels("write").inc(len(write_failed))
-            written_ids = {c.zone_id for c in to_write} - set(write_failed)
-            for o in outcomes:
-                if o.zone_id in written_ids:
-                    o.written = True
-                    self.guard.last_safe[o.zone_id] = o.command
+        written_ids = {c.zone_id for c in to_write} - set(write_failed)
+        for o in outcomes:
+            if o.zone_id in written_ids:
+                o.written = True
+                self.guard.last_safe[o.zone_id] = o.command
+        if persist:
+            for d in batch.decisions:
+                d["written"] = d["zone_id"] in written_ids
+                if d["zone_id"] in write_failed:
+                    d["write_error"] = write_failed[d["zone_id"]][:300]
+            self.persister.confirm(ts, sorted(written_ids), write_failed)
 
         # ---- pending (s_t, a_t) for the next tick's transitions
         for i, o in enumerate(outcomes):
@@ -317,6 +342,11 @@ class ControlLoop:
                 continue  # nothing known to be in force: no transition for this step
             self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, o.source, self._versions.get(o.zone_id))
 
+        # ---- persist: spool drained into the store in order (one transaction per tick)
+        if persist:
+            batch.tick["duration_s"] = time.perf_counter() - t0
+            self.persister.commit(batch)
+
         duration = time.perf_counter() - t0
         n_valid = int(valid.sum())
         outcome = "ok" if n_valid == n else ("degraded" if n_valid else "all_degraded")
@@ -329,20 +359,6 @@ class ControlLoop:
             outcomes=outcomes, transitions=len(transitions), rewards=[t["reward"] for t in transitions],
             unsafe_writes=len(unsafe),
         )
-
-        # ---- persist: one transaction, one batched insert per table
-        if self.store is not None and ts not in self.replay:
-            batch = self._batch(reading, report, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
-                                write_failed, transitions)
-            t_store = time.perf_counter()
-            try:
-                self.store.write_tick(batch)
-                self.metrics.transitions_written.inc(len(transitions))
-            except Exception:
-                self.metrics.store_failures.inc()
-                raise
-            finally:
-                self.metrics.store_latency.observe(time.perf_counter() - t_store)
         self.seq += 1
         self._observe(report, col)
         return report
@@ -367,8 +383,10 @@ class ControlLoop:
         if replay is not None:
             return self._replayed(replay, valid, reasons)
 
+        self._relinquish_failing(valid, reasons)
         modes = self.modes() if self.controller == "auto" else {}
         policy_for = self.policy_snapshot() if self.policy_snapshot is not None else self.policies
+        self.metrics.observe_models(self.comfort, policy_for, {z.group for z in self.site.zones})
         for i, zid in enumerate(self.zone_ids):
             if not valid[i]:
                 outcomes[i] = ZoneOutcome(zid, False, reasons[i], "hold", None)
@@ -457,6 +475,27 @@ class ControlLoop:
             outcomes[i] = o
         return outcomes  # type: ignore[return-value]
 
+    def _relinquish_failing(self, valid: np.ndarray, reasons: list[str | None]) -> None:
+        """After N failed ticks in a row a zone goes back to the BMS's own control."""
+        limit = self.site.guard.relinquish_after_failed_ticks
+        give_back = []
+        for i, zid in enumerate(self.zone_ids):
+            if valid[i]:
+                self.fail_streak[zid] = 0
+                continue
+            self.fail_streak[zid] = self.fail_streak.get(zid, 0) + 1
+            if self.fail_streak[zid] >= limit and zid not in self.relinquished and self.controller != "native":
+                give_back.append(zid)
+        if give_back:
+            try:
+                self.adapter.relinquish(give_back)
+                self.relinquished.update(give_back)
+                self.metrics.zones_relinquished.inc(len(give_back))
+                log.error("zones %s failed %d ticks in a row: relinquished to the BMS", give_back, limit)
+            except AdapterError as exc:
+                self.metrics.bms_errors.labels("relinquish").inc()
+                log.error("relinquish of failing zones failed: %s", exc)
+
     def _replayed(self, replay: dict[str, object], valid: np.ndarray, reasons) -> list[ZoneOutcome]:
         """Resume: re-apply exactly what the stored run decided at this tick."""
         out = []
@@ -484,8 +523,8 @@ class ControlLoop:
         return ov
 
     # ------------------------------------------------------------------ persistence rows
-    def _batch(self, reading, report, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
-               write_failed, transitions) -> TickBatch:
+    def _batch(self, reading, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
+               outcomes, transitions, valid) -> TickBatch:
         ts = reading.timestamp
         sid = self.site_id
 
@@ -499,10 +538,10 @@ class ControlLoop:
                 **{k: f(col[k][i]) for k in REQUIRED_FIELDS},
                 outdoor_air_temp_c=f(reading.outdoor_air_temp_c), outdoor_rh_pct=f(reading.outdoor_rh_pct),
                 comfort_index=f(comfort_index[i]), iso_pmv=f(iso_pmv[i]), power_estimate_w=f(power_w[i]),
-                valid=bool(report.valid[i]), degraded_reason=reasons[i],
+                valid=bool(valid[i]), degraded_reason=reasons[i],
             ))
         decs = []
-        for o in report.outcomes:
+        for o in outcomes:
             c = o.command
             p = getattr(o, "proposed", None)
             decs.append(dict(
@@ -516,11 +555,13 @@ class ControlLoop:
                 airflow_setpoint_cfm=c.supply_airflow_setpoint_cfm if c else None,
                 clamps=list(o.clamps), fallback_reason=o.reason,
                 ood_score=f(getattr(o, "ood_score", None)) if getattr(o, "ood_score", None) is not None else None,
-                written=o.written, write_error=(write_failed.get(o.zone_id) or None) and write_failed[o.zone_id][:300],
+                written=False, write_error=None,
             ))
+        n_valid = int(valid.sum())
         tick = dict(
-            site_id=sid, tick_time=ts, seq=self.seq, started_at=started_at, duration_s=report.duration_s,
-            outcome=report.outcome, zones_ok=int(report.valid.sum()), zones_degraded=int((~report.valid).sum()),
+            site_id=sid, tick_time=ts, seq=self.seq, started_at=started_at, duration_s=0.0,
+            outcome="ok" if n_valid == len(valid) else ("degraded" if n_valid else "all_degraded"),
+            zones_ok=n_valid, zones_degraded=len(valid) - n_valid,
             outdoor_air_temp_c=f(reading.outdoor_air_temp_c),
             hvac_electricity_kwh=f(reading.hvac_electricity_kwh) if reading.hvac_electricity_kwh is not None else None,
             hvac_gas_kwh=f(reading.hvac_gas_kwh) if reading.hvac_gas_kwh is not None else None,
@@ -534,6 +575,7 @@ class ControlLoop:
         m.last_success.set(time.time())
         m.zones_controlled.set(int(report.valid.sum()))
         m.zones_degraded.set(int((~report.valid).sum()))
+        m.observe_report(report)  # occupancy, comfort violations, per-zone decisions, tick period
         for o in report.outcomes:
             m.decisions.labels(o.source).inc()
         if report.hvac_electricity_kwh:
@@ -554,6 +596,43 @@ class ControlLoop:
                 m.zone_power.labels(zid).set(report.power_estimate_w[i])
 
     # ------------------------------------------------------------------ resume
+    def restore_pending(self) -> int:
+        """After a restart: (s_t, a_t) of the last stored tick, so the first tick after the
+        restart completes its transition (when it comes within one tick period)."""
+        if self.store is None or self.site_id is None:
+            return 0
+        last = self.store.last_tick(self.site_id)
+        if last is None:
+            return 0
+        obs = {o.zone_id: o for o in self.store.observations_at(self.site_id, last.tick_time)}
+        decs = {d.zone_id: d for d in self.store.decisions_at(self.site_id, last.tick_time)}
+        n = len(self.zone_ids)
+        col = {f: np.array([getattr(obs[z], f) if z in obs and getattr(obs[z], f) is not None else np.nan
+                            for z in self.zone_ids]) for f in REQUIRED_FIELDS}
+        comfort = np.array([obs[z].comfort_index if z in obs and obs[z].comfort_index is not None else np.nan
+                            for z in self.zone_ids])
+        any_obs = next(iter(obs.values()), None)
+        out_t = any_obs.outdoor_air_temp_c if any_obs and any_obs.outdoor_air_temp_c is not None else np.nan
+        out_rh = any_obs.outdoor_rh_pct if any_obs and any_obs.outdoor_rh_pct is not None else np.nan
+        states = build_states(col, out_t, out_rh, comfort, last.tick_time, self._floor, self._maxflow)
+        restored = 0
+        for i, zid in enumerate(self.zone_ids):
+            o, d = obs.get(zid), decs.get(zid)
+            if o is None or d is None or not o.valid:
+                continue
+            if d.source in ("native", "relinquish"):
+                a_raw = None
+            elif d.written and d.temp_setpoint_c is not None:
+                a_raw = np.array([d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm])
+                self.guard.last_safe[zid] = ZoneCommand(zid, d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm)
+            else:
+                continue
+            self.pending[zid] = Pending(last.tick_time, states[i], a_raw, d.source, d.policy_version)
+            self.last_temp[zid] = o.zone_air_temp_c
+            restored += 1
+        self.seq = last.seq + 1
+        return restored
+
     def load_replay(self) -> int:
         """For a simulated building: the stored decisions of this run, to re-apply on resume."""
         if self.store is None or self.site_id is None:
@@ -562,6 +641,28 @@ class ControlLoop:
         for t in times:
             self.replay[t] = {d.zone_id: d for d in self.store.decisions_at(self.site_id, t)}
         return len(times)
+
+
+def build_states(col: dict[str, np.ndarray], outdoor_air_temp_c: float, outdoor_rh_pct: float,
+                 comfort_index: np.ndarray, ts: datetime, safe_floor_cfm: np.ndarray,
+                 supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
+    """Raw state vectors (policies.features.STATE_NAMES) of every zone at one tick."""
+    n = len(comfort_index)
+    hour, weekday, month, hsin, hcos = calendar_features(ts)
+    states = np.full((n, STATE_DIM), np.nan)
+    for f in REQUIRED_FIELDS:
+        states[:, STATE_INDEX[f]] = col[f]
+    states[:, STATE_INDEX["outdoor_air_temp_c"]] = outdoor_air_temp_c
+    states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct
+    states[:, STATE_INDEX["comfort_index"]] = comfort_index
+    states[:, STATE_INDEX["hour"]] = hour
+    states[:, STATE_INDEX["weekday"]] = weekday
+    states[:, STATE_INDEX["month"]] = month
+    states[:, STATE_INDEX["hour_sin"]] = hsin
+    states[:, STATE_INDEX["hour_cos"]] = hcos
+    states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = safe_floor_cfm
+    states[:, STATE_INDEX["supply_airflow_max_cfm"]] = supply_airflow_max_cfm
+    return states
 
 
 def _denorm(a_unit: np.ndarray, maxflow: np.ndarray) -> np.ndarray:

@@ -26,6 +26,13 @@ class Settings(BaseSettings):
     # Torch intra-op threads in the daemon: 1 keeps inference latency steady beside other work.
     torch_threads: int = Field(default=1, ge=1, le=64)
     log_level: str = "INFO"
+    # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
+    spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
+    # Operator API (service/api): longest override accepted, allowed CORS origins (none by
+    # default: the console is served by the same origin), and the largest request body.
+    api_max_override_hours: float = Field(default=24.0, gt=0, le=24 * 31)
+    api_cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS; empty = closed")
+    api_max_body_bytes: int = Field(default=64 * 1024, ge=1024, le=16 * 1024 * 1024)
 
     @model_validator(mode="after")
     def _derive(self) -> "Settings":

@@ -74,6 +74,8 @@ class GuardConfig(_Strict):
     max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
     min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
     max_deadband_c: float = Field(default=12.0, ge=1, le=20)
+    # A zone whose readings fail this many ticks in a row is handed back to the BMS (and alerted).
+    relinquish_after_failed_ticks: int = Field(default=5, ge=1, le=1000)
 
 
 class RewardConfig(_Strict):

@@ -179,6 +179,11 @@ class Store:
         with self.sessions() as s:
             return list(s.scalars(select(Decision).where(Decision.site_id == site_id, Decision.tick_time == tick_time)))
 
+    def observations_at(self, site_id: int, tick_time: datetime) -> list[Observation]:
+        with self.sessions() as s:
+            return list(s.scalars(select(Observation).where(Observation.site_id == site_id,
+                                                            Observation.tick_time == tick_time)))
+
     def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
         """The newest active override per zone (a later one supersedes an earlier one)."""
         with self.sessions() as s:

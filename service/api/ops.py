@@ -1,0 +1,478 @@
+"""Plain functions behind the routers: reads of the store and the guarded mutations.
+
+The site clock: for a simulated building it is the simulated time of the last tick (what the
+loop compares override expiries with); for a real BMS, the last tick's time plus the wall time
+elapsed since it ran (``datetime.utcnow()`` before the first tick).
+"""
+
+from __future__ import annotations
+
+import threading
+from datetime import datetime, timedelta, timezone
+from pathlib import Path
+from typing import Any
+
+from sqlalchemy import select
+
+from adapters.base import ZoneCommand
+from policies.guard import default_command
+from service.api.errors import ApiError, conflict, not_found
+from service.modes import MODES
+from service.registry import ALL_GROUPS, RegistryError, audit
+from service.store.models import AuditRecord, Decision, ModelRecord, Observation, Override, Tick
+
+MAX_PAGE = 2000
+MAX_RANGE = timedelta(days=366)
+_override_lock = threading.Lock()
+
+
+# ------------------------------------------------------------------------------------ helpers
+def naive_utc(t: datetime | None) -> datetime | None:
+    """Store times are naive; an aware input is taken to UTC first."""
+    if t is None or t.tzinfo is None:
+        return t
+    return t.astimezone(timezone.utc).replace(tzinfo=None)
+
+
+def _safe_add(t: datetime, d: timedelta) -> datetime:
+    try:
+        return t + d
+    except OverflowError:
+        return datetime.max if d > timedelta(0) else datetime.min
+
+
+def simulated(daemon) -> bool:
+    return daemon.site.adapter.kind == "energyplus"
+
+
+def last_tick(daemon) -> Tick | None:
+    return daemon.store.last_tick(daemon.site_id)
+
+
+def clock(daemon, tick: Tick | None = None) -> datetime | None:
+    tick = tick if tick is not None else last_tick(daemon)
+    if simulated(daemon):
+        return tick.tick_time if tick is not None else None
+    if tick is None:
+        return datetime.utcnow()
+    return tick.tick_time + max(timedelta(0), datetime.utcnow() - tick.started_at)
+
+
+def require_clock(daemon) -> datetime:
+    now = clock(daemon)
+    if now is None:
+        raise conflict("the simulated building has not ticked yet: its clock is unknown; retry after the first tick")
+    return now
+
+
+def zone_cfg(daemon, zone_id: str):
+    try:
+        return daemon.site.zone(zone_id)
+    except KeyError:
+        raise not_found(f"zone {zone_id!r}") from None
+
+
+def groups(daemon) -> list[str]:
+    return sorted({z.group for z in daemon.site.zones})
+
+
+def modes_in_force(daemon) -> dict[str, str]:
+    return daemon.modes.current() if daemon.modes is not None else {}
+
+
+def mode_for(zone, modes: dict[str, str]) -> str:
+    return modes.get(zone.group) or modes.get("site") or "auto"
+
+
+def deadband_limits(daemon, zone) -> tuple[float, float]:
+    cfg = daemon.site.guard
+    max_db = min(cfg.max_deadband_c, zone.setpoint_max_c - zone.setpoint_min_c)
+    return min(cfg.min_deadband_c, max_db), max_db
+
+
+def bounds(daemon, zone) -> dict:
+    lo, hi = deadband_limits(daemon, zone)
+    return dict(setpoint_min_c=zone.setpoint_min_c, setpoint_max_c=zone.setpoint_max_c,
+                supply_airflow_max_cfm=zone.supply_airflow_max_cfm, safe_airflow_floor_cfm=zone.safe_airflow_floor_cfm,
+                min_deadband_c=lo, max_deadband_c=hi, default_deadband_c=daemon.site.site.deadband_c)
+
+
+def override_status(o: Override, now: datetime | None) -> str:
+    if o.cancelled_at is not None:
+        return "cancelled"
+    if now is None:
+        return "active"
+    if o.expires_at <= now:
+        return "expired"
+    if o.starts_at > now:
+        return "scheduled"
+    return "active"
+
+
+def override_dict(o: Override, now: datetime | None) -> dict:
+    return dict(id=o.id, zone_id=o.zone_id, zone_temp_setpoint_c=o.zone_temp_setpoint_c, deadband_c=o.deadband_c,
+                supply_airflow_setpoint_cfm=o.supply_airflow_setpoint_cfm, reason=o.reason, created_by=o.created_by,
+                created_at=o.created_at, starts_at=o.starts_at, expires_at=o.expires_at, cancelled_at=o.cancelled_at,
+                status=override_status(o, now))
+
+
+def _audit_view(o: Override, now: datetime | None) -> dict:
+    d = override_dict(o, now)
+    return {k: (v.isoformat() if isinstance(v, datetime) else v) for k, v in d.items()}
+
+
+# ------------------------------------------------------------------------------------ reads
+def site_summary(daemon) -> dict:
+    tick = last_tick(daemon)
+    modes = modes_in_force(daemon)
+    return dict(id=daemon.site_id, name=daemon.site.site.name, timezone=daemon.site.site.timezone,
+                tick_minutes=daemon.site.site.tick_minutes, clock=clock(daemon, tick),
+                clock_kind="simulated" if simulated(daemon) else "wall", zones=len(daemon.site.zones),
+                groups=groups(daemon), last_tick=tick, ticks_done=daemon.ticks_done,
+                control_mode=modes.get("site") or "auto", comfort_model=daemon.site.site.comfort_model)
+
+
+def zones_status(daemon, zone_id: str | None = None) -> list[dict]:
+    sid = daemon.site_id
+    tick = last_tick(daemon)
+    now = clock(daemon, tick)
+    zones = [zone_cfg(daemon, zone_id)] if zone_id is not None else list(daemon.site.zones)
+    obs: dict[str, Observation] = {}
+    dec: dict[str, Decision] = {}
+    with daemon.store.sessions() as s:
+        if tick is not None:
+            q = select(Observation).where(Observation.site_id == sid, Observation.tick_time == tick.tick_time)
+            qd = select(Decision).where(Decision.site_id == sid, Decision.tick_time == tick.tick_time)
+            if zone_id is not None:
+                q = q.where(Observation.zone_id == zone_id)
+                qd = qd.where(Decision.zone_id == zone_id)
+            obs = {o.zone_id: o for o in s.scalars(q)}
+            dec = {d.zone_id: d for d in s.scalars(qd)}
+    active = daemon.store.active_overrides(sid, now) if now is not None else {}
+    modes = modes_in_force(daemon)
+    out = []
+    for z in zones:
+        ov = active.get(z.id)
+        out.append(dict(zone_id=z.id, floor=z.floor, group=z.group, area_m2=z.area_m2,
+                        design_occupancy_people=z.design_occupancy_people, bounds=bounds(daemon, z),
+                        control_mode=mode_for(z, modes), observation=obs.get(z.id), decision=dec.get(z.id),
+                        override=override_dict(ov, now) if ov is not None else None))
+    return out
+
+
+def history(daemon, zone_id: str, since: datetime | None, until: datetime | None, after: datetime | None,
+            limit: int) -> dict:
+    zone_cfg(daemon, zone_id)
+    since, until, after = naive_utc(since), naive_utc(until), naive_utc(after)
+    if until is None:
+        tick = last_tick(daemon)
+        until = _safe_add(tick.tick_time, timedelta(seconds=1)) if tick is not None else datetime.utcnow()
+    if since is None:
+        since = _safe_add(until, -timedelta(hours=24))
+    if since >= until:
+        raise ApiError(422, "validation_error", "since must be before until",
+                       [{"field": "query.since", "message": "must be before until", "type": "range"}])
+    if until - since > MAX_RANGE:
+        raise ApiError(422, "validation_error", f"the range may span at most {MAX_RANGE.days} days",
+                       [{"field": "query.since", "message": "range too long", "type": "range"}])
+    sid = daemon.site_id
+    lo = max(since, after) if after is not None else since
+    with daemon.store.sessions() as s:
+        q = (select(Observation, Decision)
+             .outerjoin(Decision, (Decision.site_id == Observation.site_id) & (Decision.zone_id == Observation.zone_id)
+                        & (Decision.tick_time == Observation.tick_time))
+             .where(Observation.site_id == sid, Observation.zone_id == zone_id, Observation.tick_time < until,
+                    (Observation.tick_time > lo) if after is not None else (Observation.tick_time >= lo))
+             .order_by(Observation.tick_time).limit(limit + 1))
+        rows = s.execute(q).all()
+    more = len(rows) > limit
+    rows = rows[:limit]
+    items = []
+    for o, d in rows:
+        h, c = o.heating_setpoint_c, o.cooling_setpoint_c
+        items.append(dict(tick_time=o.tick_time, zone_air_temp_c=o.zone_air_temp_c, heating_setpoint_c=h,
+                          cooling_setpoint_c=c, setpoint_c=(h + c) / 2 if h is not None and c is not None else None,
+                          supply_airflow_cfm=o.supply_airflow_cfm, supply_airflow_setpoint_cfm=o.supply_airflow_setpoint_cfm,
+                          occupancy_people=o.occupancy_people, comfort_index=o.comfort_index,
+                          power_estimate_w=o.power_estimate_w, valid=o.valid,
+                          source=d.source if d is not None else None, clamps=d.clamps if d is not None else None))
+    return dict(zone_id=zone_id, since=since, until=until, items=items,
+                next_cursor=items[-1]["tick_time"] if more and items else None)
+
+
+def decisions(daemon, zone_id: str | None, source: str | None, since: datetime | None, until: datetime | None,
+              cursor: int | None, limit: int) -> dict:
+    if zone_id is not None:
+        zone_cfg(daemon, zone_id)
+    q = select(Decision).where(Decision.site_id == daemon.site_id)
+    if zone_id is not None:
+        q = q.where(Decision.zone_id == zone_id)
+    if source is not None:
+        q = q.where(Decision.source == source)
+    if since is not None:
+        q = q.where(Decision.tick_time >= naive_utc(since))
+    if until is not None:
+        q = q.where(Decision.tick_time < naive_utc(until))
+    if cursor is not None:
+        q = q.where(Decision.id < cursor)
+    with daemon.store.sessions() as s:
+        rows = list(s.scalars(q.order_by(Decision.id.desc()).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return dict(items=rows, next_cursor=rows[-1].id if more and rows else None)
+
+
+def list_overrides(daemon, zone_id: str | None, status: str | None, cursor: int | None, limit: int) -> dict:
+    if zone_id is not None:
+        zone_cfg(daemon, zone_id)
+    now = clock(daemon)
+    q = select(Override).where(Override.site_id == daemon.site_id)
+    if zone_id is not None:
+        q = q.where(Override.zone_id == zone_id)
+    if status == "cancelled":
+        q = q.where(Override.cancelled_at.is_not(None))
+    elif status in ("active", "expired", "scheduled"):
+        q = q.where(Override.cancelled_at.is_(None))
+        if now is not None:
+            if status == "active":
+                q = q.where(Override.starts_at <= now, Override.expires_at > now)
+            elif status == "expired":
+                q = q.where(Override.expires_at <= now)
+            else:
+                q = q.where(Override.starts_at > now, Override.expires_at > now)
+        elif status != "active":
+            q = q.where(False)
+    if cursor is not None:
+        q = q.where(Override.id < cursor)
+    with daemon.store.sessions() as s:
+        rows = list(s.scalars(q.order_by(Override.id.desc()).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return dict(items=[override_dict(o, now) for o in rows], next_cursor=rows[-1].id if more and rows else None)
+
+
+def get_override(daemon, override_id: int) -> dict:
+    with daemon.store.sessions() as s:
+        o = s.get(Override, override_id)
+    if o is None or o.site_id != daemon.site_id:
+        raise not_found(f"override {override_id}")
+    return override_dict(o, clock(daemon))
+
+
+def audit_log(daemon, action: str | None, actor: str | None, target: str | None, cursor: int | None,
+              limit: int) -> dict:
+    q = select(AuditRecord)
+    if action is not None:
+        q = q.where(AuditRecord.action == action)
+    if actor is not None:
+        q = q.where(AuditRecord.actor == actor)
+    if target is not None:
+        q = q.where(AuditRecord.target == target)
+    if cursor is not None:
+        q = q.where(AuditRecord.id < cursor)
+    with daemon.store.sessions() as s:
+        rows = list(s.scalars(q.order_by(AuditRecord.id.desc()).limit(limit + 1)))
+    more = len(rows) > limit
+    rows = rows[:limit]
+    return dict(items=rows, next_cursor=rows[-1].id if more and rows else None)
+
+
+# ------------------------------------------------------------------------------------ overrides
+def check_override(daemon, zone, temp: float | None, db: float | None, flow: float | None) -> list[dict]:
+    """Every reason the guard would change these values (bounds, deadband, airflow floor and
+    maximum; not the per-tick rate limit, which only paces the approach). Empty = acceptable."""
+    problems: list[dict] = []
+    min_db, max_db = deadband_limits(daemon, zone)
+    if db is not None and not (min_db <= db <= max_db):
+        problems.append(dict(field="deadband_c", reason="deadband_bounds", value=db, allowed={"min": min_db, "max": max_db},
+                             message=f"deadband {db:g} degC is outside [{min_db:g}, {max_db:g}] degC"))
+    if temp is not None:
+        db_eff = db if db is not None and min_db <= db <= max_db else min(max(daemon.site.site.deadband_c, min_db), max_db)
+        lo, hi = zone.setpoint_min_c + db_eff / 2, zone.setpoint_max_c - db_eff / 2
+        if not (lo <= temp <= hi):
+            problems.append(dict(
+                field="zone_temp_setpoint_c", reason="setpoint_bounds", value=temp, allowed={"min": lo, "max": hi},
+                message=(f"setpoint {temp:g} degC with a {db_eff:g} degC deadband puts heating/cooling outside the zone's "
+                         f"bounds [{zone.setpoint_min_c:g}, {zone.setpoint_max_c:g}] degC (allowed {lo:g} to {hi:g})")))
+    if flow is not None:
+        floor, top = zone.safe_airflow_floor_cfm, zone.supply_airflow_max_cfm
+        if flow > top:
+            problems.append(dict(field="supply_airflow_setpoint_cfm", reason="airflow_max", value=flow,
+                                 allowed={"min": floor, "max": top},
+                                 message=f"airflow {flow:g} cfm is above the zone's maximum {top:g} cfm"))
+        elif flow < floor:
+            problems.append(dict(field="supply_airflow_setpoint_cfm", reason="safe_airflow_floor", value=flow,
+                                 allowed={"min": floor, "max": top},
+                                 message=(f"airflow {flow:g} cfm is below the safe airflow floor {floor:.1f} cfm "
+                                          f"(10 L/s per design occupant, box minimum)")))
+    if not problems and daemon.loop is not None:
+        # Cross-check with the guard itself (no rate limit): it must leave the given values alone.
+        base = default_command(zone, min(max(daemon.site.site.deadband_c, min_db), max_db))
+        cmd = ZoneCommand(zone.id, temp if temp is not None else base.zone_temp_setpoint_c,
+                          db if db is not None else base.deadband_c,
+                          flow if flow is not None else base.supply_airflow_setpoint_cfm)
+        res = daemon.loop.guard.check(cmd, rate_limit=False)
+        for c in res.clamps:
+            problems.append(dict(field=None, reason=c, value=None, allowed=None, message=f"the safety guard would apply {c}"))
+    return problems
+
+
+def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, list[int], Override]:
+    zone = zone_cfg(daemon, body.zone_id)
+    problems = check_override(daemon, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
+    if problems:
+        raise ApiError(422, "override_rejected", "; ".join(p["message"] for p in problems), problems)
+    if body.apply_now:
+        mode = mode_for(zone, modes_in_force(daemon))
+        if mode in ("hold", "relinquish"):
+            raise conflict(f"zone {zone.id} is in mode {mode!r}: nothing is written to it, so apply_now is refused",
+                           {"control_mode": mode})
+    now = require_clock(daemon)
+    longest = timedelta(hours=max_hours)
+    if body.duration_minutes is not None:
+        d = timedelta(minutes=body.duration_minutes)
+        if d > longest:
+            raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
+                           [{"field": "body.duration_minutes", "message": f"at most {max_hours * 60:g} minutes",
+                             "type": "too_long"}])
+        expires = now + d
+    else:
+        expires = naive_utc(body.expires_at)
+        if expires <= now:
+            raise ApiError(422, "validation_error", f"expires_at must be after the site clock ({now.isoformat()})",
+                           [{"field": "body.expires_at", "message": "in the past on the site clock", "type": "past"}])
+        if expires - now > longest:
+            raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
+                           [{"field": "body.expires_at", "message": f"at most {max_hours:g} h after the site clock",
+                             "type": "too_long"}])
+    wall = datetime.utcnow()
+    with _override_lock, daemon.store.sessions.begin() as s:
+        older = list(s.scalars(select(Override).where(
+            Override.site_id == daemon.site_id, Override.zone_id == zone.id, Override.cancelled_at.is_(None),
+            Override.expires_at > now).order_by(Override.id)))
+        row = Override(site_id=daemon.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
+                       deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
+                       reason=body.reason, created_by=actor, created_at=wall, starts_at=now, expires_at=expires)
+        s.add(row)
+        s.flush()
+        for o in older:
+            before = _audit_view(o, now)
+            o.cancelled_at = now
+            after = {**_audit_view(o, now), "superseded_by": row.id}
+            audit(s, actor, "override.supersede", f"override:{o.id}", before, after, wall)
+        audit(s, actor, "override.create", f"override:{row.id}", None, _audit_view(row, now), wall)
+    return override_dict(row, now), [o.id for o in older], row
+
+
+def cancel_override(daemon, override_id: int, actor: str) -> dict:
+    now = require_clock(daemon)
+    wall = datetime.utcnow()
+    with _override_lock, daemon.store.sessions.begin() as s:
+        o = s.get(Override, override_id)
+        if o is None or o.site_id != daemon.site_id:
+            raise not_found(f"override {override_id}")
+        status = override_status(o, now)
+        if status in ("cancelled", "expired"):
+            raise conflict(f"override {override_id} is already {status}", {"status": status})
+        before = _audit_view(o, now)
+        o.cancelled_at = now
+        audit(s, actor, "override.cancel", f"override:{o.id}", before, _audit_view(o, now), wall)
+    return override_dict(o, now)
+
+
+# ------------------------------------------------------------------------------------ modes
+def modes_view(daemon) -> dict:
+    with daemon.store.sessions() as s:
+        from service.store.models import ControlMode
+
+        rows = {r.scope: r for r in s.scalars(select(ControlMode).where(ControlMode.site_id == daemon.site_id))}
+    site_mode = rows["site"].mode if "site" in rows else "auto"
+    scopes = []
+    for scope in ["site", *groups(daemon)]:
+        r = rows.get(scope)
+        in_force = (r.mode if r else None) or site_mode
+        scopes.append(dict(scope=scope, mode=r.mode if r else None, in_force=in_force,
+                           updated_at=r.updated_at if r else None, updated_by=r.updated_by if r else None))
+    return dict(site=site_mode, scopes=scopes)
+
+
+def check_scope(daemon, scope: str) -> None:
+    if scope != "site" and scope not in groups(daemon):
+        raise not_found(f"scope {scope!r} (one of site, {', '.join(groups(daemon))})")
+
+
+def set_mode(daemon, scope: str, mode: str, actor: str) -> dict:
+    check_scope(daemon, scope)
+    if mode not in MODES:  # pragma: no cover - the schema already refuses it
+        raise ApiError(422, "validation_error", f"unknown mode {mode!r}")
+    daemon.modes.set(scope, mode, actor=actor)
+    return next(s for s in modes_view(daemon)["scopes"] if s["scope"] == scope)
+
+
+# ------------------------------------------------------------------------------------ registry
+def models_view(daemon) -> dict:
+    reg = daemon.registry
+    return dict(items=reg.list(), promoted={g: m.id for g, m in reg.promoted().items()})
+
+
+def _check_group(daemon, group: str | None) -> None:
+    if group is not None and group != ALL_GROUPS and group not in groups(daemon):
+        raise not_found(f"zone group {group!r} (one of *, {', '.join(groups(daemon))})")
+
+
+def register_model(daemon, path: str, zone_group: str | None, actor: str) -> ModelRecord:
+    _check_group(daemon, zone_group)
+    root = Path(daemon.settings.model_dir).resolve()
+    try:
+        p = Path(path)
+        p = (p if p.is_absolute() else root / p).resolve()
+    except (OSError, ValueError, RuntimeError):
+        raise ApiError(422, "validation_error", "not a usable path",
+                       [{"field": "body.path", "message": "not a usable path", "type": "path"}]) from None
+    if not p.is_relative_to(root):
+        raise ApiError(422, "validation_error", f"bundles are registered from under the model directory {root}",
+                       [{"field": "body.path", "message": f"must be under {root}", "type": "path"}])
+    try:
+        return daemon.registry.register(p, actor=actor, zone_group=None if zone_group == ALL_GROUPS else zone_group)
+    except RegistryError as exc:
+        raise ApiError(422, "verification_failed", str(exc)) from None
+
+
+def _model(daemon, model_id: int) -> ModelRecord:
+    with daemon.store.sessions() as s:
+        m = s.get(ModelRecord, model_id)
+    if m is None or m.site_id != daemon.site_id or m.kind != "policy":
+        raise not_found(f"model {model_id}")
+    return m
+
+
+def get_model(daemon, model_id: int) -> ModelRecord:
+    return _model(daemon, model_id)
+
+
+def promote_model(daemon, model_id: int, zone_group: str | None, actor: str) -> ModelRecord:
+    _model(daemon, model_id)
+    _check_group(daemon, zone_group)
+    try:
+        return daemon.registry.promote(model_id, actor=actor, zone_group=zone_group)
+    except RegistryError as exc:
+        raise ApiError(422, "verification_failed", str(exc)) from None
+
+
+def rollback_model(daemon, zone_group: str | None, actor: str) -> dict:
+    _check_group(daemon, zone_group)
+    group = zone_group or ALL_GROUPS
+    current = daemon.registry.promoted().get(group)
+    if current is None:
+        raise conflict(f"nothing promoted for {group}: nothing to roll back")
+    try:
+        previous = daemon.registry.rollback(zone_group if zone_group != ALL_GROUPS else None, actor=actor)
+    except RegistryError as exc:
+        raise conflict(str(exc)) from None
+    return dict(zone_group=group, rolled_back=current.id, now_promoted=previous)
+
+
+def jsonable(obj: Any) -> Any:  # small helper for audit payloads
+    if isinstance(obj, datetime):
+        return obj.isoformat()
+    return obj

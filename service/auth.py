@@ -1,0 +1,164 @@
+"""Bearer tokens with roles (viewer < operator < admin).
+
+A token is ``rgl_<key_id>_<secret>``: ``key_id`` (public, 12 hex) finds the row, ``secret`` (32
+random bytes, urlsafe base64) is checked against a salted scrypt hash. Nothing else about the
+token is stored, and it is shown once, when it is created (``regula token create``). There are
+no default credentials: without a token row nobody gets in.
+
+scrypt is deliberately slow (~tens of ms); a verified token is remembered in this process for
+``CACHE_TTL_S`` under a keyed digest (never the token itself), so steady API traffic does not pay
+the KDF on every request. A revoked token stops working within that TTL in other processes, at
+once in the process that revoked it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+import threading
+import time
+from dataclasses import dataclass
+from datetime import datetime
+
+from sqlalchemy import select
+
+from service.registry import audit
+from service.store.auth_models import ApiToken
+
+ROLES = ("viewer", "operator", "admin")
+ROLE_RANK = {r: i for i, r in enumerate(ROLES)}
+PREFIX = "rgl"
+SCRYPT_N, SCRYPT_R, SCRYPT_P = 2**14, 8, 1
+SCHEME = f"scrypt${SCRYPT_N}${SCRYPT_R}${SCRYPT_P}"
+CACHE_TTL_S = 60.0
+
+
+class TokenError(ValueError):
+    """A token request that cannot be carried out (bad role, name taken, unknown name)."""
+
+
+@dataclass(frozen=True)
+class Principal:
+    """Who is calling: the token's name and role."""
+
+    name: str
+    role: str
+    token_id: int
+
+    @property
+    def actor(self) -> str:
+        """How the caller appears in the audit log."""
+        return f"token:{self.name}"
+
+    def has(self, role: str) -> bool:
+        return ROLE_RANK[self.role] >= ROLE_RANK[role]
+
+
+def _kdf(secret: str, salt: bytes, scheme: str) -> bytes:
+    kind, n, r, p = scheme.split("$")
+    if kind != "scrypt":
+        raise TokenError(f"unknown token hash scheme {kind!r}")
+    return hashlib.scrypt(secret.encode(), salt=salt, n=int(n), r=int(r), p=int(p), maxmem=64 * 1024 * 1024, dklen=32)
+
+
+def parse_token(token: str) -> tuple[str, str] | None:
+    parts = token.split("_", 2)
+    if len(parts) != 3 or parts[0] != PREFIX or not parts[1] or not parts[2] or len(token) > 200:
+        return None
+    return parts[1], parts[2]
+
+
+def create_token(store, name: str, role: str, *, created_by: str = "cli") -> tuple[str, ApiToken]:
+    """A new token (returned once, in clear) and its row (salted hash only)."""
+    if role not in ROLES:
+        raise TokenError(f"unknown role {role!r}; one of {', '.join(ROLES)}")
+    name = name.strip()
+    if not name or len(name) > 200:
+        raise TokenError("a token name must be 1 to 200 characters")
+    key_id = secrets.token_hex(6)
+    secret = secrets.token_urlsafe(32)
+    salt = secrets.token_bytes(16)
+    now = datetime.utcnow()
+    with store.sessions.begin() as s:
+        if s.scalar(select(ApiToken.id).where(ApiToken.name == name)) is not None:
+            raise TokenError(f"a token named {name!r} exists already (revoke it or choose another name)")
+        row = ApiToken(key_id=key_id, name=name, role=role, hash_scheme=SCHEME, salt_hex=salt.hex(),
+                       hash_hex=_kdf(secret, salt, SCHEME).hex(), created_at=now, created_by=created_by)
+        s.add(row)
+        s.flush()
+        audit(s, created_by, "token.create", f"token:{name}", None, {"name": name, "role": role, "key_id": key_id}, now)
+    return f"{PREFIX}_{key_id}_{secret}", row
+
+
+def revoke_token(store, name: str, *, actor: str = "cli") -> ApiToken:
+    now = datetime.utcnow()
+    with store.sessions.begin() as s:
+        row = s.scalar(select(ApiToken).where(ApiToken.name == name))
+        if row is None:
+            raise TokenError(f"no token named {name!r}")
+        if row.revoked_at is None:
+            row.revoked_at = now
+            audit(s, actor, "token.revoke", f"token:{name}", {"revoked": False}, {"revoked": True}, now)
+    return row
+
+
+def list_tokens(store) -> list[ApiToken]:
+    with store.sessions() as s:
+        return list(s.scalars(select(ApiToken).order_by(ApiToken.id)))
+
+
+class TokenVerifier:
+    """Checks bearer tokens against the store, with a short in-process cache of verified ones."""
+
+    def __init__(self, store, ttl_s: float = CACHE_TTL_S):
+        self.store = store
+        self.ttl_s = ttl_s
+        self._key = secrets.token_bytes(32)  # the cache never holds a token, only an HMAC of it
+        self._cache: dict[bytes, tuple[Principal, float]] = {}
+        self._lock = threading.Lock()
+
+    def _digest(self, token: str) -> bytes:
+        return hmac.new(self._key, token.encode(), hashlib.sha256).digest()
+
+    def forget(self, token_id: int | None = None) -> None:
+        with self._lock:
+            if token_id is None:
+                self._cache.clear()
+            else:
+                self._cache = {k: v for k, v in self._cache.items() if v[0].token_id != token_id}
+
+    def verify(self, token: str) -> Principal | None:
+        parsed = parse_token(token)
+        if parsed is None:
+            return None
+        d = self._digest(token)
+        now = time.monotonic()
+        with self._lock:
+            hit = self._cache.get(d)
+        if hit is not None and hit[1] > now:
+            return hit[0]
+        key_id, secret = parsed
+        with self.store.sessions() as s:
+            row = s.scalar(select(ApiToken).where(ApiToken.key_id == key_id))
+            if row is None or row.revoked_at is not None:
+                return None
+            try:
+                ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(), row.hash_hex)
+            except (TokenError, ValueError):
+                return None
+            if not ok or row.role not in ROLES:
+                return None
+            principal = Principal(row.name, row.role, row.id)
+        try:  # best effort: when the token was last verified (at most once per cache TTL)
+            with self.store.sessions.begin() as s:
+                r = s.get(ApiToken, principal.token_id)
+                if r is not None:
+                    r.last_used_at = datetime.utcnow()
+        except Exception:  # noqa: BLE001 - bookkeeping only
+            pass
+        with self._lock:
+            if len(self._cache) > 10_000:
+                self._cache.clear()
+            self._cache[d] = (principal, now + self.ttl_s)
+        return principal

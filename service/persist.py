@@ -1,0 +1,120 @@
+"""Where a tick's rows go.
+
+* :class:`DirectPersister` writes each tick straight to the store after the BMS write
+  (``regula simulate``: a killed run resumes by deterministic replay instead).
+* :class:`SpoolPersister` (the daemon) appends the tick to the local spool, fsync'd, *before*
+  the BMS write, confirms the write outcome, then drains the spool into the store in order.
+  While the store is down the spool keeps everything, and the tick goes on controlling; when
+  the store returns, the backlog lands exactly once. A site row that could not be created at
+  start (store down) is created at the first drain.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from datetime import datetime
+from typing import Callable, Protocol
+
+from service.metrics import Metrics
+from service.spool import Spool, SpoolFull
+from service.store.db import Store, TickBatch
+
+log = logging.getLogger(__name__)
+
+
+class Persister(Protocol):
+    def begin(self, batch: TickBatch) -> None: ...
+    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str]) -> None: ...
+    def commit(self, batch: TickBatch) -> None: ...
+
+
+class DirectPersister:
+    def __init__(self, store: Store, metrics: Metrics):
+        self.store = store
+        self.metrics = metrics
+
+    def begin(self, batch: TickBatch) -> None:
+        pass
+
+    def confirm(self, tick_time, written, failed) -> None:
+        pass
+
+    def commit(self, batch: TickBatch) -> None:
+        t0 = time.perf_counter()
+        try:
+            self.store.write_tick(batch)
+            self.metrics.transitions_written.inc(len(batch.transitions))
+        except Exception:
+            self.metrics.store_failures.inc()
+            raise
+        finally:
+            self.metrics.store_latency.observe(time.perf_counter() - t0)
+
+
+class SpoolPersister:
+    def __init__(self, store: Store, spool: Spool, metrics: Metrics, site_id: Callable[[], int]):
+        self.store = store
+        self.spool = spool
+        self.metrics = metrics
+        self.site_id = site_id  # resolves (creating the site row if needed) once the store answers
+        self.store_ok = True
+        self.lost_ticks = 0
+        self._spooled: set = set()
+
+    def begin(self, batch: TickBatch) -> None:
+        try:
+            self.spool.append_batch(batch)
+            self._spooled.add(batch.tick["tick_time"])
+        except SpoolFull as exc:
+            # Control goes on; this tick's rows cannot be kept. Loud, counted, alerted.
+            self.lost_ticks += 1
+            self.metrics.spool_full.inc()
+            log.critical("%s: tick %s not kept", exc, batch.tick["tick_time"])
+        self._gauges()
+
+    def confirm(self, tick_time, written, failed) -> None:
+        if tick_time in self._spooled:
+            self.spool.confirm(tick_time, written, failed)
+
+    def _write(self, batch: TickBatch) -> None:
+        sid = self.site_id()
+        for rows in (batch.observations, batch.decisions, batch.transitions):
+            for r in rows:
+                r["site_id"] = sid
+        batch.tick["site_id"] = sid
+        self.store.write_tick(batch)
+        self.metrics.transitions_written.inc(len(batch.transitions))
+
+    def commit(self, batch: TickBatch) -> None:
+        if batch.tick["tick_time"] not in self._spooled:  # spool full: try the store directly
+            try:
+                self._write(batch)
+            except Exception as exc:  # noqa: BLE001
+                self.metrics.store_failures.inc()
+                log.error("store write failed and the spool is full: tick %s lost (%s)", batch.tick["tick_time"], exc)
+            return
+        self.drain()
+
+    def drain(self) -> int:
+        t0 = time.perf_counter()
+        try:
+            n = self.spool.drain(self._write)
+            if not self.store_ok:
+                log.warning("store reachable again: %d spooled tick(s) written", n)
+            self.store_ok = True
+            self._spooled.clear()
+            return n
+        except Exception as exc:  # noqa: BLE001 - store down: keep spooling, keep controlling
+            if self.store_ok:
+                log.error("store write failed, spooling locally: %s", exc)
+            self.store_ok = False
+            self.metrics.store_failures.inc()
+            return 0
+        finally:
+            self.metrics.store_latency.observe(time.perf_counter() - t0)
+            self._gauges()
+
+    def _gauges(self) -> None:
+        self.metrics.spool_bytes.set(self.spool.size_bytes())
+        self.metrics.spool_pending_ticks.set(len(self._spooled))

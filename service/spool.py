@@ -1,0 +1,147 @@
+"""The local spool: every tick's rows are appended here (fsync'd) before anything is written to
+the BMS, then drained into the store in order. While the store is unreachable the spool grows;
+when it returns, the entries are replayed in order, exactly once (every insert is idempotent on
+its natural key, so a drain interrupted half-way and repeated inserts nothing twice).
+
+File format: JSON lines. ``{"k": "batch", "t": tick, "b": TickBatch}`` then, once the BMS
+write returned, ``{"k": "confirm", "t": tick, "written": [...], "failed": {...}}``. A batch
+with no confirm (the process died between the two) is stored with its decisions marked
+unconfirmed: nothing claims a write that may not have happened.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import threading
+from datetime import datetime
+from pathlib import Path
+from typing import Any, Callable
+
+import orjson
+
+from service.store.db import TickBatch
+
+log = logging.getLogger(__name__)
+
+UNCONFIRMED = "unconfirmed: the process stopped before the BMS write returned"
+
+
+class SpoolFull(RuntimeError):
+    """The spool reached its size limit; new ticks cannot be kept until the store returns."""
+
+
+def _default(obj: Any) -> Any:
+    if isinstance(obj, datetime):
+        return {"__dt__": obj.isoformat()}
+    raise TypeError(f"cannot spool {type(obj).__name__}")
+
+
+def _revive(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        if len(obj) == 1 and "__dt__" in obj:
+            return datetime.fromisoformat(obj["__dt__"])
+        return {k: _revive(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_revive(v) for v in obj]
+    return obj
+
+
+def _encode(obj: dict) -> bytes:
+    # orjson serializes datetimes natively; route them through _default for a lossless round trip.
+    return orjson.dumps(obj, default=_default, option=orjson.OPT_PASSTHROUGH_DATETIME) + b"\n"
+
+
+class Spool:
+    def __init__(self, path: Path, *, max_bytes: int = 512 * 1024 * 1024, warn_fraction: float = 0.8):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.max_bytes = max_bytes
+        self.warn_fraction = warn_fraction
+        self._lock = threading.Lock()
+        self._fh = open(self.path, "ab")
+
+    # ---------------------------------------------------------------- append
+    def size_bytes(self) -> int:
+        return self.path.stat().st_size if self.path.exists() else 0
+
+    @property
+    def filling(self) -> bool:
+        return self.size_bytes() >= self.warn_fraction * self.max_bytes
+
+    def _append(self, record: dict) -> None:
+        data = _encode(record)
+        with self._lock:
+            if self._fh.tell() + len(data) > self.max_bytes and record["k"] == "batch":
+                raise SpoolFull(f"spool {self.path} is full ({self.max_bytes} bytes)")
+            self._fh.write(data)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+
+    def append_batch(self, batch: TickBatch) -> None:
+        self._append({"k": "batch", "t": batch.tick["tick_time"], "b": batch.__dict__})
+
+    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str]) -> None:
+        self._append({"k": "confirm", "t": tick_time, "written": written, "failed": failed})
+
+    # ---------------------------------------------------------------- drain
+    def entries(self) -> list[TickBatch]:
+        """Batches in spool order with their confirmations merged in."""
+        batches: list[TickBatch] = []
+        by_tick: dict[datetime, TickBatch] = {}
+        confirmed: set[datetime] = set()
+        with self._lock, open(self.path, "rb") as fh:
+            for line_no, line in enumerate(fh, 1):
+                if not line.endswith(b"\n"):
+                    log.warning("spool %s: ignoring a torn last line (%d bytes)", self.path, len(line))
+                    break
+                try:
+                    rec = _revive(orjson.loads(line))
+                except orjson.JSONDecodeError:
+                    log.error("spool %s: line %d is corrupt; skipped", self.path, line_no)
+                    continue
+                t = rec["t"]
+                if rec["k"] == "batch":
+                    b = TickBatch(**rec["b"])
+                    batches.append(b)
+                    by_tick[t] = b
+                elif rec["k"] == "confirm" and t in by_tick:
+                    confirmed.add(t)
+                    written = set(rec["written"])
+                    for d in by_tick[t].decisions:
+                        d["written"] = d["zone_id"] in written
+                        if d["zone_id"] in rec["failed"]:
+                            d["write_error"] = rec["failed"][d["zone_id"]][:300]
+        for b in batches:
+            if b.tick["tick_time"] not in confirmed:
+                for d in b.decisions:
+                    if d.get("write_error") is None and d["source"] not in ("hold", "native", "relinquish"):
+                        d["written"] = False
+                        d["write_error"] = UNCONFIRMED
+        return batches
+
+    def pending_ticks(self) -> int:
+        if self.size_bytes() == 0:
+            return 0
+        return len(self.entries())
+
+    def drain(self, write: Callable[[TickBatch], None]) -> int:
+        """Write every spooled batch through ``write`` in order; truncate once all are stored.
+
+        Raises whatever ``write`` raises (the store is still down): the spool stays as it is."""
+        if self.size_bytes() == 0:
+            return 0
+        batches = self.entries()
+        for b in batches:
+            write(b)
+        with self._lock:
+            self._fh.close()
+            with open(self.path, "wb") as fh:  # truncate: everything is in the store now
+                fh.flush()
+                os.fsync(fh.fileno())
+            self._fh = open(self.path, "ab")
+        return len(batches)
+
+    def close(self) -> None:
+        with self._lock:
+            self._fh.close()

@@ -1,0 +1,278 @@
+// Regula console: plain JS, no build step, same-origin calls to /api/v1 with the operator's token.
+"use strict";
+
+const API = "/api/v1";
+const KEY = "regula.token";
+const REFRESH_MS = 5000;
+const state = { me: null, zones: [], selected: null, timer: null };
+
+const $ = (id) => document.getElementById(id);
+const fmt = (v, d = 1) => (v === null || v === undefined || Number.isNaN(v) ? "–" : Number(v).toFixed(d));
+
+function el(tag, attrs = {}, ...children) {
+  const e = document.createElement(tag);
+  for (const [k, v] of Object.entries(attrs)) {
+    if (k === "class") e.className = v;
+    else if (k.startsWith("data-")) e.setAttribute(k, v);
+    else if (k === "onclick") e.addEventListener("click", v);
+    else e[k] = v;
+  }
+  for (const c of children) e.append(c instanceof Node ? c : document.createTextNode(c ?? ""));
+  return e;
+}
+
+class ApiError extends Error {
+  constructor(status, body) {
+    const err = (body && body.error) || {};
+    super(err.message || `HTTP ${status}`);
+    this.status = status;
+    this.code = err.code;
+    this.details = err.details;
+  }
+}
+
+async function api(path, opts = {}) {
+  const token = sessionStorage.getItem(KEY);
+  const headers = { Accept: "application/json" };
+  if (token) headers.Authorization = `Bearer ${token}`;
+  if (opts.body !== undefined) headers["Content-Type"] = "application/json";
+  const res = await fetch(API + path, {
+    method: opts.method || "GET", headers, body: opts.body === undefined ? undefined : JSON.stringify(opts.body),
+    cache: "no-store", credentials: "omit",
+  });
+  let body = null;
+  try { body = await res.json(); } catch (_) { body = null; }
+  if (!res.ok) {
+    if (res.status === 401) logout("Your token is no longer accepted; sign in again.");
+    throw new ApiError(res.status, body);
+  }
+  return body;
+}
+
+// ------------------------------------------------------------------------------ session
+async function login(token) {
+  sessionStorage.setItem(KEY, token);
+  try {
+    state.me = await api("/me");
+  } catch (e) {
+    sessionStorage.removeItem(KEY);
+    $("login-error").textContent = e.status === 401 ? "That token is not valid." : `Sign-in failed: ${e.message}`;
+    return;
+  }
+  $("login-error").textContent = "";
+  $("token").value = "";
+  $("who").textContent = `${state.me.name} (${state.me.role})`;
+  $("logout").hidden = false;
+  $("login-panel").hidden = true;
+  $("main").hidden = false;
+  $("override-panel").hidden = state.me.role === "viewer";
+  await refresh();
+  clearInterval(state.timer);
+  state.timer = setInterval(refresh, REFRESH_MS);
+}
+
+function logout(message) {
+  sessionStorage.removeItem(KEY);
+  clearInterval(state.timer);
+  state.me = null;
+  $("main").hidden = true;
+  $("login-panel").hidden = false;
+  $("logout").hidden = true;
+  $("who").textContent = "";
+  $("login-error").textContent = message || "";
+}
+
+// ------------------------------------------------------------------------------ refresh
+async function refresh() {
+  if (!state.me) return;
+  try {
+    const [sites, zones, models, ovs] = await Promise.all([
+      api("/sites"), api("/zones"), api("/models"), api("/overrides?status=active&limit=200"),
+    ]);
+    renderSite(sites[0], models);
+    state.zones = zones;
+    renderZones(zones);
+    renderOverrides(ovs.items);
+    if (state.selected) await renderZone(state.selected);
+    $("updated").textContent = new Date().toLocaleTimeString();
+  } catch (e) {
+    if (e.status !== 401) $("updated").textContent = `refresh failed: ${e.message}`;
+  }
+}
+
+function renderSite(site, models) {
+  $("site-name").textContent = site.name;
+  $("site-clock").textContent = site.clock ? `${site.clock_kind} clock ${site.clock.replace("T", " ")}` : "";
+  $("site-mode").textContent = site.control_mode;
+  $("last-tick").textContent = site.last_tick ? `${site.last_tick.tick_time.replace("T", " ")} (${site.last_tick.outcome})` : "none yet";
+  const byId = Object.fromEntries(models.items.map((m) => [m.id, m]));
+  const promoted = Object.entries(models.promoted).map(([g, id]) => `${g}: ${byId[id] ? byId[id].version : id}`);
+  $("site-models").textContent = promoted.length ? promoted.join(", ") : "none promoted (rules only)";
+}
+
+function renderZones(zones) {
+  const tbody = $("zones").querySelector("tbody");
+  const rows = zones.map((z) => {
+    const o = z.observation || {};
+    const d = z.decision;
+    const dec = d ? `${d.source}${d.clamps.length ? " [" + d.clamps.join(", ") + "]" : ""}${d.fallback_reason ? " (" + d.fallback_reason + ")" : ""}` : "–";
+    const ov = z.override;
+    const tr = el("tr", { "data-zone": z.zone_id, onclick: () => selectZone(z.zone_id) },
+      el("td", {}, z.zone_id), el("td", {}, z.control_mode), el("td", {}, fmt(o.zone_air_temp_c)),
+      el("td", {}, `${fmt(o.heating_setpoint_c)} / ${fmt(o.cooling_setpoint_c)}`),
+      el("td", {}, fmt(o.supply_airflow_cfm, 0)), el("td", {}, fmt(o.comfort_index, 2)),
+      el("td", {}, fmt(o.power_estimate_w, 0)),
+      el("td", { class: d ? `src-${d.source}` : "" }, dec),
+      el("td", { class: "override-cell" }, ov ? `#${ov.id} until ${ov.expires_at.replace("T", " ")}` : ""));
+    if (z.zone_id === state.selected) tr.classList.add("selected");
+    return tr;
+  });
+  tbody.replaceChildren(...rows);
+  const sel = $("ov-zone");
+  if (sel.options.length !== zones.length) {
+    const cur = sel.value;
+    sel.replaceChildren(...zones.map((z) => el("option", { value: z.zone_id }, z.zone_id)));
+    if (cur) sel.value = cur;
+  }
+}
+
+function renderOverrides(items) {
+  const tbody = $("overrides").querySelector("tbody");
+  const canCancel = state.me && state.me.role !== "viewer";
+  tbody.replaceChildren(...items.map((o) => el("tr", { "data-override": String(o.id), "data-zone": o.zone_id },
+    el("td", {}, String(o.id)), el("td", {}, o.zone_id), el("td", {}, fmt(o.zone_temp_setpoint_c)),
+    el("td", {}, fmt(o.deadband_c)), el("td", {}, fmt(o.supply_airflow_setpoint_cfm, 0)),
+    el("td", {}, o.expires_at.replace("T", " ")), el("td", {}, o.created_by), el("td", {}, o.reason),
+    el("td", {}, canCancel ? el("button", { type: "button", class: "cancel", onclick: (ev) => { ev.stopPropagation(); cancelOverride(o.id); } }, "Cancel") : ""))));
+}
+
+// ------------------------------------------------------------------------------ zone view
+async function selectZone(id) {
+  state.selected = id;
+  $("ov-zone").value = id;
+  for (const tr of $("zones").querySelectorAll("tbody tr")) tr.classList.toggle("selected", tr.dataset.zone === id);
+  await renderZone(id);
+}
+
+async function renderZone(id) {
+  const z = state.zones.find((x) => x.zone_id === id);
+  if (!z) return;
+  $("zone-view").hidden = false;
+  $("zone-title").textContent = `${z.zone_id} (floor ${z.floor}, ${z.group})`;
+  const b = z.bounds;
+  $("zone-detail").textContent = `bounds ${b.setpoint_min_c}–${b.setpoint_max_c} °C, deadband ${b.min_deadband_c}–${b.max_deadband_c} °C, ` +
+    `airflow ${fmt(b.safe_airflow_floor_cfm, 0)} (safe floor) – ${fmt(b.supply_airflow_max_cfm, 0)} cfm`;
+  const h = await api(`/zones/${encodeURIComponent(id)}/history?limit=2000`);
+  drawChart($("chart"), h.items);
+}
+
+const SVGNS = "http://www.w3.org/2000/svg";
+function svg(tag, attrs) {
+  const e = document.createElementNS(SVGNS, tag);
+  for (const [k, v] of Object.entries(attrs)) e.setAttribute(k, String(v));
+  return e;
+}
+
+function drawChart(box, items) {
+  const W = 900, H = 260, L = 44, R = 44, T = 10, B = 24;
+  const root = svg("svg", { viewBox: `0 0 ${W} ${H}`, role: "img" });
+  const pts = items.filter((p) => p.zone_air_temp_c !== null || p.heating_setpoint_c !== null);
+  if (pts.length < 2) {
+    const t = svg("text", { x: W / 2, y: H / 2, "text-anchor": "middle", class: "axis" });
+    t.textContent = "not enough history yet";
+    root.append(t);
+    box.replaceChildren(root);
+    return;
+  }
+  const ts = pts.map((p) => Date.parse(p.tick_time));
+  const t0 = Math.min(...ts), t1 = Math.max(...ts);
+  const temps = pts.flatMap((p) => [p.zone_air_temp_c, p.heating_setpoint_c, p.cooling_setpoint_c]).filter((v) => v !== null);
+  let lo = Math.floor(Math.min(...temps)) - 1, hi = Math.ceil(Math.max(...temps)) + 1;
+  const x = (t) => L + ((t - t0) / Math.max(1, t1 - t0)) * (W - L - R);
+  const y = (v) => T + (1 - (v - lo) / (hi - lo)) * (H - T - B);
+  const yc = (v) => T + (1 - (Math.max(-3, Math.min(3, v)) + 3) / 6) * (H - T - B);
+  for (let v = lo; v <= hi; v += Math.max(1, Math.round((hi - lo) / 6))) {
+    root.append(svg("line", { x1: L, x2: W - R, y1: y(v), y2: y(v), class: "grid" }));
+    const t = svg("text", { x: L - 6, y: y(v) + 4, "text-anchor": "end", class: "axis" });
+    t.textContent = String(v);
+    root.append(t);
+  }
+  for (const v of [-3, 0, 3]) {
+    const t = svg("text", { x: W - R + 6, y: yc(v) + 4, class: "axis" });
+    t.textContent = String(v);
+    root.append(t);
+  }
+  const tl = svg("text", { x: L, y: H - 6, class: "axis" });
+  tl.textContent = new Date(t0).toISOString().slice(0, 16).replace("T", " ");
+  const tr = svg("text", { x: W - R, y: H - 6, "text-anchor": "end", class: "axis" });
+  tr.textContent = new Date(t1).toISOString().slice(0, 16).replace("T", " ");
+  root.append(tl, tr);
+  const line = (key, cls, yf) => {
+    let d = "", pen = false;
+    pts.forEach((p, i) => {
+      const v = p[key];
+      if (v === null || v === undefined) { pen = false; return; }
+      d += `${pen ? "L" : "M"}${x(ts[i]).toFixed(1)},${yf(v).toFixed(1)}`;
+      pen = true;
+    });
+    if (d) root.append(svg("path", { d, class: cls, "data-series": key }));
+  };
+  line("heating_setpoint_c", "sp", y);
+  line("cooling_setpoint_c", "sp", y);
+  line("zone_air_temp_c", "temp", y);
+  line("comfort_index", "comfort", yc);
+  box.replaceChildren(root);
+}
+
+// ------------------------------------------------------------------------------ overrides
+function numberOrNull(id) {
+  const v = $(id).value.trim();
+  return v === "" ? null : Number(v);
+}
+
+async function createOverride(ev) {
+  ev.preventDefault();
+  const msg = $("ov-message");
+  const body = {
+    zone_id: $("ov-zone").value, reason: $("ov-reason").value.trim(),
+    duration_minutes: numberOrNull("ov-duration"), apply_now: $("ov-apply-now").checked,
+  };
+  for (const [k, id] of [["zone_temp_setpoint_c", "ov-temp"], ["deadband_c", "ov-deadband"], ["supply_airflow_setpoint_cfm", "ov-airflow"]]) {
+    const v = numberOrNull(id);
+    if (v !== null) body[k] = v;
+  }
+  try {
+    const o = await api("/overrides", { method: "POST", body });
+    msg.className = "ok";
+    msg.textContent = `Override #${o.id} on ${o.zone_id} accepted until ${o.expires_at.replace("T", " ")}` +
+      (o.superseded.length ? ` (supersedes #${o.superseded.join(", #")})` : "") +
+      (o.applied ? (o.applied.written ? "; written now" : `; not written now: ${o.applied.error}`) : "; written at the next tick");
+    await refresh();
+  } catch (e) {
+    msg.className = "error";
+    const reasons = Array.isArray(e.details) ? e.details.map((d) => d.message || `${d.field}: ${d.message}`).filter(Boolean) : [];
+    msg.textContent = `Refused (${e.code || e.status}): ${reasons.length ? reasons.join("; ") : e.message}`;
+  }
+}
+
+async function cancelOverride(id) {
+  const msg = $("ov-message");
+  try {
+    await api(`/overrides/${id}/cancel`, { method: "POST" });
+    msg.className = "ok";
+    msg.textContent = `Override #${id} cancelled`;
+  } catch (e) {
+    msg.className = "error";
+    msg.textContent = `Cancel failed: ${e.message}`;
+  }
+  await refresh();
+}
+
+// ------------------------------------------------------------------------------ start
+document.addEventListener("DOMContentLoaded", () => {
+  $("login-form").addEventListener("submit", (ev) => { ev.preventDefault(); login($("token").value.trim()); });
+  $("logout").addEventListener("click", () => logout());
+  $("override-form").addEventListener("submit", createOverride);
+  const saved = sessionStorage.getItem(KEY);
+  if (saved) login(saved);
+});
