@@ -17,21 +17,27 @@ COPY sites ./sites
 RUN /opt/regula/bin/pip install --upgrade pip && /opt/regula/bin/pip install /src
 
 FROM python:3.11-slim-bookworm AS runtime
+LABEL org.opencontainers.image.title="regula" \
+      org.opencontainers.image.description="Supervisory HVAC control: offline-RL policies behind a safety guard"
 RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
     && rm -rf /var/lib/apt/lists/* \
     && groupadd --system --gid 10001 regula \
-    && useradd --system --uid 10001 --gid regula --home-dir /var/lib/regula --create-home regula
+    && useradd --system --uid 10001 --gid regula --home-dir /var/lib/regula --create-home regula \
+    && install -d -o regula -g regula -m 0750 /var/lib/regula/models
 COPY --from=build /opt/regula /opt/regula
 COPY sites /opt/regula-sites
 ENV PATH=/opt/regula/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     REGULA_DATA_DIR=/var/lib/regula \
+    REGULA_MODEL_DIR=/var/lib/regula/models \
     REGULA_SITE_FILE=/opt/regula-sites/medium-office-chicago.toml \
     REGULA_API_HOST=0.0.0.0 \
     REGULA_API_PORT=8080
 USER regula:regula
 WORKDIR /var/lib/regula
-VOLUME ["/var/lib/regula"]
+# The data dir (SQLite store, spool) and the models dir (comfort model, policy bundles): both are
+# created owned by regula so that fresh named volumes mounted there are writable.
+VOLUME ["/var/lib/regula", "/var/lib/regula/models"]
 EXPOSE 8080
 HEALTHCHECK --interval=30s --timeout=5s --start-period=120s --retries=3 \
   CMD ["python", "-c", "import os,urllib.request,sys; urllib.request.urlopen('http://127.0.0.1:%s/healthz' % os.environ.get('REGULA_API_PORT','8080'), timeout=4); sys.exit(0)"]

@@ -24,8 +24,13 @@ Reading semantics (one :class:`SiteReading` per ``read_zones()``):
   ``callback_begin_zone_timestep_after_init_heat_balance`` after warmup, i.e. the converged warmup
   state) with zero metered energy. Every later call advances ``ticks_timesteps`` zone timesteps
   and returns a snapshot taken at ``callback_end_zone_timestep_after_zone_reporting`` of the
-  tick's last timestep. ``timestamp`` = run-period start + step count x timestep (EnergyPlus'
-  clock: local *standard* time; the model's schedules follow its DaylightSavingTime object).
+  tick's last timestep. ``timestamp`` = run-period start + step count x timestep, in year
+  :data:`SIM_YEAR` (checked every tick against EnergyPlus' ``hour()`` + ``zone_time_step_number()``).
+  This is EnergyPlus' clock, local *standard* time: it never jumps, but from March to November the
+  model's schedules (RunPeriodControl:DaylightSavingTime) run one hour ahead of it (fans start at
+  05:00 on the timestamps). ``daylight_saving=False`` removes DST from the copy of the model.
+  A ``days``-day run gives ``1 + days * 24 * 60 / tick_minutes`` readings (161 for a day of 9-min
+  ticks: 00:00 ... 24:00), then ``SimulationFinished``.
 * Zone values are instantaneous values of that last timestep: "Zone Air Temperature" [C] (plus
   seeded Gaussian noise of ``sensor_noise_c``), "Zone Air Relative Humidity" [%], the terminal
   outlet node's "System Node Mass Flow Rate" converted to cfm with EnergyPlus' own standard air
@@ -47,13 +52,16 @@ first ``callback_begin_zone_timestep_after_init_heat_balance`` and persist until
 
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
 import queue
 import shutil
+import socket
 import tempfile
 import threading
+import weakref
 from dataclasses import dataclass
 from datetime import date, datetime, timedelta
 from pathlib import Path
@@ -96,6 +104,17 @@ _VAV_TERMINALS = ("AirTerminal:SingleDuct:VAV:Reheat", "AirTerminal:SingleDuct:V
 
 _api_lock = threading.Lock()
 _api_instance: Any = None
+# Simulations still open: closed at interpreter exit so no temporary directory is left behind.
+_open_sims: "weakref.WeakSet[_Simulation]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_simulations() -> None:
+    for sim in list(_open_sims):
+        try:
+            sim.close()
+        except Exception:  # noqa: BLE001 - best effort at exit
+            pass
 
 
 def _api() -> Any:
@@ -146,6 +165,12 @@ class EnergyPlusOptions(BaseModel):
     daylight_saving: bool = True
     # How long one tick may take before the adapter gives up (the first one includes sizing).
     step_timeout_s: float = Field(default=300.0, gt=0, le=3600)
+    # Size the HVAC with this weather file instead of ``weather`` (None: size with the run's
+    # weather, EnergyPlus' own behaviour). The design sizes of a sizing pass with this file
+    # (terminal max flows, coil, fan, outdoor-air and loop sizes) are written into the copy of the
+    # model as fixed values, then the run uses ``weather``: the building stays the same and only
+    # the weather changes (an honest "unseen weather" test).
+    sizing_weather: str | None = Field(default=None, min_length=1)
 
     @field_validator("timesteps_per_hour")
     @classmethod
@@ -204,6 +229,13 @@ class EnergyPlusOptions(BaseModel):
 
     def weather_path(self) -> Path:
         return _resolve(self.weather, "weather", ("*.epw",))
+
+    def sizing_weather_path(self) -> Path | None:
+        """The weather file the HVAC is hard-sized with; None when it is the run's own."""
+        if self.sizing_weather is None:
+            return None
+        p = _resolve(self.sizing_weather, "weather", ("*.epw",))
+        return None if p == self.weather_path() else p
 
 
 def _resolve(name: str, kind: str, patterns: tuple[str, ...]) -> Path:
@@ -348,12 +380,18 @@ def _prepare_model(model: dict[str, Any], opts: EnergyPlusOptions, zones: dict[s
     for key in _DROP_OUTPUTS:
         model.pop(key, None)
     # One run-period total (tiny .eso/.mtr) so EnergyPlus does not warn "no reporting elements".
-    model["Output:Meter"] = {"Regula HVAC total": {"key_name": "Electricity:HVAC", "reporting_frequency": "RunPeriod"}}
+    model["Output:Meter"] = {
+        "Regula HVAC total": {"key_name": "Electricity:HVAC", "reporting_frequency": "RunPeriod"}
+    }
     if not opts.daylight_saving:
         model.pop("RunPeriodControl:DaylightSavingTime", None)
     limits = model.setdefault("ScheduleTypeLimits", {})
     if "Fraction" not in limits:
-        limits["Fraction"] = {"lower_limit_value": 0.0, "upper_limit_value": 1.0, "numeric_type": "Continuous"}
+        limits["Fraction"] = {
+            "lower_limit_value": 0.0,
+            "upper_limit_value": 1.0,
+            "numeric_type": "Continuous",
+        }
     consts = model.setdefault("Schedule:Constant", {})
     for zm in zones.values():
         term = model[zm.terminal_type][zm.terminal]
@@ -364,6 +402,93 @@ def _prepare_model(model: dict[str, Any], opts: EnergyPlusOptions, zones: dict[s
         term["constant_minimum_air_flow_fraction"] = frac
         term["minimum_air_flow_fraction_schedule_name"] = zm.min_flow_schedule
         consts[zm.min_flow_schedule] = {"schedule_type_limits_name": "Fraction", "hourly_value": frac}
+
+
+_SIZING_CACHE: dict[tuple[str, str], dict[tuple[str, str, str], float]] = {}
+_SIZING_LOCK = threading.Lock()
+
+
+def _field_key(description: str) -> str:
+    """eio "Design Size Maximum Air Flow Rate [m3/s]" -> epJSON field "maximum_air_flow_rate"."""
+    d = description.strip()
+    if d.lower().startswith("design size "):
+        d = d[len("design size "):]
+    d = d.split("[", 1)[0]
+    return "_".join("".join(c if c.isalnum() else " " for c in d.lower()).split())
+
+
+def _parse_component_sizes(eio: Path) -> dict[tuple[str, str, str], float]:
+    """(object type upper, object name upper, epJSON field) -> size from "Component Sizing Information"."""
+    sizes: dict[tuple[str, str, str], float] = {}
+    for line in eio.read_text(errors="replace").splitlines():
+        if not line.startswith(" Component Sizing Information,"):
+            continue
+        parts = [p.strip() for p in line.split(",")]
+        if len(parts) < 5:
+            continue
+        try:
+            value = float(parts[4])
+        except ValueError:
+            continue
+        sizes[(parts[1].upper(), parts[2].upper(), _field_key(parts[3]))] = value
+    return sizes
+
+
+def _design_sizes(model: dict[str, Any], opts: "EnergyPlusOptions", sizing_weather: Path, workdir: Path
+                  ) -> dict[tuple[str, str, str], float]:
+    """Run EnergyPlus sizing (and one day) of ``model`` with ``sizing_weather``; its component sizes.
+
+    Cached per process on (model, weather): every run of a benchmark with the same building and
+    sizing weather gets the same fixed sizes without another sizing pass.
+    """
+    copy = json.loads(json.dumps(model))
+    copy["RunPeriod"] = {"Regula sizing pass": {**next(iter(model["RunPeriod"].values())),
+                                                "begin_month": 1, "begin_day_of_month": 1,
+                                                "end_month": 1, "end_day_of_month": 1,
+                                                "end_year": SIM_YEAR, "day_of_week_for_start_day": "Sunday"}}
+    text = json.dumps(copy, sort_keys=True)
+    import hashlib
+
+    key = (hashlib.sha256(text.encode()).hexdigest(), str(sizing_weather))
+    with _SIZING_LOCK:
+        if key in _SIZING_CACHE:
+            return _SIZING_CACHE[key]
+        d = workdir / "sizing"
+        d.mkdir(exist_ok=True)
+        (d / "in.epJSON").write_text(text)
+        api = _api()
+        state = api.state_manager.new_state()
+        try:
+            api.runtime.set_console_output_status(state, False)
+            rc = api.runtime.run_energyplus(state, ["-d", str(d / "out"), "-w", str(sizing_weather), str(d / "in.epJSON")])
+        finally:
+            api.state_manager.delete_state(state)
+        eio = d / "out" / "eplusout.eio"
+        if rc != 0 or not eio.is_file():
+            raise AdapterError(f"the sizing pass with {sizing_weather.name} failed (rc {rc}): {_err_tail(d / 'out')}")
+        sizes = _parse_component_sizes(eio)
+        shutil.rmtree(d, ignore_errors=True)
+        _SIZING_CACHE[key] = sizes
+        return sizes
+
+
+def _apply_hard_sizes(model: dict[str, Any], sizes: dict[tuple[str, str, str], float]) -> int:
+    """Replace every "Autosize" field that the sizing pass reported with its value; count them."""
+    n = 0
+    for otype, objs in model.items():
+        if not isinstance(objs, dict):
+            continue
+        ot = otype.upper()
+        for name, obj in objs.items():
+            if not isinstance(obj, dict):
+                continue
+            for fld, val in list(obj.items()):
+                if isinstance(val, str) and val.lower() == "autosize":
+                    v = sizes.get((ot, name.upper(), fld))
+                    if v is not None:
+                        obj[fld] = v
+                        n += 1
+    return n
 
 
 def _epw_elevation(epw: Path) -> float | None:
@@ -416,6 +541,37 @@ _SITE_VARS = {
 _METERS = {"elec": "Electricity:HVAC", "gas": "NaturalGas:HVAC"}
 
 
+_WORKDIR_PREFIX = "regula-eplus-"
+_OWNER_FILE = "owner.pid"
+
+
+def _sweep_stale_workdirs() -> None:
+    """Remove temp dirs left by processes that died without close() (SIGKILL, SIGTERM).
+
+    Only dirs carrying an owner file of this host whose process is gone are touched.
+    """
+    host = socket.gethostname()
+    try:
+        candidates = list(Path(tempfile.gettempdir()).glob(_WORKDIR_PREFIX + "*"))
+    except OSError:
+        return
+    for d in candidates:
+        try:
+            pid_s, owner_host = (d / _OWNER_FILE).read_text().split()
+            pid = int(pid_s)
+        except (OSError, ValueError):
+            continue
+        if owner_host != host or pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+            continue  # still running
+        except ProcessLookupError:
+            shutil.rmtree(d, ignore_errors=True)
+        except OSError:  # e.g. PermissionError: someone else's live process
+            continue
+
+
 class _Done:
     """Sentinel on the observation queue: the run ended (``error`` None) or failed."""
 
@@ -455,7 +611,10 @@ class _Simulation:
         self._closing = threading.Event()
         self._closed = False
         self._finished = False
-        self._workdir = Path(tempfile.mkdtemp(prefix="regula-eplus-"))
+        _sweep_stale_workdirs()
+        self._workdir = Path(tempfile.mkdtemp(prefix=_WORKDIR_PREFIX))
+        (self._workdir / _OWNER_FILE).write_text(f"{os.getpid()} {socket.gethostname()}\n")
+        _open_sims.add(self)
         try:
             self._setup(zones)
         except BaseException:
@@ -479,8 +638,22 @@ class _Simulation:
                     f"zone {zid!r}: {ep_name!r} is not a VAV-conditioned zone of {model_path.name}; "
                     f"valid EnergyPlus zone names: {', '.join(valid)}"
                 )
+            other = next((z for z, m in self.zone_maps.items() if m.zone == zm.zone), None)
+            if other is not None:
+                raise ValueError(f"zones {other!r} and {zid!r} both name EnergyPlus zone {zm.zone!r}")
             self.zone_maps[zid] = zm
         _prepare_model(model, opts, conditioned)
+        # Hard sizing with another weather file: terminal max flows then come from the model.
+        self.hard_sized_terminal_m3s: dict[str, float] = {}
+        sizing_path = opts.sizing_weather_path()
+        if sizing_path is not None:
+            sizes = _design_sizes(model, opts, sizing_path, self._workdir)
+            self.hard_sized_fields = _apply_hard_sizes(model, sizes)
+            for zid, zm in self.zone_maps.items():
+                v = model[zm.terminal_type][zm.terminal].get("maximum_air_flow_rate")
+                if not isinstance(v, (int, float)):
+                    raise AdapterError(f"sizing pass with {sizing_path.name}: no maximum air flow for {zm.terminal}")
+                self.hard_sized_terminal_m3s[zid] = float(v)
         # EnergyPlus takes the site elevation from the weather file for weather-file run periods.
         elevation = _epw_elevation(weather_path)
         if elevation is None:
@@ -592,7 +765,7 @@ class _Simulation:
                 self._started = True
                 self._init_handles(st)
                 obs = self._observe(st)
-                obs["energy"] = {k: 0.0 for k in _METERS}
+                obs["energy"] = {k: (0.0 if self._meter_h[k] >= 0 else None) for k in _METERS}
                 obs["steps"] = 0
                 self._put(obs)
                 action = self._wait_action()
@@ -631,7 +804,7 @@ class _Simulation:
                     f"EnergyPlus says hour {ex.hour(st)} timestep {ex.zone_time_step_number(st)}"
                 )
             obs = self._observe(st)
-            obs["energy"] = dict(self._meter_acc)
+            obs["energy"] = {k: (v if self._meter_h[k] >= 0 else None) for k, v in self._meter_acc.items()}
             obs["steps"] = self._steps
             self._meter_acc = {k: 0.0 for k in _METERS}
             self._put(obs)
@@ -662,7 +835,9 @@ class _Simulation:
             acts = {
                 "htg": ex.get_actuator_handle(st, "Zone Temperature Control", "Heating Setpoint", zm.zone),
                 "clg": ex.get_actuator_handle(st, "Zone Temperature Control", "Cooling Setpoint", zm.zone),
-                "min_frac": ex.get_actuator_handle(st, "Schedule:Constant", "Schedule Value", zm.min_flow_schedule),
+                "min_frac": ex.get_actuator_handle(
+                    st, "Schedule:Constant", "Schedule Value", zm.min_flow_schedule
+                ),
             }
             for what, h in acts.items():
                 if h < 0:
@@ -678,17 +853,24 @@ class _Simulation:
             if not flows:
                 missing.append(f"{zid}: internal variable Final Zone Design Cooling Volume Flow of {zm.zone}")
             self.terminal_max_m3s[zid] = max(flows) if flows else float("nan")
-            for var, target in (("Zone Floor Area", self.zone_area_m2), ("Zone Air Volume", self.zone_volume_m3)):
+            if zid in self.hard_sized_terminal_m3s:  # fixed from the sizing weather's design
+                self.terminal_max_m3s[zid] = self.hard_sized_terminal_m3s[zid]
+            sizes = (("Zone Floor Area", self.zone_area_m2), ("Zone Air Volume", self.zone_volume_m3))
+            for var, target in sizes:
                 h = ex.get_internal_variable_handle(st, var, zm.zone)
                 target[zid] = ex.get_internal_variable_value(st, h) if h >= 0 else float("nan")
         self._site_h = {k: ex.get_variable_handle(st, v, key) for k, (v, key) in _SITE_VARS.items()}
+        # The raw ctypes function skips the wrapper's per-call type checks (~15 % of a year's
+        # run time); the handles are ints we got above.
+        raw = getattr(getattr(ex, "api", None), "getVariableValue", None)
+        self._get_value = raw if callable(raw) else ex.get_variable_value
         self._meter_h = {k: ex.get_meter_handle(st, m) for k, m in _METERS.items()}
         if missing:
             raise RuntimeError("the model lacks: " + "; ".join(missing))
         self._handles_ready = True
 
     def _observe(self, st: Any) -> dict[str, Any]:
-        get = self._api.exchange.get_variable_value
+        get = self._get_value
         zones = {}
         for zid, hs in self._zone_h.items():
             zones[zid] = {k: (get(st, h) if h >= 0 else None) for k, h in hs.items()}
@@ -754,6 +936,7 @@ class _Simulation:
                 self._api.state_manager.delete_state(self._state)
             self._state = None
         shutil.rmtree(self._workdir, ignore_errors=True)
+        _open_sims.discard(self)
 
 
 # --------------------------------------------------------------------------------------------
@@ -898,6 +1081,7 @@ class EnergyPlusBuilding:
             if temp is not None and noise > 0:
                 temp = temp + float(self._rng.normal(0.0, noise))
             mdot, frac = v["mdot"], v["min_frac"]
+            max_cfm = self.terminal_max_airflow_cfm[zid]
             zones[zid] = ZoneReading(
                 zone_id=zid,
                 zone_air_temp_c=temp,
@@ -907,7 +1091,7 @@ class EnergyPlusBuilding:
                 occupancy_people=v["occ"],
                 heating_setpoint_c=v["htg_sp"],
                 cooling_setpoint_c=v["clg_sp"],
-                supply_airflow_setpoint_cfm=None if frac is None else frac * self.terminal_max_airflow_cfm[zid],
+                supply_airflow_setpoint_cfm=None if frac is None else frac * max_cfm,
                 reheat_power_w=v["reheat_w"],
             )
         e = obs["energy"]
@@ -916,8 +1100,8 @@ class EnergyPlusBuilding:
             outdoor_air_temp_c=obs["site"]["oat"],
             outdoor_rh_pct=obs["site"]["orh"],
             zones=zones,
-            hvac_electricity_kwh=e["elec"] / J_PER_KWH,
-            hvac_gas_kwh=e["gas"] / J_PER_KWH,
+            hvac_electricity_kwh=None if e["elec"] is None else e["elec"] / J_PER_KWH,
+            hvac_gas_kwh=None if e["gas"] is None else e["gas"] / J_PER_KWH,
         )
 
 
@@ -932,7 +1116,8 @@ def describe_model(
     """
     opts = EnergyPlusOptions(model=model, weather=weather, days=1, timesteps_per_hour=timesteps_per_hour)
     with tempfile.TemporaryDirectory(prefix="regula-eplus-probe-") as tmp:
-        names = sorted(z.zone for z in _conditioned_zones(_convert_to_epjson(opts.model_path(), Path(tmp))).values())
+        model = _convert_to_epjson(opts.model_path(), Path(tmp))
+        names = sorted(z.zone for z in _conditioned_zones(model).values())
     sim = _Simulation(opts, {n: n for n in names})
     try:
         return {

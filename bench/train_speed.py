@@ -4,7 +4,10 @@ One seeded synthetic dataset of 100k transitions (STATE_DIM observations, 3-D ac
 episodes of 1,000 steps), the same network sizes and mini-batch for both implementations:
 
   td3bc           batch 256, actor/critic 256-256, actor every 2nd step (table B.9 = d3rlpy defaults)
+  td3bc_bf16      td3bc with our opt-in TD3BCConfig(precision="bf16") vs d3rlpy's fp32 td3bc
   bcq             batch 100, actor/critic 400-300, VAE 750-750, 10 sampled actions (tables A.2 / B.12)
+  bcq_bf16t       bcq with our opt-in BCQConfig(precision="bf16-target") vs d3rlpy's fp32 bcq
+  bcq_bf16        bcq with our opt-in BCQConfig(precision="bf16") (bf16 autocast throughout)
   bcq_d3rlpy_def  d3rlpy's BCQ defaults: batch 100, all nets 256-256, 100 sampled actions
 
 steps/s = timed update steps (sampling included) / wall time, after a warm-up; best of --repeats.
@@ -56,8 +59,14 @@ def ours(case: str, data: dict, steps: int, warmup: int) -> float:
 
     if case == "td3bc":
         cls, cfg = TD3BC, TD3BCConfig()
+    elif case == "td3bc_bf16":
+        cls, cfg = TD3BC, TD3BCConfig(precision="bf16")
     elif case == "bcq":
         cls, cfg = BCQ, BCQConfig()
+    elif case == "bcq_bf16t":
+        cls, cfg = BCQ, BCQConfig(precision="bf16-target")
+    elif case == "bcq_bf16":
+        cls, cfg = BCQ, BCQConfig(precision="bf16")
     else:
         cls, cfg = BCQ, BCQConfig(hidden=(256, 256), vae_hidden=(256, 256), n_samples=100, actor_lr=1e-3)
     g = set_seed(0, deterministic=False)
@@ -81,12 +90,12 @@ def d3(case: str, data: dict, steps: int, warmup: int) -> float:
     d3rlpy.seed(0)
     ds = d3rlpy.dataset.MDPDataset(data["observations"], data["actions"], data["rewards"],
                                    data["terminals"], data["timeouts"])
-    if case == "td3bc":
+    if case in ("td3bc", "td3bc_bf16"):
         enc = VectorEncoderFactory([256, 256])
         cfg = d3rlpy.algos.TD3PlusBCConfig(batch_size=256, actor_encoder_factory=enc, critic_encoder_factory=enc,
                                            alpha=2.5, update_actor_interval=2)
         bs = 256
-    elif case == "bcq":
+    elif case in ("bcq", "bcq_bf16t", "bcq_bf16"):
         enc = VectorEncoderFactory([400, 300])
         cfg = d3rlpy.algos.BCQConfig(batch_size=100, actor_encoder_factory=enc, critic_encoder_factory=enc,
                                      imitator_encoder_factory=VectorEncoderFactory([750, 750]),
@@ -113,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--warmup", type=int, default=20)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--cases", default="td3bc,bcq,bcq_d3rlpy_def")
+    ap.add_argument("--cases", default="td3bc,td3bc_bf16,bcq,bcq_bf16t,bcq_bf16,bcq_d3rlpy_def")
     ap.add_argument("--png", default=None, help="bar chart (default: next to the JSON file, or bench/train_speed.png)")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)

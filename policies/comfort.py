@@ -89,22 +89,23 @@ def pmv_ppd(ta, tr, vel, rh, met, clo, wme=0.0) -> tuple[np.ndarray, np.ndarray]
     clo = np.where(valid, clo, 0.5)
     wme = np.where(valid, wme, 0.0)
 
-    pa = rh * 10.0 * np.exp(16.6536 - 4030.183 / (ta + 235.0))  # water vapour pressure, Pa
-    icl = 0.155 * clo  # m^2K/W
-    m = met * 58.15  # W/m^2
-    w = wme * 58.15
-    mw = m - w
-    fcl = np.where(icl <= 0.078, 1.0 + 1.29 * icl, 1.05 + 0.645 * icl)
-    hcf = 12.1 * np.sqrt(vel)  # forced convection
-    taa = ta + 273.0
-    tra = tr + 273.0
-    tcla = taa + (35.5 - ta) / (3.5 * icl + 0.1)  # first guess of the clothing temperature, K
+    with np.errstate(all="ignore"):  # extreme finite inputs may overflow: NaN/inf, masked below
+        pa = rh * 10.0 * np.exp(16.6536 - 4030.183 / (ta + 235.0))  # water vapour pressure, Pa
+        icl = 0.155 * clo  # m^2K/W
+        m = met * 58.15  # W/m^2
+        w = wme * 58.15
+        mw = m - w
+        fcl = np.where(icl <= 0.078, 1.0 + 1.29 * icl, 1.05 + 0.645 * icl)
+        hcf = 12.1 * np.sqrt(vel)  # forced convection
+        taa = ta + 273.0
+        tra = tr + 273.0
+        tcla = taa + (35.5 - ta) / (3.5 * icl + 0.1)  # first guess of the clothing temperature, K
 
-    p1 = icl * fcl
-    p2 = p1 * 3.96
-    p3 = p1 * 100.0
-    p4 = p1 * taa
-    p5 = 308.7 - 0.028 * mw + p2 * (tra / 100.0) ** 4
+        p1 = icl * fcl
+        p2 = p1 * 3.96
+        p3 = p1 * 100.0
+        p4 = p1 * taa
+        p5 = 308.7 - 0.028 * mw + p2 * (tra / 100.0) ** 4
 
     xn = tcla / 100.0
     xf = tcla / 50.0
@@ -207,7 +208,10 @@ def comfort_inputs(
     airflow, and non-positive area/height, propagate as NaN (in the velocity for the latter).
     """
     ta, rh, q_cfm, area, height, mon = np.broadcast_arrays(
-        *(np.asarray(v, dtype=float) for v in (zone_air_temp_c, zone_rh_pct, supply_airflow_cfm, area_m2, height_m, month))
+        *(
+            np.asarray(v, dtype=float)
+            for v in (zone_air_temp_c, zone_rh_pct, supply_airflow_cfm, area_m2, height_m, month)
+        )
     )
     with np.errstate(all="ignore"):
         geom_ok = (area > 0) & (height > 0) & np.isfinite(area) & np.isfinite(height)

@@ -73,8 +73,9 @@ FEATURES: tuple[tuple[str, str], ...] = (
 FEATURE_NAMES: tuple[str, ...] = tuple(n for n, _ in FEATURES)
 TARGET = "thermal_sensation"
 DATA_PATH = Path(__file__).resolve().parent / "data" / "rp884_comfort.csv.gz"
-# Rows with the database's own PMV present: the records inside the standard's applicability
-# limits (15,092 of the 18,445 complete RP-884 rows), as in the baselines.
+# Rows with the database's own PMV present (15,092 of the 18,445 complete RP-884 rows), as in the
+# baselines: the database leaves it empty outside the standard's input ranges or where |PMV| > 2,
+# so the coldest and warmest votes are not trained on (trees extrapolate flat beyond them).
 TRAINING_SUBSET = "db_pmv_present"
 
 ARTIFACT_FORMAT = "regula-comfort-model"
@@ -191,6 +192,7 @@ MODEL_LABELS = {
     "hgb": "HistGradientBoosting",
 }
 MODEL_NAMES = tuple(MODEL_LABELS)
+_JSON_SCALARS = (int, float, str, bool, tuple, type(None))
 
 
 def _cv_mse(name, X, y, folds, seed, hgb_params=None, progress=None) -> list[float]:
@@ -279,7 +281,7 @@ def evaluate_models(
             "mse_std": float(np.std(per_seed)),
             "fold_std": float(np.std(all_folds)),
             "per_seed": per_seed,
-            "params": {k: v for k, v in params.items() if isinstance(v, (int, float, str, bool, tuple, type(None)))},
+            "params": {k: v for k, v in params.items() if isinstance(v, _JSON_SCALARS)},
             "seconds": round(time.perf_counter() - t, 1),
         }
         if name == "svr":
@@ -329,7 +331,8 @@ def plot_model_comparison(result: dict[str, Any], path: Path) -> Path:
     if "fanger_pmv_mse" in result:
         ax.axhline(result["fanger_pmv_mse"], color="tab:red", ls="--", lw=1,
                    label=f"Fanger ISO PMV {result['fanger_pmv_mse']:.3f}")
-    ax.axhline(result["vote_variance"], color="gray", ls=":", lw=1, label=f"vote variance {result['vote_variance']:.3f}")
+    ax.axhline(result["vote_variance"], color="gray", ls=":", lw=1,
+               label=f"vote variance {result['vote_variance']:.3f}")
     ax.set_ylabel(f"{result['folds']}-fold CV MSE (mean of {len(result['seeds'])} seeds)")
     ax.set_title(f"Thermal sensation regression, ASHRAE RP-884 (n={result['n_rows']})")
     ax.legend(fontsize=8, loc="upper right")
@@ -419,7 +422,8 @@ class GbdtComfort:
         return np.asarray(out, dtype=float).reshape(shape)
 
     def __repr__(self) -> str:
-        return f"GbdtComfort(cv_mse={self.metadata.get('cv', {}).get('mse_mean')}, created={self.metadata.get('created_utc')})"
+        cv = (self.metadata.get("cv") or {}).get("mse_mean")
+        return f"GbdtComfort(cv_mse={cv}, created={self.metadata.get('created_utc')})"
 
 
 def _major_minor(version: str) -> str:
@@ -543,11 +547,14 @@ def load_comfort_model(path: Path) -> GbdtComfort:
         raise ComfortArtifactError(f"{meta_path}: not a {ARTIFACT_FORMAT} metadata file")
     if meta.get("format_version") != ARTIFACT_FORMAT_VERSION:
         raise ComfortArtifactError(
-            f"{meta_path}: format version {meta.get('format_version')!r}, this code reads {ARTIFACT_FORMAT_VERSION}")
+            f"{meta_path}: format version {meta.get('format_version')!r}, "
+            f"this code reads {ARTIFACT_FORMAT_VERSION}")
     feats = meta.get("features")
     expected = [{"name": n, "unit": u} for n, u in FEATURES]
     if feats != expected:
-        got = [f.get("name") if isinstance(f, dict) else f for f in feats] if isinstance(feats, list) else feats
+        got = feats
+        if isinstance(feats, list):
+            got = [f.get("name") if isinstance(f, dict) else f for f in feats]
         raise ComfortArtifactError(
             f"{meta_path}: feature order/units {got!r} differ from the expected {list(FEATURE_NAMES)!r} "
             f"({', '.join(u for _, u in FEATURES)})")
@@ -563,7 +570,8 @@ def load_comfort_model(path: Path) -> GbdtComfort:
         raise ComfortArtifactError(f"{model_path}: cannot read the model file ({e})") from None
     if "model_bytes" in meta and len(blob) != meta["model_bytes"]:
         raise ComfortArtifactError(
-            f"{model_path}: {len(blob)} bytes, the metadata says {meta['model_bytes']} (truncated or replaced)")
+            f"{model_path}: {len(blob)} bytes, the metadata says {meta['model_bytes']} "
+            "(truncated or replaced)")
     digest = hashlib.sha256(blob).hexdigest()
     if digest != meta.get("model_sha256"):
         raise ComfortArtifactError(
@@ -572,13 +580,16 @@ def load_comfort_model(path: Path) -> GbdtComfort:
     try:
         model = pickle.loads(blob)
     except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad artifact
-        raise ComfortArtifactError(f"{model_path}: cannot unpickle the model ({type(e).__name__}: {e})") from None
-    if not callable(getattr(model, "predict", None)) or getattr(model, "n_features_in_", None) != len(FEATURES):
+        raise ComfortArtifactError(
+            f"{model_path}: cannot unpickle the model ({type(e).__name__}: {e})") from None
+    n_in = getattr(model, "n_features_in_", None)
+    if not callable(getattr(model, "predict", None)) or n_in != len(FEATURES):
         raise ComfortArtifactError(f"{model_path}: not a fitted regressor of {len(FEATURES)} features")
     try:
         probe = np.asarray(model.predict(_PROBE), dtype=float)
     except Exception as e:  # noqa: BLE001
-        raise ComfortArtifactError(f"{model_path}: the model fails to predict ({type(e).__name__}: {e})") from None
+        raise ComfortArtifactError(
+            f"{model_path}: the model fails to predict ({type(e).__name__}: {e})") from None
     if probe.shape != (len(_PROBE),) or not np.isfinite(probe).all():
         raise ComfortArtifactError(f"{model_path}: the model predicts non-finite values on a probe")
     return GbdtComfort(model=model, metadata=meta)

@@ -4,15 +4,31 @@ Every command is clamped to the zone's bounds, rate-limited per tick, kept at or
 safe airflow floor (max of the box minimum and 10 L/s per design occupant), and any non-finite
 input is replaced by the zone's last safe value. The guard returns the safe command together
 with the reasons it changed anything; the control loop writes only what it returns.
+
+One vectorized implementation (:meth:`SafetyGuard.check_many`) serves a whole site per tick;
+:meth:`SafetyGuard.check` is the same code for one command.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
 
 from adapters.base import ZoneCommand
 from service.site import GuardConfig, ZoneConfig
+
+# Clamp reasons, in the order they are applied.
+NON_FINITE_TEMP = "non_finite_temp"
+NON_FINITE_DEADBAND = "non_finite_deadband"
+NON_FINITE_AIRFLOW = "non_finite_airflow"
+DEADBAND_BOUNDS = "deadband_bounds"
+TEMP_RATE_LIMIT = "temp_rate_limit"
+AIRFLOW_RATE_LIMIT = "airflow_rate_limit"
+SETPOINT_BOUNDS = "setpoint_bounds"
+AIRFLOW_MAX = "airflow_max"
+SAFE_AIRFLOW_FLOOR = "safe_airflow_floor"
 
 
 @dataclass(frozen=True, slots=True)
@@ -25,20 +41,9 @@ class GuardResult:
         return bool(self.clamps)
 
 
-def _finite(x: float) -> bool:
-    try:
-        return math.isfinite(float(x))
-    except (TypeError, ValueError):
-        return False
-
-
-def _clip(x: float, lo: float, hi: float) -> float:
-    return lo if x < lo else hi if x > hi else x
-
-
 def default_command(zone: ZoneConfig, deadband_c: float) -> ZoneCommand:
     """A safe starting point when nothing has been written yet: mid-band, airflow at the floor."""
-    centre = _clip(22.5, zone.setpoint_min_c + deadband_c / 2, zone.setpoint_max_c - deadband_c / 2)
+    centre = min(max(22.5, zone.setpoint_min_c + deadband_c / 2), zone.setpoint_max_c - deadband_c / 2)
     return ZoneCommand(zone.id, centre, deadband_c, zone.safe_airflow_floor_cfm)
 
 
@@ -50,85 +55,127 @@ class SafetyGuard:
         self.config = config
         self.default_deadband_c = default_deadband_c
         self.last_safe: dict[str, ZoneCommand] = {}
+        ids = list(zones)
+        self._row = {z: i for i, z in enumerate(ids)}
+        self._sp_min = np.array([zones[z].setpoint_min_c for z in ids])
+        self._sp_max = np.array([zones[z].setpoint_max_c for z in ids])
+        self._flow_max = np.array([zones[z].supply_airflow_max_cfm for z in ids])
+        self._floor = np.array([zones[z].safe_airflow_floor_cfm for z in ids])
 
     def seed_last_safe(self, command: ZoneCommand) -> None:
         """Start rate limiting from what is in force (e.g. the BMS's current setpoints)."""
         res = self.check(command, rate_limit=False)
         self.last_safe[command.zone_id] = res.command
 
-    def check(self, proposed: ZoneCommand, *, rate_limit: bool = True, commit: bool = False) -> GuardResult:
-        zone = self.zones.get(proposed.zone_id)
-        if zone is None:
-            raise KeyError(f"guard: unknown zone {proposed.zone_id!r}")
-        cfg = self.config
-        clamps: list[str] = []
-        last = self.last_safe.get(zone.id) or default_command(zone, self.default_deadband_c)
+    def _last(self, zone_ids: Sequence[str]) -> np.ndarray:
+        out = np.empty((len(zone_ids), 3))
+        for k, z in enumerate(zone_ids):
+            c = self.last_safe.get(z) or default_command(self.zones[z], self.default_deadband_c)
+            out[k] = (c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm)
+        return out
 
-        temp, db, flow = proposed.zone_temp_setpoint_c, proposed.deadband_c, proposed.supply_airflow_setpoint_cfm
-        if not _finite(temp):
-            clamps.append("non_finite_temp")
-            temp = last.zone_temp_setpoint_c
-        if not _finite(db):
-            clamps.append("non_finite_deadband")
-            db = last.deadband_c
-        if not _finite(flow):
-            clamps.append("non_finite_airflow")
-            flow = last.supply_airflow_setpoint_cfm
-        temp, db, flow = float(temp), float(db), float(flow)
+    def check_many(self, zone_ids: Sequence[str], proposed: np.ndarray, *, rate_limit: bool = True,
+                   commit: bool = False) -> tuple[np.ndarray, list[tuple[str, ...]]]:
+        """Proposed (N, 3) [temp setpoint, deadband, airflow] -> safe (N, 3) and clamp reasons."""
+        try:
+            rows = np.array([self._row[z] for z in zone_ids], dtype=np.intp)
+        except KeyError as exc:
+            raise KeyError(f"guard: unknown zone {exc.args[0]!r}") from None
+        cfg = self.config
+        with np.errstate(invalid="ignore"):
+            p = np.array(proposed, dtype=np.float64, copy=True).reshape(len(rows), 3)
+        last = self._last(zone_ids)
+        sp_min, sp_max = self._sp_min[rows], self._sp_max[rows]
+        flow_max, floor = self._flow_max[rows], self._floor[rows]
+        masks: list[tuple[str, np.ndarray]] = []
+
+        for col, reason in ((0, NON_FINITE_TEMP), (1, NON_FINITE_DEADBAND), (2, NON_FINITE_AIRFLOW)):
+            bad = ~np.isfinite(p[:, col])
+            p[bad, col] = last[bad, col]
+            masks.append((reason, bad))
 
         # Deadband: never a heating setpoint at or above the cooling setpoint.
-        max_db = min(cfg.max_deadband_c, zone.setpoint_max_c - zone.setpoint_min_c)
-        min_db = min(cfg.min_deadband_c, max_db)
-        new_db = _clip(db, min_db, max_db)
-        if new_db != db:
-            clamps.append("deadband_bounds")
-            db = new_db
+        max_db = np.minimum(cfg.max_deadband_c, sp_max - sp_min)
+        min_db = np.minimum(cfg.min_deadband_c, max_db)
+        db = np.clip(p[:, 1], min_db, max_db)
+        masks.append((DEADBAND_BOUNDS, db != p[:, 1]))
+        p[:, 1] = db
 
         if rate_limit:
             step = cfg.max_temp_step_c_per_tick
-            new_t = _clip(temp, last.zone_temp_setpoint_c - step, last.zone_temp_setpoint_c + step)
-            if new_t != temp:
-                clamps.append("temp_rate_limit")
-                temp = new_t
+            t = np.clip(p[:, 0], last[:, 0] - step, last[:, 0] + step)
+            masks.append((TEMP_RATE_LIMIT, t != p[:, 0]))
+            p[:, 0] = t
             fstep = cfg.max_airflow_step_cfm_per_tick
-            new_f = _clip(flow, last.supply_airflow_setpoint_cfm - fstep, last.supply_airflow_setpoint_cfm + fstep)
-            if new_f != flow:
-                clamps.append("airflow_rate_limit")
-                flow = new_f
+            f = np.clip(p[:, 2], last[:, 2] - fstep, last[:, 2] + fstep)
+            masks.append((AIRFLOW_RATE_LIMIT, f != p[:, 2]))
+            p[:, 2] = f
 
-        # Bounds on the written pair: heating >= min, cooling <= max. Applied after the rate
-        # limit so bounds always win.
-        lo, hi = zone.setpoint_min_c + db / 2.0, zone.setpoint_max_c - db / 2.0
-        new_t = _clip(temp, lo, hi)
-        if new_t != temp:
-            clamps.append("setpoint_bounds")
-            temp = new_t
+        # Bounds on the written pair (heating >= min, cooling <= max), after the rate limit so
+        # bounds always win.
+        t = np.clip(p[:, 0], sp_min + p[:, 1] / 2.0, sp_max - p[:, 1] / 2.0)
+        masks.append((SETPOINT_BOUNDS, t != p[:, 0]))
+        p[:, 0] = t
+        f = np.minimum(p[:, 2], flow_max)
+        masks.append((AIRFLOW_MAX, f != p[:, 2]))
+        p[:, 2] = f
+        f = np.maximum(p[:, 2], floor)
+        masks.append((SAFE_AIRFLOW_FLOOR, f != p[:, 2]))
+        p[:, 2] = f
 
-        new_f = min(flow, zone.supply_airflow_max_cfm)
-        if new_f != flow:
-            clamps.append("airflow_max")
-            flow = new_f
-        floor = zone.safe_airflow_floor_cfm
-        if flow < floor:
-            clamps.append("safe_airflow_floor")
-            flow = floor
-
-        cmd = ZoneCommand(zone.id, temp, db, flow)
+        clamps: list[tuple[str, ...]] = [()] * len(rows)
+        any_clamp = np.zeros(len(rows), dtype=bool)
+        for _, m in masks:
+            any_clamp |= m
+        for k in np.flatnonzero(any_clamp):
+            clamps[k] = tuple(reason for reason, m in masks if m[k])
         if commit:
-            self.last_safe[zone.id] = cmd
-        return GuardResult(cmd, tuple(clamps))
+            for k, z in enumerate(zone_ids):
+                self.last_safe[z] = ZoneCommand(z, float(p[k, 0]), float(p[k, 1]), float(p[k, 2]))
+        return p, clamps
+
+    def check(self, proposed: ZoneCommand, *, rate_limit: bool = True, commit: bool = False) -> GuardResult:
+        safe, clamps = self.check_many([proposed.zone_id], _as_row(proposed), rate_limit=rate_limit, commit=commit)
+        return GuardResult(ZoneCommand(proposed.zone_id, float(safe[0, 0]), float(safe[0, 1]), float(safe[0, 2])),
+                           clamps[0])
+
+    def unsafe_mask(self, commands: Sequence[ZoneCommand]) -> np.ndarray:
+        """The same post-check as :meth:`is_safe`, vectorized over many commands."""
+        if not commands:
+            return np.zeros(0, dtype=bool)
+        rows = np.array([self._row[c.zone_id] for c in commands], dtype=np.intp)
+        v = np.array([[_num(c.zone_temp_setpoint_c), _num(c.deadband_c), _num(c.supply_airflow_setpoint_cfm)]
+                      for c in commands])
+        eps = 1e-9
+        with np.errstate(invalid="ignore"):
+            ok = (np.isfinite(v).all(axis=1) & (v[:, 1] > 0)
+                  & (v[:, 0] - v[:, 1] / 2 >= self._sp_min[rows] - eps)
+                  & (v[:, 0] + v[:, 1] / 2 <= self._sp_max[rows] + eps)
+                  & (v[:, 2] >= self._floor[rows] - eps) & (v[:, 2] <= self._flow_max[rows] + eps))
+        return ~ok
 
     def is_safe(self, cmd: ZoneCommand) -> bool:
         """Independent post-check used by tests and the loop's final assertion."""
         zone = self.zones[cmd.zone_id]
         eps = 1e-9
-        return (
-            _finite(cmd.zone_temp_setpoint_c)
-            and _finite(cmd.deadband_c)
-            and _finite(cmd.supply_airflow_setpoint_cfm)
+        vals = _as_row(cmd)[0]
+        return bool(
+            np.all(np.isfinite(vals))
             and cmd.deadband_c > 0
             and cmd.heating_setpoint_c >= zone.setpoint_min_c - eps
             and cmd.cooling_setpoint_c <= zone.setpoint_max_c + eps
             and cmd.supply_airflow_setpoint_cfm >= zone.safe_airflow_floor_cfm - eps
             and cmd.supply_airflow_setpoint_cfm <= zone.supply_airflow_max_cfm + eps
         )
+
+
+def _num(x) -> float:
+    try:
+        return float(x)
+    except (TypeError, ValueError, OverflowError):
+        return float("nan")
+
+
+def _as_row(cmd: ZoneCommand) -> np.ndarray:
+    """A command's three values as floats; anything that is not a number becomes NaN."""
+    return np.array([[_num(cmd.zone_temp_setpoint_c), _num(cmd.deadband_c), _num(cmd.supply_airflow_setpoint_cfm)]])

@@ -14,9 +14,10 @@ the RP-884 records (buildings whose metadata ``database`` column is 1, joined on
   depend only on the input (and zlib): re-running gives the identical file;
 * ``ATTRIBUTION.md``: licence, citation, what was derived and how, and the file's SHA-256.
 
-The database's ``pmv`` is empty for records outside the standard's applicability limits
-(e.g. ta > 30 degC or vel > 1 m/s); ``policies.comfort_gbdt`` trains on the rows where it is
-present (15,092 of 18,445), see its ``TRAINING_SUBSET``.
+The database's ``pmv`` is empty where it computed none: inputs outside the standard's
+applicability ranges (ta > 30 degC, vel > 1 m/s, ...; 2,780 rows) or |PMV| > 2 (most of the other
+573); ``policies.comfort_gbdt`` trains on the rows where it is present (15,092 of 18,445), as the
+baselines did, see its ``TRAINING_SUBSET``.
 """
 
 from __future__ import annotations
@@ -86,12 +87,14 @@ database is published on Dryad, doi:10.6078/D1F671).
 1. buildings with `database == 1` in `{METADATA}` (the original ASHRAE RP-884 database),
    joined to the measurements on `building_id`;
 2. rows with all of `ta, tr, rh, vel, met, clo, thermal_sensation` present;
-3. columns `{", ".join(COLUMNS)}`, unchanged in meaning and units (degC, degC, %, m/s, met, clo,
-   ASHRAE 7-point vote -3..+3, the database's PMV), rows sorted by `record_id`, numbers
+3. columns `{", ".join(COLUMNS)}`,
+   unchanged in meaning and units (degC, degC, %, m/s, met, clo, ASHRAE 7-point vote -3..+3,
+   the database's PMV), rows sorted by `record_id`, numbers
    written with `{FLOAT_FORMAT}` (6 significant digits), gzip with mtime 0.
 
-Rows: {len(rows)}; of them {n_pmv} have the database's `pmv` (it is empty outside the standard's
-applicability limits). The comfort model trains on those {n_pmv} rows.
+Rows: {len(rows)}; of them {n_pmv} have the database's `pmv` (the database leaves it empty where
+the inputs are outside the standard's applicability ranges or |PMV| > 2). The comfort model
+trains on those {n_pmv} rows.
 
 SHA-256 of `{OUT_NAME}`: `{sha256}`
 """

@@ -116,6 +116,7 @@ class TokenVerifier:
         self.ttl_s = ttl_s
         self._key = secrets.token_bytes(32)  # the cache never holds a token, only an HMAC of it
         self._cache: dict[bytes, tuple[Principal, float]] = {}
+        self._rejected: dict[bytes, float] = {}
         self._lock = threading.Lock()
 
     def _digest(self, token: str) -> bytes:
@@ -128,6 +129,13 @@ class TokenVerifier:
             else:
                 self._cache = {k: v for k, v in self._cache.items() if v[0].token_id != token_id}
 
+    def cached(self, token: str) -> Principal | None:
+        """The principal of a recently verified token, without touching the store or the KDF."""
+        hit = self._cache.get(self._digest(token))
+        if hit is not None and hit[1] > time.monotonic():
+            return hit[0]
+        return None
+
     def verify(self, token: str) -> Principal | None:
         parsed = parse_token(token)
         if parsed is None:
@@ -136,8 +144,11 @@ class TokenVerifier:
         now = time.monotonic()
         with self._lock:
             hit = self._cache.get(d)
+            bad = self._rejected.get(d)
         if hit is not None and hit[1] > now:
             return hit[0]
+        if bad is not None and bad > now:  # a wrong secret does not buy another KDF run for a while
+            return None
         key_id, secret = parsed
         with self.store.sessions() as s:
             row = s.scalar(select(ApiToken).where(ApiToken.key_id == key_id))
@@ -146,8 +157,12 @@ class TokenVerifier:
             try:
                 ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(), row.hash_hex)
             except (TokenError, ValueError):
-                return None
+                ok = False
             if not ok or row.role not in ROLES:
+                with self._lock:
+                    if len(self._rejected) > 10_000:
+                        self._rejected.clear()
+                    self._rejected[d] = now + self.ttl_s
                 return None
             principal = Principal(row.name, row.role, row.id)
         try:  # best effort: when the token was last verified (at most once per cache TTL)

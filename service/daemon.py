@@ -62,6 +62,7 @@ class Daemon:
         self._upgrade = upgrade
         self.spool = Spool(self.settings.data_dir / "spool" / "ticks.jsonl", max_bytes=self.settings.spool_max_bytes)
         self.persister = SpoolPersister(self.store, self.spool, self.metrics, self.resolve_site_id)
+        self.metrics.spool_max_bytes.set(self.spool.max_bytes)
         try:
             self.resolve_site_id()
         except Exception as exc:  # noqa: BLE001 - keep controlling; readiness says why
@@ -176,7 +177,8 @@ class Daemon:
                 return False
             except Exception as exc:  # noqa: BLE001 - one failed tick never stops the scheduler
                 self.last_error = f"{type(exc).__name__}: {exc}"
-                self.metrics.ticks.labels("failed").inc()
+                if not isinstance(exc, AdapterError):  # the loop counted a failed read already
+                    self.metrics.ticks.labels("failed").inc()
                 log.exception("tick failed")
                 return False
 

@@ -25,6 +25,7 @@ from policies.guard import SafetyGuard
 from policies.power import PowerModel
 from policies.rbc import RBCConfig, rbc_actions
 from policies.reward import episode_done, reward
+from service.behaviour import BehaviourNoise
 from service.metrics import Metrics
 from service.site import SiteConfig, ZoneConfig
 from service.persist import DirectPersister, Persister
@@ -81,6 +82,8 @@ class ZoneOutcome:
     command: ZoneCommand | None
     clamps: tuple[str, ...] = ()
     written: bool = False
+    proposed: tuple[float, float, float] | None = None  # before the guard
+    ood_score: float = float("nan")
 
 
 @dataclass
@@ -103,6 +106,7 @@ class TickReport:
     transitions: int = 0
     rewards: list[float] = field(default_factory=list)
     unsafe_writes: int = 0
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
 
 
 class ControlLoop:
@@ -123,6 +127,7 @@ class ControlLoop:
         power_model: PowerModel | None = None,
         metrics: Metrics | None = None,
         iso_comfort: ComfortModel | None = None,
+        behaviour: "BehaviourNoise | None" = None,
     ):
         if controller not in ("auto", "rbc", "rbc_min_airflow", "native", "policy"):
             raise ValueError(f"unknown controller {controller!r}")
@@ -144,11 +149,14 @@ class ControlLoop:
             summer_months=site.site.summer_months,
         )
         self.power = power_model or PowerModel()
+        # Behaviour variability for dataset generation (service.behaviour); None in service.
+        self.behaviour = behaviour
         self.metrics = metrics or Metrics()
         # Where the rows go: the spool then the store (daemon), or straight to the store.
         self.persister = persister or (DirectPersister(store, self.metrics) if store is not None else None)
         self.zones: dict[str, ZoneConfig] = {z.id: z for z in site.zones}
         self.zone_ids = list(self.zones)
+        self._index = {z: i for i, z in enumerate(self.zone_ids)}
         self.guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
         self.pending: dict[str, Pending] = {}
         self.last_temp: dict[str, float] = {}
@@ -219,9 +227,18 @@ class ControlLoop:
             log.error("BMS read failed, nothing written this tick: %s", exc)
             self.metrics.ticks.labels("read_failed").inc()
             raise
+        self._timings = {"read": time.perf_counter() - t0}
         return self._process(reading, t0, started_at)
 
+    def _lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self._timings[phase] = self._timings.get(phase, 0.0) + now - self._lap_t
+        self._lap_t = now
+
     def _process(self, reading: SiteReading, t0: float, started_at: datetime) -> TickReport:
+        if not hasattr(self, "_timings"):
+            self._timings = {}
+        self._lap_t = time.perf_counter()
         ts = reading.timestamp
         n = len(self.zone_ids)
         month = ts.month
@@ -245,6 +262,7 @@ class ControlLoop:
             else:
                 self.metrics.degraded.labels(reason.split(":")[0]).inc()
         col = {f: raw[:, j] for j, f in enumerate(REQUIRED_FIELDS)}
+        self._lap("validate")
 
         # Comfort for every zone (NaN where the reading is unusable); the site's model and ISO PMV.
         comfort_index = np.full(n, np.nan)
@@ -256,6 +274,7 @@ class ControlLoop:
             comfort_index[v] = self.comfort.predict(**inputs)
             iso_pmv[v] = comfort_index[v] if self.comfort.name == self.iso.name else self.iso.predict(**inputs)
         power_w = self.power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"], reheat)
+        self._lap("comfort")
 
         states = build_states(col, reading.outdoor_air_temp_c if outdoor_ok else np.nan,
                               reading.outdoor_rh_pct if outdoor_ok else np.nan, comfort_index, ts,
@@ -273,6 +292,8 @@ class ControlLoop:
         rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], self._floor, occupied, self.site.reward)
         dones = episode_done(comfort_index, occupied, self.site.reward)
         transitions: list[dict] = []
+        steps: list[tuple[int, Pending, np.ndarray]] = []
+        finite_state = np.isfinite(states).all(axis=1)
         for i, zid in enumerate(self.zone_ids):
             p = self.pending.pop(zid, None)
             if p is None or not valid[i] or ts - p.tick_time > 1.5 * self.tick_period:
@@ -281,17 +302,26 @@ class ControlLoop:
             if a_raw is None:  # the BMS's own action: what was in force over the step
                 h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
                 a_raw = np.array([(h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]])
-            a_unit = normalize_actions(a_raw[None, :], self._maxflow[i : i + 1])[0]
-            transitions.append(dict(
-                site_id=self.site_id, zone_id=zid, tick_time=p.tick_time, next_tick_time=ts,
-                state=[float(x) for x in p.state], action=[float(x) for x in a_unit],
-                action_raw=[float(x) for x in a_raw], reward=float(rewards[i]),
-                next_state=[float(x) for x in states[i]], done=bool(dones[i]),
-                source=p.source, policy_version=p.policy_version,
-            ))
-
+            if not finite_state[i] or not all(math.isfinite(x) for x in a_raw):
+                continue  # e.g. a comfort model that did not converge: no usable transition
+            steps.append((i, p, a_raw))
+        if steps:
+            idx = np.array([i for i, _, _ in steps])
+            a_raw_all = np.array([a for _, _, a in steps])
+            a_unit_all = normalize_actions(a_raw_all, self._maxflow[idx]).tolist()
+            prev_states = np.array([p.state for _, p, _ in steps]).tolist()
+            next_states = states[idx].tolist()
+            r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
+            for k, (i, p, _) in enumerate(steps):
+                transitions.append(dict(
+                    site_id=self.site_id, zone_id=self.zone_ids[i], tick_time=p.tick_time, next_tick_time=ts,
+                    state=prev_states[k], action=a_unit_all[k], action_raw=a_raw_list[k], reward=r_list[k],
+                    next_state=next_states[k], done=d_list[k], source=p.source, policy_version=p.policy_version,
+                ))
+        self._lap("transitions")
         # ---- decide
         outcomes = self._decide(ts, states, valid, reasons, col)
+        self._lap("decide_guard")
 
         # ---- the rows of this tick go to the spool (fsync'd) before anything reaches the BMS
         to_write = [o.command for o in outcomes if o.command is not None and o.source not in ("hold", "native", "relinquish")]
@@ -301,9 +331,11 @@ class ControlLoop:
             batch = self._batch(reading, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
                                 outcomes, transitions, valid)
             self.persister.begin(batch)
+        self._lap("spool")
 
         # ---- write (guarded; checked once more right here)
-        unsafe = [c for c in to_write if not self.guard.is_safe(c)]
+        unsafe_mask = self.guard.unsafe_mask(to_write)
+        unsafe = [c for c, bad in zip(to_write, unsafe_mask) if bad]
         if unsafe:  # cannot happen unless the guard is broken; refuse the whole write then
             log.critical("guard post-check failed for %s; nothing written", [c.zone_id for c in unsafe])
             to_write = []
@@ -328,6 +360,7 @@ class ControlLoop:
                 if d["zone_id"] in write_failed:
                     d["write_error"] = write_failed[d["zone_id"]][:300]
             self.persister.confirm(ts, sorted(written_ids), write_failed)
+        self._lap("write")
 
         # ---- pending (s_t, a_t) for the next tick's transitions
         for i, o in enumerate(outcomes):
@@ -340,12 +373,14 @@ class ControlLoop:
                 a_raw = np.array([c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm])
             else:
                 continue  # nothing known to be in force: no transition for this step
-            self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, o.source, self._versions.get(o.zone_id))
+            if finite_state[i]:
+                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, o.source, self._versions.get(o.zone_id))
 
         # ---- persist: spool drained into the store in order (one transaction per tick)
         if persist:
             batch.tick["duration_s"] = time.perf_counter() - t0
             self.persister.commit(batch)
+        self._lap("persist")
 
         duration = time.perf_counter() - t0
         n_valid = int(valid.sum())
@@ -358,7 +393,9 @@ class ControlLoop:
             hvac_electricity_kwh=reading.hvac_electricity_kwh, hvac_gas_kwh=reading.hvac_gas_kwh,
             outcomes=outcomes, transitions=len(transitions), rewards=[t["reward"] for t in transitions],
             unsafe_writes=len(unsafe),
+            timings=dict(self._timings),
         )
+        self._timings = {}
         self.seq += 1
         self._observe(report, col)
         return report
@@ -394,19 +431,33 @@ class ControlLoop:
 
         # Relinquish: hand zones back to the BMS (once), then only observe them.
         to_release = []
-        for i in list(live):
+        native_idx: list[int] = []
+        keep: list[int] = []
+        for i in live:
             zone = self.zones[self.zone_ids[i]]
             mode = self._mode(zone, modes)
             if self.controller == "native" or mode == "relinquish":
                 if self.controller != "native" and zone.id not in self.relinquished:
                     to_release.append(zone.id)
                 outcomes[i] = ZoneOutcome(zone.id, True, None, "native" if self.controller == "native" else "relinquish", None)
-                live.remove(i)
-            elif mode == "hold":
+                native_idx.append(i)
+                continue
+            if mode == "hold":
                 outcomes[i] = ZoneOutcome(zone.id, True, None, "hold", None)
-                live.remove(i)
-            elif zone.id in self.relinquished:
+                continue
+            if zone.id in self.relinquished:
                 self.relinquished.discard(zone.id)
+            keep.append(i)
+        live = keep
+        if self.behaviour is not None and self.controller == "native" and native_idx:
+            # Operator episodes in a logged BMS history: written like overrides, then given back.
+            started, ended = self.behaviour.native_episodes(states, native_idx, self._maxflow)
+            for i, action in started.items():
+                outcomes[i] = None
+                proposed[i] = action
+                source[i] = "override"
+                live.append(i)
+            to_release.extend(self.zone_ids[i] for i in ended)
         if to_release:
             try:
                 self.adapter.relinquish(to_release)
@@ -448,31 +499,37 @@ class ControlLoop:
             if reason:
                 self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
 
-        rbc_idx = [i for i in live if source[i] != "policy"]
+        rbc_idx = [i for i in live if source[i] not in ("policy", "override")]
         if rbc_idx:
             proposed[rbc_idx] = rbc_actions(states[rbc_idx], self.rbc_config)
+            if self.behaviour is not None:
+                proposed[rbc_idx] = self.behaviour.perturb(proposed[rbc_idx], self._maxflow[rbc_idx])
             for i in rbc_idx:
                 source[i] = "rbc"
 
         overrides = self._overrides(ts)
-        for i in live:
-            zid = self.zone_ids[i]
-            ov = overrides.get(zid)
-            if ov is not None:
-                proposed[i] = [
-                    ov.zone_temp_setpoint_c if ov.zone_temp_setpoint_c is not None else proposed[i, 0],
-                    ov.deadband_c if ov.deadband_c is not None else proposed[i, 1],
-                    ov.supply_airflow_setpoint_cfm if ov.supply_airflow_setpoint_cfm is not None else proposed[i, 2],
-                ]
-                source[i] = "override"
-            cmd = ZoneCommand(zid, *map(float, proposed[i]))
-            res = self.guard.check(cmd)
-            for c in res.clamps:
-                self.metrics.guard_clamps.labels(c).inc()
-            o = ZoneOutcome(zid, True, fallback[i], source[i], res.command, res.clamps)
-            o.proposed = cmd  # type: ignore[attr-defined]
-            o.ood_score = ood[i]  # type: ignore[attr-defined]
-            outcomes[i] = o
+        for zid, ov in overrides.items():
+            i = self._index.get(zid)
+            if i is None or outcomes[i] is not None:
+                continue  # degraded, held or relinquished zones take no override this tick
+            for col, value in enumerate((ov.zone_temp_setpoint_c, ov.deadband_c, ov.supply_airflow_setpoint_cfm)):
+                if value is not None:
+                    proposed[i, col] = value
+            source[i] = "override"
+
+        if live:
+            live_ids = [self.zone_ids[i] for i in live]
+            safe, clamps = self.guard.check_many(live_ids, proposed[live])
+            counts: dict[str, int] = {}
+            for k, i in enumerate(live):
+                zid = live_ids[k]
+                for c in clamps[k]:
+                    counts[c] = counts.get(c, 0) + 1
+                outcomes[i] = ZoneOutcome(zid, True, fallback[i], source[i],
+                                          ZoneCommand(zid, float(safe[k, 0]), float(safe[k, 1]), float(safe[k, 2])),
+                                          clamps[k], proposed=tuple(proposed[i]), ood_score=float(ood[i]))
+            for c, k in counts.items():
+                self.metrics.guard_clamps.labels(c).inc(k)
         return outcomes  # type: ignore[return-value]
 
     def _relinquish_failing(self, valid: np.ndarray, reasons: list[str | None]) -> None:
@@ -531,32 +588,33 @@ class ControlLoop:
         def f(x):
             return None if x is None or not np.isfinite(x) else float(x)
 
-        obs = []
-        for i, zid in enumerate(self.zone_ids):
-            obs.append(dict(
-                site_id=sid, zone_id=zid, tick_time=ts,
-                **{k: f(col[k][i]) for k in REQUIRED_FIELDS},
-                outdoor_air_temp_c=f(reading.outdoor_air_temp_c), outdoor_rh_pct=f(reading.outdoor_rh_pct),
-                comfort_index=f(comfort_index[i]), iso_pmv=f(iso_pmv[i]), power_estimate_w=f(power_w[i]),
-                valid=bool(valid[i]), degraded_reason=reasons[i],
-            ))
-        decs = []
-        for o in outcomes:
-            c = o.command
-            p = getattr(o, "proposed", None)
-            decs.append(dict(
-                site_id=sid, zone_id=o.zone_id, tick_time=ts, source=o.source,
-                policy_version=self._versions.get(o.zone_id),
-                proposed_temp_setpoint_c=p.zone_temp_setpoint_c if p else None,
-                proposed_deadband_c=p.deadband_c if p else None,
-                proposed_airflow_setpoint_cfm=p.supply_airflow_setpoint_cfm if p else None,
-                temp_setpoint_c=c.zone_temp_setpoint_c if c else None,
-                deadband_c=c.deadband_c if c else None,
-                airflow_setpoint_cfm=c.supply_airflow_setpoint_cfm if c else None,
-                clamps=list(o.clamps), fallback_reason=o.reason,
-                ood_score=f(getattr(o, "ood_score", None)) if getattr(o, "ood_score", None) is not None else None,
-                written=False, write_error=None,
-            ))
+        def column(values: np.ndarray) -> list:
+            return [v if math.isfinite(v) else None for v in np.asarray(values, dtype=float).tolist()]
+
+        columns = {k: column(col[k]) for k in REQUIRED_FIELDS}
+        columns.update(comfort_index=column(comfort_index), iso_pmv=column(iso_pmv), power_estimate_w=column(power_w))
+        constant = dict(site_id=sid, tick_time=ts, outdoor_air_temp_c=f(reading.outdoor_air_temp_c),
+                        outdoor_rh_pct=f(reading.outdoor_rh_pct))
+        keys = list(columns)
+        valid_list = valid.tolist()
+        obs = [dict(constant, zone_id=zid, valid=valid_list[i], degraded_reason=reasons[i],
+                    **dict(zip(keys, vals)))
+               for i, (zid, vals) in enumerate(zip(self.zone_ids, zip(*columns.values())))]
+        nan3 = (math.nan, math.nan, math.nan)
+        proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float)
+        final = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
+                          if o.command is not None else nan3 for o in outcomes], dtype=float)
+        dcols = {
+            "proposed_temp_setpoint_c": column(proposed[:, 0]), "proposed_deadband_c": column(proposed[:, 1]),
+            "proposed_airflow_setpoint_cfm": column(proposed[:, 2]), "temp_setpoint_c": column(final[:, 0]),
+            "deadband_c": column(final[:, 1]), "airflow_setpoint_cfm": column(final[:, 2]),
+            "ood_score": column(np.array([o.ood_score for o in outcomes], dtype=float)),
+        }
+        dkeys = list(dcols)
+        decs = [dict(site_id=sid, zone_id=o.zone_id, tick_time=ts, source=o.source,
+                     policy_version=self._versions.get(o.zone_id), clamps=list(o.clamps), fallback_reason=o.reason,
+                     written=False, write_error=None, **dict(zip(dkeys, vals)))
+                for o, vals in zip(outcomes, zip(*dcols.values()))]
         n_valid = int(valid.sum())
         tick = dict(
             site_id=sid, tick_time=ts, seq=self.seq, started_at=started_at, duration_s=0.0,

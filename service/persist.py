@@ -61,6 +61,8 @@ class SpoolPersister:
         self.store_ok = True
         self.lost_ticks = 0
         self._spooled: set = set()
+        # Anything in the spool from before this process (a crash, an outage) is drained in full.
+        self._backlog = spool.size_bytes() > 0
 
     def begin(self, batch: TickBatch) -> None:
         try:
@@ -94,12 +96,29 @@ class SpoolPersister:
                 self.metrics.store_failures.inc()
                 log.error("store write failed and the spool is full: tick %s lost (%s)", batch.tick["tick_time"], exc)
             return
+        if self.store_ok and self._spooled == {batch.tick["tick_time"]} and not self._backlog:
+            # The usual case: the spool holds just this tick, and it is in memory already.
+            t0 = time.perf_counter()
+            try:
+                self._write(batch)
+                self.spool.truncate()
+                self._spooled.clear()
+                return
+            except Exception as exc:  # noqa: BLE001
+                log.error("store write failed, spooling locally: %s", exc)
+                self.store_ok = False
+                self.metrics.store_failures.inc()
+                return
+            finally:
+                self.metrics.store_latency.observe(time.perf_counter() - t0)
+                self._gauges()
         self.drain()
 
     def drain(self) -> int:
         t0 = time.perf_counter()
         try:
             n = self.spool.drain(self._write)
+            self._backlog = False
             if not self.store_ok:
                 log.warning("store reachable again: %d spooled tick(s) written", n)
             self.store_ok = True

@@ -59,6 +59,7 @@ def run_simulation(
     comfort=None,
     on_tick: Callable[[TickReport], None] | None = None,
     stop_after_ticks: int | None = None,
+    behaviour=None,
 ) -> dict:
     """Run ``days`` of closed-loop control; returns the KPI dict."""
     import math
@@ -79,7 +80,7 @@ def run_simulation(
     try:
         loop = ControlLoop(site, adapter, store, site_id=site_id, comfort=comfort,
                            controller="policy" if controller.kind == "policy" else controller.kind,
-                           policies=policies)
+                           policies=policies, behaviour=behaviour)
         resumed = loop.load_replay()
         if resumed:
             log.info("resuming run %r: re-applying %d stored ticks", run_name or site.site.name, resumed)

@@ -16,7 +16,7 @@ import os
 import threading
 from datetime import datetime
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import orjson
 
@@ -31,25 +31,20 @@ class SpoolFull(RuntimeError):
     """The spool reached its size limit; new ticks cannot be kept until the store returns."""
 
 
-def _default(obj: Any) -> Any:
-    if isinstance(obj, datetime):
-        return {"__dt__": obj.isoformat()}
-    raise TypeError(f"cannot spool {type(obj).__name__}")
+DATETIME_KEYS = frozenset({"t", "tick_time", "next_tick_time", "started_at"})
 
 
-def _revive(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        if len(obj) == 1 and "__dt__" in obj:
-            return datetime.fromisoformat(obj["__dt__"])
-        return {k: _revive(v) for k, v in obj.items()}
-    if isinstance(obj, list):
-        return [_revive(v) for v in obj]
-    return obj
+def _revive_rows(rows: list[dict]) -> list[dict]:
+    for r in rows:
+        for k in DATETIME_KEYS.intersection(r):
+            if isinstance(r[k], str):
+                r[k] = datetime.fromisoformat(r[k])
+    return rows
 
 
 def _encode(obj: dict) -> bytes:
-    # orjson serializes datetimes natively; route them through _default for a lossless round trip.
-    return orjson.dumps(obj, default=_default, option=orjson.OPT_PASSTHROUGH_DATETIME) + b"\n"
+    # orjson writes naive datetimes as ISO 8601; the known datetime keys are parsed back on read.
+    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY) + b"\n"
 
 
 class Spool:
@@ -96,13 +91,15 @@ class Spool:
                     log.warning("spool %s: ignoring a torn last line (%d bytes)", self.path, len(line))
                     break
                 try:
-                    rec = _revive(orjson.loads(line))
+                    rec = orjson.loads(line)
                 except orjson.JSONDecodeError:
                     log.error("spool %s: line %d is corrupt; skipped", self.path, line_no)
                     continue
-                t = rec["t"]
+                t = datetime.fromisoformat(rec["t"])
                 if rec["k"] == "batch":
-                    b = TickBatch(**rec["b"])
+                    raw = rec["b"]
+                    b = TickBatch(tick=_revive_rows([raw["tick"]])[0], observations=_revive_rows(raw["observations"]),
+                                  decisions=_revive_rows(raw["decisions"]), transitions=_revive_rows(raw["transitions"]))
                     batches.append(b)
                     by_tick[t] = b
                 elif rec["k"] == "confirm" and t in by_tick:
@@ -134,13 +131,15 @@ class Spool:
         batches = self.entries()
         for b in batches:
             write(b)
-        with self._lock:
-            self._fh.close()
-            with open(self.path, "wb") as fh:  # truncate: everything is in the store now
-                fh.flush()
-                os.fsync(fh.fileno())
-            self._fh = open(self.path, "ab")
+        self.truncate()
         return len(batches)
+
+    def truncate(self) -> None:
+        """Everything spooled is in the store now."""
+        with self._lock:
+            self._fh.truncate(0)
+            self._fh.seek(0)
+            os.fsync(self._fh.fileno())
 
     def close(self) -> None:
         with self._lock:

@@ -104,7 +104,7 @@ def test_failed_ticks_do_not_stop_the_scheduler(tmp_path, example_site, monkeypa
     assert d.finished.wait(60)
     d.stop()
     assert d.ticks_done == 10
-    assert d.metrics.ticks.labels("failed")._value.get() >= 4
+    assert d.metrics.ticks.labels("read_failed")._value.get() >= 4
 
 
 def test_wall_clock_scheduler_runs_one_tick_at_a_time(tmp_path, example_site):

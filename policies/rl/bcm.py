@@ -48,10 +48,11 @@ class BCM(BCQ):
         """ln pi(a_t|s_t), pi = softmax(Q / tau_m) over C(s_t) = perturbed VAE samples U {a_t} -> (B, 1)."""
         n, tau_m = self.cfg.n_samples, self.cfg.tau_m
         b = obs.shape[0]
-        s_rep = obs.repeat_interleave(n, 0)
-        cand = self.actor_target(s_rep, self.vae.decode(s_rep, z_mun))  # (B n, A)
-        q_cand = self.soft_clipped_q(self.critic_target, s_rep, cand).view(b, n)
-        q_buf = self.soft_clipped_q(self.critic_target, obs, act)  # (B, 1)
+        with self._target_precision():
+            s_rep = obs.repeat_interleave(n, 0)
+            cand = self.actor_target(s_rep, self.vae.decode(s_rep, z_mun))  # (B n, A)
+            q_cand = self.soft_clipped_q(self.critic_target, s_rep, cand).to(obs.dtype).view(b, n)
+            q_buf = self.soft_clipped_q(self.critic_target, obs, act).to(obs.dtype)  # (B, 1)
         logits = torch.cat([q_cand, q_buf], 1) / tau_m  # (B, n + 1)
         return q_buf / tau_m - torch.logsumexp(logits, 1, keepdim=True)
 

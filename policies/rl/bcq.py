@@ -35,6 +35,16 @@ class BCQConfig:
     kl_weight: float = 0.5  # BCQ code
     n_samples: int = 10  # sampled actions at target computation
     n_select: int = 10  # sampled actions at action selection
+    # Speed option (not in the dissertation; default "fp32"): "bf16-target" evaluates the no-grad
+    # target of eq. 2.2 (n x B rows through decoder, perturbation net and both target critics,
+    # ~2/3 of a step's FLOPs) under bfloat16 autocast (AMX / AVX512-BF16 matmuls on CPU, ~3
+    # significant digits on y); "bf16" also autocasts the training forward/backward passes
+    # (weights, optimizer state and losses stay float32).
+    precision: str = "fp32"
+
+    def __post_init__(self):
+        if self.precision not in ("fp32", "bf16-target", "bf16"):
+            raise ValueError(f"precision must be fp32, bf16-target or bf16, got {self.precision!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -95,14 +105,21 @@ class BCQ:
         q = critic(torch.cat([s, a], -1))  # (2, B, 1), one batched matmul per layer
         return self.cfg.lmbda * q.min(0).values + (1.0 - self.cfg.lmbda) * q.max(0).values
 
+    def _target_precision(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision != "fp32")
+
+    def _train_precision(self):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16")
+
     @torch.no_grad()
     def next_value(self, next_obs: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
         """max_{a_i} [lambda min_j Q'_j(s', a~_i) + (1-lambda) max_j Q'_j(s', a~_i)], a~_i = xi'(s', G(s'))."""
         n = self.cfg.n_samples
-        s_rep = next_obs.repeat_interleave(n, 0)  # (B n, S)
-        a = self.actor_target(s_rep, self.vae.decode(s_rep, z_next))  # perturbed VAE samples
-        v = self.soft_clipped_q(self.critic_target, s_rep, a)  # (B n, 1)
-        return v.view(-1, n).max(1, keepdim=True).values  # (B, 1)
+        with self._target_precision():
+            s_rep = next_obs.repeat_interleave(n, 0)  # (B n, S)
+            a = self.actor_target(s_rep, self.vae.decode(s_rep, z_next))  # perturbed VAE samples
+            v = self.soft_clipped_q(self.critic_target, s_rep, a)  # (B n, 1)
+        return v.to(next_obs.dtype).view(-1, n).max(1, keepdim=True).values  # (B, 1)
 
     @torch.no_grad()
     def compute_target(self, batch: dict[str, torch.Tensor], noise: dict[str, torch.Tensor]) -> torch.Tensor:
@@ -115,22 +132,25 @@ class BCQ:
         if noise is None:
             noise = self.draw_noise(s.shape[0])
         # 1) generative model G_omega: L_VAE = L_recon + lambda_KL L_KL
-        vae_loss = self.vae.loss(s, a, noise["eps"], cfg.kl_weight)
+        with self._train_precision():
+            vae_loss = self.vae.loss(s, a, noise["eps"], cfg.kl_weight).float()
         self.vae_opt.zero_grad(set_to_none=True)
         vae_loss.backward()
         self.vae_opt.step()
         # 2) critics: both regress on the target y of eq. 2.2 (eq. 2.3 for BCM)
         y = self.compute_target(batch, noise)
-        q = self.critic(torch.cat([s, a], -1))  # (2, B, 1)
+        with self._train_precision():
+            q = self.critic(torch.cat([s, a], -1)).float()  # (2, B, 1)
         critic_loss = F.mse_loss(q, y.unsqueeze(0).expand_as(q), reduction="none").mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
         # 3) perturbation model: phi <- argmax_phi sum Q_theta1(s, a + xi_phi(s, a, Phi)), a ~ G(s)
-        with torch.no_grad():
-            sampled = self.vae.decode(s, noise["z_cur"])
-        perturbed = self.actor(s, sampled)
-        actor_loss = -self.critic.member(torch.cat([s, perturbed], -1), 0, detach=True).mean()
+        with self._train_precision():
+            with torch.no_grad():
+                sampled = self.vae.decode(s, noise["z_cur"])
+            perturbed = self.actor(s, sampled)
+            actor_loss = -self.critic.member(torch.cat([s, perturbed], -1), 0, detach=True).float().mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         self.actor_opt.step()
@@ -142,9 +162,9 @@ class BCQ:
                 "vae_loss": vae_loss.detach(), "q_mean": q.detach().mean(), "target_mean": y.mean()}
 
     # -- deployment
-    def export_policy(self) -> nn.Module:
+    def export_policy(self, generator: torch.Generator | None = None) -> nn.Module:
         """Deterministic BCQ action selection: n_select fixed latent draws (stored in the module)."""
-        z = self.vae.sample_z(self.cfg.n_select, self.g)
+        z = self.vae.sample_z(self.cfg.n_select, generator if generator is not None else self.g)
         return BCQSelect(self.vae.decoder, self.actor, self.critic.export_member(0), z)
 
     def export_scorer(self) -> nn.Module:

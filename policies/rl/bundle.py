@@ -21,6 +21,7 @@ import copy
 import hashlib
 import json
 import math
+import warnings
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -100,6 +101,10 @@ def _jsonable(obj: Any) -> Any:
         return int(obj)
     if isinstance(obj, torch.Tensor):
         return _jsonable(obj.detach().cpu().tolist())
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.bool_):
+        return bool(obj)
     return obj
 
 
@@ -110,7 +115,9 @@ def script_modules(policy: nn.Module, scorer: nn.Module, mean: np.ndarray, std: 
     for m in (pol, sco):
         for p in m.parameters():
             p.requires_grad_(False)
-    return torch.jit.script(pol), torch.jit.script(sco)
+    with warnings.catch_warnings():  # TorchScript is deprecated in torch 2.13 but still the portable format
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.script(pol), torch.jit.script(sco)
 
 
 def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, scorer: nn.Module,
@@ -129,6 +136,11 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     ood_ts.save(str(out / OOD_FILE))
     onnx_status: dict[str, Any]
     try:  # optional: needs the `onnx` package (and onnxscript for the dynamo exporter)
+        import importlib.util
+
+        if importlib.util.find_spec("onnx") is None:
+            raise ModuleNotFoundError("the 'onnx' package is not installed; ONNX export skipped")
+        warnings.filterwarnings("ignore", module=r"torch\.onnx")
         example = torch.zeros(2, state_dim)
         torch.onnx.export(RawPolicy(copy.deepcopy(policy), mean, std).eval(), (example,), str(out / ONNX_FILE),
                           input_names=["states_raw"], output_names=["actions"],
@@ -250,8 +262,10 @@ def load_bundle(path: str | Path) -> PolicyBundle:
     if not isinstance(thr, (int, float)) or not math.isfinite(float(thr)):
         raise BundleError("manifest ood.threshold is missing or not finite")
     try:
-        actor = torch.jit.load(str(p / ACTOR_FILE), map_location="cpu")
-        ood = torch.jit.load(str(p / OOD_FILE), map_location="cpu")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            actor = torch.jit.load(str(p / ACTOR_FILE), map_location="cpu")
+            ood = torch.jit.load(str(p / OOD_FILE), map_location="cpu")
     except Exception as e:  # noqa: BLE001
         raise BundleError(f"bundle TorchScript files do not load: {type(e).__name__}: {e}") from e
     actor.eval()

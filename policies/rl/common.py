@@ -364,9 +364,6 @@ class ReplayBuffer:
         return b
 
 
-# ----------------------------------------------------------------------------------- export modules
-
-
 class MeanLatentDecoder(nn.Module):
     """BC's deterministic action: D(s, z = 0), the VAE's decode at the prior's mean."""
 
@@ -381,14 +378,17 @@ class MeanLatentDecoder(nn.Module):
 
 
 def fit_vae(buf: ReplayBuffer, steps: int, batch_size: int = 256, hidden: tuple[int, ...] = (256, 256),
-            lr: float = 1e-3, generator: torch.Generator | None = None) -> VAE:
-    """A small (s, a) VAE fitted on the data: the OOD scorer of TD3+BC / RUBICON bundles."""
+            lr: float = 1e-3, generator: torch.Generator | None = None,
+            indices: torch.Tensor | None = None) -> VAE:
+    """A small (s, a) VAE fitted on the data (``indices``: the rows to fit on, default all):
+    the OOD scorer of TD3+BC / RUBICON bundles."""
     g = generator if generator is not None else buf.g
     act_dim = buf.act.shape[1]
     vae = VAE(buf.obs.shape[1], act_dim, 2 * act_dim, hidden)
     opt = make_adam(vae.parameters(), lr)
+    pool = indices if indices is not None else torch.arange(buf.n)
     for _ in range(steps):
-        idx = torch.randint(buf.n, (batch_size,), generator=g)
+        idx = pool[torch.randint(pool.numel(), (batch_size,), generator=g)]
         eps = torch.randn(batch_size, 2 * act_dim, generator=g)
         loss = vae.loss(buf.obs[idx], buf.act[idx], eps)
         opt.zero_grad(set_to_none=True)

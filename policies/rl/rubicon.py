@@ -40,10 +40,10 @@ class RUBICON(TD3BC):
         s, a_b, a_rbc = batch["obs"], batch["act"], batch["rbc"]
         with torch.no_grad():  # eq. 4.4: mean Q_theta1 over the mini-batch for both reference policies
             q_ref = self.critic.member(torch.cat([torch.cat([s, a_b], -1), torch.cat([s, a_rbc], -1)], 0), 0)
-            q_b, q_rbc = q_ref.view(2, -1).mean(1)
+            q_b, q_rbc = q_ref.float().view(2, -1).mean(1)
             rbc_better = q_rbc > q_b  # 0-d bool tensor, no host sync
         pi = self.actor(s)
-        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True)
+        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True).float()
         alpha = c.online_alpha if c.online else c.alpha
         lmbda = alpha / q.abs().mean().detach()  # eq. 4.2
         if c.online:
@@ -52,6 +52,6 @@ class RUBICON(TD3BC):
         else:
             target = torch.where(rbc_better, a_rbc, a_b)  # pi_Qmax(s), eq. 4.4
             xi = torch.as_tensor(c.xi, dtype=q.dtype)
-        loss = -lmbda * q.mean() + xi * (pi - target).pow(2).mean()  # eq. 4.3 (negated)
+        loss = -lmbda * q.mean() + xi * (pi.float() - target).pow(2).mean()  # eq. 4.3 (negated)
         return loss, {"bc_lambda": lmbda.detach(), "rbc_chosen": rbc_better.to(torch.float32),
                       "q_buffer": q_b, "q_rbc": q_rbc}

@@ -28,6 +28,14 @@ class TD3BCConfig:
     policy_freq: int = 2  # table B.9
     alpha: float = 2.5  # table B.9, TD3+BC alpha
     hidden: tuple[int, ...] = (256, 256)  # table B.9: 2 x 256 ReLU, actor and critic
+    # Speed option (not in the dissertation; default "fp32"): "bf16-target" runs the no-grad target
+    # under bfloat16 autocast, "bf16" all forward/backward passes (weights, Adam state and losses
+    # stay float32). See BCQConfig.precision.
+    precision: str = "fp32"
+
+    def __post_init__(self):
+        if self.precision not in ("fp32", "bf16-target", "bf16"):
+            raise ValueError(f"precision must be fp32, bf16-target or bf16, got {self.precision!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -62,22 +70,26 @@ class TD3BC:
     def state_dict(self) -> dict:
         return {k: m.state_dict() for k, m in self.modules().items()}
 
+    def _autocast(self, enabled: bool):
+        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+
     @torch.no_grad()
     def compute_target(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
         c = self.cfg
         # a~ <- pi_phi'(s') + eps, eps ~ clip(N(0, sigma~), -c, c)
         eps = (noise * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)
-        next_a = (self.actor_target(batch["next_obs"]) + eps).clamp(-1.0, 1.0)
-        # y <- r + gamma min_j Q_theta'_j(s', a~)
-        q_next = self.critic_target(torch.cat([batch["next_obs"], next_a], -1)).min(0).values
+        with self._autocast(c.precision != "fp32"):
+            next_a = (self.actor_target(batch["next_obs"]).float() + eps).clamp(-1.0, 1.0)
+            # y <- r + gamma min_j Q_theta'_j(s', a~)
+            q_next = self.critic_target(torch.cat([batch["next_obs"], next_a], -1)).min(0).values.float()
         return batch["rew"] + batch["not_done"] * c.gamma * q_next
 
     def actor_loss(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         s, a = batch["obs"], batch["act"]
         pi = self.actor(s)
-        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True)  # Q_theta1(s, pi(s))
+        q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True).float()  # Q_theta1(s, pi(s))
         lmbda = self.cfg.alpha / q.abs().mean().detach()  # eq. 4.2
-        loss = -lmbda * q.mean() + F.mse_loss(pi, a)  # eq. 4.1 (negated: minimised)
+        loss = -lmbda * q.mean() + F.mse_loss(pi.float(), a)  # eq. 4.1 (negated: minimised)
         return loss, {"bc_lambda": lmbda.detach()}
 
     def update(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
@@ -88,14 +100,17 @@ class TD3BC:
         self.step += 1
         # critics: theta_j <- argmin N^-1 sum (y - Q_theta_j(s, a))^2, both in one batched pass
         y = self.compute_target(batch, noise)
-        q = self.critic(torch.cat([s, a], -1))  # (2, B, 1)
+        with self._autocast(c.precision == "bf16"):
+            q = self.critic(torch.cat([s, a], -1)).float()  # (2, B, 1)
         critic_loss = F.mse_loss(q, y.unsqueeze(0).expand_as(q), reduction="none").mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
         self.critic_opt.step()
         # delayed policy update (every d steps) and target networks
         if self.step % c.policy_freq == 0:
-            loss, info = self.actor_loss(batch)
+            with self._autocast(c.precision == "bf16"):
+                loss, info = self.actor_loss(batch)
+            loss = loss.float()
             self.actor_opt.zero_grad(set_to_none=True)
             loss.backward()
             self.actor_opt.step()

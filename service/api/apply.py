@@ -58,4 +58,7 @@ def apply_override_now(daemon, override, actor: str) -> dict:
                                                      deadband_c=last.deadband_c,
                                                      supply_airflow_setpoint_cfm=last.supply_airflow_setpoint_cfm)},
               {"zone_id": zone.id, **out}, datetime.utcnow())
+    from service.api.ops import bump
+
+    bump(daemon)
     return out

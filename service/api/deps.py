@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Callable
 
 from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.errors import ApiError
@@ -15,14 +16,18 @@ bearer = HTTPBearer(auto_error=False, description="`regula token create --role v
 _CHALLENGE = {"WWW-Authenticate": "Bearer"}
 
 
-def get_daemon(request: Request):
+# The dependencies are async on purpose: a sync one costs a thread-pool hop on every request.
+async def get_daemon(request: Request):
     return request.app.state.daemon
 
 
-def principal(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
+async def principal(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
     if creds is None or creds.scheme.lower() != "bearer" or not creds.credentials:
         raise ApiError(401, "unauthorized", "a bearer token is required", headers=_CHALLENGE)
-    who = request.app.state.tokens.verify(creds.credentials)
+    tokens = request.app.state.tokens
+    who = tokens.cached(creds.credentials)
+    if who is None:  # the KDF (tens of ms) runs off the event loop
+        who = await run_in_threadpool(tokens.verify, creds.credentials)
     if who is None:
         raise ApiError(401, "unauthorized", "the token is not valid (unknown, revoked or malformed)",
                        headers={"WWW-Authenticate": 'Bearer error="invalid_token"'})
@@ -32,7 +37,7 @@ def principal(request: Request, creds: HTTPAuthorizationCredentials | None = Dep
 def require(role: str) -> Callable[..., Principal]:
     assert role in ROLE_RANK
 
-    def dep(who: Principal = Depends(principal)) -> Principal:
+    async def dep(who: Principal = Depends(principal)) -> Principal:
         if not who.has(role):
             raise ApiError(403, "forbidden", f"this needs the {role} role; the token has {who.role}",
                            {"required": role, "role": who.role})

@@ -8,11 +8,14 @@ elapsed since it ran (``datetime.utcnow()`` before the first tick).
 from __future__ import annotations
 
 import threading
+import time
+import weakref
 from datetime import datetime, timedelta, timezone
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select, update
 
 from adapters.base import ZoneCommand
 from policies.guard import default_command
@@ -45,8 +48,53 @@ def simulated(daemon) -> bool:
     return daemon.site.adapter.kind == "energyplus"
 
 
+# ------------------------------------------------------------------------------------ caches
+# Reads are served from short-lived caches keyed by what invalidates them: the daemon's tick
+# count (a tick changes observations, decisions and the simulated clock) and a counter every API
+# mutation bumps. CACHE_TTL_S bounds staleness from changes made outside this process.
+CACHE_TTL_S = 1.0
+_versions: "weakref.WeakKeyDictionary[Any, int]" = weakref.WeakKeyDictionary()
+_tick_cache: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
+_zones_cache: "weakref.WeakKeyDictionary[Any, tuple]" = weakref.WeakKeyDictionary()
+
+
+def bump(daemon) -> None:
+    """A mutation went through: cached reads of this daemon are stale."""
+    _versions[daemon] = _versions.get(daemon, 0) + 1
+
+
+def _key(daemon) -> tuple:
+    return (daemon.ticks_done, _versions.get(daemon, 0))
+
+
 def last_tick(daemon) -> Tick | None:
-    return daemon.store.last_tick(daemon.site_id)
+    key, now = daemon.ticks_done, time.monotonic()  # API mutations never change the last tick
+    hit = _tick_cache.get(daemon)
+    if hit is not None and hit[0] == key and hit[1] > now:
+        return hit[2]
+    tick = daemon.store.last_tick(daemon.site_id)
+    _tick_cache[daemon] = (key, now + CACHE_TTL_S, tick)
+    return tick
+
+
+def zones_json(daemon) -> bytes:
+    """GET /zones, serialized; recomputed after a tick, a mutation, or CACHE_TTL_S."""
+    from service.api.schemas import ZONES_ADAPTER
+
+    key, now = _key(daemon), time.monotonic()
+    hit = _zones_cache.get(daemon)
+    if hit is not None and hit[0] == key and hit[1] > now:
+        return hit[2]
+    body = ZONES_ADAPTER.dump_json(ZONES_ADAPTER.validate_python(zones_status(daemon)))
+    _zones_cache[daemon] = (key, now + CACHE_TTL_S, body)
+    return body
+
+
+def zones_json_cached(daemon) -> bytes | None:
+    hit = _zones_cache.get(daemon)
+    if hit is not None and hit[0] == _key(daemon) and hit[1] > time.monotonic():
+        return hit[2]
+    return None
 
 
 def clock(daemon, tick: Tick | None = None) -> datetime | None:
@@ -317,7 +365,8 @@ def check_override(daemon, zone, temp: float | None, db: float | None, flow: flo
     return problems
 
 
-def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, list[int], Override]:
+def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
+    """Validate a new override (bounds, guard, expiry, mode); the row to insert. Raises ApiError."""
     zone = zone_cfg(daemon, body.zone_id)
     problems = check_override(daemon, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
     if problems:
@@ -345,23 +394,104 @@ def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, l
             raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
                            [{"field": "body.expires_at", "message": f"at most {max_hours:g} h after the site clock",
                              "type": "too_long"}])
-    wall = datetime.utcnow()
-    with _override_lock, daemon.store.sessions.begin() as s:
-        older = list(s.scalars(select(Override).where(
-            Override.site_id == daemon.site_id, Override.zone_id == zone.id, Override.cancelled_at.is_(None),
-            Override.expires_at > now).order_by(Override.id)))
-        row = Override(site_id=daemon.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
-                       deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
-                       reason=body.reason, created_by=actor, created_at=wall, starts_at=now, expires_at=expires)
-        s.add(row)
-        s.flush()
-        for o in older:
-            before = _audit_view(o, now)
-            o.cancelled_at = now
-            after = {**_audit_view(o, now), "superseded_by": row.id}
-            audit(s, actor, "override.supersede", f"override:{o.id}", before, after, wall)
-        audit(s, actor, "override.create", f"override:{row.id}", None, _audit_view(row, now), wall)
-    return override_dict(row, now), [o.id for o in older], row
+    return dict(site_id=daemon.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
+                deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
+                reason=body.reason, created_by=actor, created_at=datetime.utcnow(), starts_at=now, expires_at=expires,
+                cancelled_at=None)
+
+
+def _insert_overrides(conn, items: list[dict]) -> list[tuple[SimpleNamespace, list]]:
+    """Insert overrides in order, each superseding the zone's older active ones (audited)."""
+    t = Override.__table__
+    out = []
+    audits = []
+    for values in items:
+        now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
+        older = conn.execute(select(t).where(t.c.site_id == values["site_id"], t.c.zone_id == values["zone_id"],
+                                             t.c.cancelled_at.is_(None), t.c.expires_at > now)
+                             .order_by(t.c.id)).all()
+        row = SimpleNamespace(id=conn.execute(insert(t).values(**values).returning(t.c.id)).scalar_one(), **values)
+        if older:
+            conn.execute(update(t).where(t.c.id.in_([o.id for o in older])).values(cancelled_at=now))
+            for o in older:
+                before = _audit_view(o, now)
+                after = {**before, "cancelled_at": now.isoformat(), "status": "cancelled", "superseded_by": row.id}
+                audits.append(dict(at=wall, actor=actor, action="override.supersede", target=f"override:{o.id}",
+                                   before=before, after=after))
+        audits.append(dict(at=wall, actor=actor, action="override.create", target=f"override:{row.id}",
+                           before=None, after=_audit_view(row, now)))
+        out.append((row, older))
+    conn.execute(insert(AuditRecord.__table__), audits)
+    return out
+
+
+class OverrideWriter:
+    """Group commit for override creation, the API's hot write path: one writer thread takes
+    every request queued meanwhile and commits them in one transaction, in arrival order (so a
+    later override on a zone supersedes an earlier one of the same batch). One failing request
+    never sinks the others: a failed batch is retried one request per transaction."""
+
+    MAX_BATCH = 64
+
+    def __init__(self, daemon):
+        import queue
+
+        self.daemon = daemon
+        self.q: "queue.Queue" = queue.Queue()
+        self.thread = threading.Thread(target=self._run, name="regula-api-overrides", daemon=True)
+        self.thread.start()
+
+    def submit(self, values: dict):
+        from concurrent.futures import Future
+
+        fut: Future = Future()
+        self.q.put((values, fut))
+        return fut
+
+    def _commit(self, batch) -> None:
+        with _override_lock, self.daemon.store.engine.begin() as conn:
+            results = _insert_overrides(conn, [v for v, _ in batch])
+        bump(self.daemon)
+        for (_, fut), res in zip(batch, results):
+            fut.set_result(res)
+
+    def _run(self) -> None:
+        import queue
+
+        while True:
+            batch = [self.q.get()]
+            while len(batch) < self.MAX_BATCH:
+                try:
+                    batch.append(self.q.get_nowait())
+                except queue.Empty:
+                    break
+            try:
+                self._commit(batch)
+            except Exception:  # noqa: BLE001 - isolate the bad one
+                for item in batch:
+                    try:
+                        self._commit([item])
+                    except Exception as exc:  # noqa: BLE001
+                        item[1].set_exception(exc)
+
+
+_writers: "weakref.WeakKeyDictionary[Any, OverrideWriter]" = weakref.WeakKeyDictionary()
+_writers_lock = threading.Lock()
+
+
+def override_writer(daemon) -> OverrideWriter:
+    with _writers_lock:
+        w = _writers.get(daemon)
+        if w is None:
+            w = _writers[daemon] = OverrideWriter(daemon)
+        return w
+
+
+def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, list[int], SimpleNamespace]:
+    """Synchronous form (tests, scripts): validate, then commit through the writer."""
+    values = prepare_override(daemon, body, actor, max_hours)
+    row, older = override_writer(daemon).submit(values).result(timeout=60)
+    return override_dict(row, row.starts_at), [o.id for o in older], row
 
 
 def cancel_override(daemon, override_id: int, actor: str) -> dict:
@@ -377,6 +507,7 @@ def cancel_override(daemon, override_id: int, actor: str) -> dict:
         before = _audit_view(o, now)
         o.cancelled_at = now
         audit(s, actor, "override.cancel", f"override:{o.id}", before, _audit_view(o, now), wall)
+    bump(daemon)
     return override_dict(o, now)
 
 
@@ -406,6 +537,7 @@ def set_mode(daemon, scope: str, mode: str, actor: str) -> dict:
     if mode not in MODES:  # pragma: no cover - the schema already refuses it
         raise ApiError(422, "validation_error", f"unknown mode {mode!r}")
     daemon.modes.set(scope, mode, actor=actor)
+    bump(daemon)
     return next(s for s in modes_view(daemon)["scopes"] if s["scope"] == scope)
 
 
@@ -436,6 +568,8 @@ def register_model(daemon, path: str, zone_group: str | None, actor: str) -> Mod
         return daemon.registry.register(p, actor=actor, zone_group=None if zone_group == ALL_GROUPS else zone_group)
     except RegistryError as exc:
         raise ApiError(422, "verification_failed", str(exc)) from None
+    finally:
+        bump(daemon)
 
 
 def _model(daemon, model_id: int) -> ModelRecord:
@@ -457,6 +591,8 @@ def promote_model(daemon, model_id: int, zone_group: str | None, actor: str) -> 
         return daemon.registry.promote(model_id, actor=actor, zone_group=zone_group)
     except RegistryError as exc:
         raise ApiError(422, "verification_failed", str(exc)) from None
+    finally:
+        bump(daemon)
 
 
 def rollback_model(daemon, zone_group: str | None, actor: str) -> dict:
@@ -469,6 +605,8 @@ def rollback_model(daemon, zone_group: str | None, actor: str) -> dict:
         previous = daemon.registry.rollback(zone_group if zone_group != ALL_GROUPS else None, actor=actor)
     except RegistryError as exc:
         raise conflict(str(exc)) from None
+    finally:
+        bump(daemon)
     return dict(zone_group=group, rolled_back=current.id, now_promoted=previous)
 
 

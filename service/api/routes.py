@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import asyncio
 from datetime import datetime
 from typing import Literal
 
-from fastapi import APIRouter, Depends, Path, Query
+from fastapi import APIRouter, Depends, Path, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from service.api import ops
@@ -37,10 +38,21 @@ from service.api.schemas import (
 from service.auth import Principal
 
 MAX_ID = 2**31 - 1
-ZonePath = Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="Zone id from the site file")
-IdPath = Path(ge=1, le=MAX_ID)
-Limit = Query(100, ge=1, le=ops.MAX_PAGE, description=f"Page size (at most {ops.MAX_PAGE})")
-Cursor = Query(None, ge=1, le=MAX_ID, description="next_cursor of the previous page")
+# Fresh parameter objects per use: FastAPI binds a FieldInfo to the first parameter it serves.
+def ZonePath():
+    return Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="Zone id from the site file")
+
+
+def IdPath():
+    return Path(ge=1, le=MAX_ID)
+
+
+def Limit():
+    return Query(100, ge=1, le=ops.MAX_PAGE, description=f"Page size (at most {ops.MAX_PAGE})")
+
+
+def Cursor():
+    return Query(None, ge=1, le=MAX_ID, description="next_cursor of the previous page")
 SourceQ = Literal["policy", "rbc", "override", "hold", "native", "relinquish"]
 
 router = APIRouter(prefix="/api/v1")
@@ -60,7 +72,7 @@ def sites(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
 
 @router.get("/sites/{site_id}", tags=["read"], summary="One site", response_model=SiteOut,
             responses={**READ, **ERR_404})
-def site(site_id: int = IdPath, _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def site(site_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
     if site_id != daemon.site_id:
         raise ops.not_found(f"site {site_id}")
     return ops.site_summary(daemon)
@@ -68,20 +80,24 @@ def site(site_id: int = IdPath, _: Principal = Depends(viewer), daemon=Depends(g
 
 @router.get("/zones", tags=["read"], response_model=list[ZoneOut], responses=AUTH,
             summary="Every zone: latest observation, comfort, power, last decision, active override")
-def zones(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
-    return ops.zones_status(daemon)
+async def zones(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+    # Served pre-serialized from a cache invalidated by ticks and mutations (see ops.zones_json).
+    body = ops.zones_json_cached(daemon)
+    if body is None:
+        body = await run_in_threadpool(ops.zones_json, daemon)
+    return Response(body, media_type="application/json")
 
 
 @router.get("/zones/{zone_id}", tags=["read"], summary="One zone", response_model=ZoneOut,
             responses={**READ, **ERR_404})
-def zone(zone_id: str = ZonePath, _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def zone(zone_id: str = ZonePath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
     return ops.zones_status(daemon, zone_id)[0]
 
 
 @router.get("/zones/{zone_id}/history", tags=["read"], response_model=HistoryPage, responses={**READ, **ERR_404},
             summary="A zone's observations and decisions over a time range (site clock), oldest first, paged")
 def zone_history(
-    zone_id: str = ZonePath,
+    zone_id: str = ZonePath(),
     since: datetime | None = Query(None, description="Start (inclusive); default until - 24 h"),
     until: datetime | None = Query(None, description="End (exclusive); default just after the last tick"),
     after: datetime | None = Query(None, description="next_cursor of the previous page"),
@@ -97,7 +113,7 @@ def decision_log(
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     source: SourceQ | None = Query(None),
     since: datetime | None = Query(None), until: datetime | None = Query(None),
-    cursor: int | None = Cursor, limit: int = Limit,
+    cursor: int | None = Cursor(), limit: int = Limit(),
     _: Principal = Depends(viewer), daemon=Depends(get_daemon),
 ):
     return ops.decisions(daemon, zone_id, source, since, until, cursor, limit)
@@ -109,7 +125,7 @@ def decision_log(
 def overrides(
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     status: Literal["active", "scheduled", "expired", "cancelled"] | None = Query(None),
-    cursor: int | None = Cursor, limit: int = Limit,
+    cursor: int | None = Cursor(), limit: int = Limit(),
     _: Principal = Depends(viewer), daemon=Depends(get_daemon),
 ):
     return ops.list_overrides(daemon, zone_id, status, cursor, limit)
@@ -117,7 +133,7 @@ def overrides(
 
 @router.get("/overrides/{override_id}", tags=["overrides"], response_model=OverrideOut,
             responses={**READ, **ERR_404}, summary="One override")
-def override(override_id: int = IdPath, _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def override(override_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
     return ops.get_override(daemon, override_id)
 
 
@@ -133,16 +149,22 @@ def override(override_id: int = IdPath, _: Principal = Depends(viewer), daemon=D
         "(decision source `override`) until it expires on the site clock; `apply_now` also writes it at once "
         "through the guard (its per-tick rate limit may pace the first step; refused with 409 in hold/relinquish)."),
 )
-def create_override(body: OverrideCreate, who: Principal = Depends(operator), daemon=Depends(get_daemon)):
-    out, superseded, row = ops.create_override(daemon, body, who.actor, daemon.settings.api_max_override_hours)
-    applied = apply_override_now(daemon, row, who.actor) if body.apply_now else None
-    return {**out, "superseded": superseded, "applied": AppliedOut(**applied) if applied else None}
+async def create_override(body: OverrideCreate, who: Principal = Depends(operator), daemon=Depends(get_daemon)):
+    if body.apply_now:  # reads the modes from the store
+        values = await run_in_threadpool(ops.prepare_override, daemon, body, who.actor,
+                                         daemon.settings.api_max_override_hours)
+    else:  # cheap: bounds, guard, cached clock
+        values = ops.prepare_override(daemon, body, who.actor, daemon.settings.api_max_override_hours)
+    row, older = await asyncio.wrap_future(ops.override_writer(daemon).submit(values))
+    applied = await run_in_threadpool(apply_override_now, daemon, row, who.actor) if body.apply_now else None
+    return {**ops.override_dict(row, row.starts_at), "superseded": [o.id for o in older],
+            "applied": AppliedOut(**applied) if applied else None}
 
 
 @router.post("/overrides/{override_id}/cancel", tags=["overrides"], response_model=OverrideOut,
              responses={**READ, **ERR_404, **ERR_409},
              summary="Cancel an override early (the next tick goes back to the policy / RBC)")
-def cancel_override(override_id: int = IdPath, who: Principal = Depends(operator), daemon=Depends(get_daemon)):
+def cancel_override(override_id: int = IdPath(), who: Principal = Depends(operator), daemon=Depends(get_daemon)):
     return ops.cancel_override(daemon, override_id, who.actor)
 
 
@@ -183,7 +205,7 @@ def rollback(body: RollbackIn, who: Principal = Depends(admin), daemon=Depends(g
 
 @router.get("/models/{model_id}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
             summary="One registered bundle")
-def model(model_id: int = IdPath, _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def model(model_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
     return ops.get_model(daemon, model_id)
 
 
@@ -192,7 +214,7 @@ def model(model_id: int = IdPath, _: Principal = Depends(viewer), daemon=Depends
              summary="Promote a bundle for a zone group; takes effect at the next tick boundary",
              description="Re-verified first: a bundle that fails verification is refused with 422 "
                          "`verification_failed`.")
-async def promote(body: PromoteIn, model_id: int = IdPath, who: Principal = Depends(admin),
+async def promote(body: PromoteIn, model_id: int = IdPath(), who: Principal = Depends(admin),
                   daemon=Depends(get_daemon)):
     return await run_in_threadpool(ops.promote_model, daemon, model_id, body.zone_group, who.actor)
 
@@ -202,7 +224,7 @@ async def promote(body: PromoteIn, model_id: int = IdPath, who: Principal = Depe
             summary="Every mutation: who, when, what, before and after; newest first")
 def audit_log(
     action: str | None = Query(None, max_length=64), actor: str | None = Query(None, max_length=200),
-    target: str | None = Query(None, max_length=200), cursor: int | None = Cursor, limit: int = Limit,
+    target: str | None = Query(None, max_length=200), cursor: int | None = Cursor(), limit: int = Limit(),
     _: Principal = Depends(admin), daemon=Depends(get_daemon),
 ):
     return ops.audit_log(daemon, action, actor, target, cursor, limit)

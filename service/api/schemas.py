@@ -5,8 +5,17 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, TypeAdapter, WithJsonSchema, model_validator
 
+# Times out: ISO 8601 without an offset. Tick, override and history times are on the site clock
+# (simulated time for the simulated building); created_at / at / updated_at are UTC wall time.
+Time = Annotated[
+    datetime,
+    PlainSerializer(lambda t: t.isoformat(), return_type=str),
+    WithJsonSchema({"type": "string", "pattern": r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}:\d{2}(\.\d{1,6})?$",
+                    "description": "ISO 8601 local date-time, no offset", "example": "2017-01-01T09:00:00"},
+                   mode="serialization"),
+]
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 ZoneId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 Scope = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$")]
@@ -30,7 +39,7 @@ class Me(_Out):
 
 
 class TickOut(_Out):
-    tick_time: datetime
+    tick_time: Time
     seq: int
     outcome: str
     duration_s: float
@@ -46,7 +55,7 @@ class SiteOut(_Out):
     name: str
     timezone: str
     tick_minutes: float
-    clock: datetime | None = Field(description="The site clock (simulated time for a simulated building); "
+    clock: Time | None = Field(description="The site clock (simulated time for a simulated building); "
                                                "override expiries are on this clock")
     clock_kind: Literal["simulated", "wall"]
     zones: int
@@ -58,7 +67,7 @@ class SiteOut(_Out):
 
 
 class ObservationOut(_Out):
-    tick_time: datetime
+    tick_time: Time
     zone_air_temp_c: float | None = None
     zone_rh_pct: float | None = None
     supply_airflow_cfm: float | None = None
@@ -78,7 +87,7 @@ class ObservationOut(_Out):
 class DecisionOut(_Out):
     id: int
     zone_id: str
-    tick_time: datetime
+    tick_time: Time
     source: str = Field(description="policy / rbc / override / hold / native / relinquish")
     policy_version: str | None = None
     proposed_temp_setpoint_c: float | None = None
@@ -102,10 +111,10 @@ class OverrideOut(_Out):
     supply_airflow_setpoint_cfm: float | None = None
     reason: str
     created_by: str
-    created_at: datetime = Field(description="Wall-clock time (UTC) of the request")
-    starts_at: datetime = Field(description="Site clock")
-    expires_at: datetime = Field(description="Site clock")
-    cancelled_at: datetime | None = Field(default=None, description="Site clock")
+    created_at: Time = Field(description="Wall-clock time (UTC) of the request")
+    starts_at: Time = Field(description="Site clock")
+    expires_at: Time = Field(description="Site clock")
+    cancelled_at: Time | None = Field(default=None, description="Site clock")
     status: Literal["active", "scheduled", "expired", "cancelled"]
 
 
@@ -132,8 +141,11 @@ class ZoneOut(_Out):
     override: OverrideOut | None
 
 
+ZONES_ADAPTER = TypeAdapter(list[ZoneOut])
+
+
 class HistoryPoint(_Out):
-    tick_time: datetime
+    tick_time: Time
     zone_air_temp_c: float | None = None
     heating_setpoint_c: float | None = None
     cooling_setpoint_c: float | None = None
@@ -150,10 +162,10 @@ class HistoryPoint(_Out):
 
 class HistoryPage(_Out):
     zone_id: str
-    since: datetime
-    until: datetime
+    since: Time
+    until: Time
     items: list[HistoryPoint]
-    next_cursor: datetime | None = Field(description="Pass as `after` for the next page; null at the end")
+    next_cursor: Time | None = Field(description="Pass as `after` for the next page; null at the end")
 
 
 class DecisionPage(_Out):
@@ -218,7 +230,7 @@ class ModeOut(_Out):
     scope: str
     mode: Mode | None = Field(description="Set explicitly for this scope, else null (inherits the site's)")
     in_force: Mode
-    updated_at: datetime | None = None
+    updated_at: Time | None = None
     updated_by: str | None = None
 
 
@@ -238,8 +250,8 @@ class ModelOut(_Out):
     zone_group: str | None
     status: str = Field(description="registered / promoted / retired")
     metrics: dict[str, Any]
-    created_at: datetime
-    promoted_at: datetime | None
+    created_at: Time
+    promoted_at: Time | None
 
 
 class ModelsOut(_Out):
@@ -269,7 +281,7 @@ class RollbackOut(_Out):
 # ------------------------------------------------------------------------------------ audit
 class AuditOut(_Out):
     id: int
-    at: datetime
+    at: Time
     actor: str
     action: str
     target: str

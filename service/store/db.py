@@ -15,7 +15,7 @@ from typing import Any, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, func, select, text
+from sqlalchemy import JSON, Engine, create_engine, event, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -87,6 +87,47 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     else:  # pragma: no cover - only the two supported backends
         raise StoreError(f"unsupported database dialect {dialect!r}")
     session.execute(stmt, list(rows))
+
+
+COPY_THRESHOLD_ROWS = 200  # above this, PostgreSQL takes the rows by COPY into a staging table
+
+
+def _copy_insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
+    """The same idempotent insert by COPY, an order of magnitude faster for a large site's tick.
+
+    First COPY straight into the table inside a savepoint (the usual case: nothing is there yet);
+    if any row exists already (a retried or replayed tick), roll that back and COPY into a staging
+    table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING."""
+    import orjson
+    from psycopg.errors import UniqueViolation
+
+    table = model.__table__
+    cols = [c for c in table.columns if c.name != "id"]
+    names = ", ".join(f'"{c.name}"' for c in cols)
+    json_cols = {c.name for c in cols if isinstance(c.type, JSON)}
+    records = [[orjson.dumps(r.get(c.name)).decode() if c.name in json_cols else r.get(c.name) for c in cols]
+               for r in rows]
+    dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
+
+    def copy_into(cur, target: str) -> None:
+        with cur.copy(f'COPY "{target}" ({names}) FROM STDIN') as copy:
+            for rec in records:
+                copy.write_row(rec)
+
+    with dbapi.cursor() as cur:
+        try:
+            with dbapi.transaction():  # a savepoint inside the tick's transaction
+                copy_into(cur, table.name)
+            return
+        except UniqueViolation:
+            pass
+        stage = f"_stage_{table.name}"
+        cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
+                    f'SELECT {names} FROM "{table.name}" WITH NO DATA')
+        copy_into(cur, stage)
+        conflict = ", ".join(f'"{k}"' for k in keys)
+        cur.execute(f'INSERT INTO "{table.name}" ({names}) SELECT {names} FROM "{stage}" '
+                    f"ON CONFLICT ({conflict}) DO NOTHING")
 
 
 @dataclass
@@ -161,11 +202,16 @@ class Store:
 
     # -- the tick ---------------------------------------------------------------------------
     def write_tick(self, batch: TickBatch) -> None:
+        parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
+                 (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
+                 (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
+                 (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")))
         with self.sessions.begin() as s:
-            _insert_ignore(s, Tick, [batch.tick], ("site_id", "tick_time"))
-            _insert_ignore(s, Observation, batch.observations, ("site_id", "zone_id", "tick_time"))
-            _insert_ignore(s, Decision, batch.decisions, ("site_id", "zone_id", "tick_time"))
-            _insert_ignore(s, Transition, batch.transitions, ("site_id", "zone_id", "tick_time"))
+            for model, rows, keys in parts:
+                if self.engine.dialect.name == "postgresql" and len(rows) >= COPY_THRESHOLD_ROWS:
+                    _copy_insert_ignore(s, model, rows, keys)
+                else:
+                    _insert_ignore(s, model, rows, keys)
 
     def last_tick(self, site_id: int) -> Tick | None:
         with self.sessions() as s:

@@ -1,0 +1,191 @@
+"""Shared harness of the API tests (a real daemon on the simulated office, stepped tick by tick,
+served by a real uvicorn server on a free loopback port), plus the transport-level tests: body
+limit, malformed JSON, CORS closed by default, the error shape, no default credentials."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import httpx
+import pytest
+
+from service.settings import Settings
+from tests.conftest import EXAMPLE_SITE, short_site
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def iso_site(days: int = 2):
+    from service.site import load_site
+
+    site = load_site(EXAMPLE_SITE)
+    site = short_site(site, days=days)
+    return site.model_copy(update={"site": site.site.model_copy(update={"comfort_model": "iso"})})
+
+
+class Harness:
+    """A stepped daemon (no scheduler job: tests call ``tick()``), an HTTP server and tokens."""
+
+    def __init__(self, tmp: Path, *, ticks: int = 2, settings: dict | None = None, days: int = 2):
+        from service.auth import create_token
+        from service.daemon import Daemon
+
+        self.tmp = tmp
+        self.settings = Settings(data_dir=tmp, accelerated=False, **(settings or {}))
+        self.daemon = Daemon(self.settings, site=iso_site(days))
+        self.daemon.start()
+        try:  # stepped: the tests drive the ticks
+            self.daemon.scheduler.remove_job("tick")
+        except Exception:  # noqa: BLE001 - the first tick may have run already; fine
+            pass
+        while self.daemon.ticks_done < ticks:
+            assert self.tick(), self.daemon.last_error
+        self.tokens = {role: create_token(self.daemon.store, f"test-{role}", role)[0]
+                       for role in ("viewer", "operator", "admin")}
+        self.port = free_port()
+        self.base = f"http://127.0.0.1:{self.port}"
+        self._serve()
+
+    def _serve(self) -> None:
+        import uvicorn
+
+        from service.app import create_app
+
+        self.app = create_app(self.daemon)
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        deadline = time.time() + 30
+        while time.time() < deadline:
+            try:
+                if httpx.get(f"{self.base}/healthz", timeout=1).status_code == 200:
+                    return
+            except httpx.HTTPError:
+                time.sleep(0.05)
+        raise RuntimeError("the API server did not start")
+
+    def tick(self) -> bool:
+        return self.daemon.tick_once()
+
+    def client(self, role: str | None = None, token: str | None = None) -> httpx.Client:
+        headers = {}
+        tok = token if token is not None else (self.tokens[role] if role else None)
+        if tok:
+            headers["Authorization"] = f"Bearer {tok}"
+        return httpx.Client(base_url=self.base, headers=headers, timeout=30)
+
+    def close(self) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=10)
+        self.daemon.stop()
+
+
+@contextmanager
+def harness(tmp: Path, **kw):
+    h = Harness(tmp, **kw)
+    try:
+        yield h
+    finally:
+        h.close()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    with harness(tmp_path_factory.mktemp("api-server"), ticks=1) as h:
+        yield h
+
+
+# ------------------------------------------------------------------------------------ tests
+def test_no_default_credentials_and_error_shape(server):
+    with server.client() as c:
+        r = c.get("/api/v1/zones")
+        assert r.status_code == 401
+        assert r.headers["www-authenticate"].startswith("Bearer")
+        body = r.json()
+        assert set(body) == {"error"} and body["error"]["code"] == "unauthorized"
+        assert set(body["error"]) == {"code", "message", "details"}
+        for bad in ("nope", "rgl_x_y", "Basic abc", server.tokens["admin"] + "x"):
+            r = c.get("/api/v1/me", headers={"Authorization": f"Bearer {bad}"})
+            assert r.status_code == 401, bad
+        assert c.get("/api/v1/nothing-here").json()["error"]["code"] == "not_found"
+
+
+def test_malformed_json_is_400_and_validation_names_the_field(server):
+    with server.client("operator") as c:
+        r = c.post("/api/v1/overrides", content=b'{"zone_id": "core_bot", ', headers={"Content-Type": "application/json"})
+        assert r.status_code == 400 and r.json()["error"]["code"] == "malformed_json"
+        r = c.post("/api/v1/overrides", json={"zone_id": "core_bot", "reason": "x", "duration_minutes": 10,
+                                              "zone_temp_setpoint_c": "warm"})
+        assert r.status_code == 422
+        err = r.json()["error"]
+        assert err["code"] == "validation_error"
+        assert any(d["field"] == "body.zone_temp_setpoint_c" for d in err["details"])
+        r = c.post("/api/v1/overrides", json={"zone_id": "core_bot", "reason": "x", "duration_minutes": 10,
+                                              "zone_temp_setpoint_c": 22, "colour": "red"})
+        assert r.status_code == 422 and any(d["field"] == "body.colour" for d in r.json()["error"]["details"])
+
+
+def test_body_size_limit_is_413(server):
+    limit = server.settings.api_max_body_bytes
+    with server.client("admin") as c:
+        big = b'{"zone_id": "core_bot", "reason": "' + b"x" * (limit + 10) + b'"}'
+        r = c.post("/api/v1/overrides", content=big, headers={"Content-Type": "application/json"})
+        assert r.status_code == 413 and r.json()["error"]["code"] == "payload_too_large"
+
+        def chunks():  # no Content-Length: streamed, counted as it arrives
+            for _ in range(limit // 1000 + 2):
+                yield b" " * 1000
+
+        r = c.post("/api/v1/overrides", content=chunks(), headers={"Content-Type": "application/json"})
+        assert r.status_code == 413
+
+
+def test_cors_closed_by_default(server):
+    with server.client("viewer") as c:
+        r = c.get("/api/v1/zones", headers={"Origin": "http://evil.example"})
+        assert r.status_code == 200 and "access-control-allow-origin" not in r.headers
+        r = c.options("/api/v1/zones", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "GET"})
+        assert "access-control-allow-origin" not in r.headers
+
+
+def test_cors_open_only_for_configured_origins(tmp_path):
+    from service.api import mount  # noqa: F401 - the same mount path as the daemon's
+    from service.app import create_app
+    from fastapi.testclient import TestClient
+
+    class D:  # create_app needs only these attributes to mount
+        settings = Settings(data_dir=tmp_path, api_cors_origins=["http://console.example"])
+        store = None
+
+    app = create_app(D())
+    with TestClient(app) as c:
+        r = c.options("/api/v1/zones", headers={"Origin": "http://console.example", "Access-Control-Request-Method": "GET"})
+        assert r.headers.get("access-control-allow-origin") == "http://console.example"
+        r = c.options("/api/v1/zones", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "GET"})
+        assert r.headers.get("access-control-allow-origin") is None
+
+
+def test_tokens_are_stored_as_salted_hashes_only(server):
+    from sqlalchemy import select
+
+    from service.store.auth_models import ApiToken
+
+    with server.daemon.store.sessions() as s:
+        rows = list(s.scalars(select(ApiToken)))
+    assert {r.role for r in rows} >= {"viewer", "operator", "admin"}
+    for r in rows:
+        tok = server.tokens.get(r.role)
+        secret = tok.split("_", 2)[2]
+        for v in (r.hash_hex, r.salt_hex, r.key_id, r.name):
+            assert secret not in v and tok not in v
+        assert len(r.salt_hex) == 32 and r.hash_scheme.startswith("scrypt$")
+    assert len({r.salt_hex for r in rows}) == len(rows)
