@@ -83,9 +83,8 @@ Lockstep with a simulator: ``tick_ack_point`` (``bms-sim --lockstep``) is writte
 priority, at each read after the first, meaning "the last reading is consumed and its writes are
 done"; the simulator's next tick waits for it, so a slow tick never misses a simulated one.
 
-SIGTERM: in the main thread, over the default handler, the adapter installs a handler raising
-``SystemExit(143)``: uvicorn re-raises SIGTERM after its graceful shutdown, which with the default
-handler would kill the process before the daemon's ``finally: stop()`` relinquishes.
+SIGTERM: the daemon (service.daemon.serve) stops the loop and calls ``relinquish(None)`` then
+``close()``; ``close()`` also relinquishes every slot still held.
 
 Clock: with ``clock_point`` (a characterstring with an ISO date-time, e.g. the simulator's
 "simulated-time") ``SiteReading.timestamp`` is the device's clock, and ``read_zones`` waits up to
@@ -541,32 +540,6 @@ class BACnetAdapter:
         if self.points.heartbeat is not None:
             self._hb_thread = threading.Thread(target=self._heartbeat_loop, name="bacnet-heartbeat", daemon=True)
             self._hb_thread.start()
-        self._prev_sigterm: Any = None
-        self._install_sigterm()
-
-    def _install_sigterm(self) -> None:
-        """Make SIGTERM a clean exit (SystemExit 143) where it would kill the process outright.
-
-        uvicorn handles SIGTERM, shuts down, restores the previous handler and then re-raises the
-        signal; with the default handler that kills the process before the daemon's ``finally:
-        stop()`` can relinquish. With this handler the re-raised signal becomes ``SystemExit``, the
-        ``finally`` blocks run and every slot is relinquished. Only in the main thread, only over
-        the default handler, restored by :meth:`close`.
-        """
-        import signal
-
-        if threading.current_thread() is not threading.main_thread():
-            return
-        try:
-            if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
-                return
-
-            def _term(signum: int, frame: Any) -> None:
-                raise SystemExit(128 + signum)
-
-            self._prev_sigterm = signal.signal(signal.SIGTERM, _term)
-        except (ValueError, OSError):  # pragma: no cover - not a main interpreter thread
-            self._prev_sigterm = None
 
     # ------------------------------------------------------------------ helpers
     def _dev(self, key: str):
@@ -1001,13 +974,6 @@ class BACnetAdapter:
                 log.error("relinquish on close failed: %s", exc)
             self._closed = True
             self.client.close()
-        if self._prev_sigterm is not None and threading.current_thread() is threading.main_thread():
-            import signal
-
-            try:
-                signal.signal(signal.SIGTERM, self._prev_sigterm)
-            except (ValueError, OSError):  # pragma: no cover
-                pass
 
     def __enter__(self) -> "BACnetAdapter":
         return self

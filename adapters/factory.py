@@ -15,13 +15,20 @@ def with_adapter_options(site: SiteConfig, **options: Any) -> SiteConfig:
 
 
 def make_adapter(site: SiteConfig) -> BMSAdapter:
+    options = dict(site.adapter.options)
+    faults = options.pop("fault_injection", None)
+    if faults is not None:  # chaos drills only: wrap the real adapter
+        from adapters.faults import FaultInjectingAdapter, FaultInjection
+
+        inner = make_adapter(site.model_copy(update={"adapter": AdapterConfig(kind=site.adapter.kind, options=options)}))
+        return FaultInjectingAdapter(inner, FaultInjection.model_validate(faults))
     kind = site.adapter.kind
     if kind == "energyplus":
         from adapters.energyplus import EnergyPlusBuilding
 
         return EnergyPlusBuilding(site)
     if kind == "bacnet":
-        from adapters.bacnet import BACnetAdapter  # type: ignore[import-not-found]
+        from adapters.bacnet import BACnetAdapter
 
         return BACnetAdapter(site)
     raise ValueError(f"unknown adapter kind {kind!r}")

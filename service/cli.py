@@ -22,18 +22,6 @@ app.add_typer(db_app, name="db")
 console = Console(stderr=True)
 
 
-def _mount_optional(module: str, name: str, help_: str) -> None:
-    """Sub-apps other parts of the project provide."""
-    try:
-        mod = __import__(module, fromlist=["app"])
-    except ImportError:  # pragma: no cover - only while a part is missing
-        return
-    if hasattr(mod, "app"):
-        app.add_typer(mod.app, name=name, help=help_)
-    if hasattr(mod, "register"):
-        mod.register(app)
-
-
 def _settings(site_file: Optional[Path]) -> Settings:
     s = Settings()
     if site_file is not None:
@@ -173,9 +161,18 @@ def db_upgrade() -> None:
     console.print(f"schema at head on {s.database_url.split('@')[-1]}")
 
 
-_mount_optional("service.cli_comfort", "comfort", "Comfort model: train and evaluate.")
-_mount_optional("service.cli_train", "train-policy", "Offline RL training.")
-_mount_optional("service.cli_dataset", "dataset", "Offline datasets from the simulated building.")
+def _mount() -> None:
+    """The commands other parts of the project provide."""
+    from service import cli_bacnet, cli_comfort, cli_dataset, cli_token, cli_train
+
+    app.add_typer(cli_comfort.app, name="comfort", help="Comfort model: train and evaluate.")
+    app.add_typer(cli_dataset.app, name="dataset", help="Offline datasets from the simulated building.")
+    app.command("train", help="Train an offline-RL policy bundle.")(cli_train.train)
+    cli_bacnet.register(app)  # bms-sim, bacnet discover
+    cli_token.register(app)  # token create / list / revoke
+
+
+_mount()
 
 
 if __name__ == "__main__":  # pragma: no cover

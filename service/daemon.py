@@ -8,11 +8,13 @@ runs anyway.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
 import time
 from datetime import datetime, timedelta
 
+import uvicorn
 from apscheduler.schedulers.background import BackgroundScheduler
 
 from adapters.base import AdapterError, SimulationFinished
@@ -223,9 +225,19 @@ class Daemon:
         }
 
 
-def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = True, exit_when_done: bool = False) -> None:
-    import uvicorn
+class _Server(uvicorn.Server):
+    """uvicorn's server, except that a SIGTERM/SIGINT it handled is not raised again afterwards:
+    uvicorn re-raises it once shut down, which with the default handler kills the process before
+    ``serve`` can stop the daemon and relinquish the BMS points."""
 
+    @contextlib.contextmanager
+    def capture_signals(self):
+        with super().capture_signals():
+            yield
+            self._captured_signals.clear()
+
+
+def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = True, exit_when_done: bool = False) -> None:
     from service.app import create_app
 
     daemon = Daemon(settings, max_ticks=max_ticks)
@@ -239,7 +251,7 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
     signal.signal(signal.SIGHUP, lambda *_: daemon.reload_site())
     app = create_app(daemon)
     config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="info")
-    server = uvicorn.Server(config)
+    server = _Server(config)
     if exit_when_done:
         def _watch() -> None:
             daemon.finished.wait()

@@ -157,17 +157,39 @@ def test_cors_closed_by_default(server):
         assert "access-control-allow-origin" not in r.headers
 
 
+@contextmanager
+def serve_app(app):
+    import uvicorn
+
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    t = threading.Thread(target=server.run, daemon=True)
+    t.start()
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.time() + 20
+    while time.time() < deadline:
+        try:
+            httpx.get(f"{base}/healthz", timeout=1)
+            break
+        except httpx.HTTPError:
+            time.sleep(0.05)
+    try:
+        with httpx.Client(base_url=base, timeout=10) as c:
+            yield c
+    finally:
+        server.should_exit = True
+        t.join(timeout=10)
+
+
 def test_cors_open_only_for_configured_origins(tmp_path):
-    from service.api import mount  # noqa: F401 - the same mount path as the daemon's
     from service.app import create_app
-    from fastapi.testclient import TestClient
 
     class D:  # create_app needs only these attributes to mount
         settings = Settings(data_dir=tmp_path, api_cors_origins=["http://console.example"])
         store = None
 
     app = create_app(D())
-    with TestClient(app) as c:
+    with serve_app(app) as c:
         r = c.options("/api/v1/zones", headers={"Origin": "http://console.example", "Access-Control-Request-Method": "GET"})
         assert r.headers.get("access-control-allow-origin") == "http://console.example"
         r = c.options("/api/v1/zones", headers={"Origin": "http://evil.example", "Access-Control-Request-Method": "GET"})
@@ -189,3 +211,41 @@ def test_tokens_are_stored_as_salted_hashes_only(server):
             assert secret not in v and tok not in v
         assert len(r.salt_hex) == 32 and r.hash_scheme.startswith("scrypt$")
     assert len({r.salt_hex for r in rows}) == len(rows)
+
+
+def test_token_cli_prints_once_and_stores_only_a_hash(tmp_path, monkeypatch):
+    import typer
+    from typer.testing import CliRunner
+
+    from service.auth import TokenVerifier
+    from service.cli_token import register
+    from service.store.db import Store
+
+    monkeypatch.setenv("REGULA_DATA_DIR", str(tmp_path))
+    monkeypatch.delenv("REGULA_DATABASE_URL", raising=False)
+    app = typer.Typer()
+
+    @app.callback()
+    def _main() -> None:
+        pass
+
+    register(app)
+    runner = CliRunner()
+    r = runner.invoke(app, ["token", "create", "--role", "operator", "--name", "night-shift"])
+    assert r.exit_code == 0, r.output
+    token = r.stdout.strip().splitlines()[0]
+    assert token.startswith("rgl_")
+    assert runner.invoke(app, ["token", "create", "--role", "operator", "--name", "night-shift"]).exit_code == 2
+    assert runner.invoke(app, ["token", "create", "--role", "root", "--name", "x"]).exit_code == 2
+    listed = runner.invoke(app, ["token", "list"])
+    assert "night-shift" in listed.stdout and token.split("_", 2)[2] not in listed.stdout
+    store = Store(Settings(data_dir=tmp_path).database_url)
+    try:
+        who = TokenVerifier(store).verify(token)
+        assert who is not None and who.role == "operator" and who.actor == "token:night-shift"
+        assert runner.invoke(app, ["token", "revoke", "--name", "night-shift"]).exit_code == 0
+        assert TokenVerifier(store).verify(token) is None
+        raw = (tmp_path / "regula.db").read_bytes()
+        assert token.split("_", 2)[2].encode() not in raw
+    finally:
+        store.close()

@@ -15,7 +15,7 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import insert, select, update
+from sqlalchemy import bindparam, insert, select, update
 
 from adapters.base import ZoneCommand
 from policies.guard import default_command
@@ -400,19 +400,27 @@ def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
                 cancelled_at=None)
 
 
+_T = Override.__table__
+# Built once: a statement object memoizes its cache key, so the hot path skips SQL compilation.
+_SEL_OLDER = (select(_T).where(_T.c.site_id == bindparam("p_site"), _T.c.zone_id == bindparam("p_zone"),
+                               _T.c.cancelled_at.is_(None), _T.c.expires_at > bindparam("p_now"))
+              .order_by(_T.c.id))
+_INSERT = insert(_T).returning(_T.c.id)
+_SUPERSEDE = (update(_T).where(_T.c.id.in_(bindparam("p_ids", expanding=True)))
+              .values(cancelled_at=bindparam("p_cancelled")))
+_AUDIT = insert(AuditRecord.__table__)
+
+
 def _insert_overrides(conn, items: list[dict]) -> list[tuple[SimpleNamespace, list]]:
     """Insert overrides in order, each superseding the zone's older active ones (audited)."""
-    t = Override.__table__
     out = []
     audits = []
     for values in items:
         now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
-        older = conn.execute(select(t).where(t.c.site_id == values["site_id"], t.c.zone_id == values["zone_id"],
-                                             t.c.cancelled_at.is_(None), t.c.expires_at > now)
-                             .order_by(t.c.id)).all()
-        row = SimpleNamespace(id=conn.execute(insert(t).values(**values).returning(t.c.id)).scalar_one(), **values)
+        older = conn.execute(_SEL_OLDER, {"p_site": values["site_id"], "p_zone": values["zone_id"], "p_now": now}).all()
+        row = SimpleNamespace(id=conn.execute(_INSERT, values).scalar_one(), **values)
         if older:
-            conn.execute(update(t).where(t.c.id.in_([o.id for o in older])).values(cancelled_at=now))
+            conn.execute(_SUPERSEDE, {"p_ids": [o.id for o in older], "p_cancelled": now})
             for o in older:
                 before = _audit_view(o, now)
                 after = {**before, "cancelled_at": now.isoformat(), "status": "cancelled", "superseded_by": row.id}
@@ -421,7 +429,7 @@ def _insert_overrides(conn, items: list[dict]) -> list[tuple[SimpleNamespace, li
         audits.append(dict(at=wall, actor=actor, action="override.create", target=f"override:{row.id}",
                            before=None, after=_audit_view(row, now)))
         out.append((row, older))
-    conn.execute(insert(AuditRecord.__table__), audits)
+    conn.execute(_AUDIT, audits)
     return out
 
 
