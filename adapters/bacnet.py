@@ -110,7 +110,8 @@ from zoneinfo import ZoneInfo
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from adapters.base import AdapterError, SimulationFinished, SiteReading, WriteResult, ZoneCommand, ZoneReading
+from adapters.base import (AdapterError, SimulationFinished, SiteReading, WriteResult, ZoneCommand, ZoneReading,
+                           parse_options)
 from adapters.bacnet_client import BACnetClient, ObjRef, Result, parse_object_id, priority_slots
 
 log = logging.getLogger(__name__)
@@ -289,16 +290,7 @@ class BACnetOptions(_Strict):
 
     @classmethod
     def parse(cls, options: dict[str, Any] | None) -> "BACnetOptions":
-        try:
-            return cls.model_validate(options or {})
-        except ValidationError as err:
-            lines = [f"adapter.options (bacnet): {err.error_count()} error(s)"]
-            for e in err.errors():
-                loc = ".".join(str(p) for p in e["loc"]) or "(options)"
-                got = e.get("input")
-                got_s = "" if isinstance(got, dict) else f" (got {got!r})"
-                lines.append(f"  adapter.options.{loc}: {e['msg']}{got_s}")
-            raise ValueError("\n".join(lines)) from None
+        return parse_options(cls, "bacnet", options)
 
 
 # --------------------------------------------------------------------------------------------

@@ -9,7 +9,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Protocol, Sequence, runtime_checkable
+from typing import Any, Protocol, Sequence, TypeVar, runtime_checkable
+
+from pydantic import BaseModel, ValidationError
+
+OptionsT = TypeVar("OptionsT", bound=BaseModel)
+
+
+def parse_options(model: type[OptionsT], kind: str, options: dict[str, Any] | None) -> OptionsT:
+    """Validate an adapter's ``adapter.options``; errors become one ValueError naming each field."""
+    try:
+        return model.model_validate(options or {})
+    except ValidationError as err:
+        lines = [f"adapter.options ({kind}): {err.error_count()} error(s)"]
+        for e in err.errors():
+            loc = ".".join(str(p) for p in e["loc"]) or "(options)"
+            got = e.get("input")
+            got_s = "" if isinstance(got, dict) else f" (got {got!r})"
+            lines.append(f"  adapter.options.{loc}: {e['msg']}{got_s}")
+        raise ValueError("\n".join(lines)) from None
 
 
 class AdapterError(RuntimeError):

@@ -171,6 +171,12 @@ class EnergyPlusOptions(BaseModel):
     # model as fixed values, then the run uses ``weather``: the building stays the same and only
     # the weather changes (an honest "unseen weather" test).
     sizing_weather: str | None = Field(default=None, min_length=1)
+    # EnergyPlus takes the VAV minimum in force at the start of the run period's environment as a
+    # floor for the whole run: a "<zone> MinFlowFrac" command *below* it (0.3) is reported by the
+    # schedule but the terminal keeps 0.3 (raising it works). True primes the floor: the first
+    # warmup timesteps of the run period run with the minimum actuated to 0 (night, fans off),
+    # then the actuator is released, so every later command down to 0 takes effect.
+    prime_vav_minimum: bool = False
 
     @field_validator("timesteps_per_hour")
     @classmethod
@@ -757,8 +763,29 @@ class _Simulation:
         self._put(_Done(f"error in the EnergyPlus callback: {type(exc).__name__}: {exc}"))
         self._api.runtime.stop_simulation(st)
 
+    _PRIME_STEPS = 3
+
+    def _prime(self, st: Any) -> None:
+        """``prime_vav_minimum``: the run period's first warmup timesteps at VAV minimum 0."""
+        ex = self._api.exchange
+        if not ex.api_data_fully_ready(st) or not ex.warmup_flag(st) or ex.kind_of_sim(st) != 3:
+            return
+        if not hasattr(self, "_prime_h"):
+            self._prime_h = [ex.get_actuator_handle(st, "Schedule:Constant", "Schedule Value", zm.min_flow_schedule)
+                             for zm in self.zone_maps.values()]
+            self._prime_n = 0
+        self._prime_n += 1
+        for h in self._prime_h:
+            if h >= 0:
+                if self._prime_n <= self._PRIME_STEPS:
+                    ex.set_actuator_value(st, h, 0.0)
+                elif self._prime_n == self._PRIME_STEPS + 1:
+                    ex.reset_actuator(st, h)
+
     def _on_begin(self, st: Any) -> None:
         try:
+            if self.opts.prime_vav_minimum and not self._started and not self._closing.is_set():
+                self._prime(st)
             if not self._active(st):
                 return
             if not self._started:
@@ -836,7 +863,8 @@ class _Simulation:
                 "htg": ex.get_actuator_handle(st, "Zone Temperature Control", "Heating Setpoint", zm.zone),
                 "clg": ex.get_actuator_handle(st, "Zone Temperature Control", "Cooling Setpoint", zm.zone),
                 "min_frac": ex.get_actuator_handle(
-                    st, "Schedule:Constant", "Schedule Value", zm.min_flow_schedule
+                    st, "Schedule:Constant", "Schedule Value",
+                    zm.min_flow_schedule,
                 ),
             }
             for what, h in acts.items():

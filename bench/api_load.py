@@ -164,13 +164,14 @@ def _r(x: float | None) -> float | None:
     return None if x is None else round(x, 2)
 
 
-def cpu_seconds(pid: int | None) -> float | None:
-    """utime + stime of a local process (Linux /proc), to report server CPU per request."""
+def cpu_seconds(pid: int | None) -> tuple[float, float] | None:
+    """(user, system) CPU seconds of a local process (Linux /proc), for server CPU per request."""
     if pid is None:
         return None
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+        tck = os.sysconf("SC_CLK_TCK")
+        return int(fields[11]) / tck, int(fields[12]) / tck
     except (OSError, IndexError, ValueError):
         return None
 
@@ -206,8 +207,11 @@ async def run(base: str, token: str, rate: float, duration: float, max_in_flight
                 c0 = cpu_seconds(server_pid)
                 out[name] = await phase(pool, name, fn, rate, duration, max_in_flight)
                 c1 = cpu_seconds(server_pid)
-                if c0 is not None and c1 is not None and out[name]["completed"]:
-                    out[name]["server_cpu_ms_per_request"] = round((c1 - c0) * 1000 / out[name]["completed"], 3)
+                n = out[name]["completed"]
+                if c0 is not None and c1 is not None and n:
+                    user, sys_ = (c1[0] - c0[0]) * 1000 / n, (c1[1] - c0[1]) * 1000 / n
+                    out[name]["server_cpu_ms_per_request"] = round(user + sys_, 3)
+                    out[name]["server_cpu_ms_per_request_user_sys"] = [round(user, 3), round(sys_, 3)]
         finally:
             await pool.close()
         # leave the building as it was: cancel what the bench created

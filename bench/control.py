@@ -39,8 +39,9 @@ EVAL_WEATHER = "USA_IL_University.of.Illinois-Willard.AP.725315_TMY3.epw"
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
 ALGOS = ("bc", "bcq", "bcm", "td3bc", "rubicon")
 RULES = ("native", "rbc", "rbc_min_airflow")
-# Both fortnights start on a Monday of the simulation year (2017).
-SEASONS = {"summer": (7, 10), "winter": (1, 16)}
+# Both fortnights start on a Monday of the simulation year (2017) and hold none of the model's
+# holidays (RunPeriodControl:SpecialDays: MLK day is Jan 16, Independence Day Jul 4).
+SEASONS = {"summer": (7, 10), "winter": (1, 23)}
 KPI_KEYS = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "tdis_cold_kh_per_zone",
             "tdis_warm_kh_per_zone", "comfort_violation_pct", "safe_airflow_violations", "fallback_share",
             "fallbacks_by_reason", "decisions_by_source", "mean_reward", "ticks", "wall_s")
@@ -61,9 +62,14 @@ def bench_site(args):
     """The shipped site with the benchmark's reward weights (used for generation and evaluation)."""
     from service.site import RewardConfig, load_site
 
+    from adapters.factory import with_adapter_options
+
     site = load_site(args.site)
     reward = RewardConfig(**{**site.reward.model_dump(), "alpha": args.alpha, "beta_per_kw": args.beta,
                              "delta_per_cfm": args.delta, "comfort_term": args.comfort_term})
+    # prime_vav_minimum: without it EnergyPlus keeps the model's 0.3 VAV minimum as a floor and a
+    # lower airflow command has no effect (EnergyPlusOptions.prime_vav_minimum).
+    site = with_adapter_options(site, prime_vav_minimum=not args.no_prime)
     return site.model_copy(update={"reward": reward})
 
 
@@ -88,7 +94,8 @@ def generate_dataset(args, site, work: Path) -> tuple[Path, dict]:
     from service.store.db import Store
 
     spec = {"controller": "native", "days": args.train_days, "noise": args.noise, "seed": args.seed,
-            "weather": TRAIN_WEATHER, "reward": site.reward.model_dump(), "start": [1, 1], "v": 1}
+            "weather": TRAIN_WEATHER, "reward": site.reward.model_dump(), "start": [1, 1],
+            "adapter": site.adapter.options, "v": 1}
     d = work / "data"
     d.mkdir(parents=True, exist_ok=True)
     out = d / f"native-{_key(spec)}.npz"
@@ -166,14 +173,14 @@ def train_all(args, data: Path, work: Path) -> dict[str, dict]:
     out: dict[str, dict] = {}
     for algo in args.algos:
         key = _key({"algo": algo, "steps": args.steps, "seed": args.seed, "data": digest,
-                    "ood": args.ood_percentile, "v": 1})
+                    "ood": args.ood_percentile, "ood_vae_steps": args.ood_vae_steps, "v": 1})
         bdir = work / "bundles" / f"{algo}-{key}"
         info_path = bdir.with_suffix(".json")
         if not (info_path.is_file() and bdir.is_dir()):
             shutil.rmtree(bdir, ignore_errors=True)
             t0 = time.perf_counter()
             train_mod.train(algo, data, steps=args.steps, seed=args.seed, out_dir=bdir,
-                            eval_every=max(args.steps, 1), progress=True)
+                            eval_every=max(args.steps, 1), progress=True, ood_vae_steps=args.ood_vae_steps)
             wall = time.perf_counter() - t0
             b = load_bundle(bdir)  # verifies the checksum; the loop loads it the same way
             man = json.loads((bdir / "manifest.json").read_text()) if (bdir / "manifest.json").is_file() else {}
@@ -209,8 +216,8 @@ def evaluate(args, site, bundles: dict[str, dict], work: Path) -> dict[str, dict
         overall = prog.add_task("closed loops", total=len(jobs))
         for season, ctl, spec in jobs:
             m, d = SEASONS[season]
-            key = _key({"spec": spec, "season": season, "days": args.days, "weather": args.eval_weather,
-                        "reward": site.reward.model_dump(), "v": 1})
+            key = _key({"spec": spec, "season": season, "start": [m, d], "days": args.days, "weather": args.eval_weather,
+                        "reward": site.reward.model_dump(), "adapter": site.adapter.options, "v": 1})
             path = runs / f"{season}-{ctl}-{key}.json"
             if not path.is_file():
                 task = prog.add_task(f"{season} {ctl}", total=int(args.days * ticks_per_day(site)))
@@ -266,7 +273,15 @@ def summarize(results: dict[str, dict[str, dict]], args) -> dict:
                             "dominates_all_rules": all(r["pareto_dominates"].get(b, False) for b in RULES)}
             checks[name]["met"] = all(checks[name].values())
         targets[c] = checks
-    return {"per_season": {s: results[s] for s in seasons}, "both_seasons": total, "targets": targets}
+    diagnostics = {}
+    for name, tab in tables.items():
+        if "rbc" in tab and "rbc_min_airflow" in tab:
+            # The two rules differ only in the VAV minimum they write: identical energy means the
+            # simulated building did not act on the airflow command.
+            diagnostics[f"{name}_rbc_min_airflow_energy_equals_rbc"] = (
+                abs(tab["rbc"]["energy_kwh"] - tab["rbc_min_airflow"]["energy_kwh"]) < 1e-6)
+    return {"per_season": {s: results[s] for s in seasons}, "both_seasons": total, "targets": targets,
+            "diagnostics": diagnostics}
 
 
 # ---------------------------------------------------------------------------- plots
@@ -345,11 +360,15 @@ def parse_args(argv=None):
     ap.add_argument("--episode-ends", choices=("none", "comfort"), default="none",
                     help="none: continuing task (terminals off); comfort: the export's comfort terminals")
     ap.add_argument("--ood-percentile", type=float, default=99.0, help="OOD threshold percentile of training scores")
+    ap.add_argument("--ood-vae-steps", type=int, default=None,
+                    help="TD3+BC / RUBICON: steps of the (s, a) VAE of the OOD scorer (default: train's)")
     ap.add_argument("--algos", default=",".join(ALGOS))
     ap.add_argument("--controllers", default=None, help="comma list (default: the rules and every algo)")
     ap.add_argument("--seasons", default="summer,winter")
     ap.add_argument("--eval-weather", default=EVAL_WEATHER)
     ap.add_argument("--site", type=Path, default=SITE_FILE)
+    ap.add_argument("--no-prime", action="store_true",
+                    help="do not prime the VAV-minimum floor (airflow commands below 0.3 then do nothing)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads")
     ap.add_argument("--workdir", type=Path, default=None, help="cache (default out/bench-control[-quick])")
     ap.add_argument("--png", type=Path, default=None, help="PNG prefix (default <workdir>/control)")
@@ -392,7 +411,7 @@ def main(argv=None) -> dict:
                      "seed": args.seed, "noise": args.noise, "reward": site.reward.model_dump(),
                      "episode_ends": args.episode_ends, "ood_percentile": args.ood_percentile,
                      "train_weather": TRAIN_WEATHER, "eval_weather": args.eval_weather,
-                     "sizing_weather": TRAIN_WEATHER,
+                     "sizing_weather": TRAIN_WEATHER, "prime_vav_minimum": not args.no_prime,
                      "seasons": {s: f"2017-{SEASONS[s][0]:02d}-{SEASONS[s][1]:02d} + {args.days:g} d" for s in args.seasons},
                      "torch_threads": args.threads},
         "dataset": {**meta, "training_arrays": tstats, "summary": dataset_summary(raw)},

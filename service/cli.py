@@ -163,11 +163,14 @@ def db_upgrade() -> None:
 
 def _mount() -> None:
     """The commands other parts of the project provide."""
-    from service import cli_bacnet, cli_comfort, cli_dataset, cli_token, cli_train
+    from service import cli_bacnet, cli_comfort, cli_dataset, cli_retrain, cli_token, cli_train
 
     app.add_typer(cli_comfort.app, name="comfort", help="Comfort model: train and evaluate.")
     app.add_typer(cli_dataset.app, name="dataset", help="Offline datasets from the simulated building.")
     app.command("train", help="Train an offline-RL policy bundle.")(cli_train.train)
+    app.command("retrain", help="The nightly retrain, now: export, train, gate, promote or reject.")(cli_retrain.retrain)
+    app.add_typer(cli_retrain.shadow_app, name="shadow")
+    app.add_typer(cli_retrain.model_app, name="model")
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
 

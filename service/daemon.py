@@ -23,6 +23,7 @@ from service.loop import ControlLoop
 from service.metrics import Metrics
 from service.modes import MODES, ModeStore
 from service.registry import PolicyRegistry
+from service.shadow import ShadowBoard
 from service.settings import Settings
 from service.site import SiteConfig, SiteFileError, load_site
 from service.persist import SpoolPersister
@@ -44,10 +45,13 @@ class Daemon:
         self.adapter = None
         self.registry: PolicyRegistry | None = None
         self.modes: ModeStore | None = None
+        self.shadows: ShadowBoard | None = None
         self.scheduler: BackgroundScheduler | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._tick_lock = threading.Lock()
+        self._retrain_lock = threading.Lock()
+        self.last_retrain: dict | None = None
         self.finished = threading.Event()
         self.ticks_done = 0
         self.last_tick_ok_at: float | None = None
@@ -74,21 +78,49 @@ class Daemon:
         self.adapter = make_adapter(self.site)
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
                                 controller="auto", metrics=self.metrics, modes=self._modes_for_tick,
-                                policy_snapshot=self._policy_snapshot, persister=self.persister)
+                                policy_snapshot=self._policy_snapshot, persister=self.persister,
+                                shadow_snapshot=self._shadow_snapshot)
         if self.site_id is not None:
             self.persister.drain()  # a previous process's unconfirmed ticks land first
             self._resume()
         if not schedule:
             return  # the caller drives tick_once() (tests, tools)
+        self.scheduler = BackgroundScheduler(timezone=self.site.site.timezone)
         if self.settings.accelerated:
             self._worker = threading.Thread(target=self._run_accelerated, name="regula-ticks", daemon=True)
             self._worker.start()
         else:
-            self.scheduler = BackgroundScheduler(timezone=self.site.site.timezone)
             self.scheduler.add_job(self.tick_once, "interval", minutes=self.site.site.tick_minutes,
                                    next_run_time=datetime.now(self.scheduler.timezone) + timedelta(seconds=1),
                                    max_instances=1, coalesce=True, id="tick", misfire_grace_time=None)
-            self.scheduler.start()
+        if self.settings.retrain_enabled:
+            # Its own scheduler thread; the training itself runs in a child process.
+            self.scheduler.add_job(self.nightly_retrain, "cron", hour=self.settings.retrain_hour,
+                                   minute=self.settings.retrain_minute, max_instances=1, coalesce=True, id="retrain")
+        self.scheduler.start()
+
+    def nightly_retrain(self, groups: list[str] | None = None) -> dict:
+        """Retrain every zone group; never raises (a failure leaves the incumbents serving)."""
+        from service.retrain import RetrainConfig, retrain_site
+
+        t0 = time.perf_counter()
+        if not self._retrain_lock.acquire(blocking=False):
+            return {"outcome": "skipped", "reason": "a retrain is already running"}
+        try:
+            site_id = self.resolve_site_id()
+            cfg = RetrainConfig(algorithm=self.settings.retrain_algorithm, steps=self.settings.retrain_steps,
+                                time_budget_s=self.settings.retrain_time_budget_s,
+                                memory_limit_mb=self.settings.retrain_memory_mb)
+            report = retrain_site(self.store, self.site, site_id, self.registry, cfg, self.settings.model_dir,
+                                  groups=groups, comfort=self.loop.comfort if self.loop else None)
+        except Exception as exc:  # noqa: BLE001
+            log.exception("nightly retrain failed")
+            report = {"outcome": "failed", "error": f"{type(exc).__name__}: {exc}"}
+        finally:
+            self._retrain_lock.release()
+        self.metrics.observe_retrain(report["outcome"], time.perf_counter() - t0)
+        self.last_retrain = report
+        return report
 
     def resolve_site_id(self) -> int:
         """The site's row in the store, creating the schema and row on first contact."""
@@ -99,6 +131,7 @@ class Daemon:
             self.site_id = self.store.ensure_site(self.site, controller="auto")
             self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
             self.modes = ModeStore(self.store, self.site_id)
+            self.shadows = ShadowBoard(self.store, self.site_id)
             if self.loop is not None:
                 self.loop.site_id = self.site_id
         return self.site_id
@@ -114,6 +147,9 @@ class Daemon:
             n = self.loop.restore_pending()
             if n:
                 log.warning("resuming: restored the pending step of %d zones", n)
+
+    def _shadow_snapshot(self, ts):
+        return self.shadows.snapshot(ts) if self.shadows is not None else []
 
     def _policy_snapshot(self):
         if self.registry is None:
@@ -250,7 +286,7 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
 
     signal.signal(signal.SIGHUP, lambda *_: daemon.reload_site())
     app = create_app(daemon)
-    config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="info")
+    config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning", access_log=False)
     server = _Server(config)
     if exit_when_done:
         def _watch() -> None:

@@ -128,6 +128,7 @@ class ControlLoop:
         metrics: Metrics | None = None,
         iso_comfort: ComfortModel | None = None,
         behaviour: "BehaviourNoise | None" = None,
+        shadow_snapshot: Callable[[datetime], list] | None = None,
     ):
         if controller not in ("auto", "rbc", "rbc_min_airflow", "native", "policy"):
             raise ValueError(f"unknown controller {controller!r}")
@@ -151,6 +152,8 @@ class ControlLoop:
         self.power = power_model or PowerModel()
         # Behaviour variability for dataset generation (service.behaviour); None in service.
         self.behaviour = behaviour
+        # Candidates deciding in shadow: logged beside the live decisions, never written.
+        self.shadow_snapshot = shadow_snapshot
         self.metrics = metrics or Metrics()
         # Where the rows go: the spool then the store (daemon), or straight to the store.
         self.persister = persister or (DirectPersister(store, self.metrics) if store is not None else None)
@@ -330,6 +333,7 @@ class ControlLoop:
         if persist:
             batch = self._batch(reading, started_at, states, reasons, col, comfort_index, iso_pmv, power_w,
                                 outcomes, transitions, valid)
+            batch.shadow_decisions = self._shadow(ts, states, valid, outcomes)
             self.persister.begin(batch)
         self._lap("spool")
 
@@ -531,6 +535,38 @@ class ControlLoop:
             for c, k in counts.items():
                 self.metrics.guard_clamps.labels(c).inc(k)
         return outcomes  # type: ignore[return-value]
+
+    def _shadow(self, ts: datetime, states: np.ndarray, valid: np.ndarray, outcomes: list[ZoneOutcome]) -> list[dict]:
+        """What each shadow candidate would decide for the valid zones of its group: through the
+        guard's bounds (no state change), logged only - this never reaches the adapter."""
+        if self.shadow_snapshot is None:
+            return []
+        rows: list[dict] = []
+        for model_id, group, policy in self.shadow_snapshot(ts):
+            idx = [i for i in np.flatnonzero(valid) if group is None or self.zones[self.zone_ids[i]].group == group]
+            if not idx:
+                continue
+            try:
+                a_unit, score = policy.act(states[idx])
+            except Exception:  # noqa: BLE001 - a broken shadow never disturbs control
+                log.exception("shadow model %s failed", model_id)
+                continue
+            raw = _denorm(a_unit, self._maxflow[idx])
+            ids = [self.zone_ids[i] for i in idx]
+            safe, clamps = self.guard.check_many(ids, raw, rate_limit=False, commit=False)
+            for k, i in enumerate(idx):
+                live = outcomes[i].command
+                rows.append(dict(
+                    site_id=self.site_id, zone_id=ids[k], tick_time=ts, model_id=model_id,
+                    temp_setpoint_c=float(safe[k, 0]), deadband_c=float(safe[k, 1]), airflow_setpoint_cfm=float(safe[k, 2]),
+                    ood_score=float(score[k]) if np.isfinite(score[k]) else None,
+                    would_fall_back=bool(not np.isfinite(score[k]) or score[k] > policy.ood_threshold),
+                    clamps=list(clamps[k]), live_source=outcomes[i].source,
+                    live_temp_setpoint_c=live.zone_temp_setpoint_c if live else None,
+                    live_deadband_c=live.deadband_c if live else None,
+                    live_airflow_setpoint_cfm=live.supply_airflow_setpoint_cfm if live else None,
+                ))
+        return rows
 
     def _relinquish_failing(self, valid: np.ndarray, reasons: list[str | None]) -> None:
         """After N failed ticks in a row a zone goes back to the BMS's own control."""

@@ -43,7 +43,7 @@ TICK_OUTCOMES = ("ok", "degraded", "all_degraded", "read_failed", "failed")
 DECISION_SOURCES = ("policy", "rbc", "override", "hold", "relinquish", "native")
 BMS_OPERATIONS = ("read", "write", "relinquish")
 FALLBACK_REASONS = ("policy_error", "non_finite_action", "out_of_distribution")
-RETRAIN_OUTCOMES = ("promoted", "rejected", "failed")
+RETRAIN_OUTCOMES = ("promoted", "rejected", "failed", "skipped")
 ENERGY_CARRIERS = ("electricity", "natural_gas")
 # The Spool's default size limit; the persister sets the configured one on spool_max_bytes.
 DEFAULT_SPOOL_MAX_BYTES = 512 * 1024 * 1024

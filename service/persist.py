@@ -81,7 +81,7 @@ class SpoolPersister:
 
     def _write(self, batch: TickBatch) -> None:
         sid = self.site_id()
-        for rows in (batch.observations, batch.decisions, batch.transitions):
+        for rows in (batch.observations, batch.decisions, batch.transitions, batch.shadow_decisions):
             for r in rows:
                 r["site_id"] = sid
         batch.tick["site_id"] = sid

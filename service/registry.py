@@ -122,23 +122,28 @@ class PolicyRegistry:
         with self.store.sessions.begin() as s:
             rec = ModelRecord(site_id=self.site_id, kind="policy", algorithm=bundle.algorithm, version=bundle.version,
                               path=str(path), sha256=bundle_digest(path), zone_group=zone_group, status="registered",
-                              metrics=metrics or bundle.manifest.get("training_metrics", {}), created_at=now)
+                              metrics=metrics or bundle.manifest.get("training", {}).get("final_metrics", {}), created_at=now)
             s.add(rec)
             s.flush()
             audit(s, actor, "model.register", f"model:{rec.id}", None, _summary(rec), now)
         return rec
 
-    def promote(self, model_id: int, *, actor: str, zone_group: str | None = None) -> ModelRecord:
-        """Make ``model_id`` the group's policy; the previous one becomes retired (rollback target)."""
+    def verified(self, model_id: int) -> tuple[str, Any]:
+        """(path, loaded bundle) of a registered policy model; RegistryError if it is unknown or
+        fails verification now."""
         with self.store.sessions() as s:
             rec = s.get(ModelRecord, model_id)
             if rec is None or rec.site_id != self.site_id or rec.kind != "policy":
                 raise RegistryError(f"no policy model {model_id}")
             path = rec.path
         try:
-            bundle = self.loader(path)
+            return path, self.loader(path)
         except Exception as exc:  # noqa: BLE001
             raise RegistryError(f"model {model_id} fails verification: {exc}") from None
+
+    def promote(self, model_id: int, *, actor: str, zone_group: str | None = None) -> ModelRecord:
+        """Make ``model_id`` the group's policy; the previous one becomes retired (rollback target)."""
+        path, bundle = self.verified(model_id)
         now = datetime.utcnow()
         with self.store.sessions.begin() as s:
             rec = s.get(ModelRecord, model_id)

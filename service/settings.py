@@ -26,6 +26,14 @@ class Settings(BaseSettings):
     # Torch intra-op threads in the daemon: 1 keeps inference latency steady beside other work.
     torch_threads: int = Field(default=1, ge=1, le=64)
     log_level: str = "INFO"
+    # Nightly retrain (site time), gated promotion.
+    retrain_enabled: bool = True
+    retrain_hour: int = Field(default=2, ge=0, le=23)
+    retrain_minute: int = Field(default=0, ge=0, le=59)
+    retrain_algorithm: str = Field(default="bcm", pattern="^(bcm|rubicon|bcq|td3bc|bc)$")
+    retrain_steps: int = Field(default=20_000, ge=1)
+    retrain_time_budget_s: float = Field(default=3600.0, gt=0)
+    retrain_memory_mb: int = Field(default=8192, ge=256)
     # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
     spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
     # Operator API (service/api): longest override accepted, allowed CORS origins (none by

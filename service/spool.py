@@ -99,7 +99,8 @@ class Spool:
                 if rec["k"] == "batch":
                     raw = rec["b"]
                     b = TickBatch(tick=_revive_rows([raw["tick"]])[0], observations=_revive_rows(raw["observations"]),
-                                  decisions=_revive_rows(raw["decisions"]), transitions=_revive_rows(raw["transitions"]))
+                                  decisions=_revive_rows(raw["decisions"]), transitions=_revive_rows(raw["transitions"]),
+                                  shadow_decisions=_revive_rows(raw.get("shadow_decisions", [])))
                     batches.append(b)
                     by_tick[t] = b
                 elif rec["k"] == "confirm" and t in by_tick:

@@ -134,6 +134,15 @@ def test_malformed_json_is_400_and_validation_names_the_field(server):
         assert r.status_code == 422 and any(d["field"] == "body.colour" for d in r.json()["error"]["details"])
 
 
+def test_wrong_content_type_is_415_and_405_names_the_methods(server):
+    with server.client("operator") as c:
+        r = c.post("/api/v1/overrides", content=b'{"zone_id": "core_bot"}', headers={"Content-Type": "text/plain"})
+        assert r.status_code == 415 and r.json()["error"]["code"] == "unsupported_media_type"
+        r = c.patch("/api/v1/overrides")
+        assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
+        assert set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST"}
+
+
 def test_body_size_limit_is_413(server):
     limit = server.settings.api_max_body_bytes
     with server.client("admin") as c:
@@ -249,3 +258,20 @@ def test_token_cli_prints_once_and_stores_only_a_hash(tmp_path, monkeypatch):
         assert token.split("_", 2)[2].encode() not in raw
     finally:
         store.close()
+
+
+@pytest.mark.postgres
+def test_overrides_and_audit_on_postgresql(tmp_path, pg_url):
+    with harness(tmp_path, ticks=1, settings={"database_url": pg_url}) as h:
+        with h.client("operator") as c:
+            body = {"zone_id": "core_bot", "zone_temp_setpoint_c": 22.0, "reason": "pg", "duration_minutes": 30}
+            a = c.post("/api/v1/overrides", json=body)
+            assert a.status_code == 201, a.text
+            b = c.post("/api/v1/overrides", json={**body, "zone_temp_setpoint_c": 22.5}).json()
+            assert b["superseded"] == [a.json()["id"]]
+            assert c.post(f"/api/v1/overrides/{b['id']}/cancel").json()["status"] == "cancelled"
+            assert c.get("/api/v1/zones").status_code == 200
+        with h.client("admin") as c:
+            actions = [i["action"] for i in c.get("/api/v1/audit").json()["items"]]
+            assert {"override.create", "override.supersede", "override.cancel"} <= set(actions)
+            assert c.put("/api/v1/modes/floor-1", json={"mode": "rbc"}).status_code == 200

@@ -68,3 +68,33 @@ def test_other_weather_keeps_the_chicago_sizes():
     # sizing with the run's own weather is the default behaviour
     same, _ = _max_flows(sizing_weather=DEFAULT_WEATHER)
     assert same == chicago
+
+
+def _flow_at_1030(prime: bool, frac: float | None) -> tuple[float, float]:
+    """perim_bot_1 (supply airflow, reported VAV minimum) at 10:30 on Tue Jan 24, every zone commanded ``frac``."""
+    from adapters.base import ZoneCommand
+    from adapters.energyplus import EnergyPlusBuilding
+    from adapters.factory import with_adapter_options
+    from service.site import load_site
+
+    site = load_site(__import__("pathlib").Path(__file__).resolve().parents[1] / "sites" / "medium-office-chicago.toml")
+    site = site.model_copy(update={"site": site.site.model_copy(update={"tick_minutes": 10.0})})
+    site = with_adapter_options(site, days=1, start_month=1, start_day=24, timesteps_per_hour=6, ticks_timesteps=1,
+                                prime_vav_minimum=prime)
+    with EnergyPlusBuilding(site) as b:
+        for _ in range(63):  # 10:30
+            r = b.read_zones()
+            if frac is not None:
+                b.write_setpoints([ZoneCommand(z, 21.0, 24.0, frac * b.terminal_max_airflow_cfm[z]) for z in b.zone_ids])
+        z = r.zones["perim_bot_1"]
+        return z.supply_airflow_cfm / b.terminal_max_airflow_cfm["perim_bot_1"], z.supply_airflow_setpoint_cfm
+
+
+def test_primed_vav_minimum_follows_commands_below_the_model_minimum():
+    flow, _ = _flow_at_1030(True, 0.1)
+    assert flow == pytest.approx(0.1, abs=0.005)
+    flow, _ = _flow_at_1030(True, 0.6)
+    assert flow == pytest.approx(0.6, abs=0.005)
+    # without priming EnergyPlus keeps the model's 0.3 as a floor (the command is only reported)
+    flow, reported = _flow_at_1030(False, 0.1)
+    assert flow == pytest.approx(0.3, abs=0.005) and reported < 0.2 * 2069.1

@@ -74,7 +74,7 @@ class MLP(nn.Module):
         layers: list[nn.Module] = []
         d = in_dim
         for h in hidden:
-            layers += [nn.Linear(d, h), nn.ReLU()]
+            layers += [nn.Linear(d, h), nn.ReLU(inplace=True)]  # in place: Linear's backward needs no output
             d = h
         layers.append(nn.Linear(d, out_dim))
         if out_act == "tanh":
@@ -104,13 +104,18 @@ class EnsembleMLP(nn.Module):
             self.biases.append(nn.Parameter(torch.empty(n, 1, b).uniform_(-bound, bound)))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() == 2:
-            x = x.unsqueeze(0).expand(self.n, -1, -1)
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            x = torch.baddbmm(b, x, w)
+            if i == 0 and x.dim() == 2:
+                # shared input: one GEMM against the members' weights side by side, (B, n*h) viewed
+                # as (n, B, h) without a copy of the input
+                n, d_in, h = w.shape
+                x = torch.addmm(b.reshape(1, n * h), x, w.transpose(0, 1).reshape(d_in, n * h))
+                x = x.view(-1, n, h).transpose(0, 1)
+            else:
+                x = torch.baddbmm(b, x, w)
             if i < last:
-                x = F.relu(x)
+                x = F.relu_(x)
         return x
 
     def member(self, x: torch.Tensor, k: int = 0, detach: bool = False) -> torch.Tensor:

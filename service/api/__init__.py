@@ -1,4 +1,33 @@
-"""The operator API (/api/v1) and the console (/console): mounted by service.app.create_app."""
+"""The operator API (/api/v1) and the console (/console): mounted by service.app.create_app.
+
+Bearer tokens (``regula token create --role viewer|operator|admin --name NAME``), roles
+viewer < operator < admin; 401 without/invalid token, 403 below the role. Every error is
+``{"error": {"code", "message", "details"}}`` (service.api.errors). Times are ISO 8601 without an
+offset: tick / override / history times on the site clock (simulated time for the simulated
+building), created_at / at / updated_at in UTC.
+
+=======  ==========================================  =========  =====================================
+method   path                                        role       what
+=======  ==========================================  =========  =====================================
+GET      /api/v1/me                                  viewer     the token's name and role
+GET      /api/v1/sites, /sites/{id}                  viewer     site, clock, last tick, site mode
+GET      /api/v1/zones, /zones/{zone_id}             viewer     latest observation, comfort, power,
+                                                                last decision (source, clamps,
+                                                                fallback), active override, bounds
+GET      /api/v1/zones/{zone_id}/history             viewer     since/until/after/limit (<= 2000)
+GET      /api/v1/decisions                           viewer     zone_id/source/since/until, cursor
+GET      /api/v1/overrides, /overrides/{id}          viewer     status=active|scheduled|expired|cancelled
+POST     /api/v1/overrides                           operator   201; 422 override_rejected (reasons)
+POST     /api/v1/overrides/{id}/cancel               operator   409 if already cancelled / expired
+GET      /api/v1/modes                               viewer     site + every zone group
+PUT      /api/v1/modes/{site|floor-N}                admin      auto / rbc / hold / relinquish
+GET      /api/v1/models, /models/{id}                viewer     bundles, metrics, promoted per group
+POST     /api/v1/models                              admin      register (path under REGULA_MODEL_DIR)
+POST     /api/v1/models/{id}/promote                 admin      422 verification_failed; next tick
+POST     /api/v1/models/rollback                     admin      409 if nothing promoted
+GET      /api/v1/audit                               admin      action/actor/target filters, cursor
+=======  ==========================================  =========  =====================================
+"""
 
 from __future__ import annotations
 

@@ -9,6 +9,7 @@
 * 405 ``method_not_allowed``
 * 409 ``conflict`` - the request contradicts the current state (already cancelled, ...)
 * 413 ``payload_too_large`` - body over ``REGULA_API_MAX_BODY_BYTES``
+* 415 ``unsupported_media_type`` - a body that is not ``application/json``
 * 422 ``validation_error`` (details: one entry per field) or a domain code such as
   ``override_rejected`` / ``verification_failed``
 * 500 ``internal_error``
@@ -76,10 +77,32 @@ ERR_403 = {403: _doc("The token's role is too low")}
 ERR_404 = {404: _doc("Unknown id")}
 ERR_409 = {409: _doc("Conflicts with the current state")}
 ERR_413 = {413: _doc("Request body too large")}
+ERR_415 = {415: _doc("The body is not application/json")}
 ERR_422 = {422: _doc("Validation failed (details name each field) or the request was refused (reason given)")}
-AUTH = {**ERR_401, **ERR_403}
+ERR_500 = {500: _doc("Internal error (a bug; logged)")}
+AUTH = {**ERR_401, **ERR_403, **ERR_500}
 READ = {**AUTH, **ERR_422}
-WRITE = {**ERR_400, **AUTH, **ERR_413, **ERR_422}
+WRITE = {**ERR_400, **AUTH, **ERR_413, **ERR_415, **ERR_422}
+
+
+def _allowed_methods(request: Request) -> list[str]:
+    """The methods the OpenAPI document lists for this path (what a client can rely on)."""
+    import re
+
+    table = getattr(request.app.state, "_allow_table", None)
+    if table is None:
+        table = []
+        for path, item in request.app.openapi().get("paths", {}).items():
+            rx = re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(path)) + "$")
+            table.append((rx, {m.upper() for m in item if m in ("get", "post", "put", "patch", "delete")}))
+        request.app.state._allow_table = table
+    methods: set[str] = set()
+    for rx, ms in table:
+        if rx.match(request.url.path):
+            methods |= ms
+    if "GET" in methods:
+        methods.add("HEAD")
+    return sorted(methods)
 
 
 def _field(loc: tuple | list) -> str:
@@ -95,7 +118,10 @@ def install(app: FastAPI) -> None:
     async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
         code = CODES.get(exc.status_code, "error")
         message = exc.detail if isinstance(exc.detail, str) else code.replace("_", " ")
-        return error_json(exc.status_code, code, message, None, getattr(exc, "headers", None))
+        headers = dict(getattr(exc, "headers", None) or {})
+        if exc.status_code == 405:  # Starlette names only the first route's methods; name them all
+            headers["Allow"] = ", ".join(_allowed_methods(request))
+        return error_json(exc.status_code, code, message, None, headers or None)
 
     @app.exception_handler(RequestValidationError)
     async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -105,6 +131,11 @@ def install(app: FastAPI) -> None:
             ctx = e.get("ctx") or {}
             return error_json(400, "malformed_json", "the request body is not valid JSON",
                               {"position": e.get("loc", [None, None])[-1], "error": str(ctx.get("error", ""))})
+        ctype = request.headers.get("content-type", "").split(";")[0].strip().lower()
+        if request.method in ("POST", "PUT", "PATCH") and not (ctype == "application/json" or ctype.endswith("+json")) \
+                and any(tuple(e.get("loc", ())) == ("body",) for e in errors):
+            return error_json(415, "unsupported_media_type", "the request body must be application/json",
+                              {"content_type": ctype or None})
         details = [{"field": _field(e.get("loc", ())), "message": e.get("msg", ""), "type": e.get("type", "")}
                    for e in errors]
         fields = ", ".join(d["field"] for d in details[:5])

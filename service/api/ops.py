@@ -616,9 +616,3 @@ def rollback_model(daemon, zone_group: str | None, actor: str) -> dict:
     finally:
         bump(daemon)
     return dict(zone_group=group, rolled_back=current.id, now_promoted=previous)
-
-
-def jsonable(obj: Any) -> Any:  # small helper for audit payloads
-    if isinstance(obj, datetime):
-        return obj.isoformat()
-    return obj

@@ -199,8 +199,8 @@ async def register_model(body: ModelRegister, who: Principal = Depends(admin), d
 
 @router.post("/models/rollback", tags=["registry"], response_model=RollbackOut, responses={**WRITE, **ERR_404, **ERR_409},
              summary="Back to the group's previously promoted bundle (or the RBC), at the next tick")
-def rollback(body: RollbackIn, who: Principal = Depends(admin), daemon=Depends(get_daemon)):
-    return ops.rollback_model(daemon, body.zone_group, who.actor)
+def rollback(body: RollbackIn | None = None, who: Principal = Depends(admin), daemon=Depends(get_daemon)):
+    return ops.rollback_model(daemon, (body or RollbackIn()).zone_group, who.actor)
 
 
 @router.get("/models/{model_id}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
@@ -214,9 +214,10 @@ def model(model_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depen
              summary="Promote a bundle for a zone group; takes effect at the next tick boundary",
              description="Re-verified first: a bundle that fails verification is refused with 422 "
                          "`verification_failed`.")
-async def promote(body: PromoteIn, model_id: int = IdPath(), who: Principal = Depends(admin),
+async def promote(body: PromoteIn | None = None, model_id: int = IdPath(), who: Principal = Depends(admin),
                   daemon=Depends(get_daemon)):
-    return await run_in_threadpool(ops.promote_model, daemon, model_id, body.zone_group, who.actor)
+    group = (body or PromoteIn()).zone_group
+    return await run_in_threadpool(ops.promote_model, daemon, model_id, group, who.actor)
 
 
 # ------------------------------------------------------------------------------------ audit

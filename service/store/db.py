@@ -25,6 +25,7 @@ from service.store.models import (
     Decision,
     Observation,
     Override,
+    ShadowDecision,
     Site,
     Tick,
     Transition,
@@ -138,6 +139,7 @@ class TickBatch:
     observations: list[dict[str, Any]] = field(default_factory=list)
     decisions: list[dict[str, Any]] = field(default_factory=list)
     transitions: list[dict[str, Any]] = field(default_factory=list)
+    shadow_decisions: list[dict[str, Any]] = field(default_factory=list)
 
 
 class Store:
@@ -205,7 +207,8 @@ class Store:
         parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
                  (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
                  (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
-                 (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")))
+                 (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
+                 (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")))
         with self.sessions.begin() as s:
             for model, rows, keys in parts:
                 if self.engine.dialect.name == "postgresql" and len(rows) >= COPY_THRESHOLD_ROWS:

@@ -175,3 +175,37 @@ class AuditRecord(Base):
     target: Mapped[str] = mapped_column(String(200))
     before: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     after: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+
+
+class ShadowRun(Base):
+    """A candidate deciding beside the live policy for a while; nothing it decides is written."""
+
+    __tablename__ = "shadow_runs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"))
+    zone_group: Mapped[str | None] = mapped_column(String(64), nullable=True)  # None: every group
+    started_at: Mapped[datetime] = mapped_column(DateTime)
+    ends_at: Mapped[datetime] = mapped_column(DateTime)
+    stopped_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    created_by: Mapped[str] = mapped_column(String(200))
+
+
+class ShadowDecision(Base):
+    __tablename__ = "shadow_decisions"
+    __table_args__ = (UniqueConstraint("site_id", "zone_id", "tick_time", "model_id", name="uq_shadow_site_zone_time_model"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    zone_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    model_id: Mapped[int] = mapped_column(ForeignKey("models.id", ondelete="CASCADE"))
+    temp_setpoint_c: Mapped[float] = mapped_column(Float)
+    deadband_c: Mapped[float] = mapped_column(Float)
+    airflow_setpoint_cfm: Mapped[float] = mapped_column(Float)
+    ood_score: Mapped[float | None] = mapped_column(Float, nullable=True)
+    would_fall_back: Mapped[bool] = mapped_column(Boolean)
+    clamps: Mapped[list[Any]] = mapped_column(JSON)
+    live_source: Mapped[str] = mapped_column(String(16))
+    live_temp_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    live_deadband_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    live_airflow_setpoint_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)

@@ -1,0 +1,102 @@
+"""The promotion gate: nothing reaches the BMS unless shown, before promotion, to be at least as
+good and as safe as what runs now.
+
+A candidate passes only if every check holds:
+
+* ``fqe``: fitted-Q evaluation on the held-out week estimates its value above the incumbent's
+  (the promoted bundle, or the RBC where none is) by ``fqe_margin``; both spreads reported;
+* ``simulation`` (simulated buildings only): a closed-loop replay of the held-out period scores it
+  no worse than the incumbent and the RBC on metered energy and on thermal discomfort;
+* ``safety``: on held-out states the guard would change no more than ``max_clamp_share`` of its
+  actions, and its actions stay within ``max_action_divergence`` of the data's (mean absolute
+  difference in the policies' [-1, 1] space).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Callable, Mapping
+
+import numpy as np
+
+from policies.features import STATE_INDEX, denormalize_actions
+from policies.guard import SafetyGuard
+from policies.rbc import RBCConfig, rbc_actions_normalized
+from policies.rl.fqe import FQEConfig, fqe_value
+from service.site import SiteConfig
+
+PolicyFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class GateConfig:
+    fqe_margin: float = 0.0
+    fqe: FQEConfig = field(default_factory=FQEConfig)
+    energy_tolerance_pct: float = 0.0  # candidate energy <= reference * (1 + tol)
+    tdis_tolerance_kh_per_zone: float = 0.25  # candidate discomfort <= reference + tol
+    max_clamp_share: float = 0.2
+    max_action_divergence: float = 0.5
+
+
+def policy_fn(policy) -> PolicyFn:
+    """A bundle (``act`` -> (actions, ood)) as raw states -> actions."""
+    return lambda states: policy.act(states)[0]
+
+
+def rbc_policy(site: SiteConfig) -> PolicyFn:
+    cfg = RBCConfig(min_deadband_c=site.site.deadband_c, summer_months=site.site.summer_months)
+    return lambda states: rbc_actions_normalized(states, cfg)
+
+
+def fqe_check(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, incumbent: PolicyFn, cfg: GateConfig,
+              seed: int = 0) -> dict:
+    cand = fqe_value(holdout, candidate, cfg.fqe, seed)
+    inc = fqe_value(holdout, incumbent, cfg.fqe, seed)
+    return {"passed": cand["mean"] > inc["mean"] + cfg.fqe_margin, "candidate": cand, "incumbent": inc,
+            "margin": cfg.fqe_margin, "transitions": int(len(holdout["rewards"]))}
+
+
+def safety_check(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, site: SiteConfig, zone_ids: np.ndarray,
+                 cfg: GateConfig) -> dict:
+    states = np.asarray(holdout["observations"], dtype=np.float64)
+    a_unit = np.asarray(candidate(states), dtype=np.float64)
+    raw = denormalize_actions(a_unit, states[:, STATE_INDEX["supply_airflow_max_cfm"]])
+    guard = SafetyGuard({z.id: z for z in site.zones}, site.guard, site.site.deadband_c)
+    known = np.isin(zone_ids, list(guard.zones))
+    _, clamps = guard.check_many(list(zone_ids[known]), raw[known], rate_limit=False)
+    clamp_share = float(np.mean([bool(c) for c in clamps])) if clamps else 0.0
+    divergence = float(np.mean(np.abs(a_unit - np.asarray(holdout["actions"], dtype=np.float64))))
+    return {"passed": clamp_share <= cfg.max_clamp_share and divergence <= cfg.max_action_divergence,
+            "clamp_share": clamp_share, "max_clamp_share": cfg.max_clamp_share,
+            "action_divergence": divergence, "max_action_divergence": cfg.max_action_divergence}
+
+
+def simulation_check(kpis: Mapping[str, Mapping[str, float]], cfg: GateConfig) -> dict:
+    """``kpis``: {"candidate": ..., "incumbent": ..., "rbc": ...} from closed-loop replays."""
+    cand = kpis["candidate"]
+    verdicts = {}
+    for ref in ("incumbent", "rbc"):
+        if ref not in kpis:
+            continue
+        r = kpis[ref]
+        energy_ok = cand["energy_kwh"] <= r["energy_kwh"] * (1 + cfg.energy_tolerance_pct / 100.0)
+        tdis_ok = cand["tdis_kh_per_zone"] <= r["tdis_kh_per_zone"] + cfg.tdis_tolerance_kh_per_zone
+        verdicts[ref] = {"energy_ok": energy_ok, "tdis_ok": tdis_ok}
+    summary = {k: {m: v[m] for m in ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct")} for k, v in kpis.items()}
+    return {"passed": all(v["energy_ok"] and v["tdis_ok"] for v in verdicts.values()), "versus": verdicts,
+            "kpis": summary, "energy_tolerance_pct": cfg.energy_tolerance_pct,
+            "tdis_tolerance_kh_per_zone": cfg.tdis_tolerance_kh_per_zone}
+
+
+def evaluate(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, incumbent: PolicyFn, site: SiteConfig,
+             cfg: GateConfig, simulate: Callable[[], Mapping[str, Mapping[str, float]]] | None = None,
+             seed: int = 0) -> dict:
+    checks = {
+        "safety": safety_check(holdout, candidate, site, np.asarray(holdout["zone_ids"]), cfg),
+        "fqe": fqe_check(holdout, candidate, incumbent, cfg, seed),
+    }
+    if simulate is not None:
+        checks["simulation"] = simulation_check(simulate(), cfg)
+    failed = [name for name, c in checks.items() if not c["passed"]]
+    return {"passed": not failed, "failed_checks": failed, "checks": checks,
+            "config": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v) for k, v in asdict(cfg).items()}}

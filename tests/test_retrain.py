@@ -1,0 +1,160 @@
+"""Nightly retrain: the gate rejects a worse candidate naming the failed check, promotes a better
+one at a tick boundary, rolls it back on command; a crashed retrain leaves the incumbent serving;
+shadow decisions never reach the adapter."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+from policies.comfort import IsoPmvComfort
+from service.behaviour import BehaviourNoise
+from service.export import export_dataset
+from service.gate import GateConfig
+from service.registry import ALL_GROUPS, PolicyRegistry
+from service.retrain import RetrainConfig, retrain_group, simulated_replay
+from service.shadow import ShadowBoard, shadow_report
+from service.simulate import Controller, run_simulation
+from service.store.db import Store
+from service.store.models import AuditRecord, ModelRecord, ShadowDecision
+from policies.rl.fqe import FQEConfig
+from tests.conftest import short_site
+
+RUN = "history"
+
+
+@pytest.fixture(scope="module")
+def history(tmp_path_factory, example_site):
+    """Three days of a noisy RBC history in a real store, and two bundles trained from it."""
+    from policies.rl.train import train
+
+    tmp = tmp_path_factory.mktemp("retrain")
+    site = short_site(example_site, days=2)
+    site = site.model_copy(update={"site": site.site.model_copy(update={"name": RUN, "comfort_model": "iso"})})
+    store = Store(f"sqlite:///{tmp / 'h.db'}")
+    store.upgrade()
+    run_simulation(site, Controller.parse("rbc"), days=2, store=store, run_name=RUN, comfort=IsoPmvComfort(),
+                   behaviour=BehaviourNoise(seed=0, scale=1.0))
+    sid = store.site_id(RUN)
+    export_dataset(store, tmp / "all.npz", site_id=sid)
+    data = dict(np.load(tmp / "all.npz"))
+    good = train("bc", data, steps=300, seed=0, out_dir=tmp / "good", progress=False, ood_vae_steps=300)
+    # Wasteful and cold: 17 degC with a 1 degC band (cooling fights reheat) and the box wide open.
+    extreme = dict(data, actions=np.tile(np.array([(17.0 - 22.5) / 7.5, -1.0, 1.0], np.float32), (len(data["rewards"]), 1)))
+    bad = train("bc", extreme, steps=300, seed=0, out_dir=tmp / "bad", progress=False, ood_vae_steps=300)
+    yield {"site": site, "store": store, "site_id": sid, "good": good, "bad": bad, "tmp": tmp}
+    store.close()
+
+
+def fast_gate(**kw) -> GateConfig:
+    # Test tolerances: a one-day replay of a 300-step BC is compared with the rules it imitates.
+    base = dict(fqe=FQEConfig(steps=300, n_bootstrap=2), energy_tolerance_pct=10.0, tdis_tolerance_kh_per_zone=1.0)
+    return GateConfig(**{**base, **kw})
+
+
+def test_worse_candidate_is_rejected_with_the_failed_check_named(history):
+    store, sid, site = history["store"], history["site_id"], history["site"]
+    reg = PolicyRegistry(store, sid)
+    cfg = RetrainConfig(holdout_days=1, gate=fast_gate())
+    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"], candidate=history["bad"])
+    assert report["outcome"] == "rejected"
+    assert "safety" in report["gate"]["failed_checks"]
+    assert report["gate"]["checks"]["safety"]["action_divergence"] > 0.5
+    with store.sessions() as s:
+        rec = s.get(ModelRecord, report["candidate"]["id"])
+        assert rec.status == "rejected"
+        assert s.scalars(select(AuditRecord).where(AuditRecord.action == "model.reject")).first() is not None
+    assert reg.promoted() == {}  # the RBC keeps serving
+    json.dumps(report, default=str)  # the report is JSON
+
+
+def test_better_candidate_is_promoted_at_a_tick_boundary_and_rolled_back(history):
+    store, sid, site = history["store"], history["site_id"], history["site"]
+    reg = PolicyRegistry(store, sid)
+    bad = reg.register(history["bad"], actor="test")
+    reg.promote(bad.id, actor="test")  # a poor incumbent, put there by hand
+    before_tick = reg.snapshot()  # the loop takes this at the start of a tick
+    cfg = RetrainConfig(holdout_days=1, gate=fast_gate())
+    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"], candidate=history["good"],
+                           simulate=simulated_replay(site, IsoPmvComfort()))
+    assert report["outcome"] == "promoted", json.dumps(report["gate"]["checks"], default=str)[:3000]
+    checks = report["gate"]["checks"]
+    assert checks["fqe"]["candidate"]["mean"] > checks["fqe"]["incumbent"]["mean"]
+    assert checks["simulation"]["passed"] and checks["safety"]["passed"]
+    # The tick in progress keeps the policy it started with; the next tick has the new one.
+    assert before_tick("floor-1").path == history["bad"]
+    assert reg.snapshot()("floor-1").path == history["good"]
+    prev = reg.rollback(None, actor="operator")
+    assert prev.id == bad.id and reg.snapshot()("floor-1").path == history["bad"]
+    with store.sessions() as s:
+        actions = [a.action for a in s.scalars(select(AuditRecord).order_by(AuditRecord.id))]
+    assert actions[-2:] == ["model.promote", "model.rollback"]
+    reg.rollback(None, actor="test")  # leave the RBC serving for the other tests
+
+
+def test_crash_mid_retrain_leaves_the_incumbent_serving(history):
+    store, sid, site = history["store"], history["site_id"], history["site"]
+    reg = PolicyRegistry(store, sid)
+    rec = reg.register(history["good"], actor="test")
+    reg.promote(rec.id, actor="test")
+    cfg = RetrainConfig(algorithm="bcm", steps=100_000, time_budget_s=3.0, holdout_days=1, min_transitions=10)
+    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"])
+    assert report["outcome"] == "failed" and "time budget" in report["error"]
+    assert reg.promoted()[ALL_GROUPS].id == rec.id
+    assert reg.snapshot()("floor-2").path == history["good"]
+    reg.rollback(None, actor="test")
+
+
+class Recording:
+    def __init__(self, inner):
+        self.inner, self.commands = inner, []
+
+    def read_zones(self):
+        return self.inner.read_zones()
+
+    def write_setpoints(self, commands):
+        self.commands.extend(commands)
+        return self.inner.write_setpoints(commands)
+
+    def relinquish(self, zone_ids=None):
+        return self.inner.relinquish(zone_ids)
+
+    def close(self):
+        self.inner.close()
+
+
+def test_shadow_decisions_are_logged_and_never_reach_the_adapter(history, tmp_path):
+    from adapters.factory import make_adapter
+    from service.loop import ControlLoop
+
+    site = history["site"]
+    store = Store(f"sqlite:///{tmp_path / 'shadow.db'}")
+    store.upgrade()
+    sid = store.ensure_site(site, controller="auto")
+    reg = PolicyRegistry(store, sid)
+    cand = reg.register(history["bad"], actor="test")
+    board = ShadowBoard(store, sid)
+    adapter = Recording(make_adapter(short_site(site, days=1)))
+    loop = ControlLoop(site, adapter, store, site_id=sid, comfort=IsoPmvComfort(), controller="auto",
+                       policy_snapshot=reg.snapshot, shadow_snapshot=board.snapshot)
+    try:
+        loop.tick()
+        board.start(cand.id, days=1, actor="test")  # from the site's clock: the last tick
+        for _ in range(8):
+            loop.tick()
+    finally:
+        adapter.close()
+    with store.sessions() as s:
+        rows = list(s.scalars(select(ShadowDecision)))
+    assert len(rows) == 8 * 15
+    shadow_values = {(r.zone_id, round(r.temp_setpoint_c, 3), round(r.airflow_setpoint_cfm, 1)) for r in rows}
+    written = {(c.zone_id, round(c.zone_temp_setpoint_c, 3), round(c.supply_airflow_setpoint_cfm, 1))
+               for c in adapter.commands}
+    assert adapter.commands and not (shadow_values & written)
+    assert all(r.live_source == "rbc" for r in rows)
+    report = shadow_report(store, sid, cand.id)
+    assert report["decisions"] == 120 and report["mean_abs_difference"]["supply_airflow_setpoint_cfm"] > 100
+    store.close()
