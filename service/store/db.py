@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from datetime import datetime
 from importlib import resources
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Iterable, Sequence
 
@@ -106,8 +107,18 @@ def _copy_insert_ignore(session: Session, model: type[Base], rows: Sequence[dict
     cols = [c for c in table.columns if c.name != "id"]
     names = ", ".join(f'"{c.name}"' for c in cols)
     json_cols = {c.name for c in cols if isinstance(c.type, JSON)}
-    records = [[orjson.dumps(r.get(c.name)).decode() if c.name in json_cols else r.get(c.name) for c in cols]
-               for r in rows]
+    get = itemgetter(*(c.name for c in cols))
+    json_idx = [k for k, c in enumerate(cols) if c.name in json_cols]
+    try:
+        records = [get(r) for r in rows]  # C-speed row tuples in column order
+    except KeyError:  # rows that leave nullable columns out
+        records = [tuple(r.get(c.name) for c in cols) for r in rows]
+    if json_idx:
+        dumps = orjson.dumps
+        records = [list(rec) for rec in records]
+        for rec in records:
+            for k in json_idx:
+                rec[k] = dumps(rec[k]).decode()
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
 
     def copy_into(cur, target: str) -> None:

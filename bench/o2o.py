@@ -1,0 +1,341 @@
+"""Offline-to-online benchmark (issue 7 item 6; dissertation ch. 5, section 5.5).
+
+    python bench/o2o.py --json out/o2o.json --quick          # a few minutes on a fresh clone
+    python bench/o2o.py --json out/o2o.json                  # the full setting (CPU: many hours)
+
+1. Data: the RBC on the simulated office (Chicago, behaviour variability), the ``regula dataset
+   generate --controller rbc`` code path (run_simulation into a replay store, export_dataset);
+   full: a year from Jan 1, quick: 3 days. Cached under ``--work``.
+2. Offline pre-training on it: WISMAQ (TD3+BC with K bootstrapped critics, alpha = 0.4),
+   TD3+BC (one twin critic, alpha = 0.4) for TD3+BC-FT, and the peer (d3rlpy 2.8.1 AWAC, trained
+   with ``update()`` on our own samples).
+3. Online fine-tuning, each from its pre-trained weights, on the same simulated period (from Jul 10,
+   a Monday): WISMAQ (alpha -> 0, SMA term, CER, bounded queue), TD3+BC-FT (alpha -> 0, nothing
+   else), AWAC (d3rlpy ``update()`` on the same kind of bounded queue, stochastic policy for
+   exploration); evaluated after every ``--eval-every`` days on a fixed held-out day (the same
+   Jul 10 each time, deterministic policy, no exploration) next to the RBC on that day.
+4. R.3 (no collapse at the switch): the first online evaluation vs the pre-trained one; "kept" =
+   reward no worse than ``--collapse-tol`` (relative) and discomfort not above the pre-trained's by
+   more than the same share.
+
+Output: ``--json`` (curves per method: energy kWh, discomfort Kh/zone, comfort violation %, mean
+reward per evaluation; R.3 verdicts; settings, timings) and ``<json stem>.png`` (learning curves).
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
+METHODS = ("wismaq", "td3bc_ft", "awac")
+
+
+def _key(obj) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _progress():
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+                    TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
+
+
+def load_bench_site():
+    from adapters.factory import with_adapter_options
+    from service.site import load_site
+
+    # prime_vav_minimum: without it EnergyPlus keeps the model's 0.3 VAV minimum as a floor (bench/control.py)
+    return with_adapter_options(load_site(SITE_FILE), prime_vav_minimum=True)
+
+
+def comfort_model():
+    from policies.comfort_gbdt import load_default_comfort
+    from service.settings import Settings
+
+    model, why = load_default_comfort(Settings().model_dir, "gbdt")
+    if why:
+        print(f"comfort model: ISO PMV ({why})", file=sys.stderr)
+    return model
+
+
+# ---------------------------------------------------------------------------- 1. data
+
+def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None) -> tuple[Path, dict]:
+    """The RBC run with behaviour variability -> export .npz (cached by its settings)."""
+    from service.behaviour import BehaviourNoise
+    from service.export import export_dataset
+    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.store.db import Store
+
+    spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": [1, 1],
+            "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1}
+    d = work / "data"
+    d.mkdir(parents=True, exist_ok=True)
+    out = d / f"rbc-{_key(spec)}.npz"
+    meta_path = out.with_suffix(".json")
+    if out.is_file() and meta_path.is_file():
+        return out, json.loads(meta_path.read_text())
+    db = out.with_suffix(".db")
+    db.unlink(missing_ok=True)
+    store = Store(f"sqlite:///{db}")
+    store.upgrade()
+    run_name = f"o2o dataset rbc seed={seed}"
+    t0 = time.perf_counter()
+    task = prog.add_task(f"RBC dataset, {days:g} d", total=int(days * ticks_per_day(site)), info="") if prog else None
+    kpis = run_simulation(site, Controller.parse("rbc"), days=days, store=store, run_name=run_name, start_month=1,
+                          start_day=1, seed=seed, comfort=comfort,
+                          behaviour=BehaviourNoise(seed=seed, profile="native", scale=1.0),
+                          on_tick=(lambda r: prog.advance(task)) if prog else None)
+    info = export_dataset(store, out, site_id=store.site_id(run_name))
+    store.close()
+    db.unlink(missing_ok=True)
+    meta = {"spec": spec, "dataset": info, "generation_wall_s": round(time.perf_counter() - t0, 1),
+            "kpis": {k: kpis.get(k) for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")}}
+    meta_path.write_text(json.dumps(meta, indent=2, default=str))
+    return out, meta
+
+
+def continuing(path: Path) -> dict:
+    """The arrays with terminals off (a continuing task, as bench/control.py trains): with costs as
+    rewards, a terminal would make ending an episode look valuable."""
+    with np.load(path, allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    d["terminals"] = np.zeros_like(d["terminals"])
+    return d
+
+
+# ---------------------------------------------------------------------------- 2. the d3rlpy peer
+
+class D3Learner:
+    """d3rlpy AWAC trained by ``update()`` on batches from our bounded queue (no gym env needed)."""
+
+    name = "awac"
+
+    def __init__(self, ds: dict, mean, std, hidden, batch_size: int, seed: int):
+        import d3rlpy
+        import torch
+        from d3rlpy.dataset import MDPDataset
+        from d3rlpy.models.encoders import VectorEncoderFactory
+
+        d3rlpy.seed(seed)
+        self.mean, self.std, self.bs = mean, std, batch_size
+        obs = ((ds["observations"] - mean) / std).astype(np.float32)
+        enc = VectorEncoderFactory(list(hidden))
+        self.algo = d3rlpy.algos.AWACConfig(batch_size=batch_size, actor_encoder_factory=enc,
+                                            critic_encoder_factory=enc).create(device="cpu:0")
+        term = np.zeros(len(obs), np.float32)
+        tout = np.zeros(len(obs), np.float32)
+        tout[-1] = 1.0
+        self.algo.build_with_dataset(MDPDataset(obs, ds["actions"].astype(np.float32),
+                                                ds["rewards"].astype(np.float32).reshape(-1, 1), term, tout))
+        self.queue = None
+        self.g = torch.Generator().manual_seed(seed + 11)
+
+    def _batch(self, b):
+        from d3rlpy.dataset import TransitionMiniBatch
+
+        n = b["obs"].shape[0]
+        f = lambda x: np.ascontiguousarray(x.numpy().astype(np.float32))  # noqa: E731
+        return TransitionMiniBatch(observations=f(b["obs"]), actions=f(b["act"]), rewards=f(b["rew"]),
+                                   next_observations=f(b["next_obs"]), next_actions=f(b["act"]),
+                                   terminals=f(1.0 - b["not_done"]), intervals=np.ones((n, 1), np.float32),
+                                   transitions=[])
+
+    def update_from(self, buf) -> dict:
+        """One update on a sample of ``buf`` (a ReplayBuffer or QueueBuffer)."""
+        if hasattr(buf, "capacity"):
+            b = buf.sample(self.bs, 1)
+            b = {k: v[0] for k, v in b.items() if k != "idx"}
+        else:
+            b = buf.sample(self.bs)
+        return self.algo.update(self._batch(b))
+
+    def train_step(self) -> dict:
+        return self.update_from(self.queue)
+
+    def act(self, s_norm, explore: bool) -> np.ndarray:
+        x = s_norm.numpy().astype(np.float32)
+        a = self.algo.sample_action(x) if explore else self.algo.predict(x)
+        return np.clip(np.asarray(a, np.float64), -1, 1)
+
+
+# ---------------------------------------------------------------------------- 3. runs
+
+def r3_verdict(pre: dict, first: dict, tol: float) -> dict:
+    """No collapse at the switch: the first online evaluation vs the pre-trained policy."""
+    r0, r1 = pre["mean_reward"], first["mean_reward"]
+    d0, d1 = pre["tdis_kh_per_zone"], first["tdis_kh_per_zone"]
+    e0, e1 = pre["energy_kwh"], first["energy_kwh"]
+    reward_drop = (r0 - r1) / max(abs(r0), 1e-9)
+    kept = reward_drop <= tol and d1 <= d0 * (1 + tol) + 0.05
+    return {"kept_pretrained_performance": bool(kept), "reward_pretrained": r0, "reward_first_online": r1,
+            "reward_drop_rel": round(reward_drop, 4), "tdis_pretrained": d0, "tdis_first_online": d1,
+            "energy_pretrained_kwh": e0, "energy_first_online_kwh": e1, "tolerance_rel": tol}
+
+
+def plot(result: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(15, 4))
+    for name, res in result["methods"].items():
+        days = [r["day"] for r in res["curve"]]
+        for ax, key in zip(axes, ("mean_reward", "energy_kwh", "tdis_kh_per_zone")):
+            ax.plot(days, [r[key] for r in res["curve"]], marker="o", label=name)
+    rbc = result["rbc_eval"]
+    for ax, key, title in zip(axes, ("mean_reward", "energy_kwh", "tdis_kh_per_zone"),
+                              ("mean reward per zone-tick", "energy on the eval day [kWh]", "discomfort [Kh/zone]")):
+        ax.axhline(rbc[key], color="k", ls="--", label="RBC")
+        ax.set_title(title)
+        ax.set_xlabel("online day (0 = pre-trained)")
+    axes[0].legend()
+    fig.suptitle(f"offline-to-online fine-tuning, {result['settings']['online_days']} simulated days")
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--json", type=Path, required=True)
+    p.add_argument("--quick", action="store_true", help="3 days of data, 300 offline steps, 2 online days, 64-64 nets")
+    p.add_argument("--offline-steps", type=int, default=None, help="default 50000 (quick: 300)")
+    p.add_argument("--online-days", type=int, default=None, help="default 30 (quick: 2)")
+    p.add_argument("--dataset-days", type=float, default=None, help="default 365 (quick: 3)")
+    p.add_argument("--eval-every", type=int, default=1, help="days between evaluations")
+    p.add_argument("--eval-days", type=int, default=1, help="length of the fixed evaluation period")
+    p.add_argument("--updates-per-tick", type=int, default=None, help="default 15 (one per zone transition); quick: 4")
+    p.add_argument("--hidden", type=int, nargs="+", default=None, help="default 256 256 (quick: 64 64)")
+    p.add_argument("--ensemble", type=int, default=10, help="K bootstrapped critics of WISMAQ")
+    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--collapse-tol", type=float, default=0.10)
+    p.add_argument("--work", type=Path, default=ROOT / "out" / "o2o")
+    p.add_argument("--threads", type=int, default=1)
+    a = p.parse_args(argv)
+    q = a.quick
+    a.offline_steps = a.offline_steps if a.offline_steps is not None else (300 if q else 50_000)
+    a.online_days = a.online_days if a.online_days is not None else (2 if q else 30)
+    a.dataset_days = a.dataset_days if a.dataset_days is not None else (3 if q else 365)
+    a.updates_per_tick = a.updates_per_tick if a.updates_per_tick is not None else (4 if q else 15)
+    a.hidden = tuple(a.hidden) if a.hidden else ((64, 64) if q else (256, 256))
+    return a
+
+
+def main(argv=None) -> dict:
+    import torch
+
+    warnings.filterwarnings("ignore")
+    args = parse_args(argv)
+    torch.set_num_threads(args.threads)
+    from policies.rl.common import ReplayBuffer, load_dataset, set_seed
+    from policies.rl.online import OnlineStart, WismaqLearner, _date, fine_tune_online, run_period
+    from policies.rl.wismaq import WISMAQConfig, load_checkpoint, seed_queue, train_wismaq
+
+    t_all = time.perf_counter()
+    site = load_bench_site()
+    comfort = comfort_model()
+    work = args.work
+    work.mkdir(parents=True, exist_ok=True)
+    em, ed = 7, 10  # fine-tuning start and fixed evaluation day: Mon Jul 10 (no holiday)
+    result: dict = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "methods": {}}
+    with _progress() as prog:
+        data_path, data_meta = rbc_dataset(site, args.dataset_days, args.seed, work, comfort, prog)
+        raw = continuing(data_path)
+        ds = load_dataset(raw)
+        result["dataset"] = {"path": str(data_path), "n_transitions": len(ds), "kpis": data_meta.get("kpis")}
+
+        # RBC on the evaluation period (the reference line)
+        t0 = time.perf_counter()
+        rbc = run_period(site, None, start=_date(em, ed, 0), days=args.eval_days, seed=args.seed + 1000, comfort=comfort)
+        result["rbc_eval"] = {k: rbc.get(k) for k in ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct", "mean_reward")}
+        result["rbc_eval"]["wall_s"] = round(time.perf_counter() - t0, 1)
+
+        base = {"hidden": list(args.hidden), "offline_steps": args.offline_steps}
+        for name in args.methods:
+            t0 = time.perf_counter()
+            task = prog.add_task(f"{name} offline", total=args.offline_steps, info="")
+
+            def off_prog(step, row, task=task):
+                prog.update(task, completed=step, info=f"critic={row.get('critic_loss', math.nan):.3g}")
+
+            if name in ("wismaq", "td3bc_ft"):
+                hp = dict(base, n_ensemble=args.ensemble) if name == "wismaq" else dict(base, n_ensemble=1,
+                                                                                      sma_term=False, cer=False)
+                bdir = work / "bundles" / f"{name}-{_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
+                if not (bdir / "manifest.json").is_file():
+                    train_wismaq(raw, args.offline_steps, args.seed, bdir, hp, progress=off_prog,
+                                 ood_vae_steps=min(2000, max(200, args.offline_steps)))
+                prog.update(task, completed=args.offline_steps)
+                start = bdir
+                off_s = time.perf_counter() - t0
+            else:
+                g = set_seed(args.seed)
+                buf = ReplayBuffer(ds, g)
+                peer = D3Learner(raw, buf.mean, buf.std, args.hidden, 256, args.seed)
+                for step in range(1, args.offline_steps + 1):
+                    m = peer.update_from(buf)
+                    if step % 50 == 0 or step == args.offline_steps:
+                        prog.update(task, completed=step, info=f"critic={m.get('critic_loss', math.nan):.3g}")
+                # the same bounded queue as WISMAQ's, seeded with 5 % of the offline data
+                tmp = _tmp_agent(ds, args, WISMAQConfig)
+                peer.queue = seed_queue(tmp, buf)
+                start = OnlineStart(peer, buf.mean, buf.std)
+                off_s = time.perf_counter() - t0
+            total = int(args.online_days * 160)
+            otask = prog.add_task(f"{name} online", total=total, info="")
+
+            def on_prog(done, tot, info, otask=otask):
+                if done % 4 == 0 or done == tot:
+                    prog.update(otask, completed=done, info=" ".join(f"{k}={v:.3g}" for k, v in info.items()
+                                                                      if k in ("critic_loss", "q_mean", "wismaq_term")))
+
+            res = fine_tune_online(start, site, args.online_days, args.seed, algo=name, start_month=em, start_day=ed,
+                                   eval_every_days=args.eval_every, eval_days=args.eval_days,
+                                   updates_per_tick=args.updates_per_tick, comfort=comfort, progress=on_prog,
+                                   out_dir=(work / "bundles" / f"{name}-online-{args.seed}") if name != "awac" else None)
+            res["offline_wall_s"] = round(off_s, 1)
+            if res["first_online"] is not None:
+                res["r3"] = r3_verdict(res["pretrained"], res["first_online"], args.collapse_tol)
+            result["methods"][name] = res
+    result["wall_s"] = round(time.perf_counter() - t_all, 1)
+    result["summary"] = {n: {"pretrained": {k: r["pretrained"][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},
+                             "final": {k: r["curve"][-1][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},
+                             "kept_at_switch": r.get("r3", {}).get("kept_pretrained_performance")}
+                         for n, r in result["methods"].items()}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    png = args.json.with_suffix(".png")
+    plot(result, png)
+    result["png"] = str(png)
+    args.json.write_text(json.dumps(result, indent=2, default=str, allow_nan=True) + "\n")
+    print(json.dumps({"summary": result["summary"], "rbc_eval": result["rbc_eval"], "json": str(args.json),
+                      "png": str(png), "wall_s": result["wall_s"]}, indent=2, default=str))
+    return result
+
+
+def _tmp_agent(ds, args, cfg_cls):
+    """A 1-head agent object used only to size and seed the peer's queue (no training)."""
+    import torch
+
+    from policies.rl.wismaq import WISMAQ
+
+    return WISMAQ(ds.obs_dim, ds.act_dim, cfg_cls(hidden=(8,), n_ensemble=1), torch.Generator().manual_seed(args.seed))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,296 @@
+"""Online fine-tuning on the simulated office (dissertation ch. 5, algorithm 5's outer loop).
+
+    res = fine_tune_online("bundles/wismaq-0", site, days=30, seed=0, algo="wismaq",
+                           start_month=7, start_day=10, out_dir="bundles/wismaq-0-ft")
+
+The learning policy (actor + Gaussian exploration noise) runs the building through
+:class:`service.loop.ControlLoop` exactly as the service would (guard, rate limits, RBC fallback for
+zones it does not decide). The loop forms the transitions (s_t, a_t, r_t, s_t+1) itself; they are
+taken from its persister hand-off (:class:`_Capture`: ``begin(batch)`` sees ``batch.transitions``),
+normalized with the bundle's statistics, pushed into the bounded online queue, and each tick is
+followed by ``updates_per_tick`` gradient updates. The online period is simulated in chunks of
+``eval_every_days`` days; after each chunk the deterministic actor (no noise) is evaluated on a
+fixed held-out period (same calendar day(s) each time, so the curve is comparable) and the KPIs
+(energy, discomfort, reward) are recorded. The first evaluation (day 0) is the pre-trained policy.
+
+``algo``: "wismaq" (alpha -> 0, SMA term, CER), "td3bc_ft" (alpha -> 0, no SMA term, no CER), or
+pass any :class:`Learner` (e.g. the d3rlpy peer in ``bench/o2o.py``).
+
+Exploring actions are not gated by the bundle's OOD threshold (``ood_gate=False``): with it on,
+every novel action would fall back to the RBC and no online data of the learner would be gathered.
+The guard still clamps every command.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from datetime import date, timedelta
+from pathlib import Path
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+import torch
+import torch.nn as nn
+
+from policies.rl.wismaq import QueueBuffer, WISMAQ, load_checkpoint, save_wismaq_bundle
+
+SIM_YEAR = 2017
+KPI_FIELDS = ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct", "mean_reward", "fallback_share")
+
+
+class Learner(Protocol):
+    name: str
+    queue: QueueBuffer
+
+    def act(self, s_norm: torch.Tensor, explore: bool) -> np.ndarray: ...  # (N, 3) in [-1, 1]
+
+    def train_step(self) -> dict[str, float]: ...
+
+
+class WismaqLearner:
+    """A :class:`WISMAQ` agent (either variant) with its online queue and exploration noise."""
+
+    def __init__(self, agent: WISMAQ, queue: QueueBuffer, name: str = "wismaq", expl_noise: float | None = None,
+                 seed: int = 0):
+        self.agent, self.queue, self.name = agent, queue, name
+        self.expl_noise = agent.cfg.expl_noise if expl_noise is None else expl_noise
+        self.noise_gen = torch.Generator().manual_seed(seed + 7)
+        if not agent.online:
+            agent.go_online()
+
+    def act(self, s_norm: torch.Tensor, explore: bool) -> np.ndarray:
+        with torch.no_grad():
+            a = self.agent.actor(s_norm)
+            if explore and self.expl_noise > 0:  # a ~ pi_phi(s) + eps, eps ~ N(0, sigma)  (alg. 5)
+                a = a + self.expl_noise * torch.randn(a.shape, generator=self.noise_gen)
+        return a.clamp(-1, 1).double().numpy()
+
+    def train_step(self) -> dict[str, float]:
+        c = self.agent.cfg
+        b = self.queue.sample(c.batch_size, c.n_ensemble, cer=c.cer)  # per-head bootstrap batches (+ CER)
+        ab = self.queue.sample(c.batch_size, 1, cer=c.cer)
+        ab = {k: v[0] for k, v in ab.items() if k != "idx"}
+        out = self.agent.update({k: v for k, v in b.items() if k != "idx"}, actor_batch=ab)
+        return {k: float(v) for k, v in out.items()}
+
+
+class LearningPolicy:
+    """What the ControlLoop calls: RAW states -> (actions in [-1, 1], OOD scores)."""
+
+    def __init__(self, learner: Learner, mean: np.ndarray, std: np.ndarray, *, explore: bool,
+                 scorer: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None, ood_threshold: float = math.inf,
+                 version: str = "online"):
+        self.learner, self.explore = learner, explore
+        self.mean = torch.as_tensor(np.asarray(mean, np.float32))
+        self.std = torch.as_tensor(np.asarray(std, np.float32))
+        self.algorithm = learner.name
+        self.version = version
+        self.ood_threshold = ood_threshold
+        self.scorer = scorer
+
+    def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        s = (torch.as_tensor(np.atleast_2d(states_raw), dtype=torch.float32) - self.mean) / self.std
+        a = self.learner.act(s, self.explore)
+        score = self.scorer(states_raw, a) if self.scorer is not None else np.zeros(len(a))
+        return a, score
+
+
+class _Capture:
+    """A persister that keeps each tick's transitions (formed by the loop) and stores nothing."""
+
+    def __init__(self):
+        self.new: list[dict] = []
+
+    def begin(self, batch) -> None:
+        self.new.extend(batch.transitions)
+
+    def confirm(self, tick_time, written, failed) -> None:
+        pass
+
+    def commit(self, batch) -> None:
+        pass
+
+
+def _date(month: int, day: int, offset_days: int) -> date:
+    return date(SIM_YEAR, month, day) + timedelta(days=offset_days)
+
+
+def run_period(site, policy, *, start: date, days: int, seed: int, comfort=None,
+               on_tick: Callable[[Any, list[dict]], None] | None = None) -> dict:
+    """``days`` of closed-loop control from ``start`` with ``policy`` deciding every group; KPIs."""
+    from adapters.base import SimulationFinished
+    from adapters.factory import make_adapter, with_adapter_options
+    from service.kpi import KpiAccumulator
+    from service.loop import ControlLoop
+    from service.simulate import ticks_per_day
+
+    s = with_adapter_options(site, days=int(days), start_month=start.month, start_day=start.day, seed=seed)
+    adapter = make_adapter(s)
+    cap = _Capture()
+    try:
+        loop = ControlLoop(s, adapter, None, persister=cap, comfort=comfort,
+                           controller="policy" if policy is not None else "rbc",
+                           policies=(lambda group: policy) if policy is not None else None)
+        kpi = KpiAccumulator(len(s.zones), {z.id: z.safe_airflow_floor_cfm for z in s.zones}, s.site.summer_months)
+        for _ in range(int(days * ticks_per_day(s))):
+            try:
+                report = loop.tick()
+            except SimulationFinished:
+                break
+            kpi.add(report)
+            if on_tick is not None:
+                on_tick(report, cap.new)
+            cap.new = []
+        return kpi.result()
+    finally:
+        adapter.close()
+
+
+def transitions_to_arrays(trs: list[dict], mean: np.ndarray, std: np.ndarray):
+    """Loop transitions -> normalized (obs, act, rew, next_obs, not_done) float32 arrays."""
+    s = (np.asarray([t["state"] for t in trs], np.float32) - mean) / std
+    s2 = (np.asarray([t["next_state"] for t in trs], np.float32) - mean) / std
+    a = np.clip(np.asarray([t["action"] for t in trs], np.float32), -1, 1)
+    r = np.asarray([t["reward"] for t in trs], np.float32)
+    nd = 1.0 - np.asarray([float(t["done"]) for t in trs], np.float32)
+    return s, a, r, s2, nd
+
+
+@dataclass
+class OnlineStart:
+    """Where fine-tuning starts when it is not a bundle: a learner, its normalization, optional scorer."""
+
+    learner: Learner
+    mean: np.ndarray
+    std: np.ndarray
+
+
+class _DenormScorer(nn.Module):
+    """A RAW-state TorchScript scorer (a bundle's ood.pt) seen as a normalized-state scorer."""
+
+    def __init__(self, raw_scorer: torch.jit.ScriptModule, mean: np.ndarray, std: np.ndarray):
+        super().__init__()
+        self.raw = raw_scorer
+        self.register_buffer("mean", torch.as_tensor(np.asarray(mean, np.float32)))
+        self.register_buffer("std", torch.as_tensor(np.asarray(std, np.float32)))
+
+    def forward(self, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return self.raw(s * self.std + self.mean, a)
+
+
+def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site, days: int, seed: int,
+                     algo: str = "wismaq", *, start_month: int = 7, start_day: int = 10,
+                     eval_every_days: int = 1, eval_days: int = 1, eval_start: tuple[int, int] | None = None,
+                     updates_per_tick: int | None = 8, comfort=None, overrides: Mapping[str, Any] | None = None,
+                     ood_gate: bool = False, out_dir: str | Path | None = None, progress=None,
+                     eval_pretrained: bool = True, continuing: bool = True,
+                     pretrained_eval: dict | None = None) -> dict:
+    """Fine-tune online for ``days`` simulated days; return learning curves (+ a bundle when asked).
+
+    ``updates_per_tick``: gradient updates after each tick (None: one per new transition, the
+    reference's one update per environment step). ``eval_start`` (month, day): the fixed evaluation
+    period (default: the fine-tuning start). ``progress(done_ticks, total_ticks, info)`` is called
+    every tick. ``continuing``: not_done = 1 for every online transition (no episode ends; train
+    the offline phase with terminals off too). ``pretrained_eval``: a precomputed day-0 evaluation (skips re-running it).
+    Returns {"algo", "curve": [{"day", <KPI_FIELDS>, "updates", "transitions", "wall_s"}...],
+    "pretrained": {...}, "first_online": {...}, "bundle": path | None, "wall_s"}.
+    """
+    from service.simulate import ticks_per_day
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    src_bundle = None
+    if isinstance(bundle_or_agent, (str, Path)):
+        ov = dict(overrides or {})
+        if algo == "td3bc_ft":
+            ov.update(sma_term=False, cer=False)
+        agent, mean, std, queue = load_checkpoint(bundle_or_agent, ov or None)
+        if queue is None:
+            raise ValueError("the bundle's checkpoint holds no online queue; save it with save_wismaq_bundle(queue=...)")
+        learner: Learner = WismaqLearner(agent, queue, name=algo, seed=seed)
+        src_bundle = Path(bundle_or_agent)
+    elif isinstance(bundle_or_agent, OnlineStart):
+        learner, mean, std = bundle_or_agent.learner, bundle_or_agent.mean, bundle_or_agent.std
+    else:
+        raise TypeError("bundle_or_agent: a WISMAQ bundle path or an OnlineStart(learner, mean, std)")
+
+    scorer_fn, thr = None, math.inf
+    if ood_gate and src_bundle is not None:
+        from policies.rl.bundle import load_bundle
+
+        b = load_bundle(src_bundle)
+        thr = b.ood_threshold
+
+        def scorer_fn(states_raw, a, _b=b):
+            with torch.inference_mode():
+                return _b._ood(torch.as_tensor(np.asarray(states_raw, np.float32)),
+                               torch.as_tensor(np.asarray(a, np.float32))).double().numpy()
+
+    explore_pol = LearningPolicy(learner, mean, std, explore=True, scorer=scorer_fn, ood_threshold=thr,
+                                 version=f"{algo}-online")
+    eval_pol = LearningPolicy(learner, mean, std, explore=False, version=f"{algo}-eval")
+    em, ed = eval_start if eval_start is not None else (start_month, start_day)
+    tpd = ticks_per_day(site)
+    total = int(days * tpd)
+    done_ticks = 0
+    n_updates = 0
+    n_trans = 0
+    last_metrics: dict[str, float] = {}
+
+    def evaluate(day: int) -> dict:
+        k = run_period(site, eval_pol, start=_date(em, ed, 0), days=eval_days, seed=seed + 1000, comfort=comfort)
+        row = {"day": day, **{f: k.get(f) for f in KPI_FIELDS}, "updates": n_updates, "transitions": n_trans,
+               "wall_s": round(time.perf_counter() - t0, 1)}
+        row.update({f"train_{k2}": v for k2, v in last_metrics.items() if k2 in ("critic_loss", "q_mean", "wismaq_term")})
+        return row
+
+    curve: list[dict] = []
+    if pretrained_eval is not None:
+        curve.append({"day": 0, **{f: pretrained_eval.get(f) for f in KPI_FIELDS}, "updates": 0, "transitions": 0,
+                      "wall_s": 0.0})
+    elif eval_pretrained:
+        curve.append(evaluate(0))
+
+    def on_tick(report, trs: list[dict]) -> None:
+        nonlocal done_ticks, n_updates, n_trans, last_metrics
+        done_ticks += 1
+        if trs:
+            s_, a_, r_, s2_, nd_ = transitions_to_arrays(trs, mean, std)
+            if continuing:  # terminals off, as the offline data (bench/o2o.py, bench/control.py)
+                nd_ = np.ones_like(nd_)
+            learner.queue.add_batch(s_, a_, r_, s2_, nd_)  # store t, drop the oldest
+            n_trans += len(trs)
+        if len(learner.queue) >= 1 and n_trans > 0:
+            n = len(trs) if updates_per_tick is None else updates_per_tick
+            for _ in range(n):
+                last_metrics = learner.train_step()
+            n_updates += n
+        if progress is not None:
+            progress(done_ticks, total, last_metrics)
+
+    day = 0
+    while day < days:
+        chunk = min(eval_every_days, days - day)
+        run_period(site, explore_pol, start=_date(start_month, start_day, day), days=chunk, seed=seed + day,
+                   comfort=comfort, on_tick=on_tick)
+        day += chunk
+        curve.append(evaluate(day))
+
+    bundle_path = None
+    if out_dir is not None and isinstance(learner, WismaqLearner) and src_bundle is not None:
+        from policies.rl.bundle import load_bundle
+
+        b = load_bundle(src_bundle)
+        man = b.manifest
+        training = {"online_days": days, "seed": seed, "updates": n_updates, "transitions": n_trans,
+                    "start": [start_month, start_day], "curve": curve, "source_bundle": man["version"],
+                    "wall_s": round(time.perf_counter() - t0, 1), "torch_threads": torch.get_num_threads()}
+        bundle_path = save_wismaq_bundle(out_dir, learner.agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
+                                         ood_threshold=b.ood_threshold, ood_info=man["ood"], data=man["data"],
+                                         training=training, queue=learner.queue, algorithm=man["algorithm"])
+    first = curve[1] if len(curve) > 1 else None
+    return {"algo": algo, "curve": curve, "pretrained": curve[0] if curve else None, "first_online": first,
+            "bundle": str(bundle_path) if bundle_path else None, "updates": n_updates, "transitions": n_trans,
+            "wall_s": round(time.perf_counter() - t0, 1)}
