@@ -141,8 +141,10 @@ def training_dataset(path: Path, episode_ends: str) -> tuple[Path, dict]:
     out = path.with_name(path.stem + "-continuing.npz")
     if not out.is_file():
         d["terminals"] = np.zeros_like(d["terminals"])
-        with open(out, "wb") as fh:
+        tmp = out.with_name(out.name + f".{os.getpid()}.tmp")
+        with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **d)
+        os.replace(tmp, out)  # atomic: an interrupted run never leaves a truncated file
     return out, stats
 
 

@@ -5,7 +5,7 @@
 
 1. Data: the RBC on the simulated office (Chicago, behaviour variability), the ``regula dataset
    generate --controller rbc`` code path (run_simulation into a replay store, export_dataset);
-   full: a year from Jan 1, quick: 3 days. Cached under ``--work``.
+   full: a year from Jan 1, quick: 3 days from Jul 1 (``--dataset-start``). Cached under ``--work``.
 2. Offline pre-training on it: WISMAQ (TD3+BC with K bootstrapped critics, alpha = 0.4),
    TD3+BC (one twin critic, alpha = 0.4) for TD3+BC-FT, and the peer (d3rlpy 2.8.1 AWAC, trained
    with ``update()`` on our own samples).
@@ -73,14 +73,14 @@ def comfort_model():
 
 # ---------------------------------------------------------------------------- 1. data
 
-def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None) -> tuple[Path, dict]:
+def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None, start=(1, 1)) -> tuple[Path, dict]:
     """The RBC run with behaviour variability -> export .npz (cached by its settings)."""
     from service.behaviour import BehaviourNoise
     from service.export import export_dataset
     from service.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
 
-    spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": [1, 1],
+    spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": list(start),
             "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1}
     d = work / "data"
     d.mkdir(parents=True, exist_ok=True)
@@ -95,8 +95,8 @@ def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None) ->
     run_name = f"o2o dataset rbc seed={seed}"
     t0 = time.perf_counter()
     task = prog.add_task(f"RBC dataset, {days:g} d", total=int(days * ticks_per_day(site)), info="") if prog else None
-    kpis = run_simulation(site, Controller.parse("rbc"), days=days, store=store, run_name=run_name, start_month=1,
-                          start_day=1, seed=seed, comfort=comfort,
+    kpis = run_simulation(site, Controller.parse("rbc"), days=days, store=store, run_name=run_name, start_month=start[0],
+                          start_day=start[1], seed=seed, comfort=comfort,
                           behaviour=BehaviourNoise(seed=seed, profile="native", scale=1.0),
                           on_tick=(lambda r: prog.advance(task)) if prog else None)
     info = export_dataset(store, out, site_id=store.site_id(run_name))
@@ -217,11 +217,16 @@ def parse_args(argv=None):
     p.add_argument("--offline-steps", type=int, default=None, help="default 50000 (quick: 300)")
     p.add_argument("--online-days", type=int, default=None, help="default 30 (quick: 2)")
     p.add_argument("--dataset-days", type=float, default=None, help="default 365 (quick: 3)")
+    p.add_argument("--dataset-start", type=int, nargs=2, default=None, metavar=("MONTH", "DAY"),
+                   help="first day of the RBC data; default Jan 1 (quick: Jul 1 - a short set must cover the "
+                        "online season: a feature constant in the data, e.g. month, is normalized by std = 1e-3)")
     p.add_argument("--eval-every", type=int, default=1, help="days between evaluations")
     p.add_argument("--eval-days", type=int, default=1, help="length of the fixed evaluation period")
     p.add_argument("--updates-per-tick", type=int, default=None, help="default 15 (one per zone transition); quick: 4")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="default 256 256 (quick: 64 64)")
     p.add_argument("--ensemble", type=int, default=10, help="K bootstrapped critics of WISMAQ")
+    p.add_argument("--window", type=int, default=None,
+                   help="SMA window w of WISMAQ (d = w - 1); default 500 (quick: 50, so the term can switch on)")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--collapse-tol", type=float, default=0.10)
@@ -233,6 +238,8 @@ def parse_args(argv=None):
     a.online_days = a.online_days if a.online_days is not None else (2 if q else 30)
     a.dataset_days = a.dataset_days if a.dataset_days is not None else (3 if q else 365)
     a.updates_per_tick = a.updates_per_tick if a.updates_per_tick is not None else (4 if q else 15)
+    a.dataset_start = tuple(a.dataset_start) if a.dataset_start else ((7, 1) if q else (1, 1))
+    a.window = a.window if a.window is not None else (50 if q else 500)
     a.hidden = tuple(a.hidden) if a.hidden else ((64, 64) if q else (256, 256))
     return a
 
@@ -255,7 +262,8 @@ def main(argv=None) -> dict:
     em, ed = 7, 10  # fine-tuning start and fixed evaluation day: Mon Jul 10 (no holiday)
     result: dict = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "methods": {}}
     with _progress() as prog:
-        data_path, data_meta = rbc_dataset(site, args.dataset_days, args.seed, work, comfort, prog)
+        data_path, data_meta = rbc_dataset(site, args.dataset_days, args.seed, work, comfort, prog,
+                                            start=args.dataset_start)
         raw = continuing(data_path)
         ds = load_dataset(raw)
         result["dataset"] = {"path": str(data_path), "n_transitions": len(ds), "kpis": data_meta.get("kpis")}
@@ -275,7 +283,7 @@ def main(argv=None) -> dict:
                 prog.update(task, completed=step, info=f"critic={row.get('critic_loss', math.nan):.3g}")
 
             if name in ("wismaq", "td3bc_ft"):
-                hp = dict(base, n_ensemble=args.ensemble) if name == "wismaq" else dict(base, n_ensemble=1,
+                hp = dict(base, n_ensemble=args.ensemble, window=args.window, sma_lag=max(1, args.window - 1)) if name == "wismaq" else dict(base, n_ensemble=1,
                                                                                       sma_term=False, cer=False)
                 bdir = work / "bundles" / f"{name}-{_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
                 if not (bdir / "manifest.json").is_file():
@@ -313,6 +321,8 @@ def main(argv=None) -> dict:
             if res["first_online"] is not None:
                 res["r3"] = r3_verdict(res["pretrained"], res["first_online"], args.collapse_tol)
             result["methods"][name] = res
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({**result, "partial": True}, indent=2, default=str) + "\n")  # so far
     result["wall_s"] = round(time.perf_counter() - t_all, 1)
     result["summary"] = {n: {"pretrained": {k: r["pretrained"][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},
                              "final": {k: r["curve"][-1][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},

@@ -41,13 +41,16 @@ def tiny_bundle(out: Path, seed: int = 0) -> Path:
     from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
     from policies.rl.train import train
 
+    from service.behaviour import BehaviourNoise
+
     rng = np.random.default_rng(seed)
     site = synthetic_site(64)
     b = SyntheticBuilding(site, seed)
-    rows = []
-    loop = ControlLoop(site, b, None, comfort=IsoPmvComfort(), controller="rbc")
+    # Operator-style random episodes make the logged setpoints vary, as in a real history.
+    loop = ControlLoop(site, b, None, comfort=IsoPmvComfort(), controller="native",
+                       behaviour=BehaviourNoise(seed=seed, profile="random"))
     states = []
-    for _ in range(40):
+    for _ in range(60):
         loop.tick()
         states.append(np.array([p.state for p in loop.pending.values()]))
     obs = np.concatenate(states[:-1]).astype(np.float32)
@@ -72,13 +75,15 @@ def run(n_zones: int, ticks: int, url: str, bundle, workdir: Path, label: str) -
                        policies=(lambda g: bundle) if bundle is not None else None, persister=persister, metrics=metrics)
     loop.tick()  # warm-up (first tick seeds the guard, no transitions yet)
     durations, phases = [], {}
-    tracemalloc.start()
     for _ in range(ticks):
         t0 = time.perf_counter()
         rep = loop.tick()
         durations.append(time.perf_counter() - t0)
         for k, v in rep.timings.items():
             phases.setdefault(k, []).append(v)
+    # Memory in one more tick of its own: tracemalloc slows allocation-heavy code several-fold.
+    tracemalloc.start()
+    loop.tick()
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
     sources = {}
@@ -90,7 +95,7 @@ def run(n_zones: int, ticks: int, url: str, bundle, workdir: Path, label: str) -
     return {
         "zones": n_zones, "ticks": ticks, "store": url.split(":")[0],
         "median_s": round(statistics.median(d), 4), "p99_s": round(d[min(len(d) - 1, int(0.99 * len(d)))], 4),
-        "peak_traced_mb": round(peak / 2**20, 1), "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
+        "peak_traced_mb_per_tick": round(peak / 2**20, 1), "max_rss_mb": round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1),
         "phases_median_s": {k: round(statistics.median(v), 4) for k, v in phases.items()},
         "decisions_last_tick": sources,
     }

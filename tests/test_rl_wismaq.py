@@ -69,7 +69,7 @@ def test_sma_term_exact_on_a_fixed_batch():
     pi = agent.actor(s)
     sa = torch.cat([s, pi], -1)
     q = 0.5 * (agent.critic.member(sa, 2, detach=True) + agent.critic.member(sa, 3, detach=True))
-    q_bar = float(q.mean())
+    q_bar = float(q.mean().detach())
     full = hist + [q_bar]
     sma_now, sma_ref = np.mean(full[-3:]), np.mean(full[-5:-2])  # eq. 5.3 at t and t - d
     assert float(info["q_sma"]) == pytest.approx(sma_now, rel=1e-6)
@@ -148,7 +148,7 @@ def test_bundle_round_trip_and_warm_start_resumes_identical_weights(tmp_path):
     runs = []
     for _ in range(2):
         ag, _, _, q = load_checkpoint(path)
-        assert ag.step == 40 and len(ag.sma.hist) == 20
+        assert ag.step == 40 and len(ag.sma.hist) == 9  # w + d of the 20 pushed
         ag.go_online()
         for _ in range(6):
             bt = q.sample(64, 2, cer=True)

@@ -25,8 +25,10 @@ from policies.rl.bcq import BCQ
 from policies.rl.common import NORM_EPS, Dataset, EvalFn, ReplayBuffer, VAEScore, fit_vae, load_dataset, set_seed
 from policies.rl.rubicon import RUBICON
 from policies.rl.td3bc import TD3BC
+from policies.rl.wismaq import WISMAQ
 
 ALGORITHMS: dict[str, type] = {"bcq": BCQ, "bcm": BCM, "td3bc": TD3BC, "rubicon": RUBICON, "bc": BC}
+ALGORITHMS["wismaq"] = WISMAQ  # offline phase only here; online: policies.rl.online / wismaq.train_wismaq
 OOD_PERCENTILE = 99.0
 OOD_CALIBRATION_PAIRS = 20_000
 
