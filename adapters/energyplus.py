@@ -176,7 +176,7 @@ class EnergyPlusOptions(BaseModel):
     # schedule but the terminal keeps 0.3 (raising it works). True primes the floor: the first
     # warmup timesteps of the run period run with the minimum actuated to 0 (night, fans off),
     # then the actuator is released, so every later command down to 0 takes effect.
-    prime_vav_minimum: bool = False
+    prime_vav_minimum: bool = True  # without it, VAV-minimum commands below 0.3 do nothing
 
     @field_validator("timesteps_per_hour")
     @classmethod
@@ -440,7 +440,7 @@ def _parse_component_sizes(eio: Path) -> dict[tuple[str, str, str], float]:
     return sizes
 
 
-def _design_sizes(model: dict[str, Any], opts: "EnergyPlusOptions", sizing_weather: Path, workdir: Path
+def _design_sizes(model: dict[str, Any], opts: EnergyPlusOptions, sizing_weather: Path, workdir: Path
                   ) -> dict[tuple[str, str, str], float]:
     """Run EnergyPlus sizing (and one day) of ``model`` with ``sizing_weather``; its component sizes.
 

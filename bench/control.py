@@ -52,7 +52,14 @@ def _key(obj: Any) -> str:
 
 
 def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TimeRemainingColumn(), transient=False)
@@ -60,9 +67,8 @@ def _progress():
 
 def bench_site(args):
     """The shipped site with the benchmark's reward weights (used for generation and evaluation)."""
-    from service.site import RewardConfig, load_site
-
     from adapters.factory import with_adapter_options
+    from service.site import RewardConfig, load_site
 
     site = load_site(args.site)
     reward = RewardConfig(**{**site.reward.model_dump(), "alpha": args.alpha, "beta_per_kw": args.beta,
@@ -134,7 +140,7 @@ def training_dataset(path: Path, episode_ends: str) -> tuple[Path, dict]:
     never resets, so the benchmark trains on the continuing task by default.
     """
     d = dict(np.load(path, allow_pickle=False))
-    stats = {"transitions": int(len(d["rewards"])), "terminal_share_in_export": round(float(d["terminals"].mean()), 4),
+    stats = {"transitions": len(d["rewards"]), "terminal_share_in_export": round(float(d["terminals"].mean()), 4),
              "episode_ends": episode_ends}
     if episode_ends == "comfort":
         return path, stats
@@ -326,7 +332,8 @@ def plots(summary: dict, bundles: dict[str, dict], work: Path, png_prefix: Path)
             written.append(str(curves_dir / f"{algo}.png"))
         if not (b / "curves.csv").is_file():
             continue
-        rows = list(csv.DictReader(open(b / "curves.csv")))
+        with open(b / "curves.csv", newline="") as fh:
+            rows = list(csv.DictReader(fh))
         for ax, m in zip(axes.flat, metrics):
             pts = [(float(r["step"]), float(r[m])) for r in rows if r.get(m) not in (None, "")]
             if pts:
@@ -421,7 +428,12 @@ def main(argv=None) -> dict:
         **summary,
         "pngs": pngs,
         "timings_s": {"dataset": round(t_data, 1), "training": round(t_train, 1), "evaluation": round(t_eval, 1),
-                      "total": round(time.perf_counter() - t0, 1)},
+                      "total": round(time.perf_counter() - t0, 1),
+                      # what each stage took when it ran (this call may have found it cached)
+                      "as_measured": {"dataset_generation": meta.get("generation_wall_s"),
+                                      "training_per_algo": {a: b.get("wall_s") for a, b in bundles.items()},
+                                      "closed_loops_sum": round(sum(r.get("wall_s", 0.0) for t in results.values()
+                                                                    for r in t.values()), 1)}},
     }
     text = json.dumps(out, indent=2, default=str)
     print(text)

@@ -41,7 +41,9 @@ REQUIRED_FIELDS = (
 PLAUSIBLE = {
     "zone_air_temp_c": (-20.0, 60.0),
     "zone_rh_pct": (0.0, 100.0),
-    "supply_air_temp_c": (-10.0, 95.0),  # EnergyPlus reheat discharges up to ~80 degC at warm-up
+    # The reference model's reheat coils have no discharge-temperature cap: EnergyPlus reports up to
+    # ~80 degC at morning warm-up and 100-130 degC at a low VAV minimum. Above 150 the sensor is broken.
+    "supply_air_temp_c": (-10.0, 150.0),
     "heating_setpoint_c": (0.0, 45.0),
     "cooling_setpoint_c": (0.0, 50.0),
     "occupancy_people": (0.0, 1e5),
@@ -239,8 +241,6 @@ class ControlLoop:
         self._lap_t = now
 
     def _process(self, reading: SiteReading, t0: float, started_at: datetime) -> TickReport:
-        if not hasattr(self, "_timings"):
-            self._timings = {}
         self._lap_t = time.perf_counter()
         ts = reading.timestamp
         n = len(self.zone_ids)

@@ -11,7 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench import control  # noqa: E402
+from bench import control
 
 
 def _r(energy, tdis, viol=0):

@@ -8,7 +8,7 @@ import pytest
 
 pytest.importorskip("pyenergyplus")
 
-from adapters.energyplus import (  # noqa: E402
+from adapters.energyplus import (
     DEFAULT_WEATHER,
     EnergyPlusOptions,
     _apply_hard_sizes,

@@ -78,6 +78,10 @@ class RecordingAdapter:
 def start_daemon(tmp_path, site, url, monkeypatch):
     from adapters import factory
     from service import daemon as daemon_mod
+    import service.store.db as db
+
+    # The store's fail-fast back-off after a connection failure, short for the tests.
+    monkeypatch.setattr(db, "UNAVAILABLE_BACKOFF_S", 0.3)
 
     holder = {}
     real = factory.make_adapter
@@ -106,6 +110,7 @@ def test_database_outage_mid_run_spools_and_replays_exactly_once(pg_url, tmp_pat
         writes_during_outage = holder["a"].writes
         assert writes_during_outage >= 22 * 15 - 15  # every tick wrote its zones
         proxy.restore()
+        time.sleep(0.4)  # past the store's fail-fast back-off
         assert d.tick_once()  # the backlog lands, in order, with this tick
         assert d.readiness()["store"]["ok"] and d.spool.size_bytes() == 0
         assert d.tick_once()
@@ -120,7 +125,7 @@ def test_database_outage_mid_run_spools_and_replays_exactly_once(pg_url, tmp_pat
 
 
 def test_daemon_starts_with_the_database_down(pg_url, tmp_path, example_site, monkeypatch):
-    proxy, url = proxied(pg_url)  # not started: connection refused
+    proxy, url = proxied(pg_url)  # not started: every connection closed at once
     site = iso_site(example_site)
     d, holder = start_daemon(tmp_path, site, url, monkeypatch)
     try:
@@ -129,6 +134,7 @@ def test_daemon_starts_with_the_database_down(pg_url, tmp_path, example_site, mo
             assert d.tick_once()
         assert not d.readiness()["store"]["ok"]
         proxy.start()
+        time.sleep(0.4)  # past the store's fail-fast back-off
         assert d.tick_once()
         assert d.site_id is not None and d.readiness()["store"]["ok"]
     finally:
@@ -224,3 +230,32 @@ def test_broken_site_file_on_reload_is_refused_and_the_running_config_stays(tmp_
         assert d.tick_once()
     finally:
         d.stop()
+
+
+def test_a_silent_database_never_hangs_a_tick(pg_url, tmp_path, example_site, monkeypatch):
+    """The server accepts TCP but stops answering mid-run: each call is cut off client-side."""
+    import service.store.db as db
+
+    monkeypatch.setattr(db, "STATEMENT_DEADLINE_S", 2.0)
+    proxy, url = proxied(pg_url)
+    proxy.start()
+    site = iso_site(example_site)
+    d, holder = start_daemon(tmp_path, site, url, monkeypatch)
+    try:
+        assert all(d.tick_once() for _ in range(3))
+        proxy.freeze()
+        t0 = time.time()
+        for _ in range(3):
+            assert d.tick_once()  # controlled, spooled, not hung
+        assert time.time() - t0 < 60
+        assert d.spool.size_bytes() > 0
+        proxy.start()  # thawed
+        time.sleep(0.4)  # past the back-off
+        for _ in range(2):
+            assert d.tick_once()
+        assert d.spool.size_bytes() == 0
+    finally:
+        d.stop()
+        proxy.close()
+    ticks, n, distinct, contiguous, _ = audit_store(pg_url, site.site.name)
+    assert ticks == 8 and contiguous and n == distinct == 7 * 15

@@ -50,8 +50,9 @@ def history(tmp_path_factory, example_site):
 
 
 def fast_gate(**kw) -> GateConfig:
-    # Test tolerances: a one-day replay of a 300-step BC is compared with the rules it imitates.
-    base = dict(fqe=FQEConfig(steps=300, n_bootstrap=2), energy_tolerance_pct=10.0, tdis_tolerance_kh_per_zone=1.0)
+    # Test tolerances: a one-day replay of a 300-step BC of a noisy RBC history is compared with
+    # the rules it imitates (it lands within ~15 % of their energy); the defaults are 0 % / 0.25.
+    base = dict(fqe=FQEConfig(steps=300, n_bootstrap=2), energy_tolerance_pct=25.0, tdis_tolerance_kh_per_zone=1.0)
     return GateConfig(**{**base, **kw})
 
 

@@ -9,6 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
+import os
+import socket
+import threading
+import time
+from contextlib import contextmanager
 from importlib import resources
 from operator import itemgetter
 from pathlib import Path
@@ -38,6 +43,90 @@ class StoreError(RuntimeError):
     """The store is unusable for this request (schema missing, conflicting run, ...)."""
 
 
+STATEMENT_DEADLINE_S = 30.0  # a PostgreSQL call that takes longer is cut off client-side
+UNAVAILABLE_BACKOFF_S = 5.0  # after a connection failure, calls fail at once for this long
+
+
+def _shutdown_socket(dbapi_conn) -> None:
+    """Cut a hung PostgreSQL connection from another thread: the blocked call then fails fast
+    (a peer that accepts TCP but never answers would otherwise block a tick forever)."""
+    try:
+        fd = dbapi_conn.pgconn.socket
+        sock = socket.socket(fileno=os.dup(fd))
+        try:
+            sock.shutdown(socket.SHUT_RDWR)
+        finally:
+            sock.close()
+    except Exception:  # noqa: BLE001 - already closed
+        pass
+
+
+@contextmanager
+def statement_deadline(dbapi_conn, seconds: float = STATEMENT_DEADLINE_S):
+    timer = threading.Timer(seconds, _shutdown_socket, args=(dbapi_conn,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def _guard_postgres(engine: Engine) -> None:
+    """Bound every PostgreSQL call: a statement (and the pool's pre-ping) is cut off after
+    STATEMENT_DEADLINE_S, and after a connection failure new connections fail at once for
+    UNAVAILABLE_BACKOFF_S, so a silent server costs a tick seconds, not minutes."""
+    import psycopg
+
+    state = {"down_until": 0.0}
+
+    def _arm(conn) -> threading.Timer:
+        timer = threading.Timer(STATEMENT_DEADLINE_S, _shutdown_socket, args=(conn,))
+        timer.daemon = True
+        timer.start()
+        return timer
+
+    @event.listens_for(engine, "do_connect")
+    def _connect(dialect, conn_rec, cargs, cparams):  # pragma: no cover - trivial
+        if time.monotonic() < state["down_until"]:
+            raise psycopg.OperationalError("store unavailable (backing off after a failed connection)")
+        try:
+            return dialect.dbapi.connect(*cargs, **cparams)
+        except psycopg.OperationalError:
+            state["down_until"] = time.monotonic() + UNAVAILABLE_BACKOFF_S
+            raise
+
+    @event.listens_for(engine, "before_cursor_execute")
+    def _before(conn, cursor, statement, parameters, context, executemany):  # pragma: no cover - trivial
+        conn.info.setdefault("regula_deadlines", []).append(_arm(conn.connection.driver_connection))
+
+    def _disarm(conn) -> None:
+        for timer in conn.info.pop("regula_deadlines", []):
+            timer.cancel()
+
+    @event.listens_for(engine, "after_cursor_execute")
+    def _after(conn, cursor, statement, parameters, context, executemany):  # pragma: no cover - trivial
+        _disarm(conn)
+
+    @event.listens_for(engine, "handle_error")
+    def _error(ctx):  # pragma: no cover - trivial
+        if ctx.connection is not None:
+            _disarm(ctx.connection)
+        if ctx.is_disconnect:
+            state["down_until"] = time.monotonic() + UNAVAILABLE_BACKOFF_S
+
+    original_ping = engine.dialect.do_ping
+
+    def _ping(dbapi_connection):  # the pool's pre-ping bypasses the cursor events
+        timer = _arm(dbapi_connection)
+        try:
+            return original_ping(dbapi_connection)
+        finally:
+            timer.cancel()
+
+    engine.dialect.do_ping = _ping  # type: ignore[method-assign]
+
+
 def make_engine(url: str) -> Engine:
     kwargs: dict[str, Any] = {"future": True}
     if url.startswith("sqlite"):
@@ -47,7 +136,12 @@ def make_engine(url: str) -> Engine:
         kwargs["connect_args"] = {"timeout": 30}
     else:
         kwargs["pool_pre_ping"] = True
+        # Fail fast on a dead or silent server instead of hanging a tick.
+        kwargs["connect_args"] = {"connect_timeout": 5, "keepalives": 1, "keepalives_idle": 10,
+                                  "keepalives_interval": 5, "keepalives_count": 3}
     engine = create_engine(url, **kwargs)
+    if engine.dialect.name == "postgresql":
+        _guard_postgres(engine)
     if engine.dialect.name == "sqlite":
 
         @event.listens_for(engine, "connect")
@@ -126,7 +220,7 @@ def _copy_insert_ignore(session: Session, model: type[Base], rows: Sequence[dict
             for rec in records:
                 copy.write_row(rec)
 
-    with dbapi.cursor() as cur:
+    with dbapi.cursor() as cur, statement_deadline(dbapi):
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 copy_into(cur, table.name)
