@@ -28,7 +28,7 @@ from service.settings import Settings
 from service.site import SiteConfig, SiteFileError, load_site
 from service.persist import SpoolPersister
 from service.spool import Spool
-from service.store.db import Store
+from service.store.db import Store, StoreError
 
 log = logging.getLogger(__name__)
 
@@ -81,8 +81,7 @@ class Daemon:
                                 policy_snapshot=self._policy_snapshot, persister=self.persister,
                                 shadow_snapshot=self._shadow_snapshot)
         if self.site_id is not None:
-            self.persister.drain()  # a previous process's unconfirmed ticks land first
-            self._resume()
+            self._resume_with_retries()
         if not schedule:
             return  # the caller drives tick_once() (tests, tools)
         self.scheduler = BackgroundScheduler(timezone=self.site.site.timezone)
@@ -135,6 +134,24 @@ class Daemon:
             if self.loop is not None:
                 self.loop.site_id = self.site_id
         return self.site_id
+
+    def _resume_with_retries(self, attempts: int = 12, wait_s: float = 5.0) -> None:
+        """Drain a previous process's spool, then resume. The store may blink right at start
+        (its connections from the killed process still open): retry for a minute. A simulated
+        building cannot continue without its replay (it would diverge from the stored run)."""
+        for k in range(attempts):
+            try:
+                self.persister.drain()  # a previous process's unconfirmed ticks land first
+                if self.spool.size_bytes():
+                    raise RuntimeError("the spool could not be drained into the store")
+                self._resume()
+                return
+            except Exception as exc:  # noqa: BLE001
+                log.warning("resume attempt %d/%d failed: %s", k + 1, attempts, exc)
+                self._stop.wait(wait_s)
+        if self.site.adapter.kind == "energyplus":
+            raise StoreError("cannot resume the simulated run: the store did not answer")
+        log.error("resuming without the previous pending step: the store did not answer")
 
     def _resume(self) -> None:
         """A simulated building restarts from its first day: re-apply the stored decisions
@@ -279,7 +296,7 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
     daemon = Daemon(settings, max_ticks=max_ticks)
     try:
         daemon.start(upgrade=upgrade)
-    except AdapterError as exc:
+    except (AdapterError, StoreError) as exc:
         daemon.store.close()
         raise SystemExit(f"regula: cannot start: {exc}") from None
     import signal
