@@ -87,6 +87,10 @@ class TcpProxy:
         finally:
             for s in (src, dst):
                 try:
+                    s.shutdown(socket.SHUT_RDWR)  # a FIN now, even while the other pipe blocks in recv
+                except OSError:
+                    pass
+                try:
                     s.close()
                 except OSError:
                     pass

@@ -137,8 +137,12 @@ def make_engine(url: str) -> Engine:
     else:
         kwargs["pool_pre_ping"] = True
         # Fail fast on a dead or silent server instead of hanging a tick.
+        # Server-side limits too: a backend whose client vanished mid-transaction (killed, or cut
+        # off by the client-side deadline) must not keep its locks and block the next writer.
         kwargs["connect_args"] = {"connect_timeout": 5, "keepalives": 1, "keepalives_idle": 10,
-                                  "keepalives_interval": 5, "keepalives_count": 3}
+                                  "keepalives_interval": 5, "keepalives_count": 3,
+                                  "options": "-c lock_timeout=20000 -c statement_timeout=60000 "
+                                             "-c idle_in_transaction_session_timeout=60000"}
     engine = create_engine(url, **kwargs)
     if engine.dialect.name == "postgresql":
         _guard_postgres(engine)
