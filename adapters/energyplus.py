@@ -68,10 +68,11 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from adapters.base import (
     AdapterError,
+    parse_options,
     SimulationFinished,
     SiteReading,
     WriteResult,
@@ -219,16 +220,7 @@ class EnergyPlusOptions(BaseModel):
     @classmethod
     def parse(cls, options: dict[str, Any] | None) -> "EnergyPlusOptions":
         """Validate ``adapter.options``; errors become one ``ValueError`` naming each field."""
-        try:
-            return cls.model_validate(options or {})
-        except ValidationError as err:
-            lines = [f"adapter.options (energyplus): {err.error_count()} error(s)"]
-            for e in err.errors():
-                loc = ".".join(str(p) for p in e["loc"]) or "(options)"
-                got = e.get("input")
-                got_s = "" if isinstance(got, dict) else f" (got {got!r})"
-                lines.append(f"  adapter.options.{loc}: {e['msg']}{got_s}")
-            raise ValueError("\n".join(lines)) from None
+        return parse_options(cls, "energyplus", options)
 
     def model_path(self) -> Path:
         return _resolve(self.model, "model", ("*.idf", "*.epJSON"))
