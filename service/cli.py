@@ -169,6 +169,8 @@ def _mount() -> None:
     app.add_typer(cli_dataset.app, name="dataset", help="Offline datasets from the simulated building.")
     app.command("train", help="Train an offline-RL policy bundle.")(cli_train.train)
     app.command("retrain", help="The nightly retrain, now: export, train, gate, promote or reject.")(cli_retrain.retrain)
+    app.command("finetune", help="WISMAQ online fine-tuning on live transitions, now: gated like a retrain.")(
+        cli_retrain.finetune)
     app.add_typer(cli_retrain.shadow_app, name="shadow")
     app.add_typer(cli_retrain.model_app, name="model")
     cli_bacnet.register(app)  # bms-sim, bacnet discover

@@ -9,22 +9,12 @@ from typing import Optional
 import typer
 
 
-def retrain(
-    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here"),
-    group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s), e.g. floor-1 (default: every floor)"),
-    algo: str = typer.Option("bcm", help="bcm | rubicon | bcq | td3bc | bc"),
-    steps: int = typer.Option(20_000, min=1),
-    seed: int = typer.Option(0),
-    time_budget_s: float = typer.Option(3600.0, min=1.0),
-    candidate: Optional[Path] = typer.Option(None, help="Gate this bundle instead of training one"),
-    site_file: Optional[Path] = typer.Option(None, "--site"),
-    run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
-) -> None:
-    """Export, train (separate process, time/memory budget), gate, and promote or reject."""
+def _learning_cli(json_out: Optional[Path], site_file: Optional[Path], run_name: Optional[str], run) -> None:
+    """Open the store, run ``run(store, site, site_id, registry, settings, comfort)``, print and
+    write the JSON report; exit 1 when the job failed."""
     from policies.comfort_gbdt import load_default_comfort
     from service.cli import _load_site_or_exit, _settings, fail
     from service.registry import PolicyRegistry
-    from service.retrain import RetrainConfig, retrain_site
     from service.store.db import Store
 
     s = _settings(site_file)
@@ -36,9 +26,7 @@ def retrain(
         if site_id is None:
             fail(f"no site {run_name or site.site.name!r} in the store")
         comfort, _ = load_default_comfort(s.model_dir, site.site.comfort_model)
-        cfg = RetrainConfig(algorithm=algo, steps=steps, seed=seed, time_budget_s=time_budget_s)
-        report = retrain_site(store, site, site_id, PolicyRegistry(store, site_id), cfg, s.model_dir,
-                              groups=group or None, comfort=comfort, actor="cli", candidate=candidate)
+        report = run(store, site, site_id, PolicyRegistry(store, site_id), s, comfort)
     finally:
         store.close()
     text = json.dumps(report, indent=2, default=str)
@@ -48,6 +36,49 @@ def retrain(
         json_out.write_text(text + "\n")
     if report["outcome"] == "failed":
         raise typer.Exit(1)
+
+
+def retrain(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here"),
+    group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s), e.g. floor-1 (default: every floor)"),
+    algo: str = typer.Option("bcm", help="bcm | rubicon | bcq | td3bc | bc | wismaq"),
+    steps: int = typer.Option(20_000, min=1),
+    seed: int = typer.Option(0),
+    time_budget_s: float = typer.Option(3600.0, min=1.0),
+    warm_start: bool = typer.Option(False, help="Start from the incumbent's networks (same algorithm)"),
+    candidate: Optional[Path] = typer.Option(None, help="Gate this bundle instead of training one"),
+    site_file: Optional[Path] = typer.Option(None, "--site"),
+    run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
+) -> None:
+    """Export, train (separate process, time/memory budget), gate, and promote or reject."""
+    from service.retrain import RetrainConfig, retrain_site
+
+    cfg = RetrainConfig(algorithm=algo, steps=steps, seed=seed, time_budget_s=time_budget_s, warm_start=warm_start)
+    _learning_cli(json_out, site_file, run_name, lambda store, site, site_id, reg, s, comfort: retrain_site(
+        store, site, site_id, reg, cfg, s.model_dir, groups=group or None, comfort=comfort, actor="cli",
+        candidate=candidate))
+
+
+def finetune(
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here"),
+    group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s) (default: every group with a WISMAQ policy)"),
+    seed: int = typer.Option(0),
+    holdout_days: float = typer.Option(1.0, min=0.01, help="The newest days held out for the gate"),
+    max_window_days: float = typer.Option(7.0, min=0.01),
+    updates_per_transition: float = typer.Option(1.0, min=0.001),
+    max_updates: int = typer.Option(20_000, min=1),
+    time_budget_s: float = typer.Option(1800.0, min=1.0),
+    site_file: Optional[Path] = typer.Option(None, "--site"),
+    run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
+) -> None:
+    """WISMAQ online fine-tuning of the promoted policies on their live transitions, gated."""
+    from service.retrain import FineTuneConfig, finetune_site
+
+    cfg = FineTuneConfig(seed=seed, holdout_days=holdout_days, max_window_days=max_window_days,
+                         updates_per_transition=updates_per_transition, max_updates=max_updates,
+                         time_budget_s=time_budget_s)
+    _learning_cli(json_out, site_file, run_name, lambda store, site, site_id, reg, s, comfort: finetune_site(
+        store, site, site_id, reg, cfg, s.model_dir, groups=group or None, comfort=comfort, actor="cli"))
 
 
 shadow_app = typer.Typer(help="Shadow mode: a candidate decides beside the live policy; nothing it decides is written.",

@@ -4,6 +4,11 @@ Wall-clock mode: an APScheduler interval job every tick period, one at a time (m
 missed runs coalesced into one. Accelerated mode: ticks back to back in simulated time on a
 worker thread (for the simulated building). A failed tick is logged and counted; the next one
 runs anyway.
+
+Learning jobs: the nightly retrain (cron, site time) and the WISMAQ online fine-tune (every
+``finetune_every_hours``) run on their own thread, their training in a child process, one at a
+time (a job due while another runs is skipped). In accelerated mode they follow the site's
+simulated clock (:class:`SiteClockJobs`), as they would on a real building.
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import logging
 import threading
 import time
 from datetime import datetime, timedelta
+from datetime import time as time_of_day
 
 import uvicorn
 from apscheduler.schedulers.background import BackgroundScheduler
@@ -33,6 +39,35 @@ from service.store.db import Store, StoreError
 log = logging.getLogger(__name__)
 
 
+class SiteClockJobs:
+    """Which learning jobs fall due as the site's clock (tick times) moves: the nightly retrain at
+    ``retrain_at`` site time, the fine-tune every ``finetune_every``. A job is due once per
+    crossing, however far a tick jumps; the first tick only sets the schedule."""
+
+    def __init__(self, retrain_at: time_of_day | None, finetune_every: timedelta | None):
+        self.retrain_at, self.finetune_every = retrain_at, finetune_every
+        self.next_retrain: datetime | None = None
+        self.next_finetune: datetime | None = None
+
+    def _next_retrain_after(self, now: datetime) -> datetime:
+        at = datetime.combine(now.date(), self.retrain_at)
+        return at if at > now else at + timedelta(days=1)
+
+    def due(self, now: datetime) -> list[str]:
+        out = []
+        if self.retrain_at is not None:
+            if self.next_retrain is not None and now >= self.next_retrain:
+                out.append("retrain")
+            if self.next_retrain is None or now >= self.next_retrain:
+                self.next_retrain = self._next_retrain_after(now)
+        if self.finetune_every is not None:
+            if self.next_finetune is not None and now >= self.next_finetune:
+                out.append("finetune")
+            if self.next_finetune is None or now >= self.next_finetune:
+                self.next_finetune = now + self.finetune_every
+        return out
+
+
 class Daemon:
     def __init__(self, settings: Settings, site: SiteConfig | None = None, *, max_ticks: int | None = None):
         self.settings = settings
@@ -50,8 +85,11 @@ class Daemon:
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
         self._tick_lock = threading.Lock()
-        self._retrain_lock = threading.Lock()
+        self._retrain_lock = threading.Lock()  # one learning job (retrain or fine-tune) at a time
         self.last_retrain: dict | None = None
+        self.last_finetune: dict | None = None
+        self.last_tick_time: datetime | None = None
+        self._site_jobs: SiteClockJobs | None = None
         self.finished = threading.Event()
         self.ticks_done = 0
         self.last_tick_ok_at: float | None = None
@@ -93,33 +131,70 @@ class Daemon:
                                    next_run_time=datetime.now(self.scheduler.timezone) + timedelta(seconds=1),
                                    max_instances=1, coalesce=True, id="tick", misfire_grace_time=None)
         if self.settings.retrain_enabled:
-            # Its own scheduler thread; the training itself runs in a child process.
-            self.scheduler.add_job(self.nightly_retrain, "cron", hour=self.settings.retrain_hour,
-                                   minute=self.settings.retrain_minute, max_instances=1, coalesce=True, id="retrain")
+            every_h = self.settings.finetune_every_hours
+            if self.settings.accelerated:  # simulated time: the jobs follow the site's clock
+                self._site_jobs = SiteClockJobs(time_of_day(self.settings.retrain_hour, self.settings.retrain_minute),
+                                                timedelta(hours=every_h) if every_h > 0 else None)
+            else:  # their own scheduler threads; the training itself runs in a child process
+                self.scheduler.add_job(self.nightly_retrain, "cron", hour=self.settings.retrain_hour,
+                                       minute=self.settings.retrain_minute, max_instances=1, coalesce=True, id="retrain")
+                if every_h > 0:
+                    self.scheduler.add_job(self.fine_tune, "interval", hours=every_h, max_instances=1, coalesce=True,
+                                           id="finetune")
         self.scheduler.start()
 
     def nightly_retrain(self, groups: list[str] | None = None) -> dict:
         """Retrain every zone group; never raises (a failure leaves the incumbents serving)."""
         from service.retrain import RetrainConfig, retrain_site
 
+        s = self.settings
+        cfg = RetrainConfig(algorithm=s.retrain_algorithm, steps=s.retrain_steps, time_budget_s=s.retrain_time_budget_s,
+                            memory_limit_mb=s.retrain_memory_mb, warm_start=s.retrain_warm_start)
+        return self._learning_job("retrain", lambda site_id: retrain_site(
+            self.store, self.site, site_id, self.registry, cfg, s.model_dir, groups=groups,
+            comfort=self.loop.comfort if self.loop else None))
+
+    def fine_tune(self, groups: list[str] | None = None) -> dict:
+        """Fine-tune the promoted WISMAQ policies on their live transitions, gated; never raises."""
+        from service.retrain import FineTuneConfig, finetune_site
+
+        s = self.settings
+        cfg = FineTuneConfig(time_budget_s=s.finetune_time_budget_s, memory_limit_mb=s.retrain_memory_mb,
+                             holdout_days=s.finetune_holdout_days, max_window_days=s.finetune_max_window_days,
+                             updates_per_transition=s.finetune_updates_per_transition,
+                             max_updates=s.finetune_max_updates)
+        return self._learning_job("finetune", lambda site_id: finetune_site(
+            self.store, self.site, site_id, self.registry, cfg, s.model_dir, groups=groups,
+            comfort=self.loop.comfort if self.loop else None))
+
+    def _learning_job(self, kind: str, run) -> dict:
         t0 = time.perf_counter()
         if not self._retrain_lock.acquire(blocking=False):
-            return {"outcome": "skipped", "reason": "a retrain is already running"}
+            return {"outcome": "skipped", "reason": "a retrain or fine-tune is already running"}
         try:
-            site_id = self.resolve_site_id()
-            cfg = RetrainConfig(algorithm=self.settings.retrain_algorithm, steps=self.settings.retrain_steps,
-                                time_budget_s=self.settings.retrain_time_budget_s,
-                                memory_limit_mb=self.settings.retrain_memory_mb)
-            report = retrain_site(self.store, self.site, site_id, self.registry, cfg, self.settings.model_dir,
-                                  groups=groups, comfort=self.loop.comfort if self.loop else None)
+            report = run(self.resolve_site_id())
         except Exception as exc:  # noqa: BLE001
-            log.exception("nightly retrain failed")
+            log.exception("%s failed", kind)
             report = {"outcome": "failed", "error": f"{type(exc).__name__}: {exc}"}
         finally:
             self._retrain_lock.release()
-        self.metrics.observe_retrain(report["outcome"], time.perf_counter() - t0)
-        self.last_retrain = report
+        self.metrics.observe_retrain(report["outcome"], time.perf_counter() - t0, kind)
+        log.log(logging.WARNING if report["outcome"] == "failed" else logging.INFO, "%s: %s", kind, report["outcome"])
+        if kind == "retrain":
+            self.last_retrain = report
+        else:
+            self.last_finetune = report
         return report
+
+    def _start_due_jobs(self) -> None:
+        """Accelerated mode: start the learning jobs the site's clock made due, off the tick thread."""
+        if self._site_jobs is None or self.last_tick_time is None:
+            return
+        for kind in self._site_jobs.due(self.last_tick_time):
+            if self._retrain_lock.locked():
+                continue  # one is running; this one is skipped (coalesced), as the scheduler would
+            job = self.nightly_retrain if kind == "retrain" else self.fine_tune
+            threading.Thread(target=job, name=f"regula-{kind}", daemon=True).start()
 
     def resolve_site_id(self) -> int:
         """The site's row in the store, creating the schema and row on first contact."""
@@ -195,7 +270,11 @@ class Daemon:
         return modes
 
     def stop(self) -> None:
+        from service.retrain import stop_training
+
         self._stop.set()
+        if stop_training():  # a learning job must not hold the shutdown up; its incumbent serves on
+            log.warning("shutdown: stopped a running retrain / fine-tune")
         if self.scheduler is not None:
             self.scheduler.shutdown(wait=True)
         if self._worker is not None:
@@ -219,7 +298,8 @@ class Daemon:
             return False
         with self._tick_lock:
             try:
-                self.loop.tick()
+                report = self.loop.tick()
+                self.last_tick_time = report.tick_time
                 self.ticks_done += 1
                 self.last_tick_ok_at = time.time()
                 self.last_error = None
@@ -239,7 +319,9 @@ class Daemon:
 
     def _run_accelerated(self) -> None:
         while not self._stop.is_set() and not self.finished.is_set():
-            if not self.tick_once():
+            ok = self.tick_once()
+            self._start_due_jobs()
+            if not ok:
                 if self.finished.is_set():
                     break
                 self._stop.wait(1.0)  # back off after a failure

@@ -44,6 +44,7 @@ DECISION_SOURCES = ("policy", "rbc", "override", "hold", "relinquish", "native")
 BMS_OPERATIONS = ("read", "write", "relinquish")
 FALLBACK_REASONS = ("policy_error", "non_finite_action", "out_of_distribution")
 RETRAIN_OUTCOMES = ("promoted", "rejected", "failed", "skipped")
+RETRAIN_KINDS = ("retrain", "finetune")
 ENERGY_CARRIERS = ("electricity", "natural_gas")
 # The Spool's default size limit; the persister sets the configured one on spool_max_bytes.
 DEFAULT_SPOOL_MAX_BYTES = 512 * 1024 * 1024
@@ -128,12 +129,14 @@ class Metrics:
                                 "rule-based controller) and kind=comfort for the site",
                                 ["kind", "group", "algorithm", "version"], registry=r)
         self._model_rows: set[tuple[str, str, str, str]] = set()
-        self.retrain_runs = Counter("regula_retrain_runs_total", "Retrain runs by outcome", ["outcome"], registry=r)
-        self.retrain_duration = Histogram("regula_retrain_duration_seconds", "Wall time of one retrain run", registry=r,
-                                          buckets=(60, 300, 600, 1800, 3600, 7200, 14400, 28800))
+        # kind: "retrain" (the nightly offline retrain) or "finetune" (WISMAQ online, between them)
+        self.retrain_runs = Counter("regula_retrain_runs_total", "Retrain and fine-tune runs by kind and outcome",
+                                    ["kind", "outcome"], registry=r)
+        self.retrain_duration = Histogram("regula_retrain_duration_seconds", "Wall time of one retrain or fine-tune run",
+                                          ["kind"], registry=r, buckets=(60, 300, 600, 1800, 3600, 7200, 14400, 28800))
         self.retrain_last_success = Gauge("regula_retrain_last_success_timestamp_seconds",
-                                          "Unix time of the last retrain run that finished (promoted or rejected)",
-                                          registry=r)
+                                          "Unix time of the last run of the kind that finished (promoted or rejected)",
+                                          ["kind"], registry=r)
 
         # ---- per zone (zone label)
         zl = ["zone"]
@@ -170,9 +173,13 @@ class Metrics:
 
         for labels, metric in ((TICK_OUTCOMES, self.ticks), (DECISION_SOURCES, self.decisions),
                                (BMS_OPERATIONS, self.bms_errors), (FALLBACK_REASONS, self.fallbacks),
-                               (RETRAIN_OUTCOMES, self.retrain_runs), (ENERGY_CARRIERS, self.hvac_energy.metric)):
+                               (ENERGY_CARRIERS, self.hvac_energy.metric)):
             for v in labels:
                 metric.labels(v)
+        for kind in RETRAIN_KINDS:
+            self.retrain_duration.labels(kind)
+            for v in RETRAIN_OUTCOMES:
+                self.retrain_runs.labels(kind, v)
         for outcome in ("ok", "degraded", "all_degraded"):
             self.tick_duration.labels(outcome)
         for op in ("read", "write"):
@@ -226,11 +233,11 @@ class Metrics:
             log.exception("metrics: observe_models failed")
 
     # ------------------------------------------------------------------ for the retrain job
-    def observe_retrain(self, outcome: str, duration_s: float) -> None:
-        self.retrain_runs.labels(outcome).inc()
-        self.retrain_duration.observe(duration_s)
+    def observe_retrain(self, outcome: str, duration_s: float, kind: str = "retrain") -> None:
+        self.retrain_runs.labels(kind, outcome).inc()
+        self.retrain_duration.labels(kind).observe(duration_s)
         if outcome in ("promoted", "rejected"):
-            self.retrain_last_success.set(time.time())
+            self.retrain_last_success.labels(kind).set(time.time())
 
 
 def _comfort_version(comfort: Any) -> str:

@@ -7,6 +7,11 @@ within a time and memory budget, then pass the candidate through the gate
 at the next tick boundary, recorded in the audit log, reversible with ``rollback``); one that
 fails is registered as ``rejected`` with the report. A failure anywhere leaves the incumbent
 untouched. The last ``keep_bundles`` bundle directories of a group are kept.
+
+Between nightly retrains, :func:`finetune_group` continues a promoted WISMAQ policy online
+(dissertation ch. 5, algorithm 5) on the transitions the building logged since it was last
+trained, in the same kind of child process, and passes the fine-tuned weights through the same
+gate before they may be promoted.
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta
@@ -56,6 +62,25 @@ class RetrainConfig:
     holdout_days: float = 7.0
     min_transitions: int = 500
     keep_bundles: int = 5
+    warm_start: bool = False  # continue from the incumbent's networks when it is the same algorithm
+    hparams: dict = field(default_factory=dict)
+    gate: GateConfig = field(default_factory=GateConfig)
+
+
+@dataclass(frozen=True)
+class FineTuneConfig:
+    """Online fine-tuning of a promoted WISMAQ policy on live transitions (between nightly retrains)."""
+
+    seed: int = 0
+    time_budget_s: float = 1800.0
+    memory_limit_mb: int = 4096
+    holdout_days: float = 1.0  # the newest day is held out for the gate, trained on next time
+    max_window_days: float = 7.0  # never replay more than this much history
+    min_transitions: int = 500
+    updates_per_transition: float = 1.0  # algorithm 5: one update per environment step
+    max_updates: int = 20_000
+    continuing: bool = False  # not_done = 1 (when the offline phase was trained without terminals)
+    keep_bundles: int = 5
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
 
@@ -68,19 +93,57 @@ def _limit_memory(mb: int) -> Callable[[], None]:
     return apply
 
 
-def train_candidate(data: Path, out: Path, cfg: RetrainConfig) -> Path:
-    """Train in a child process; raise RetrainError on overrun, crash or memory exhaustion."""
-    cmd = [sys.executable, "-m", "service.retrain_worker", "--algo", cfg.algorithm, "--data", str(data),
-           "--steps", str(cfg.steps), "--seed", str(cfg.seed), "--out", str(out), "--hp", json.dumps(cfg.hparams)]
+_children: set[subprocess.Popen] = set()
+_children_lock = threading.Lock()
+
+
+def stop_training() -> int:
+    """Kill every training child process (daemon shutdown); their jobs then fail, the incumbents
+    keep serving. Returns how many were killed."""
+    with _children_lock:
+        procs = list(_children)
+    for p in procs:
+        p.kill()
+    return len(procs)
+
+
+def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_mb: int) -> Path:
+    """``python -m service.retrain_worker ARGS`` with a time and memory limit; RetrainError on
+    overrun, crash or memory exhaustion."""
+    cmd = [sys.executable, "-m", "service.retrain_worker", *args, "--out", str(out)]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_limit_memory(memory_limit_mb))
+    with _children_lock:
+        _children.add(p)
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=cfg.time_budget_s,
-                           preexec_fn=_limit_memory(cfg.memory_limit_mb))
+        _, stderr = p.communicate(timeout=time_budget_s)
     except subprocess.TimeoutExpired:
-        raise RetrainError(f"training exceeded its time budget of {cfg.time_budget_s:.0f} s") from None
+        p.kill()
+        p.communicate()
+        raise RetrainError(f"training exceeded its time budget of {time_budget_s:.0f} s") from None
+    finally:
+        with _children_lock:
+            _children.discard(p)
     if p.returncode != 0:
-        tail = (p.stderr or "").strip().splitlines()[-5:]
+        tail = (stderr or "").strip().splitlines()[-5:]
         raise RetrainError(f"training failed (exit {p.returncode}): {' | '.join(tail)}")
     return out
+
+
+def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path | None = None) -> Path:
+    """Train in a child process; raise RetrainError on overrun, crash or memory exhaustion."""
+    args = ["--algo", cfg.algorithm, "--data", str(data), "--steps", str(cfg.steps), "--seed", str(cfg.seed),
+            "--hp", json.dumps(cfg.hparams)]
+    if warm_start is not None:
+        args += ["--warm-start", str(warm_start)]
+    return _run_worker(args, out, cfg.time_budget_s, cfg.memory_limit_mb)
+
+
+def fine_tune_candidate(bundle: Path, data: Path, out: Path, cfg: FineTuneConfig) -> Path:
+    args = ["--fine-tune", str(bundle), "--data", str(data), "--seed", str(cfg.seed),
+            "--updates-per-transition", str(cfg.updates_per_transition), "--max-updates", str(cfg.max_updates),
+            "--hp", json.dumps(cfg.hparams)] + (["--continuing"] if cfg.continuing else [])
+    return _run_worker(args, out, cfg.time_budget_s, cfg.memory_limit_mb)
 
 
 def _window(store: Store, site_id: int, cfg: RetrainConfig) -> tuple[datetime, datetime, datetime]:
@@ -90,6 +153,70 @@ def _window(store: Store, site_id: int, cfg: RetrainConfig) -> tuple[datetime, d
         raise NotEnoughData("no transitions in the store yet")
     holdout_start = last - timedelta(days=cfg.holdout_days)
     return last - timedelta(days=cfg.window_days), holdout_start, last + timedelta(seconds=1)
+
+
+def _group_zone_ids(site: SiteConfig, group: str) -> set[str]:
+    return {z.id for z in site.zones if group == ALL_GROUPS or z.group == group}
+
+
+def _incumbent(registry: PolicyRegistry, group: str) -> ModelRecord | None:
+    promoted = registry.promoted()
+    return promoted.get(group) or promoted.get(ALL_GROUPS)
+
+
+def _new_bundle_dir(model_dir: Path, group: str, algorithm: str) -> Path:
+    out = model_dir / "bundles" / group.replace("*", "all") / f"{datetime.utcnow():%Y%m%dT%H%M%S%f}-{algorithm}"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _gate_and_decide(store: Store, site: SiteConfig, registry: PolicyRegistry, group: str, candidate: Path,
+                     inc_rec: ModelRecord | None, holdout_npz: Path, holdout_start: datetime, holdout_days: float,
+                     gate_cfg: GateConfig, seed: int, simulate, actor: str, report: dict,
+                     extra_metrics: dict | None = None) -> None:
+    """Gate ``candidate`` against the incumbent (or the RBC); register it and promote or reject."""
+    from policies.rl.bundle import load_bundle
+
+    cand = load_bundle(candidate)
+    incumbent = policy_fn(load_bundle(inc_rec.path)) if inc_rec else rbc_policy(site)
+    report["incumbent"] = {"id": inc_rec.id, "version": inc_rec.version} if inc_rec else {"rbc": True}
+    holdout = dict(np.load(holdout_npz))
+    sim = None
+    if simulate is not None:
+        days = max(1.0, holdout_days)
+        sim = lambda: simulate(Path(candidate), Path(inc_rec.path) if inc_rec else None, holdout_start, days)  # noqa: E731
+    gate = evaluate(holdout, policy_fn(cand), incumbent, site, gate_cfg, simulate=sim, seed=seed)
+    report["gate"] = gate
+    zone_group = None if group == ALL_GROUPS else group
+    rec = registry.register(candidate, actor=actor, zone_group=zone_group,
+                            metrics={"gate": _json_safe(gate), **_json_safe(extra_metrics or {})})
+    report["candidate"] = {"id": rec.id, "version": rec.version, "path": str(candidate)}
+    if gate["passed"]:
+        registry.promote(rec.id, actor=actor, zone_group=zone_group)
+        report["outcome"] = "promoted"
+    else:
+        with store.sessions.begin() as s:
+            row = s.get(ModelRecord, rec.id)
+            row.status = "rejected"
+            audit(s, actor, "model.reject", f"model:{rec.id}", None, {"failed_checks": gate["failed_checks"]})
+        report["outcome"] = "rejected"
+
+
+def _guarded(report: dict, group: str, what: str, work: Path, t0: float, body: Callable[[], None]) -> dict:
+    """Run ``body``; any failure is recorded in the report and leaves the incumbent serving."""
+    try:
+        body()
+    except NotEnoughData as exc:
+        report["outcome"] = "skipped"
+        report["reason"] = str(exc)
+    except Exception as exc:  # noqa: BLE001 - a failed retrain leaves the incumbent serving
+        log.error("%s of %s failed: %s", what, group, exc)
+        report["outcome"] = "failed"
+        report["error"] = f"{type(exc).__name__}: {exc}"
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+        report["duration_s"] = round(time.perf_counter() - t0, 2)
+    return report
 
 
 def retrain_group(
@@ -109,10 +236,13 @@ def retrain_group(
     closed-loop KPIs of {"candidate", "incumbent", "rbc"} on a simulated building. ``candidate``
     skips training and gates the given bundle."""
     t0 = time.perf_counter()
-    report: dict = {"group": group, "algorithm": cfg.algorithm, "started_at": datetime.utcnow().isoformat()}
-    zone_ids = {z.id for z in site.zones if group == ALL_GROUPS or z.group == group}
+    report: dict = {"group": group, "kind": "retrain", "algorithm": cfg.algorithm,
+                    "started_at": datetime.utcnow().isoformat()}
     work = Path(tempfile.mkdtemp(prefix="regula-retrain-"))
-    try:
+
+    def body() -> None:
+        nonlocal candidate
+        zone_ids = _group_zone_ids(site, group)
         since, holdout_start, until = _window(store, site_id, cfg)
         train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
                                     zone_ids=zone_ids)
@@ -123,49 +253,99 @@ def retrain_group(
             raise NotEnoughData(f"{train_info['transitions']} training transitions < {cfg.min_transitions}")
         if hold_info["transitions"] == 0:
             raise NotEnoughData("no held-out transitions")
+        inc_rec = _incumbent(registry, group)
         if candidate is None:
-            out = model_dir / "bundles" / group.replace("*", "all") / f"{datetime.utcnow():%Y%m%dT%H%M%S}-{cfg.algorithm}"
-            out.parent.mkdir(parents=True, exist_ok=True)
-            candidate = train_candidate(work / "train.npz", out, cfg)
-        from policies.rl.bundle import load_bundle
-
-        cand = load_bundle(candidate)
-        promoted = registry.promoted()
-        inc_rec = promoted.get(group) or promoted.get(ALL_GROUPS)
-        incumbent = policy_fn(load_bundle(inc_rec.path)) if inc_rec else rbc_policy(site)
-        report["incumbent"] = {"id": inc_rec.id, "version": inc_rec.version} if inc_rec else {"rbc": True}
-        holdout = dict(np.load(work / "holdout.npz"))
-        sim = None
-        if simulate is not None:
-            days = max(1.0, cfg.holdout_days)
-            sim = lambda: simulate(Path(candidate), Path(inc_rec.path) if inc_rec else None, holdout_start, days)  # noqa: E731
-        gate = evaluate(holdout, policy_fn(cand), incumbent, site, cfg.gate, simulate=sim, seed=cfg.seed)
-        report["gate"] = gate
-        rec = registry.register(candidate, actor=actor, zone_group=None if group == ALL_GROUPS else group,
-                                metrics={"gate": _json_safe(gate)})
-        report["candidate"] = {"id": rec.id, "version": rec.version, "path": str(candidate)}
-        if gate["passed"]:
-            registry.promote(rec.id, actor=actor, zone_group=None if group == ALL_GROUPS else group)
-            report["outcome"] = "promoted"
-        else:
-            with store.sessions.begin() as s:
-                row = s.get(ModelRecord, rec.id)
-                row.status = "rejected"
-                audit(s, actor, "model.reject", f"model:{rec.id}", None,
-                      {"failed_checks": gate["failed_checks"]})
-            report["outcome"] = "rejected"
+            warm = Path(inc_rec.path) if cfg.warm_start and inc_rec and inc_rec.algorithm == cfg.algorithm else None
+            report["warm_start"] = {"id": inc_rec.id, "version": inc_rec.version} if warm else None
+            candidate = train_candidate(work / "train.npz", _new_bundle_dir(model_dir, group, cfg.algorithm), cfg,
+                                        warm_start=warm)
+        _gate_and_decide(store, site, registry, group, Path(candidate), inc_rec, work / "holdout.npz", holdout_start,
+                         cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
+                         extra_metrics={"trained_until": holdout_start.isoformat()})
         _prune(registry, group, cfg.keep_bundles)
-    except NotEnoughData as exc:
-        report["outcome"] = "skipped"
-        report["reason"] = str(exc)
-    except Exception as exc:  # noqa: BLE001 - a failed retrain leaves the incumbent serving
-        log.error("retrain of %s failed: %s", group, exc)
-        report["outcome"] = "failed"
-        report["error"] = f"{type(exc).__name__}: {exc}"
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-        report["duration_s"] = round(time.perf_counter() - t0, 2)
-    return report
+
+    return _guarded(report, group, "retrain", work, t0, body)
+
+
+def _finetune_window(store: Store, site_id: int, inc_rec: ModelRecord, zone_ids: set[str],
+                     cfg: FineTuneConfig) -> tuple[datetime, datetime, datetime]:
+    """(since, holdout_start, until) in site time: the live transitions since the incumbent was
+    last trained (its ``trained_until``), else since it first decided, at most ``max_window_days``."""
+    with store.sessions() as s:
+        last = s.scalar(select(func.max(Transition.tick_time)).where(Transition.site_id == site_id,
+                                                                     Transition.zone_id.in_(sorted(zone_ids))))
+        first_own = s.scalar(select(func.min(Transition.tick_time)).where(
+            Transition.site_id == site_id, Transition.zone_id.in_(sorted(zone_ids)),
+            Transition.policy_version.in_([inc_rec.version, f"{inc_rec.algorithm}:{inc_rec.version}"])))
+    if last is None:
+        raise NotEnoughData("no transitions in the store yet")
+    trained_until = (inc_rec.metrics or {}).get("trained_until")
+    if trained_until:
+        since = datetime.fromisoformat(trained_until)
+    elif first_own is not None:
+        since = first_own
+    else:
+        raise NotEnoughData(f"the incumbent {inc_rec.version} has decided no logged transition yet")
+    since = max(since, last - timedelta(days=cfg.max_window_days))
+    holdout_start = last - timedelta(days=cfg.holdout_days)
+    if holdout_start <= since:
+        raise NotEnoughData(f"only {(last - since).total_seconds() / 86400:.2f} days of new transitions; "
+                            f"{cfg.holdout_days:g} are held out for the gate")
+    return since, holdout_start, last + timedelta(seconds=1)
+
+
+def finetune_group(
+    store: Store,
+    site: SiteConfig,
+    site_id: int,
+    registry: PolicyRegistry,
+    group: str,
+    cfg: FineTuneConfig,
+    model_dir: Path,
+    *,
+    simulate: Callable[[Path, Path | None, datetime, float], dict] | None = None,
+    actor: str = "finetune",
+) -> dict:
+    """Fine-tune the group's promoted WISMAQ policy on its live transitions and gate the result.
+
+    Skipped (incumbent untouched) when the group runs the RBC, when its policy is not a WISMAQ
+    bundle with a warm-start checkpoint, or when too few new transitions were logged."""
+    from policies.rl.bundle import load_bundle
+    from policies.rl.wismaq import CHECKPOINT_FILE
+
+    t0 = time.perf_counter()
+    report: dict = {"group": group, "kind": "finetune", "algorithm": "wismaq", "started_at": datetime.utcnow().isoformat()}
+    work = Path(tempfile.mkdtemp(prefix="regula-finetune-"))
+
+    def body() -> None:
+        inc_rec = _incumbent(registry, group)
+        if inc_rec is None:
+            raise NotEnoughData("no promoted policy to fine-tune (the RBC serves this group)")
+        if CHECKPOINT_FILE not in load_bundle(inc_rec.path).manifest["files"]:
+            raise NotEnoughData(f"the incumbent {inc_rec.version} ({inc_rec.algorithm}) has no {CHECKPOINT_FILE}: "
+                                "only WISMAQ bundles are fine-tuned online")
+        report["parent"] = {"id": inc_rec.id, "version": inc_rec.version}
+        zone_ids = _group_zone_ids(site, group)
+        since, holdout_start, until = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
+        train_info = export_dataset(store, work / "live.npz", site_id=site_id, since=since, until=holdout_start,
+                                    zone_ids=zone_ids)
+        hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
+                                   zone_ids=zone_ids)
+        report["data"] = {"train": train_info, "holdout": hold_info, "since": since.isoformat(),
+                          "holdout_start": holdout_start.isoformat()}
+        if train_info["transitions"] < cfg.min_transitions:
+            raise NotEnoughData(f"{train_info['transitions']} new transitions < {cfg.min_transitions}")
+        if hold_info["transitions"] == 0:
+            raise NotEnoughData("no held-out transitions")
+        out = fine_tune_candidate(Path(inc_rec.path), work / "live.npz", _new_bundle_dir(model_dir, group, "wismaq-ft"),
+                                  cfg)
+        _gate_and_decide(store, site, registry, group, out, inc_rec, work / "holdout.npz", holdout_start,
+                         cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
+                         extra_metrics={"trained_until": holdout_start.isoformat(), "parent_id": inc_rec.id,
+                                        "fine_tuned_on": train_info["transitions"]})
+        _prune(registry, group, cfg.keep_bundles)
+
+    return _guarded(report, group, "fine-tune", work, t0, body)
 
 
 def _prune(registry: PolicyRegistry, group: str, keep: int) -> None:
@@ -186,10 +366,6 @@ def _json_safe(obj):
     return json.loads(json.dumps(obj, default=float))
 
 
-def config_dict(cfg: RetrainConfig) -> dict:
-    return asdict(cfg)
-
-
 def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | None, datetime, float], dict]:
     """Closed-loop replays of a held-out period on the simulated building (gate check (b))."""
     from service.simulate import Controller, run_simulation
@@ -206,14 +382,32 @@ def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | N
     return run
 
 
+def _site_report(reports: list[dict], cfg) -> dict:
+    outcomes = [r["outcome"] for r in reports]
+    overall = ("failed" if "failed" in outcomes else "promoted" if "promoted" in outcomes
+               else "rejected" if "rejected" in outcomes else "skipped")
+    return {"outcome": overall, "groups": reports, "config": _json_safe(asdict(cfg))}
+
+
 def retrain_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyRegistry, cfg: RetrainConfig,
                  model_dir: Path, *, groups: list[str] | None = None, comfort=None, actor: str = "retrain",
                  candidate: Path | None = None) -> dict:
     groups = groups or sorted({z.group for z in site.zones})
     simulate = simulated_replay(site, comfort) if site.adapter.kind == "energyplus" else None
-    reports = [retrain_group(store, site, site_id, registry, g, cfg, model_dir, simulate=simulate, actor=actor,
-                             candidate=candidate) for g in groups]
-    outcomes = [r["outcome"] for r in reports]
-    overall = ("failed" if "failed" in outcomes else "promoted" if "promoted" in outcomes
-               else "rejected" if "rejected" in outcomes else "skipped")
-    return {"outcome": overall, "groups": reports, "config": _json_safe(config_dict(cfg))}
+    return _site_report([retrain_group(store, site, site_id, registry, g, cfg, model_dir, simulate=simulate,
+                                       actor=actor, candidate=candidate) for g in groups], cfg)
+
+
+def finetune_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyRegistry, cfg: FineTuneConfig,
+                  model_dir: Path, *, groups: list[str] | None = None, comfort=None, actor: str = "finetune") -> dict:
+    """Fine-tune every group whose promoted policy is a WISMAQ bundle (one policy promoted for all
+    groups is fine-tuned once, on every zone's transitions)."""
+    promoted = registry.promoted()
+    if groups is None:
+        floors = sorted({z.group for z in site.zones})
+        groups = [g for g in floors if g in promoted]
+        if ALL_GROUPS in promoted and any(g not in promoted for g in floors):
+            groups.append(ALL_GROUPS)
+    simulate = simulated_replay(site, comfort) if site.adapter.kind == "energyplus" else None
+    return _site_report([finetune_group(store, site, site_id, registry, g, cfg, model_dir, simulate=simulate,
+                                        actor=actor) for g in groups or [ALL_GROUPS]], cfg)

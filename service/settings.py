@@ -30,10 +30,19 @@ class Settings(BaseSettings):
     retrain_enabled: bool = True
     retrain_hour: int = Field(default=2, ge=0, le=23)
     retrain_minute: int = Field(default=0, ge=0, le=59)
-    retrain_algorithm: str = Field(default="bcm", pattern="^(bcm|rubicon|bcq|td3bc|bc)$")
+    retrain_algorithm: str = Field(default="bcm", pattern="^(bcm|rubicon|bcq|td3bc|bc|wismaq)$")
     retrain_steps: int = Field(default=20_000, ge=1)
     retrain_time_budget_s: float = Field(default=3600.0, gt=0)
     retrain_memory_mb: int = Field(default=8192, ge=256)
+    retrain_warm_start: bool = Field(default=False, description="Start from the incumbent's networks (same algorithm)")
+    # WISMAQ online fine-tuning on live transitions between nightly retrains (gated like them);
+    # only groups whose promoted policy is a WISMAQ bundle are fine-tuned. 0 h = off.
+    finetune_every_hours: float = Field(default=6.0, ge=0, le=24 * 7)
+    finetune_holdout_days: float = Field(default=1.0, gt=0)
+    finetune_max_window_days: float = Field(default=7.0, gt=0)
+    finetune_updates_per_transition: float = Field(default=1.0, gt=0)
+    finetune_max_updates: int = Field(default=20_000, ge=1)
+    finetune_time_budget_s: float = Field(default=1800.0, gt=0)
     # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
     spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
     # Operator API (service/api): longest override accepted, allowed CORS origins (none by

@@ -159,3 +159,22 @@ def test_shadow_decisions_are_logged_and_never_reach_the_adapter(history, tmp_pa
     report = shadow_report(store, sid, cand.id)
     assert report["decisions"] == 120 and report["mean_abs_difference"]["supply_airflow_setpoint_cfm"] > 100
     store.close()
+
+
+def test_warm_started_retrain_continues_from_the_incumbent(history):
+    from policies.rl.bundle import load_bundle
+
+    store, sid, site = history["store"], history["site_id"], history["site"]
+    reg = PolicyRegistry(store, sid)
+    rec = reg.register(history["good"], actor="test")
+    reg.promote(rec.id, actor="test")
+    cfg = RetrainConfig(algorithm="bc", steps=20, warm_start=True, holdout_days=1, min_transitions=10,
+                        hparams={"batch_size": 64}, gate=fast_gate())
+    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"])
+    assert report["outcome"] in ("promoted", "rejected"), json.dumps(report, default=str)[:2000]
+    assert report["warm_start"] == {"id": rec.id, "version": rec.version}
+    cand = load_bundle(report["candidate"]["path"])
+    assert cand.manifest["training"]["warm_start"] == str(history["good"])
+    assert cand.manifest["normalization"] == load_bundle(history["good"]).manifest["normalization"]
+    for _ in range(2 if report["outcome"] == "promoted" else 1):
+        reg.rollback(None, actor="test")  # leave the RBC serving

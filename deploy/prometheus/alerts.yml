@@ -145,6 +145,18 @@ groups:
             The registry refused a promoted policy (see the daemon log for the reason); the zones
             of its group run on the previous policy or the rule-based controller.
 
+      # A nightly retrain or an online fine-tune failed (crash, time or memory budget, store
+      # error): the incumbent keeps serving, but the policy stops learning until it is fixed.
+      - alert: RegulaRetrainFailed
+        expr: sum by (job, instance, kind) (increase(regula_retrain_runs_total{outcome="failed"}[1d])) > 0
+        labels:
+          severity: warning
+        annotations:
+          summary: "Regula {{ $labels.instance }}: a {{ $labels.kind }} run failed"
+          description: >-
+            A {{ $labels.kind }} run failed in the last day; the incumbent policy keeps serving.
+            The daemon log and `regula retrain --json` give the reason.
+
       # The GBDT comfort model could not load at start-up: ISO 7730 PMV serves until a restart.
       - alert: RegulaComfortModelFallback
         expr: regula_comfort_model_fallback_total > 0

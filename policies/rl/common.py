@@ -333,15 +333,21 @@ def load_dataset(data: "str | os.PathLike | Mapping[str, Any] | Dataset") -> Dat
 
 
 class ReplayBuffer:
-    """The whole dataset as torch tensors; states normalized with the data's mean/std.
+    """The whole dataset as torch tensors; states normalized with the data's mean/std (or ``norm``).
 
     ``not_done`` = 1 - terminals (timeouts only end an episode, they keep the bootstrap).
     ``rbc`` holds pi_rbc(s) in [-1, 1] (precomputed once) when asked for.
     """
 
-    def __init__(self, ds: Dataset, generator: torch.Generator, with_rbc: bool = False, eps: float = NORM_EPS):
-        self.mean = ds.observations.mean(0).astype(np.float32)
-        self.std = (ds.observations.std(0) + eps).astype(np.float32)  # eps folded in: s_n = (s-mean)/std
+    def __init__(self, ds: Dataset, generator: torch.Generator, with_rbc: bool = False, eps: float = NORM_EPS,
+                 norm: tuple[np.ndarray, np.ndarray] | None = None):
+        if norm is not None:  # a warm start keeps the incumbent's normalization (its networks' input scale)
+            self.mean, self.std = (np.asarray(x, np.float32).reshape(-1) for x in norm)
+            if self.mean.shape[0] != ds.obs_dim:
+                raise DatasetError(f"normalization has {self.mean.shape[0]} features, the dataset {ds.obs_dim}")
+        else:
+            self.mean = ds.observations.mean(0).astype(np.float32)
+            self.std = (ds.observations.std(0) + eps).astype(np.float32)  # eps folded in: s_n = (s-mean)/std
         self.g = generator
         self.n = len(ds)
         mean_t, std_t = torch.from_numpy(self.mean), torch.from_numpy(self.std)

@@ -280,17 +280,85 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
 
     bundle_path = None
     if out_dir is not None and isinstance(learner, WismaqLearner) and src_bundle is not None:
-        from policies.rl.bundle import load_bundle
-
-        b = load_bundle(src_bundle)
-        man = b.manifest
         training = {"online_days": days, "seed": seed, "updates": n_updates, "transitions": n_trans,
-                    "start": [start_month, start_day], "curve": curve, "source_bundle": man["version"],
+                    "start": [start_month, start_day], "curve": curve,
                     "wall_s": round(time.perf_counter() - t0, 1), "torch_threads": torch.get_num_threads()}
-        bundle_path = save_wismaq_bundle(out_dir, learner.agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
-                                         ood_threshold=b.ood_threshold, ood_info=man["ood"], data=man["data"],
-                                         training=training, queue=learner.queue, algorithm=man["algorithm"])
+        bundle_path = _save_fine_tuned(learner, src_bundle, mean, std, out_dir, training)
     first = curve[1] if len(curve) > 1 else None
     return {"algo": algo, "curve": curve, "pretrained": curve[0] if curve else None, "first_online": first,
             "bundle": str(bundle_path) if bundle_path else None, "updates": n_updates, "transitions": n_trans,
             "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _save_fine_tuned(learner: WismaqLearner, src_bundle: Path, mean: np.ndarray, std: np.ndarray,
+                     out_dir: str | Path, training: dict) -> Path:
+    """The fine-tuned weights as a servable bundle: the source bundle's OOD scorer and threshold,
+    the new actor, and the warm-start checkpoint (agent, optimizers, SMA history, queue)."""
+    from policies.rl.bundle import load_bundle
+
+    b = load_bundle(src_bundle)
+    man = b.manifest
+    return save_wismaq_bundle(out_dir, learner.agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
+                              ood_threshold=b.ood_threshold, ood_info=man["ood"], data=man["data"],
+                              training={**training, "source_bundle": man["version"]}, queue=learner.queue,
+                              algorithm=man["algorithm"])
+
+
+def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path, *, seed: int = 0,
+                       updates_per_transition: float = 1.0, max_updates: int | None = None,
+                       continuing: bool = False, overrides: Mapping[str, Any] | None = None,
+                       progress=None) -> Path:
+    """Algorithm 5's online phase on transitions the building already logged (the daemon's store
+    export, ``service.export``), continuing from a WISMAQ bundle's warm-start checkpoint.
+
+    The log is replayed in tick order, as the transitions arrived: each tick's transitions are
+    pushed into the bounded queue (the oldest leave first) and followed by
+    ``updates_per_transition`` x (transitions of the tick) gradient updates, every batch holding
+    the newest transition (CER). Nothing here acts: the actions are the ones the serving policy
+    wrote (exploration noise included, ``service.behaviour``). ``max_updates`` caps the total
+    (the replay is then thinned evenly). ``continuing``: not_done = 1 for every transition (use
+    it when the offline phase was trained with terminals off). Returns the new bundle's path.
+    """
+    from policies.rl.common import load_dataset
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    agent, mean, std, queue = load_checkpoint(bundle, overrides)
+    if queue is None:  # an offline bundle saved without its queue: start from an empty one
+        queue = agent.make_queue(agent.cfg.min_queue)
+    learner = WismaqLearner(agent, queue, name="wismaq", seed=seed)
+    ds = load_dataset(data)
+    with np.load(data, allow_pickle=False) as z:
+        tick_times = z["tick_times"] if "tick_times" in z.files else np.zeros(len(ds), dtype=str)
+    if len(ds) == 0:
+        raise ValueError("no transitions to fine-tune on")
+    if ds.obs_dim != agent.state_dim or ds.act_dim != agent.action_dim:
+        raise ValueError(f"dataset is {ds.obs_dim}x{ds.act_dim}, the bundle's agent {agent.state_dim}x{agent.action_dim}")
+    order = np.argsort(tick_times, kind="stable")  # the export is zone-major; replay in time order
+    s = ((ds.observations[order] - mean) / std).astype(np.float32)
+    s2 = ((ds.next_observations[order] - mean) / std).astype(np.float32)
+    a, r = ds.actions[order], ds.rewards[order]
+    nd = np.ones(len(ds), np.float32) if continuing else 1.0 - ds.terminals[order]
+    _, starts = np.unique(tick_times[order], return_index=True)
+    bounds = list(np.append(np.sort(starts), len(ds)))
+    total = int(round(updates_per_transition * len(ds)))
+    if max_updates is not None:
+        total = min(total, int(max_updates))
+    n_updates, owed, last_metrics = 0, 0.0, {}
+    per_transition = total / len(ds)
+    for i in range(len(bounds) - 1):
+        lo, hi = bounds[i], bounds[i + 1]
+        learner.queue.add_batch(s[lo:hi], a[lo:hi], r[lo:hi], s2[lo:hi], nd[lo:hi])  # store t, drop the oldest
+        owed += per_transition * (hi - lo)
+        while owed >= 1.0:
+            last_metrics = learner.train_step()
+            n_updates += 1
+            owed -= 1.0
+        if progress is not None:
+            progress(hi, len(ds), last_metrics)
+    training = {"phase": "online-from-log", "seed": seed, "updates": n_updates, "transitions": len(ds),
+                "ticks": len(bounds) - 1, "updates_per_transition": per_transition, "continuing": continuing,
+                "data": {"sha256": ds.sha256, "source": ds.source},
+                "final_metrics": {k: v for k, v in last_metrics.items() if math.isfinite(v)},
+                "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
+    return _save_fine_tuned(learner, Path(bundle), mean, std, out_dir, training)

@@ -31,6 +31,8 @@ ALGORITHMS: dict[str, type] = {"bcq": BCQ, "bcm": BCM, "td3bc": TD3BC, "rubicon"
 ALGORITHMS["wismaq"] = WISMAQ  # offline phase only here; online: policies.rl.online / wismaq.train_wismaq
 OOD_PERCENTILE = 99.0
 OOD_CALIBRATION_PAIRS = 20_000
+WEIGHTS_FILE = "weights.pt"  # every network of the agent (targets, VAE), for a warm start
+WEIGHTS_FORMAT = "regula-weights/1"
 
 
 def make_config(algo: str, overrides: Mapping[str, Any] | None = None):
@@ -47,13 +49,42 @@ def make_config(algo: str, overrides: Mapping[str, Any] | None = None):
     return cls(**kw)
 
 
-def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None = None):
-    """(algorithm instance, replay buffer, generator) - seeded, ready to ``update``."""
+def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None = None,
+          warm_start: "str | Path | None" = None):
+    """(algorithm instance, replay buffer, generator) - seeded, ready to ``update``.
+
+    ``warm_start``: a bundle of the same algorithm written by :func:`train`; its networks and its
+    normalization are loaded (the optimizers start fresh)."""
     cfg = make_config(algo, overrides)
     g = set_seed(seed)
-    buf = ReplayBuffer(ds, g, with_rbc=(algo == "rubicon"))
+    ck = load_weights(warm_start, algo) if warm_start is not None else None
+    norm = (ck["mean"].numpy(), ck["std"].numpy()) if ck is not None else None
+    buf = ReplayBuffer(ds, g, with_rbc=(algo == "rubicon"), norm=norm)
     agent = ALGORITHMS[algo](ds.obs_dim, ds.act_dim, cfg, g)
+    if ck is not None:
+        try:
+            for name, module in agent.modules().items():
+                module.load_state_dict(ck["modules"][name])
+        except (KeyError, RuntimeError) as exc:  # another architecture (hidden sizes, dims)
+            raise ValueError(f"cannot warm-start {algo} from {warm_start}: the networks differ ({exc})"[:600]) from None
     return agent, buf, g
+
+
+def load_weights(bundle_dir: "str | Path", algo: str) -> dict:
+    """The verified ``weights.pt`` of a bundle (checksummed in its manifest) for a warm start."""
+    import io
+
+    from policies.rl.bundle import load_bundle
+
+    b = load_bundle(bundle_dir)  # verifies every checksum, weights.pt included
+    if WEIGHTS_FILE not in b.manifest["files"]:
+        raise ValueError(f"bundle {bundle_dir} has no {WEIGHTS_FILE}: it cannot be warm-started from")
+    if b.manifest["algorithm"] != algo:
+        raise ValueError(f"cannot warm-start {algo} from a {b.manifest['algorithm']} bundle")
+    ck = torch.load(io.BytesIO((Path(bundle_dir) / WEIGHTS_FILE).read_bytes()), map_location="cpu", weights_only=True)
+    if ck.get("format") != WEIGHTS_FORMAT:
+        raise ValueError(f"{WEIGHTS_FILE} of {bundle_dir} has format {ck.get('format')!r}, not {WEIGHTS_FORMAT!r}")
+    return ck
 
 
 def _policy_fn(agent, buf: ReplayBuffer, eval_gen: torch.Generator) -> Callable[[np.ndarray], np.ndarray]:
@@ -83,17 +114,18 @@ def _progress(enabled: bool):
 def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed: int, out_dir: str | Path,
           hparams: Mapping[str, Any] | None = None, eval_fn: EvalFn | None = None, *,
           eval_every: int = 5_000, log_every: int | None = None, progress: bool = True,
-          ood_vae_steps: int | None = None) -> Path:
+          ood_vae_steps: int | None = None, warm_start: "str | Path | None" = None) -> Path:
     """Train ``algo`` for ``steps`` updates and save a bundle in ``out_dir``; return its path.
 
     ``eval_fn(act)`` - ``act(states_raw (N, STATE_DIM)) -> actions in [-1, 1]`` - is called every
     ``eval_every`` steps and at the end; its dict goes into the learning curve.
     ``ood_vae_steps`` (TD3+BC / RUBICON only): steps of the (s, a) VAE fitted for the OOD scorer
-    (default min(max(steps, 2000), 20000)).
+    (default min(max(steps, 2000), 20000)). ``warm_start``: continue from this bundle's networks
+    (same algorithm and sizes; see :func:`build`).
     """
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
-    agent, buf, g = build(algo, ds, seed, hparams)
+    agent, buf, g = build(algo, ds, seed, hparams, warm_start)
     cfg = agent.cfg
     bs = cfg.batch_size
     log_every = log_every or max(1, min(1000, steps // 100))
@@ -175,10 +207,14 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_curves(rows, out / "curves.csv", out / "curves.png", title=f"{algo} seed {seed}")
+    torch.save({"format": WEIGHTS_FORMAT, "algorithm": algo, "config": cfg.to_dict(), "modules": agent.state_dict(),
+                "mean": torch.from_numpy(buf.mean), "std": torch.from_numpy(buf.std)}, out / WEIGHTS_FILE)
     final = {k: v for k, v in last_log.items() if k != "step"}
     training = {"steps": steps, "seed": seed, "batch_size": bs, "wall_s": round(time.perf_counter() - t0, 2),
                 "steps_per_s": round(steps / max(train_wall, 1e-9), 2), "final_metrics": final,
                 "torch_threads": torch.get_num_threads()}
+    if warm_start is not None:
+        training["warm_start"] = str(warm_start)
     if eval_fn is not None:
         evals = [r for r in rows if any(k.startswith("eval_") for k in r)]
         if evals:
@@ -188,7 +224,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     return bundle_mod.save_bundle(
         out, algorithm=algo, policy=policy, scorer=scorer, mean=buf.mean, std=buf.std,
         ood_threshold=threshold, ood_info=ood_info, hyperparameters={**cfg.to_dict(), "norm_eps": NORM_EPS},
-        data=data_info, training=training, extra_files=("curves.csv", "curves.png"),
+        data=data_info, training=training, extra_files=("curves.csv", "curves.png", WEIGHTS_FILE),
         state_dim=ds.obs_dim, action_dim=ds.act_dim)
 
 

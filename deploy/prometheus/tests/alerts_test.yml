@@ -317,3 +317,26 @@ tests:
               description: >-
                 The GBDT comfort artifact could not be loaded; comfort is predicted with ISO 7730 PMV.
                 Fix the artifact (regula comfort train) and restart.
+
+  - name: a retrain or a fine-tune failed
+    interval: 1m
+    input_series:
+      - series: 'regula_retrain_runs_total{job="regula", instance="regula:8080", kind="finetune", outcome="failed"}'
+        values: '0x10 1x60'
+      - series: 'regula_retrain_runs_total{job="regula", instance="regula:8080", kind="retrain", outcome="failed"}'
+        values: '0x70'
+      - series: 'regula_retrain_runs_total{job="regula", instance="regula:8080", kind="retrain", outcome="promoted"}'
+        values: '0x10 1x60'
+    alert_rule_test:
+      - eval_time: 5m
+        alertname: RegulaRetrainFailed
+        exp_alerts: []
+      - eval_time: 30m
+        alertname: RegulaRetrainFailed
+        exp_alerts:
+          - exp_labels: {severity: warning, job: regula, instance: "regula:8080", kind: finetune}
+            exp_annotations:
+              summary: "Regula regula:8080: a finetune run failed"
+              description: >-
+                A finetune run failed in the last day; the incumbent policy keeps serving.
+                The daemon log and `regula retrain --json` give the reason.

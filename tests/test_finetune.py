@@ -1,0 +1,226 @@
+"""Online fine-tuning from live transitions (issue 7, item 5's last sentence): a promoted WISMAQ
+policy runs the simulated office, its transitions land in a real store, and the fine-tune job
+continues it on them (algorithm 5 on the log, in a child process) and passes the result through
+the same gate as the nightly retrain. Also: warm-started training, the site-clock schedule of the
+learning jobs, and the daemon's job wrapper (metrics, never raises)."""
+
+from __future__ import annotations
+
+import json
+from datetime import datetime, time, timedelta
+
+import numpy as np
+import pytest
+import torch
+from sqlalchemy import select
+
+from policies.comfort import IsoPmvComfort
+from policies.rl.bundle import load_bundle
+from policies.rl.fqe import FQEConfig
+from service.behaviour import BehaviourNoise
+from service.export import export_dataset
+from service.gate import GateConfig
+from service.registry import ALL_GROUPS, PolicyRegistry
+from service.retrain import FineTuneConfig, RetrainConfig, finetune_group, finetune_site, train_candidate
+from service.simulate import Controller, run_simulation
+from service.store.db import Store
+from service.store.models import AuditRecord, ModelRecord
+from tests.conftest import short_site
+
+# Small networks: the pipeline is under test here, learning quality in test_rl_* and bench/o2o.py.
+TINY = {"hidden": [32, 32], "n_ensemble": 2, "batch_size": 64, "window": 20, "sma_lag": 19, "min_queue": 256}
+
+
+def permissive_gate() -> GateConfig:
+    return GateConfig(fqe=FQEConfig(steps=200, n_bootstrap=2), fqe_margin=-1e9, max_clamp_share=1.0,
+                      max_action_divergence=2.0)
+
+
+def ft_config(**kw) -> FineTuneConfig:
+    base = dict(holdout_days=0.5, updates_per_transition=0.05, min_transitions=200, gate=permissive_gate())
+    return FineTuneConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def live(tmp_path_factory, example_site):
+    """A WISMAQ bundle pre-trained (by the retrain worker) on two RBC days, promoted, then serving
+    the office for two more days with exploration noise: its transitions are in the store."""
+    tmp = tmp_path_factory.mktemp("finetune")
+    site = short_site(example_site, days=2)
+    site = site.model_copy(update={"site": site.site.model_copy(update={"comfort_model": "iso"})})
+    hist = Store(f"sqlite:///{tmp / 'history.db'}")
+    hist.upgrade()
+    run_simulation(site, Controller.parse("rbc"), days=2, store=hist, run_name="history", comfort=IsoPmvComfort(),
+                   behaviour=BehaviourNoise(seed=0, scale=1.0))
+    export_dataset(hist, tmp / "history.npz", site_id=hist.site_id("history"))
+    hist.close()
+    wismaq = train_candidate(tmp / "history.npz", tmp / "wismaq-0",
+                             RetrainConfig(algorithm="wismaq", steps=200, hparams=TINY, time_budget_s=600))
+    store = Store(f"sqlite:///{tmp / 'live.db'}")
+    store.upgrade()
+    run_simulation(site, Controller.parse(f"policy:{wismaq}"), days=2, store=store, run_name="live",
+                   start_month=1, start_day=3, comfort=IsoPmvComfort(), behaviour=BehaviourNoise(seed=1, scale=1.0))
+    sid = store.site_id("live")
+    yield {"site": site, "store": store, "site_id": sid, "wismaq": wismaq, "history": tmp / "history.npz", "tmp": tmp}
+    store.close()
+
+
+def _fresh_registry(live, bundle) -> tuple[PolicyRegistry, ModelRecord]:
+    reg = PolicyRegistry(live["store"], live["site_id"])
+    for group, rec in reg.promoted().items():  # leave nothing promoted from an earlier test
+        with live["store"].sessions.begin() as s:
+            s.get(ModelRecord, rec.id).status = "retired"
+    rec = reg.register(bundle, actor="test")
+    reg.promote(rec.id, actor="test")
+    return reg, rec
+
+
+def test_promoted_wismaq_is_fine_tuned_on_its_live_transitions_and_promoted(live, tmp_path):
+    store, sid, site = live["store"], live["site_id"], live["site"]
+    reg, parent = _fresh_registry(live, live["wismaq"])
+    report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(), tmp_path)
+    assert report["outcome"] == "promoted", json.dumps(report, default=str)[:3000]
+    assert report["kind"] == "finetune" and report["parent"]["id"] == parent.id
+    # trained on the policy's own days minus the held-out half day; the gate saw that half day
+    train, hold = report["data"]["train"]["transitions"], report["data"]["holdout"]["transitions"]
+    assert train > 1000 and hold > 500
+    assert datetime.fromisoformat(report["data"]["since"]) >= datetime(2017, 1, 3)
+    assert set(report["gate"]["checks"]) == {"safety", "fqe"}
+    cand = load_bundle(report["candidate"]["path"])
+    assert cand.manifest["hyperparameters"]["phase"] == "online"
+    tr = cand.manifest["training"]
+    assert tr["phase"] == "online-from-log" and tr["transitions"] == train
+    assert tr["updates"] == round(0.05 * train) and tr["source_bundle"] == load_bundle(live["wismaq"]).manifest["version"]
+    # the weights moved, from the parent's
+    s = torch.as_tensor(np.load(live["history"])["observations"][:64])
+    assert not np.allclose(cand.act(s.numpy())[0], load_bundle(live["wismaq"]).act(s.numpy())[0])
+    # promoted at the next tick boundary, recorded, reversible
+    assert str(reg.snapshot()("floor-1").path) == report["candidate"]["path"]
+    with store.sessions() as ses:
+        rec = ses.get(ModelRecord, report["candidate"]["id"])
+        assert rec.metrics["parent_id"] == parent.id and rec.metrics["trained_until"] == report["data"]["holdout_start"]
+        assert ses.scalars(select(AuditRecord).where(AuditRecord.action == "model.promote")
+                           .order_by(AuditRecord.id.desc())).first().actor == "finetune"
+    # The next run starts where this one stopped: the held-out half day is all that is new.
+    again = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(), tmp_path)
+    assert again["outcome"] == "skipped" and "held out" in again["reason"]
+    assert reg.rollback(None, actor="operator").id == parent.id
+    assert str(reg.snapshot()("floor-1").path) == str(live["wismaq"])
+
+
+def test_fine_tune_worse_than_the_incumbent_is_rejected_and_the_incumbent_serves(live, tmp_path):
+    store, sid, site = live["store"], live["site_id"], live["site"]
+    reg, parent = _fresh_registry(live, live["wismaq"])
+    strict = GateConfig(fqe=FQEConfig(steps=200, n_bootstrap=2), fqe_margin=1e9)
+    report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(gate=strict), tmp_path)
+    assert report["outcome"] == "rejected" and "fqe" in report["gate"]["failed_checks"]
+    assert reg.promoted()[ALL_GROUPS].id == parent.id
+    with store.sessions() as ses:
+        assert ses.get(ModelRecord, report["candidate"]["id"]).status == "rejected"
+
+
+def test_crash_mid_fine_tune_leaves_the_incumbent_serving(live, tmp_path):
+    store, sid, site = live["store"], live["site_id"], live["site"]
+    reg, parent = _fresh_registry(live, live["wismaq"])
+    report = finetune_group(store, site, sid, reg, ALL_GROUPS,
+                            ft_config(updates_per_transition=50.0, max_updates=10**7, time_budget_s=2.0), tmp_path)
+    assert report["outcome"] == "failed" and "time budget" in report["error"]
+    assert reg.promoted()[ALL_GROUPS].id == parent.id
+    assert str(reg.snapshot()("floor-2").path) == str(live["wismaq"])
+
+
+def test_only_wismaq_incumbents_are_fine_tuned(live, tmp_path):
+    from policies.rl.train import train
+
+    store, sid, site = live["store"], live["site_id"], live["site"]
+    bc = train("bc", live["history"], steps=50, seed=0, out_dir=tmp_path / "bc", progress=False, ood_vae_steps=50)
+    reg, _ = _fresh_registry(live, bc)
+    report = finetune_site(store, site, sid, reg, ft_config(), tmp_path)
+    assert report["outcome"] == "skipped"
+    assert "only WISMAQ bundles" in report["groups"][0]["reason"]
+
+
+def test_warm_start_continues_from_the_incumbents_networks(live, tmp_path):
+    from policies.rl.train import train
+
+    data = live["history"]
+    a = train("td3bc", data, steps=300, seed=0, out_dir=tmp_path / "a", progress=False, ood_vae_steps=50)
+    warm = train("td3bc", data, steps=2, seed=1, out_dir=tmp_path / "warm", progress=False, ood_vae_steps=50,
+                 warm_start=a)
+    cold = train("td3bc", data, steps=2, seed=1, out_dir=tmp_path / "cold", progress=False, ood_vae_steps=50)
+    s = np.load(data)["observations"][:256]
+    ref = load_bundle(a).act(s)[0]
+    d_warm = np.abs(load_bundle(warm).act(s)[0] - ref).mean()
+    d_cold = np.abs(load_bundle(cold).act(s)[0] - ref).mean()
+    assert d_warm < 0.2 * d_cold, (d_warm, d_cold)
+    assert load_bundle(warm).manifest["training"]["warm_start"] == str(a)
+    # the incumbent's normalization is kept (its networks' input scale)
+    assert load_bundle(warm).manifest["normalization"] == load_bundle(a).manifest["normalization"]
+    with pytest.raises(ValueError, match="cannot warm-start bcm from a td3bc bundle"):
+        train("bcm", data, steps=1, seed=0, out_dir=tmp_path / "x", progress=False, warm_start=a)
+    with pytest.raises(ValueError, match="networks differ"):
+        train("td3bc", data, steps=1, seed=0, out_dir=tmp_path / "y", progress=False, warm_start=a,
+              hparams={"hidden": [16, 16]})
+
+
+def test_site_clock_jobs_fall_due_once_per_crossing():
+    from service.daemon import SiteClockJobs
+
+    jobs = SiteClockJobs(time(2, 0), timedelta(hours=6))
+    t = datetime(2017, 1, 1, 0, 0)
+    assert jobs.due(t) == []  # the first tick sets the schedule
+    fired = []
+    for _ in range(int(2 * 24 * 60 / 9)):  # two days of 9-minute ticks
+        t += timedelta(minutes=9)
+        fired += [(k, t) for k in jobs.due(t)]
+    retrains = [when for k, when in fired if k == "retrain"]
+    assert [(w.day, w.hour) for w in retrains] == [(1, 2), (2, 2)]
+    assert len([k for k, _ in fired if k == "finetune"]) == 8  # 06, 12, 18, 00 on each day (up to Jan 3 00:00)
+    # a jump across several nights fires the retrain once, not once per missed night
+    assert jobs.due(t + timedelta(days=5)) == ["retrain", "finetune"]
+
+
+def test_daemon_learning_jobs_are_counted_and_never_raise(live, tmp_path, monkeypatch):
+    from service.daemon import Daemon
+    from service.settings import Settings
+
+    d = Daemon(Settings(data_dir=tmp_path, database_url=live["store"].url), live["site"])
+    d.site_id = live["site_id"]  # as resolve_site_id leaves it; the daemon is not started (no ticks)
+    d.registry = PolicyRegistry(d.store, live["site_id"])
+    for rec in d.registry.promoted().values():
+        with d.store.sessions.begin() as s:
+            s.get(ModelRecord, rec.id).status = "retired"
+    report = d.fine_tune()
+    assert report["outcome"] == "skipped" and d.last_finetune is report
+    assert d.metrics.retrain_runs.labels("finetune", "skipped")._value.get() == 1
+
+    def boom(*a, **k):
+        raise RuntimeError("store went away")
+
+    monkeypatch.setattr("service.retrain.finetune_site", boom)
+    report = d.fine_tune()
+    assert report["outcome"] == "failed" and "store went away" in report["error"]
+    assert d.metrics.retrain_runs.labels("finetune", "failed")._value.get() == 1
+    d.store.close()
+
+
+def test_accelerated_daemon_runs_the_learning_jobs_on_the_site_clock(tmp_path, example_site):
+    """Accelerated time: fine-tunes fall due every half site-hour, run off the tick thread (here
+    skipped: the RBC serves, nothing to fine-tune) and are counted; the ticks go on meanwhile."""
+    from service.daemon import Daemon
+    from service.settings import Settings
+
+    site = short_site(example_site, days=1).model_copy(
+        update={"site": example_site.site.model_copy(update={"comfort_model": "iso"})})
+    d = Daemon(Settings(data_dir=tmp_path, accelerated=True, finetune_every_hours=0.5), site=site, max_ticks=40)
+    d.start()
+    try:
+        assert d.finished.wait(120)
+    finally:
+        d.stop()
+    assert d.ticks_done == 40
+    assert d.scheduler.get_job("finetune") is None  # not on wall time in accelerated mode
+    ran = d.metrics.retrain_runs.labels("finetune", "skipped")._value.get()
+    assert ran >= 3, ran  # 40 ticks = 6 site hours: up to 11 due, a few coalesced while one ran
+    assert d.last_finetune["outcome"] == "skipped"
+    assert "no promoted policy" in d.last_finetune["groups"][0]["reason"]
