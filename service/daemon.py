@@ -117,7 +117,8 @@ class Daemon:
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
                                 controller="auto", metrics=self.metrics, modes=self._modes_for_tick,
                                 policy_snapshot=self._policy_snapshot, persister=self.persister,
-                                shadow_snapshot=self._shadow_snapshot)
+                                shadow_snapshot=self._shadow_snapshot,
+                                exploration_noise=self.settings.exploration_noise)
         if self.site_id is not None:
             self._resume_with_retries()
         if not schedule:

@@ -131,6 +131,8 @@ class ControlLoop:
         iso_comfort: ComfortModel | None = None,
         behaviour: "BehaviourNoise | None" = None,
         shadow_snapshot: Callable[[datetime], list] | None = None,
+        exploration_noise: float = 0.0,
+        exploration_seed: int = 0,
     ):
         if controller not in ("auto", "rbc", "rbc_min_airflow", "native", "policy"):
             raise ValueError(f"unknown controller {controller!r}")
@@ -156,6 +158,12 @@ class ControlLoop:
         self.behaviour = behaviour
         # Candidates deciding in shadow: logged beside the live decisions, never written.
         self.shadow_snapshot = shadow_snapshot
+        # Online exploration for fine-tuning (algorithm 5: a = pi(s) + eps, eps ~ N(0, sigma) in the
+        # policy's [-1, 1] action space); 0 = off. The OOD check stays on pi(s); the guard clamps a.
+        if not (0.0 <= exploration_noise <= 1.0):
+            raise ValueError(f"exploration_noise must be in [0, 1], got {exploration_noise}")
+        self.exploration_noise = float(exploration_noise)
+        self._explore_rng = np.random.default_rng(exploration_seed)
         self.metrics = metrics or Metrics()
         # Where the rows go: the spool then the store (daemon), or straight to the store.
         self.persister = persister or (DirectPersister(store, self.metrics) if store is not None else None)
@@ -483,6 +491,9 @@ class ControlLoop:
                     continue
                 try:
                     a_unit, score = policy.act(states[idx])
+                    if self.exploration_noise > 0:
+                        noise = self._explore_rng.normal(0.0, self.exploration_noise, np.shape(a_unit))
+                        a_unit = np.clip(a_unit + noise, -1.0, 1.0)
                     a_raw = _denorm(a_unit, self._maxflow[idx])
                 except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
                     log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)

@@ -120,11 +120,13 @@ def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_m
     except subprocess.TimeoutExpired:
         p.kill()
         p.communicate()
+        shutil.rmtree(out, ignore_errors=True)  # no half-written bundle is left behind
         raise RetrainError(f"training exceeded its time budget of {time_budget_s:.0f} s") from None
     finally:
         with _children_lock:
             _children.discard(p)
     if p.returncode != 0:
+        shutil.rmtree(out, ignore_errors=True)
         tail = (stderr or "").strip().splitlines()[-5:]
         raise RetrainError(f"training failed (exit {p.returncode}): {' | '.join(tail)}")
     return out
@@ -268,9 +270,11 @@ def retrain_group(
 
 
 def _finetune_window(store: Store, site_id: int, inc_rec: ModelRecord, zone_ids: set[str],
-                     cfg: FineTuneConfig) -> tuple[datetime, datetime, datetime]:
-    """(since, holdout_start, until) in site time: the live transitions since the incumbent was
-    last trained (its ``trained_until``), else since it first decided, at most ``max_window_days``."""
+                     cfg: FineTuneConfig) -> tuple[datetime, datetime, datetime, str]:
+    """(since, holdout_start, until, anchor) in site time: the transitions logged since the
+    incumbent was last trained (its ``trained_until``), else since it first decided, else the last
+    ``max_window_days`` (a policy the OOD check kept from deciding still learns from what ran:
+    the updates are off-policy); never more than ``max_window_days``."""
     with store.sessions() as s:
         last = s.scalar(select(func.max(Transition.tick_time)).where(Transition.site_id == site_id,
                                                                      Transition.zone_id.in_(sorted(zone_ids))))
@@ -279,19 +283,20 @@ def _finetune_window(store: Store, site_id: int, inc_rec: ModelRecord, zone_ids:
             Transition.policy_version.in_([inc_rec.version, f"{inc_rec.algorithm}:{inc_rec.version}"])))
     if last is None:
         raise NotEnoughData("no transitions in the store yet")
+    earliest = last - timedelta(days=cfg.max_window_days)
     trained_until = (inc_rec.metrics or {}).get("trained_until")
     if trained_until:
-        since = datetime.fromisoformat(trained_until)
+        since, anchor = datetime.fromisoformat(trained_until), "trained_until"
     elif first_own is not None:
-        since = first_own
+        since, anchor = first_own, "first_decision"
     else:
-        raise NotEnoughData(f"the incumbent {inc_rec.version} has decided no logged transition yet")
-    since = max(since, last - timedelta(days=cfg.max_window_days))
+        since, anchor = earliest, "max_window"
+    since = max(since, earliest)
     holdout_start = last - timedelta(days=cfg.holdout_days)
     if holdout_start <= since:
         raise NotEnoughData(f"only {(last - since).total_seconds() / 86400:.2f} days of new transitions; "
                             f"{cfg.holdout_days:g} are held out for the gate")
-    return since, holdout_start, last + timedelta(seconds=1)
+    return since, holdout_start, last + timedelta(seconds=1), anchor
 
 
 def finetune_group(
@@ -326,12 +331,12 @@ def finetune_group(
                                 "only WISMAQ bundles are fine-tuned online")
         report["parent"] = {"id": inc_rec.id, "version": inc_rec.version}
         zone_ids = _group_zone_ids(site, group)
-        since, holdout_start, until = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
+        since, holdout_start, until, anchor = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
         train_info = export_dataset(store, work / "live.npz", site_id=site_id, since=since, until=holdout_start,
                                     zone_ids=zone_ids)
         hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
                                    zone_ids=zone_ids)
-        report["data"] = {"train": train_info, "holdout": hold_info, "since": since.isoformat(),
+        report["data"] = {"train": train_info, "holdout": hold_info, "since": since.isoformat(), "since_anchor": anchor,
                           "holdout_start": holdout_start.isoformat()}
         if train_info["transitions"] < cfg.min_transitions:
             raise NotEnoughData(f"{train_info['transitions']} new transitions < {cfg.min_transitions}")

@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     finetune_updates_per_transition: float = Field(default=1.0, gt=0)
     finetune_max_updates: int = Field(default=20_000, ge=1)
     finetune_time_budget_s: float = Field(default=1800.0, gt=0)
+    # Gaussian exploration added to learned policies' actions (std in their [-1, 1] space; the
+    # guard still clamps): what WISMAQ's online phase learns from. 0 = off, as on most buildings.
+    exploration_noise: float = Field(default=0.0, ge=0.0, le=1.0)
     # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
     spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
     # Operator API (service/api): longest override accepted, allowed CORS origins (none by

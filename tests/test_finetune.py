@@ -85,6 +85,7 @@ def test_promoted_wismaq_is_fine_tuned_on_its_live_transitions_and_promoted(live
     train, hold = report["data"]["train"]["transitions"], report["data"]["holdout"]["transitions"]
     assert train > 1000 and hold > 500
     assert datetime.fromisoformat(report["data"]["since"]) >= datetime(2017, 1, 3)
+    assert report["data"]["since_anchor"] == "first_decision"
     assert set(report["gate"]["checks"]) == {"safety", "fqe"}
     cand = load_bundle(report["candidate"]["path"])
     assert cand.manifest["hyperparameters"]["phase"] == "online"
@@ -125,6 +126,7 @@ def test_crash_mid_fine_tune_leaves_the_incumbent_serving(live, tmp_path):
     report = finetune_group(store, site, sid, reg, ALL_GROUPS,
                             ft_config(updates_per_transition=50.0, max_updates=10**7, time_budget_s=2.0), tmp_path)
     assert report["outcome"] == "failed" and "time budget" in report["error"]
+    assert not list((tmp_path / "bundles").rglob("*.pt"))  # the half-written bundle is removed
     assert reg.promoted()[ALL_GROUPS].id == parent.id
     assert str(reg.snapshot()("floor-2").path) == str(live["wismaq"])
 
@@ -224,3 +226,50 @@ def test_accelerated_daemon_runs_the_learning_jobs_on_the_site_clock(tmp_path, e
     assert ran >= 3, ran  # 40 ticks = 6 site hours: up to 11 due, a few coalesced while one ran
     assert d.last_finetune["outcome"] == "skipped"
     assert "no promoted policy" in d.last_finetune["groups"][0]["reason"]
+
+
+def test_exploration_noise_perturbs_policy_actions_and_the_guard_still_holds(live):
+    """REGULA_EXPLORATION_NOISE: a = pi(s) + eps for the policy's zones (algorithm 5's behaviour),
+    seeded; every written command still passed the guard."""
+    from adapters.factory import make_adapter
+    from policies.guard import SafetyGuard
+    from service.loop import ControlLoop
+
+    site = short_site(live["site"], days=1)
+
+    class NoOodFallback:  # the tiny bundle finds the night's states OOD; here every zone should be its
+        def __init__(self, b):
+            self.b, self.algorithm, self.version, self.ood_threshold = b, b.algorithm, b.version, float("inf")
+
+        def act(self, states):
+            return self.b.act(states)
+
+    bundle = NoOodFallback(load_bundle(live["wismaq"]))
+
+    def written(noise: float, seed: int = 0) -> list[tuple]:
+        adapter = make_adapter(site)
+        try:
+            loop = ControlLoop(site, adapter, None, comfort=IsoPmvComfort(), controller="policy",
+                               policies=lambda group: bundle, exploration_noise=noise, exploration_seed=seed)
+            out = []
+            for _ in range(6):
+                r = loop.tick()
+                out += [(o.zone_id, o.source, o.command) for o in r.outcomes if o.command is not None]
+            return out
+        finally:
+            adapter.close()
+
+    plain, noisy, again = written(0.0), written(0.3), written(0.3)
+    assert noisy == again  # seeded
+    policy_rows = [k for k, row in enumerate(plain) if row[1] == "policy"]
+    assert policy_rows
+
+    def values(c):
+        return (c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm)
+
+    moved = [k for k in policy_rows if not np.allclose(values(plain[k][2]), values(noisy[k][2]))]
+    assert len(moved) > 0.5 * len(policy_rows)
+    guard = SafetyGuard({z.id: z for z in site.zones}, site.guard, site.site.deadband_c)
+    assert all(guard.is_safe(cmd) for _, _, cmd in noisy)
+    with pytest.raises(ValueError, match="exploration_noise"):
+        ControlLoop(site, None, None, exploration_noise=2.0)
