@@ -149,6 +149,14 @@ def main(argv=None) -> dict:
                                  RetrainConfig(algorithm="wismaq", steps=a.offline_steps, seed=a.seed, hparams=hp,
                                                time_budget_s=6 * 3600))
         offline_s = time.perf_counter() - t0
+        # The gate's safety check of the pre-trained policy on its own history, for context: the
+        # bench promotes it by hand (the nightly gate would judge it against the RBC first).
+        from policies.rl.bundle import load_bundle
+        from service.gate import GateConfig, policy_fn, safety_check
+
+        hist_arrays = dict(np.load(hist))
+        pre_safety = safety_check(hist_arrays, policy_fn(load_bundle(bundle)), site,
+                                  np.asarray(hist_arrays["zone_ids"]), GateConfig())
 
         store = Store(f"sqlite:///{run_dir / 'live.db'}")
         store.upgrade()
@@ -198,6 +206,7 @@ def main(argv=None) -> dict:
     result = {
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
         "history": meta, "offline_wall_s": round(offline_s, 1), "live_start": live_start.isoformat(),
+        "pretrained_safety_on_history": pre_safety,
         "periods": periods, "cycles": cycles,
         "promoted": sum(c["outcome"] == "promoted" for c in cycles),
         "wall_s": round(time.perf_counter() - t_start, 1),
@@ -207,6 +216,8 @@ def main(argv=None) -> dict:
     png = a.json.with_suffix(".png")
     plot(result, png)
     result["png"] = str(png)
+    print(f"pre-trained policy on its history: guard would clamp {pre_safety['clamp_share']:.1%}, "
+          f"action divergence {pre_safety['action_divergence']:.3f}")
     for p in periods:
         print(f"day {p['day']:>3}: {p['energy_kwh']:.0f} kWh, tdis {p['tdis_kh_per_zone']:.2f} Kh/zone, "
               f"reward {p['mean_reward']:.3f}, fallback {p['fallback_share']:.2f}  ({p['served_by']})")

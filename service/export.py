@@ -3,7 +3,8 @@
 Arrays: ``observations`` (N, STATE_DIM, raw units), ``actions`` (N, 3, in [-1, 1]),
 ``actions_raw`` (physical), ``rewards``, ``next_observations``, ``terminals`` (episode end:
 |comfort| > 0.5 while occupied), ``timeouts`` (the zone's history breaks after this step),
-``zone_ids``, ``tick_times`` (ISO strings), and ``spec`` (JSON: features, units, normalization).
+``zone_ids``, ``tick_times`` (ISO strings), ``sources`` (who decided the action: policy, rbc,
+override, native), and ``spec`` (JSON: features, units, normalization).
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from service.store.db import Store
 
 def export_dataset(store: Store, out: Path, *, site_id: int | None = None, since: datetime | None = None,
                    until: datetime | None = None, zone_ids: set[str] | None = None) -> dict:
-    obs, act, act_raw, rew, nxt, term, tout, zones, times = [], [], [], [], [], [], [], [], []
+    obs, act, act_raw, rew, nxt, term, tout, zones, times, sources = [], [], [], [], [], [], [], [], [], []
     prev_key = None
     for t in store.transitions(site_id=site_id, since=since, until=until):
         if zone_ids is not None and t.zone_id not in zone_ids:
@@ -39,6 +40,7 @@ def export_dataset(store: Store, out: Path, *, site_id: int | None = None, since
         tout.append(True)  # until the next one proves the chain goes on
         zones.append(t.zone_id)
         times.append(t.tick_time.isoformat())
+        sources.append(t.source)
         prev_key, last_next_time = key, t.next_tick_time
     n = len(obs)
     spec = FeatureSpec().to_dict()
@@ -52,6 +54,7 @@ def export_dataset(store: Store, out: Path, *, site_id: int | None = None, since
         timeouts=np.asarray(tout, dtype=bool),
         zone_ids=np.asarray(zones, dtype=str),
         tick_times=np.asarray(times, dtype=str),
+        sources=np.asarray(sources, dtype=str),
         spec=np.asarray(json.dumps(spec)),
     )
     out = Path(out)

@@ -80,6 +80,7 @@ class FineTuneConfig:
     updates_per_transition: float = 1.0  # algorithm 5: one update per environment step
     max_updates: int = 20_000
     continuing: bool = False  # not_done = 1 (when the offline phase was trained without terminals)
+    alpha_by_behaviour: bool = True  # BC weight by the share of logged actions the policy did not decide
     keep_bundles: int = 5
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
@@ -144,7 +145,8 @@ def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path 
 def fine_tune_candidate(bundle: Path, data: Path, out: Path, cfg: FineTuneConfig) -> Path:
     args = ["--fine-tune", str(bundle), "--data", str(data), "--seed", str(cfg.seed),
             "--updates-per-transition", str(cfg.updates_per_transition), "--max-updates", str(cfg.max_updates),
-            "--hp", json.dumps(cfg.hparams)] + (["--continuing"] if cfg.continuing else [])
+            "--hp", json.dumps(cfg.hparams)] + (["--continuing"] if cfg.continuing else []) \
+        + ([] if cfg.alpha_by_behaviour else ["--alpha-online-only"])
     return _run_worker(args, out, cfg.time_budget_s, cfg.memory_limit_mb)
 
 

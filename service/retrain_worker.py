@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--updates-per-transition", type=float, default=1.0)
     ap.add_argument("--max-updates", type=int, default=None)
     ap.add_argument("--continuing", action="store_true", help="no episode ends (not_done = 1)")
+    ap.add_argument("--alpha-online-only", action="store_true",
+                    help="the paper's alpha_online whatever decided the logged actions (see fine_tune_from_log)")
     args = ap.parse_args(argv)
     if args.fine_tune is None and (args.algo is None or args.steps is None):
         ap.error("--algo and --steps are required unless --fine-tune is given")
@@ -40,7 +42,8 @@ def main(argv: list[str] | None = None) -> int:
 
         path = fine_tune_from_log(args.fine_tune, args.data, args.out, seed=args.seed,
                                   updates_per_transition=args.updates_per_transition, max_updates=args.max_updates,
-                                  continuing=args.continuing, overrides=hp or None)
+                                  continuing=args.continuing, overrides=hp or None,
+                                  alpha_by_behaviour=not args.alpha_online_only)
     elif args.algo == "wismaq":  # the offline phase, with the warm-start checkpoint fine-tuning needs
         from policies.rl.wismaq import train_wismaq
 

@@ -92,6 +92,9 @@ def test_promoted_wismaq_is_fine_tuned_on_its_live_transitions_and_promoted(live
     tr = cand.manifest["training"]
     assert tr["phase"] == "online-from-log" and tr["transitions"] == train
     assert tr["updates"] == round(0.05 * train) and tr["source_bundle"] == load_bundle(live["wismaq"]).manifest["version"]
+    # the BC weight follows who decided the logged actions (the OOD check sent some zones to the RBC)
+    assert 0.0 < tr["policy_decided_share"] < 1.0
+    assert tr["bc_alpha"] == pytest.approx(0.4 * (1.0 - tr["policy_decided_share"]), rel=1e-3)
     # the weights moved, from the parent's
     s = torch.as_tensor(np.load(live["history"])["observations"][:64])
     assert not np.allclose(cand.act(s.numpy())[0], load_bundle(live["wismaq"]).act(s.numpy())[0])

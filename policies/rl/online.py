@@ -307,7 +307,7 @@ def _save_fine_tuned(learner: WismaqLearner, src_bundle: Path, mean: np.ndarray,
 def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path, *, seed: int = 0,
                        updates_per_transition: float = 1.0, max_updates: int | None = None,
                        continuing: bool = False, overrides: Mapping[str, Any] | None = None,
-                       progress=None) -> Path:
+                       alpha_by_behaviour: bool = True, progress=None) -> Path:
     """Algorithm 5's online phase on transitions the building already logged (the daemon's store
     export, ``service.export``), continuing from a WISMAQ bundle's warm-start checkpoint.
 
@@ -317,7 +317,16 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
     the newest transition (CER). Nothing here acts: the actions are the ones the serving policy
     wrote (exploration noise included, ``service.behaviour``). ``max_updates`` caps the total
     (the replay is then thinned evenly). ``continuing``: not_done = 1 for every transition (use
-    it when the offline phase was trained with terminals off). Returns the new bundle's path.
+    it when the offline phase was trained with terminals off).
+
+    ``alpha_by_behaviour`` (not in the dissertation; on by default here): algorithm 5 drops the BC
+    weight to alpha_online because online the queue fills with the policy's *own* actions. On a
+    building the OOD check and the operators often keep the policy from deciding, and the log is
+    then mostly another controller's: TD3 with alpha = 0 on such data is offline RL without its
+    constraint, and the actor runs to the corners of the action box (extrapolation error). So the
+    BC weight is alpha_online + (alpha - alpha_online) x (share of logged actions the policy did
+    not decide, ``sources`` of the export): the paper's schedule when the policy ran every zone,
+    TD3+BC's when it ran none. Returns the new bundle's path.
     """
     from policies.rl.common import load_dataset
 
@@ -330,8 +339,13 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
     ds = load_dataset(data)
     with np.load(data, allow_pickle=False) as z:
         tick_times = z["tick_times"] if "tick_times" in z.files else np.zeros(len(ds), dtype=str)
+        sources = z["sources"] if "sources" in z.files else np.full(len(ds), "policy")
     if len(ds) == 0:
         raise ValueError("no transitions to fine-tune on")
+    own_share = float(np.mean(sources == "policy"))
+    if alpha_by_behaviour:
+        c = agent.cfg
+        agent.alpha = c.alpha_online + (c.alpha - c.alpha_online) * (1.0 - own_share)
     if ds.obs_dim != agent.state_dim or ds.act_dim != agent.action_dim:
         raise ValueError(f"dataset is {ds.obs_dim}x{ds.act_dim}, the bundle's agent {agent.state_dim}x{agent.action_dim}")
     order = np.argsort(tick_times, kind="stable")  # the export is zone-major; replay in time order
@@ -358,6 +372,7 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
             progress(hi, len(ds), last_metrics)
     training = {"phase": "online-from-log", "seed": seed, "updates": n_updates, "transitions": len(ds),
                 "ticks": len(bounds) - 1, "updates_per_transition": per_transition, "continuing": continuing,
+                "policy_decided_share": round(own_share, 4), "bc_alpha": agent.alpha,
                 "data": {"sha256": ds.sha256, "source": ds.source},
                 "final_metrics": {k: v for k, v in last_metrics.items() if math.isfinite(v)},
                 "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
