@@ -18,8 +18,14 @@
    reward no worse than ``--collapse-tol`` (relative) and discomfort not above the pre-trained's by
    more than the same share.
 
+WISMAQ's SMA term (eq. 5.2, ``--sma-form``, default "symmetric": see policies/rl/wismaq.py's sign
+note) is counted exactly: every curve row carries the share of the online policy updates since the
+previous evaluation with the SMA history full (``sma_ready_share``) and with L_WISMAQ > 0
+(``sma_active_share``), and the method's ``sma`` block has the totals.
+
 Output: ``--json`` (curves per method: energy kWh, discomfort Kh/zone, comfort violation %, mean
-reward per evaluation; R.3 verdicts; settings, timings) and ``<json stem>.png`` (learning curves).
+reward per evaluation; R.3 verdicts; SMA-term activity; the mean of the last 5 evaluations; settings,
+timings) and ``<json stem>.png`` (learning curves).
 """
 
 from __future__ import annotations
@@ -186,6 +192,54 @@ def r3_verdict(pre: dict, first: dict, tol: float) -> dict:
             "energy_pretrained_kwh": e0, "energy_first_online_kwh": e1, "tolerance_rel": tol}
 
 
+SUMMARY_KPIS = ("energy_kwh", "tdis_kh_per_zone", "mean_reward")
+
+
+def summarize(r: dict, last: int = 5) -> dict:
+    """Pre-trained, first online, final and the mean of the last ``last`` online evaluations."""
+    online = r["curve"][1:]
+    tail = online[-last:]
+    out = {"pretrained": {k: r["pretrained"][k] for k in SUMMARY_KPIS},
+           "first_online": {k: r["first_online"][k] for k in SUMMARY_KPIS} if r.get("first_online") else None,
+           "final": {k: r["curve"][-1][k] for k in SUMMARY_KPIS},
+           f"last{last}_mean": ({k: round(float(np.mean([row[k] for row in tail])), 5) for k in SUMMARY_KPIS}
+                                if tail else None),
+           f"last{last}_days": [row["day"] for row in tail],
+           "kept_at_switch": r.get("r3", {}).get("kept_pretrained_performance")}
+    if "sma" in r:
+        out["sma_active_share"] = r["sma"]["active_share"]
+    return out
+
+
+def sma_activity(curve: list[dict], snaps: dict[int, dict], tpd: int) -> dict:
+    """WISMAQ's SMA-term counts (cumulative ``n_*`` metrics of the agent) -> per-row and total shares.
+
+    Adds to each online curve row: ``sma_updates`` (online policy updates in the chunk before it),
+    ``sma_ready_share`` and ``sma_active_share`` (of them, with the history full and with the term
+    > 0), ``train_q_sma`` / ``train_q_sma_ref`` (the two SMAs at the chunk's last update)."""
+    def counts(tick: int) -> tuple[float, float, float, float]:
+        m = snaps.get(tick) or {}
+        return tuple(float(m.get(f"n_{k}", 0.0)) for k in ("policy_updates_online", "sma_ready", "sma_on", "sma_term_sum"))
+
+    prev = (0.0, 0.0, 0.0, 0.0)
+    for row in curve[1:]:
+        tick = int(round(row["day"] * tpd))
+        cur = counts(tick) if tick in snaps else counts(max([t for t in snaps if t <= tick], default=0))
+        n, ready, on = (cur[i] - prev[i] for i in range(3))
+        row["sma_updates"] = int(n)
+        row["sma_ready_share"] = round(ready / n, 4) if n else None
+        row["sma_active_share"] = round(on / n, 4) if n else None
+        m = snaps.get(tick) or {}
+        for k in ("q_sma", "q_sma_ref"):
+            v = m.get(k)
+            row[f"train_{k}"] = v if v is None or math.isfinite(v) else None
+        prev = cur
+    n, ready, on, tsum = prev
+    return {"policy_updates_online": int(n), "sma_ready": int(ready), "sma_on": int(on),
+            "ready_share": round(ready / n, 4) if n else None, "active_share": round(on / n, 4) if n else None,
+            "mean_term_when_on": round(tsum / on, 4) if on else None}
+
+
 def plot(result: dict, png: Path) -> None:
     import matplotlib
 
@@ -198,13 +252,19 @@ def plot(result: dict, png: Path) -> None:
         for ax, key in zip(axes, ("mean_reward", "energy_kwh", "tdis_kh_per_zone")):
             ax.plot(days, [r[key] for r in res["curve"]], marker="o", label=name)
     rbc = result["rbc_eval"]
+    n_eval = result["settings"].get("eval_days", 1)
+    period = "the eval day" if n_eval == 1 else f"the {n_eval}-day eval period"
     for ax, key, title in zip(axes, ("mean_reward", "energy_kwh", "tdis_kh_per_zone"),
-                              ("mean reward per zone-tick", "energy on the eval day [kWh]", "discomfort [Kh/zone]")):
+                              ("mean reward per zone-tick", f"energy over {period} [kWh]", f"discomfort over {period} [Kh/zone]")):
         ax.axhline(rbc[key], color="k", ls="--", label="RBC")
         ax.set_title(title)
         ax.set_xlabel("online day (0 = pre-trained)")
     axes[0].legend()
-    fig.suptitle(f"offline-to-online fine-tuning, {result['settings']['online_days']} simulated days")
+    st = result["settings"]
+    q = result.get("online_queue", {}).get("rule", "")
+    fig.suptitle(f"offline-to-online fine-tuning, {st['online_days']} simulated days; {st['offline_steps']} offline steps, "
+                 f"nets {'-'.join(map(str, st['hidden']))}, WISMAQ K={st['ensemble']}, SMA form {st.get('sma_form', '?')}"
+                 + (f"; online queue: {q}" if q else ""))
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
@@ -227,6 +287,12 @@ def parse_args(argv=None):
     p.add_argument("--ensemble", type=int, default=10, help="K bootstrapped critics of WISMAQ")
     p.add_argument("--window", type=int, default=None,
                    help="SMA window w of WISMAQ (d = w - 1); default 500 (quick: 50, so the term can switch on)")
+    p.add_argument("--queue-days", type=float, default=None,
+                   help="online queue of every method = this many days of transitions (ticks/day x zones), seeded "
+                        "full with offline data; default: the reference's rule, 5 %% of the offline data. The "
+                        "reference's 5 %% of a one-year buffer spans 18.25 days: use that with a short data set")
+    p.add_argument("--sma-form", default="symmetric", choices=("symmetric", "abs", "paper"),
+                   help="WISMAQ's eq. 5.2 for negative Q (policies/rl/wismaq.py sign note); online only")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--collapse-tol", type=float, default=0.10)
@@ -251,14 +317,18 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     from policies.rl.common import ReplayBuffer, load_dataset, set_seed
-    from policies.rl.online import OnlineStart, WismaqLearner, _date, fine_tune_online, run_period
-    from policies.rl.wismaq import WISMAQConfig, load_checkpoint, seed_queue, train_wismaq
+    from policies.rl.online import OnlineStart, _date, fine_tune_online, run_period
+    from policies.rl.wismaq import WISMAQConfig, seed_queue, train_wismaq
 
     t_all = time.perf_counter()
     site = load_bench_site()
     comfort = comfort_model()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
+    from service.simulate import ticks_per_day
+
+    tpd = ticks_per_day(site)
+    qcap = None if args.queue_days is None else int(round(args.queue_days * tpd * len(site.zones)))
     em, ed = 7, 10  # fine-tuning start and fixed evaluation day: Mon Jul 10 (no holiday)
     result: dict = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "methods": {}}
     with _progress() as prog:
@@ -267,6 +337,8 @@ def main(argv=None) -> dict:
         raw = continuing(data_path)
         ds = load_dataset(raw)
         result["dataset"] = {"path": str(data_path), "n_transitions": len(ds), "kpis": data_meta.get("kpis")}
+        result["online_queue"] = ({"rule": "reference: 5 % of the offline data", "capacity": max(int(len(ds) * 0.05), 2048)}
+                                  if qcap is None else {"rule": f"--queue-days {args.queue_days:g}, seeded full", "capacity": qcap})
 
         # RBC on the evaluation period (the reference line)
         t0 = time.perf_counter()
@@ -290,7 +362,7 @@ def main(argv=None) -> dict:
                     train_wismaq(raw, args.offline_steps, args.seed, bdir, hp, progress=off_prog,
                                  ood_vae_steps=min(2000, max(200, args.offline_steps)))
                 prog.update(task, completed=args.offline_steps)
-                start = bdir
+                start = bdir if qcap is None else with_queue(bdir, raw, qcap, args.seed)
                 off_s = time.perf_counter() - t0
             else:
                 g = set_seed(args.seed)
@@ -302,13 +374,15 @@ def main(argv=None) -> dict:
                         prog.update(task, completed=step, info=f"critic={m.get('critic_loss', math.nan):.3g}")
                 # the same bounded queue as WISMAQ's, seeded with 5 % of the offline data
                 tmp = _tmp_agent(ds, args, WISMAQConfig)
-                peer.queue = seed_queue(tmp, buf)
+                peer.queue = seed_queue(tmp, buf) if qcap is None else seed_queue(tmp, buf, qcap, fill=True)
                 start = OnlineStart(peer, buf.mean, buf.std)
                 off_s = time.perf_counter() - t0
-            total = int(args.online_days * 160)
+            total = int(args.online_days * tpd)
             otask = prog.add_task(f"{name} online", total=total, info="")
+            snaps: dict[int, dict] = {}  # tick -> the learner's last metrics (cumulative SMA counts in them)
 
-            def on_prog(done, tot, info, otask=otask):
+            def on_prog(done, tot, info, otask=otask, snaps=snaps):
+                snaps[done] = info
                 if done % 4 == 0 or done == tot:
                     prog.update(otask, completed=done, info=" ".join(f"{k}={v:.3g}" for k, v in info.items()
                                                                       if k in ("critic_loss", "q_mean", "wismaq_term")))
@@ -316,7 +390,11 @@ def main(argv=None) -> dict:
             res = fine_tune_online(start, site, args.online_days, args.seed, algo=name, start_month=em, start_day=ed,
                                    eval_every_days=args.eval_every, eval_days=args.eval_days,
                                    updates_per_tick=args.updates_per_tick, comfort=comfort, progress=on_prog,
+                                   overrides={"sma_form": args.sma_form} if name == "wismaq" else None,
                                    out_dir=(work / "bundles" / f"{name}-online-{args.seed}") if name != "awac" else None)
+            if name == "wismaq":
+                res["sma"] = sma_activity(res["curve"], snaps, tpd)
+                res["sma"]["form"] = args.sma_form
             res["offline_wall_s"] = round(off_s, 1)
             if res["first_online"] is not None:
                 res["r3"] = r3_verdict(res["pretrained"], res["first_online"], args.collapse_tol)
@@ -324,10 +402,7 @@ def main(argv=None) -> dict:
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps({**result, "partial": True}, indent=2, default=str) + "\n")  # so far
     result["wall_s"] = round(time.perf_counter() - t_all, 1)
-    result["summary"] = {n: {"pretrained": {k: r["pretrained"][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},
-                             "final": {k: r["curve"][-1][k] for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")},
-                             "kept_at_switch": r.get("r3", {}).get("kept_pretrained_performance")}
-                         for n, r in result["methods"].items()}
+    result["summary"] = {n: summarize(r) for n, r in result["methods"].items()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     png = args.json.with_suffix(".png")
     plot(result, png)
@@ -336,6 +411,26 @@ def main(argv=None) -> dict:
     print(json.dumps({"summary": result["summary"], "rbc_eval": result["rbc_eval"], "json": str(args.json),
                       "png": str(png), "wall_s": result["wall_s"]}, indent=2, default=str))
     return result
+
+
+def with_queue(bdir: Path, raw: dict, capacity: int, seed: int) -> Path:
+    """A copy of an offline bundle whose warm-start queue holds ``capacity`` transitions, seeded full
+    with offline data (cached next to it; the networks, normalization and scorer are the bundle's)."""
+    import torch
+
+    from policies.rl.bundle import load_bundle
+    from policies.rl.common import ReplayBuffer, load_dataset
+    from policies.rl.online import save_like
+    from policies.rl.wismaq import load_checkpoint, seed_queue
+
+    out = bdir.parent / f"{bdir.name}-q{capacity}"
+    if (out / "manifest.json").is_file():
+        return out
+    agent, mean, std, _ = load_checkpoint(bdir)
+    buf = ReplayBuffer(load_dataset(raw), torch.Generator().manual_seed(seed + 5), norm=(mean, std))
+    queue = seed_queue(agent, buf, capacity, fill=True)
+    save_like(agent, queue, bdir, mean, std, out, {**load_bundle(bdir).manifest["training"], "queue_capacity": capacity})
+    return out
 
 
 def _tmp_agent(ds, args, cfg_cls):

@@ -276,3 +276,17 @@ def test_exploration_noise_perturbs_policy_actions_and_the_guard_still_holds(liv
     assert all(guard.is_safe(cmd) for _, _, cmd in noisy)
     with pytest.raises(ValueError, match="exploration_noise"):
         ControlLoop(site, None, None, exploration_noise=2.0)
+
+
+def test_nightly_wismaq_retrain_can_warm_start_from_the_incumbent(live, tmp_path):
+    """The retrain worker's WISMAQ path with --warm-start: the incumbent's agent continues offline,
+    with its normalization; the result is again fine-tunable (warm-start checkpoint inside)."""
+    parent = load_bundle(live["wismaq"])
+    out = train_candidate(live["history"], tmp_path / "warm", RetrainConfig(algorithm="wismaq", steps=20, hparams=TINY),
+                          warm_start=live["wismaq"])
+    b = load_bundle(out)
+    assert b.manifest["training"]["warm_start"] == str(live["wismaq"])
+    assert b.manifest["normalization"] == parent.manifest["normalization"]
+    assert "warmstart.pt" in b.manifest["files"] and b.manifest["hyperparameters"]["phase"] == "offline"
+    s = np.load(live["history"])["observations"][:256]
+    assert np.abs(b.act(s)[0] - parent.act(s)[0]).mean() < 0.1  # 20 more steps from the parent, not from scratch

@@ -26,6 +26,11 @@ def test_quick_o2o_one_day_end_to_end(tmp_path):
         for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward"):
             assert math.isfinite(row[k]), (k, row)
     assert curve[1]["transitions"] > 1000 and curve[1]["updates"] > 100  # 160 ticks x ~15 zones
+    # the SMA term's activity is counted over every online policy update (exact, not sampled)
+    sma = saved["methods"]["wismaq"]["sma"]
+    assert sma["form"] == "symmetric" and sma["policy_updates_online"] == curve[1]["sma_updates"] > 0
+    assert 0.0 <= sma["ready_share"] <= 1.0 and 0.0 <= sma["active_share"] <= sma["ready_share"]
+    assert saved["summary"]["wismaq"]["last5_mean"]["mean_reward"] == curve[1]["mean_reward"]
     r3 = saved["methods"]["wismaq"]["r3"]
     assert isinstance(r3["kept_pretrained_performance"], bool)
     assert math.isfinite(saved["rbc_eval"]["energy_kwh"])
@@ -34,3 +39,18 @@ def test_quick_o2o_one_day_end_to_end(tmp_path):
 
     b = load_bundle(res["methods"]["wismaq"]["bundle"])
     assert "warmstart.pt" in b.manifest["files"] and b.manifest["hyperparameters"]["phase"] == "online"
+
+
+def test_sma_activity_shares_per_evaluation_chunk():
+    from bench.o2o import sma_activity
+
+    tpd = 4
+    curve = [{"day": 0}, {"day": 1}, {"day": 2}]
+    snaps = {t: {"n_policy_updates_online": 10.0 * t, "n_sma_ready": 10.0 * t - min(t, 4) * 5, "n_sma_on": 2.0 * t,
+                 "n_sma_term_sum": 0.5 * t, "q_sma": -3.0, "q_sma_ref": float("nan")} for t in range(1, 9)}
+    tot = sma_activity(curve, snaps, tpd)
+    assert curve[1]["sma_updates"] == 40 and curve[1]["sma_ready_share"] == 0.5 and curve[1]["sma_active_share"] == 0.2
+    assert curve[2]["sma_updates"] == 40 and curve[2]["sma_ready_share"] == 1.0 and curve[2]["sma_active_share"] == 0.2
+    assert curve[2]["train_q_sma"] == -3.0 and curve[2]["train_q_sma_ref"] is None
+    assert tot == {"policy_updates_online": 80, "sma_ready": 60, "sma_on": 16, "ready_share": 0.75, "active_share": 0.2,
+                   "mean_term_when_on": 0.25}

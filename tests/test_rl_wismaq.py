@@ -14,7 +14,7 @@ from policies.features import STATE_DIM
 from policies.rl.bundle import load_bundle
 from policies.rl.common import ReplayBuffer, load_dataset, set_seed
 from policies.rl.wismaq import (CHECKPOINT_FILE, QueueBuffer, SMATracker, WISMAQ, WISMAQConfig, load_checkpoint,
-                                pretrain_offline, seed_queue, train_wismaq, wismaq_term)
+                                pretrain_offline, seed_queue, sma_term_value, train_wismaq, wismaq_term)
 from tests.test_rl_learning import PEAK, TEST_S0, bandit
 
 torch.set_num_threads(1)
@@ -51,17 +51,22 @@ def test_wismaq_learns_bandit_offline_then_keeps_it_online():
         ab = {k: v[0] for k, v in q.sample(agent.cfg.batch_size, 1, cer=True).items() if k != "idx"}
         out = agent.update({k: v for k, v in b.items() if k != "idx"}, actor_batch=ab)
         terms.append(float(out["wismaq_term"]))
-    assert any(math.isfinite(t) for t in terms)  # the term was active (history >= w + d)
+    assert any(math.isfinite(t) for t in terms)  # the term was computed (history >= w + d)
+    st = agent.sma_stats  # exact counts of the online policy updates (policy_freq = 2)
+    assert st["policy_updates_online"] == 150 and st["sma_ready"] == 150
+    assert st["sma_on"] == sum(1 for t in terms[1::2] if t > 0)
+    assert float(out["n_sma_on"]) == st["sma_on"] and float(out["n_policy_updates_online"]) == 150
     r_on = 1 - ((_actions(agent, buf) - best) ** 2).sum(1)
     assert r_on.mean() > 0.7, r_on
 
 
-def test_sma_term_exact_on_a_fixed_batch():
-    cfg = WISMAQConfig(hidden=(32, 32), n_ensemble=2, window=3, sma_lag=2, xi=7.0, psi=0.5)
+@pytest.mark.parametrize("form", ["symmetric", "abs"])
+def test_sma_term_exact_on_a_fixed_batch(form):
+    cfg = WISMAQConfig(hidden=(32, 32), n_ensemble=2, window=3, sma_lag=2, xi=7.0, psi=0.5, sma_form=form)
     agent, buf = _agent(cfg, n=256)
     agent.go_online()
     batch = {k: v for k, v in buf.sample(64).items()}
-    hist = [2.0, 4.0, 6.0, 1.0, 3.0]  # w + d = 5 values; the 6th is this batch's Qbar
+    hist = [2.0, 4.0, 6.0, 5.0, 7.0]  # w + d = 5 values; the 6th is this batch's Qbar
     for v in hist:
         agent.sma.push(v)
     loss, info = agent.actor_loss(batch, head=1)
@@ -74,15 +79,17 @@ def test_sma_term_exact_on_a_fixed_batch():
     sma_now, sma_ref = np.mean(full[-3:]), np.mean(full[-5:-2])  # eq. 5.3 at t and t - d
     assert float(info["q_sma"]) == pytest.approx(sma_now, rel=1e-6)
     assert float(info["q_sma_ref"]) == pytest.approx(sma_ref, rel=1e-6)
-    expected_term = max(0.0, (sma_now - 0.5 * sma_ref) / (abs(sma_now) + abs(sma_ref)))  # eq. 5.2
+    num = (sma_now - sma_ref) + 0.5 * abs(sma_ref) if form == "symmetric" else sma_now - 0.5 * sma_ref
+    expected_term = min(1.0, max(0.0, num / (abs(sma_now) + abs(sma_ref))))  # eq. 5.2 (module doc's sign note)
+    assert expected_term > 0  # positive SMAs here: both forms are eq. 5.2 and active
     assert float(info["wismaq_term"]) == pytest.approx(expected_term, rel=1e-6)
     lmbda = 1.0 / q.abs().mean()
     expected = -lmbda * q.mean() + 0.0 * F.mse_loss(pi, a) - 7.0 * expected_term  # eq. 5.4, alpha = 0 online
-    assert float(loss) == pytest.approx(float(expected), rel=1e-5)
+    assert float(loss.detach()) == pytest.approx(float(expected.detach()), rel=1e-5)
     # positive SMAs: identical to the paper's literal eq. 5.2; bounded in [0, 1]; off below psi * ref
     qb = torch.tensor(1.0, requires_grad=True)
     t = wismaq_term(qb, 3.0, 2.0, 0.5)
-    assert float(t) == pytest.approx(float(wismaq_term(qb, 3.0, 2.0, 0.5, "paper"))) == pytest.approx(2.0 / 5.0)
+    assert float(t.detach()) == pytest.approx(float(wismaq_term(qb, 3.0, 2.0, 0.5, "paper").detach())) == pytest.approx(2.0 / 5.0)
     t.backward()
     assert float(qb.grad) == pytest.approx(1.0 / 5.0)  # straight-through: d/dQbar = 1 / (|sma| + |ref|)
     assert float(wismaq_term(torch.tensor(0.0), 0.9, 2.0, 0.5)) == 0.0
@@ -93,6 +100,114 @@ def test_sma_term_exact_on_a_fixed_batch():
     qb = torch.tensor(-1.0, requires_grad=True)
     wismaq_term(qb, -1.0, -3.0, 0.5).backward()
     assert float(qb.grad) > 0
+
+
+PAIRS_POS = [(3.0, 2.0), (2.0, 3.0), (10.0, 1.0), (1.0, 1.0), (0.6, 1.0), (0.4, 1.0), (50.0, 49.0), (1e-3, 1e-3)]
+
+
+@pytest.mark.parametrize("psi", [0.5, 0.3, 0.9])
+def test_symmetric_form_is_eq_5_2_for_positive_smas(psi):
+    for now, ref in PAIRS_POS:
+        qa = torch.tensor(0.7, requires_grad=True)
+        qb = torch.tensor(0.7, requires_grad=True)
+        ta, tb = wismaq_term(qa, now, ref, psi, "symmetric"), wismaq_term(qb, now, ref, psi, "paper")
+        assert ta.item() == pytest.approx(tb.item(), abs=1e-7)
+        assert ta.item() == pytest.approx(max(0.0, (now - psi * ref) / (now + ref)), abs=1e-7)  # literal eq. 5.2
+        ta.backward()
+        tb.backward()
+        assert float(qa.grad) == pytest.approx(float(qb.grad), abs=1e-7)
+
+
+def test_symmetric_form_with_costs_active_unless_a_large_drop():
+    psi = 0.5
+    # equal negative SMAs (Q steady): active, the same value as eq. 5.2 for equal positive SMAs
+    for v in (-0.3, -5.0, -40.0):
+        assert sma_term_value(v, v, psi) == pytest.approx((1 - psi) / 2)
+        assert float(wismaq_term(torch.tensor(v), v, v, psi)) == pytest.approx(0.25)
+    # the "abs" form is off there (numerator Q - psi Q < 0 for Q < 0) - why it never switched on
+    assert float(wismaq_term(torch.tensor(-5.0), -5.0, -5.0, psi, "abs")) == 0.0
+    # rising SMA: active; a fall by less than (1 - psi) |ref|: still active; by more: off
+    assert float(wismaq_term(torch.tensor(0.0), -8.0, -10.0, psi)) > 0.25
+    assert float(wismaq_term(torch.tensor(0.0), -14.9, -10.0, psi)) > 0.0
+    assert float(wismaq_term(torch.tensor(0.0), -15.1, -10.0, psi)) == 0.0
+    assert float(wismaq_term(torch.tensor(0.0), -30.0, -10.0, psi)) == 0.0
+    qb = torch.tensor(-12.0, requires_grad=True)
+    wismaq_term(qb, -30.0, -10.0, psi).backward()
+    assert float(qb.grad) == 0.0  # off: no gradient either
+    # bounded in [0, 1] for any signs and magnitudes, and the gradient never pushes Q down
+    rng = np.random.default_rng(0)
+    vals = np.concatenate([rng.normal(0, 1, (400, 2)), rng.normal(0, 50, (400, 2)), -np.abs(rng.normal(0, 30, (400, 2))),
+                           [[-1e-3, -10.0], [10.0, -10.0], [-10.0, 10.0], [0.0, 0.0], [0.0, -1.0]]])
+    for now, ref in vals:
+        for form in ("symmetric", "abs"):
+            qb = torch.tensor(float(now), requires_grad=True)
+            t = wismaq_term(qb, float(now), float(ref), psi, form)
+            assert 0.0 <= t.item() <= 1.0, (form, now, ref, t.item())
+            t.backward()
+            assert float(qb.grad) >= 0.0
+    # the literal form on costs: active (for steady Q) but its gradient pushes Qbar down
+    qb = torch.tensor(-5.0, requires_grad=True)
+    t = wismaq_term(qb, -5.0, -5.0, psi, "paper")
+    t.backward()
+    assert t.item() == pytest.approx(0.25) and float(qb.grad) < 0
+
+
+def test_sma_term_gradient_increases_q_with_costs():
+    """With negative Q (costs), the SMA term alone moves the actor towards higher Qbar: its gradient is
+    -xi / den x dQbar/dphi (exact), and a small step along it raises Qbar on the fixed batch."""
+    cfg = WISMAQConfig(hidden=(32, 32), n_ensemble=2, window=3, sma_lag=2, xi=7.0, psi=0.5, alpha_online=0.0)
+    agent, buf = _agent(cfg, n=256)
+    agent.go_online()
+    batch = dict(buf.sample(64))
+    for v in [-20.0, -20.0, -21.0, -20.0, -19.0]:  # steady negative SMAs: term on
+        agent.sma.push(v)
+    params = list(agent.actor.parameters())
+
+    def q_bar():
+        s = batch["obs"]
+        sa = torch.cat([s, agent.actor(s)], -1)
+        return (0.5 * (agent.critic.member(sa, 0, detach=True) + agent.critic.member(sa, 1, detach=True))).mean()
+
+    _, info = agent.actor_loss(batch, head=0)
+    term = float(info["wismaq_term"])
+    assert term > 0
+    sma_now, sma_ref = float(info["q_sma"]), float(info["q_sma_ref"])
+    assert sma_now < 0 and sma_ref < 0
+    # the term's part of the loss, rebuilt: -xi * L_WISMAQ with the gradient through this batch's Qbar
+    qb = q_bar()
+    t = wismaq_term(qb, sma_now, sma_ref, cfg.psi, cfg.sma_form)
+    assert t.item() == pytest.approx(term, rel=1e-6)
+    g_term = torch.autograd.grad(-cfg.xi * t, params)
+    g_q = torch.autograd.grad(q_bar(), params)
+    den = abs(sma_now) + abs(sma_ref)
+    for a, b in zip(g_term, g_q):
+        torch.testing.assert_close(a, -cfg.xi / den * b, rtol=1e-5, atol=1e-7)
+    dot = sum(float((a * b).sum()) for a, b in zip(g_term, g_q))
+    assert dot < 0  # descending the loss term ascends Qbar
+    before = q_bar().item()
+    with torch.no_grad():
+        for p, g in zip(params, g_term):
+            p -= 1e-3 * g
+    assert q_bar().item() > before
+
+
+def test_legacy_sma_denominator_checkpoint_loads(tmp_path):
+    agent, _ = _agent(WISMAQConfig(hidden=(16,), n_ensemble=1, window=3, sma_lag=2))
+    assert agent.cfg.sma_form == "symmetric"  # the default
+    for legacy in ("abs", "paper"):
+        ck = agent.checkpoint()
+        cfg = dict(ck["config"])
+        cfg.pop("sma_form")
+        cfg["sma_denominator"] = legacy
+        ck["config"] = cfg
+        ck.pop("sma_stats")  # older checkpoints have no counters either
+        ag = WISMAQ.from_checkpoint(ck)
+        assert ag.cfg.sma_form == legacy and ag.sma_stats["sma_on"] == 0
+        assert WISMAQ.from_checkpoint(ck, {"sma_denominator": "abs"}).cfg.sma_form == "abs"
+        assert WISMAQ.from_checkpoint(ck, {"sma_form": "symmetric"}).cfg.sma_form == "symmetric"
+    assert WISMAQConfig.from_dict({"sma_denominator": "paper", "hidden": [8]}) == WISMAQConfig(sma_form="paper", hidden=(8,))
+    with pytest.raises(ValueError):
+        WISMAQConfig(sma_form="nope")
 
 
 def test_sma_tracker_window_and_lag():
@@ -171,3 +286,14 @@ def test_tampered_checkpoint_is_refused(tmp_path):
         f.write(b"x")
     with pytest.raises(BundleError):
         load_checkpoint(path)
+
+
+def test_seed_queue_fill_starts_full_with_distinct_offline_rows():
+    agent, buf = _agent(WISMAQConfig(hidden=(16,), n_ensemble=2), n=3000)
+    q = seed_queue(agent, buf)  # the reference's rule: 5 % of N, floor min_queue
+    assert q.capacity == 2048 and len(q) == 150
+    q = seed_queue(agent, buf, capacity=1000, fill=True)
+    assert q.capacity == len(q) == 1000
+    q = seed_queue(agent, buf, capacity=5000, fill=True)  # more room than data: all N, once each
+    assert len(q) == buf.n == 3000
+    assert torch.allclose(torch.sort(q.rew[:3000, 0]).values, torch.sort(buf.rew[:, 0]).values)

@@ -283,24 +283,24 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
         training = {"online_days": days, "seed": seed, "updates": n_updates, "transitions": n_trans,
                     "start": [start_month, start_day], "curve": curve,
                     "wall_s": round(time.perf_counter() - t0, 1), "torch_threads": torch.get_num_threads()}
-        bundle_path = _save_fine_tuned(learner, src_bundle, mean, std, out_dir, training)
+        bundle_path = save_like(learner.agent, learner.queue, src_bundle, mean, std, out_dir, training)
     first = curve[1] if len(curve) > 1 else None
     return {"algo": algo, "curve": curve, "pretrained": curve[0] if curve else None, "first_online": first,
             "bundle": str(bundle_path) if bundle_path else None, "updates": n_updates, "transitions": n_trans,
             "wall_s": round(time.perf_counter() - t0, 1)}
 
 
-def _save_fine_tuned(learner: WismaqLearner, src_bundle: Path, mean: np.ndarray, std: np.ndarray,
-                     out_dir: str | Path, training: dict) -> Path:
-    """The fine-tuned weights as a servable bundle: the source bundle's OOD scorer and threshold,
-    the new actor, and the warm-start checkpoint (agent, optimizers, SMA history, queue)."""
+def save_like(agent: WISMAQ, queue: QueueBuffer, src_bundle: str | Path, mean: np.ndarray, std: np.ndarray,
+              out_dir: str | Path, training: dict) -> Path:
+    """``agent`` as a servable bundle beside ``src_bundle``: the source's OOD scorer, threshold and
+    data record, the agent's actor, and its warm-start checkpoint (optimizers, SMA history, queue)."""
     from policies.rl.bundle import load_bundle
 
     b = load_bundle(src_bundle)
     man = b.manifest
-    return save_wismaq_bundle(out_dir, learner.agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
+    return save_wismaq_bundle(out_dir, agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
                               ood_threshold=b.ood_threshold, ood_info=man["ood"], data=man["data"],
-                              training={**training, "source_bundle": man["version"]}, queue=learner.queue,
+                              training={**training, "source_bundle": man["version"]}, queue=queue,
                               algorithm=man["algorithm"])
 
 
@@ -376,4 +376,4 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
                 "data": {"sha256": ds.sha256, "source": ds.source},
                 "final_metrics": {k: v for k, v in last_metrics.items() if math.isfinite(v)},
                 "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
-    return _save_fine_tuned(learner, Path(bundle), mean, std, out_dir, training)
+    return save_like(learner.agent, learner.queue, bundle, mean, std, out_dir, training)

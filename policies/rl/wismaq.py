@@ -17,15 +17,25 @@ is members (2k, 2k+1) and gets its own bootstrap batch (the reference code's "di
 combinations of the randomly sampled batches", algorithm 5) and, optionally, Bernoulli bootstrap
 masks (``bootstrap_p < 1``, Osband et al. 2016) stored with each transition.
 
-Sign note on eq. 5.2. The paper's denominator Q_SMA^t + Q_SMA^{t-d} is negative when rewards are
-costs (HVAC rewards are <= 0 here): the term then *decreases* Q when active and is not bounded.
-We divide by |Q_SMA^t| + |Q_SMA^{t-d}|, which is identical to eq. 5.2 for positive values and keeps
-L_WISMAQ in [0, 1] (the bound the dissertation states) for any sign. ``sma_denominator="paper"``
-restores the literal formula.
+Sign note on eq. 5.2. The text reads it for positive Q ("when Q_SMA^t is larger than psi Q_SMA^{t-d},
+this term is activated"); our rewards are costs (<= 0), so Q < 0. Literally, the denominator Q_SMA^t + Q_SMA^{t-d} is then negative and the active term pushes Q
+*down*; dividing by |Q_SMA^t| + |Q_SMA^{t-d}| ("abs") fixes that sign but leaves the numerator
+Q_SMA^t - psi Q_SMA^{t-d} < 0 unless Q rose by half, so the term almost never switches on. The
+default ``sma_form="symmetric"`` uses the numerator (Q_SMA^t - Q_SMA^{t-d}) + (1 - psi)|Q_SMA^{t-d}|
+over |Q_SMA^t| + |Q_SMA^{t-d}|: identical to eq. 5.2 when both SMAs are positive, and for any sign
+active unless the SMA fell by more than (1 - psi) of its magnitude - the paper's intent (nearly
+always on, pushing the Q SMA up against its past). Its value is capped at 1 (the dissertation's
+L_WISMAQ in [0, 1]; reachable only after a large rise of a negative SMA or a sign change), the
+gradient kept. ``sma_form="abs"`` and ``"paper"`` (literal) stay selectable; checkpoints with the old
+``sma_denominator`` key load as that form.
 
 Gradient of the SMA term: as in the reference code, the value of the term uses the SMA (a number
 from past batches), its gradient flows through the current batch's mean Q (a straight-through
-estimator: Q_SMA^t + (Qbar - stopgrad(Qbar))).
+estimator: Q_SMA^t + (Qbar - stopgrad(Qbar))). So with alpha_online = 0 the active term's gradient
+is parallel to the -lambda Qbar term's (same batch, same head): it scales the actor gradient by
+1 + xi mean|Q| / den (about 1 + xi / 2 for a steady SMA). Adam normalizes a steady scale away; what
+is left is a larger actor step while Adam's second moment catches up, i.e. just after the term
+switches on - at the switch, since the SMA history carries over from the offline phase.
 
 Bundles: :func:`save_wismaq_bundle` writes a normal policy bundle (TorchScript actor and OOD scorer
 via :func:`policies.rl.bundle.save_bundle`) plus ``warmstart.pt`` (actor, critics, targets, both
@@ -52,6 +62,7 @@ from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_ad
 
 CHECKPOINT_FILE = "warmstart.pt"
 CHECKPOINT_FORMAT = "regula-wismaq-warmstart/1"
+SMA_FORMS = ("symmetric", "abs", "paper")
 
 
 @dataclass(frozen=True)
@@ -80,18 +91,33 @@ class WISMAQConfig:
     cer: bool = True  # combined experience replay online
     sma_term: bool = True  # L_WISMAQ online (False + cer False + K = 1 -> TD3+BC-FT)
     sma_offline: bool = False  # the reference also applies the term offline ("ISMAQ"); the issue: online only
-    sma_denominator: str = "abs"  # "abs" (sign-safe, see module doc) | "paper" (literal eq. 5.2)
+    sma_form: str = "symmetric"  # eq. 5.2 for costs: "symmetric" | "abs" | "paper" (literal); module doc
 
     def __post_init__(self):
         if self.n_ensemble < 1 or self.window < 1 or self.sma_lag < 1:
             raise ValueError("n_ensemble, window and sma_lag must be >= 1")
-        if self.sma_denominator not in ("abs", "paper"):
-            raise ValueError("sma_denominator must be 'abs' or 'paper'")
+        if self.sma_form not in SMA_FORMS:
+            raise ValueError(f"sma_form must be one of {SMA_FORMS}")
         if not 0.0 < self.bootstrap_p <= 1.0:
             raise ValueError("bootstrap_p must be in (0, 1]")
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "WISMAQConfig":
+        """A config from a dict (lists -> tuples); the legacy ``sma_denominator`` key ("abs" | "paper",
+        checkpoints before ``sma_form``) maps to ``sma_form``."""
+        return cls(**upgrade_config_dict(d))
+
+
+def upgrade_config_dict(d: Mapping[str, Any]) -> dict:
+    """Legacy keys -> current ones (``sma_denominator`` -> ``sma_form``), lists -> tuples."""
+    out = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()}
+    if "sma_denominator" in out:
+        legacy = out.pop("sma_denominator")
+        out.setdefault("sma_form", legacy)
+    return out
 
 
 def td3bc_ft_config(**overrides) -> WISMAQConfig:
@@ -103,18 +129,42 @@ def td3bc_ft_config(**overrides) -> WISMAQConfig:
 # ----------------------------------------------------------------------------------- eq. 5.2 / 5.3
 
 
-def wismaq_term(q_bar: torch.Tensor, sma_now: float, sma_ref: float, psi: float,
-                denominator: str = "abs") -> torch.Tensor:
-    """L_WISMAQ = ReLU((Q_SMA^t - psi Q_SMA^{t-d}) / (|Q_SMA^t| + |Q_SMA^{t-d}|))   (eq. 5.2)
-
-    Value from the SMAs; gradient through ``q_bar`` (this batch's mean Q, straight-through)."""
-    q_sma = q_bar - q_bar.detach() + sma_now  # value sma_now, d/dq_bar = 1
-    if denominator == "paper":
-        den = sma_now + sma_ref
+def sma_term_value(sma_now: float, sma_ref: float, psi: float, form: str = "symmetric") -> float:
+    """The value of L_WISMAQ (eq. 5.2) from the two SMAs, before the ReLU (``form``: module doc)."""
+    if form == "paper":  # (Q_SMA^t - psi Q_SMA^{t-d}) / (Q_SMA^t + Q_SMA^{t-d})
+        num, den = sma_now - psi * sma_ref, sma_now + sma_ref
+    elif form == "abs":  # (Q_SMA^t - psi Q_SMA^{t-d}) / (|Q_SMA^t| + |Q_SMA^{t-d}|)
+        num, den = sma_now - psi * sma_ref, abs(sma_now) + abs(sma_ref)
+    elif form == "symmetric":  # ((Q_SMA^t - Q_SMA^{t-d}) + (1 - psi)|Q_SMA^{t-d}|) / (|Q_SMA^t| + |Q_SMA^{t-d}|)
+        num, den = (sma_now - sma_ref) + (1.0 - psi) * abs(sma_ref), abs(sma_now) + abs(sma_ref)
     else:
-        den = abs(sma_now) + abs(sma_ref)
-    den = den if abs(den) > 1e-8 else math.copysign(1e-8, den if den != 0 else 1.0)
-    return F.relu((q_sma - psi * sma_ref) / den)
+        raise ValueError(f"sma_form must be one of {SMA_FORMS}")
+    return num / _safe_den(den)
+
+
+def _safe_den(den: float) -> float:
+    return den if abs(den) > 1e-8 else math.copysign(1e-8, den if den != 0 else 1.0)
+
+
+def wismaq_term(q_bar: torch.Tensor, sma_now: float, sma_ref: float, psi: float,
+                form: str = "symmetric") -> torch.Tensor:
+    """L_WISMAQ = ReLU(num / den)   (eq. 5.2; num, den per ``form``, see :func:`sma_term_value`)
+
+    Value from the SMAs; gradient through ``q_bar`` (this batch's mean Q, straight-through: Q_SMA^t
+    is replaced by Q_SMA^t + (Qbar - stopgrad(Qbar)), so d/dQbar = 1 / den while active). "symmetric"
+    caps the value at 1 (the gradient stays 1 / den)."""
+    if form not in SMA_FORMS:
+        raise ValueError(f"sma_form must be one of {SMA_FORMS}")
+    v = sma_term_value(sma_now, sma_ref, psi, form)
+    if form == "paper":
+        den = _safe_den(sma_now + sma_ref)
+    else:
+        den = _safe_den(abs(sma_now) + abs(sma_ref))
+    if not v > 0.0:  # ReLU off: no value, no gradient
+        return (q_bar - q_bar.detach()) * 0.0
+    if form == "symmetric":
+        v = min(v, 1.0)
+    return (q_bar - q_bar.detach()) / den + v
 
 
 class SMATracker:
@@ -236,6 +286,8 @@ class WISMAQ:
         self.online = False
         self.alpha = cfg.alpha
         self.sma = SMATracker(cfg.window, cfg.sma_lag)
+        # online policy updates; of them, those with the SMA history full (w + d) and with L_WISMAQ > 0
+        self.sma_stats = {"policy_updates_online": 0, "sma_ready": 0, "sma_on": 0, "sma_term_sum": 0.0}
         self._last_actor: dict[str, torch.Tensor] = {k: torch.tensor(float("nan")) for k in self.actor_keys}
 
     # -- phases
@@ -307,7 +359,22 @@ class WISMAQ:
             soft_update(self.critic_target, self.critic, c.tau)
             soft_update(self.actor_target, self.actor, c.tau)
             self._last_actor = {"actor_loss": loss.detach(), **info}
-        return {"critic_loss": critic_loss.detach() / K, "q_mean": q.detach().mean(), **self._last_actor}
+            if self.online:
+                self._count_sma(info["wismaq_term"])
+        out = {"critic_loss": critic_loss.detach() / K, "q_mean": q.detach().mean(), **self._last_actor}
+        if self.online:  # cumulative counts (exact share of online updates with the term active)
+            out.update({f"n_{k}": torch.tensor(float(v)) for k, v in self.sma_stats.items()})
+        return out
+
+    def _count_sma(self, term: torch.Tensor) -> None:
+        st = self.sma_stats
+        st["policy_updates_online"] += 1
+        t = float(term)
+        if math.isfinite(t):
+            st["sma_ready"] += 1
+            if t > 0.0:
+                st["sma_on"] += 1
+                st["sma_term_sum"] += t
 
     def actor_loss(self, batch: dict[str, torch.Tensor], head: int | None = None):
         """Eq. 5.4 (negated, minimised): -lambda Qbar + alpha (pi(s) - a)^2 - xi L_WISMAQ."""
@@ -328,7 +395,7 @@ class WISMAQ:
             self.sma.push(float(q_bar.detach()))  # Qbar_{B_i} of this batch (eq. 5.3's terms)
             if self.sma_active and self.sma.ready:
                 sma_now, sma_ref = self.sma.smas()  # eq. 5.3 at t and t - d
-                term = wismaq_term(q_bar, sma_now, sma_ref, c.psi, c.sma_denominator)  # eq. 5.2
+                term = wismaq_term(q_bar, sma_now, sma_ref, c.psi, c.sma_form)  # eq. 5.2
                 loss = loss - c.xi * term  # eq. 5.4: + xi L_WISMAQ inside the argmax
                 info.update(wismaq_term=term.detach(), q_sma=torch.tensor(sma_now), q_sma_ref=torch.tensor(sma_ref))
         return loss, info
@@ -349,17 +416,15 @@ class WISMAQ:
                 "action_dim": self.action_dim, "modules": self.state_dict(),
                 "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
                 "step": self.step, "online": self.online, "alpha": self.alpha, "sma_hist": list(self.sma.hist),
-                "generator": self.g.get_state()}
+                "sma_stats": dict(self.sma_stats), "generator": self.g.get_state()}
 
     @classmethod
     def from_checkpoint(cls, ck: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> "WISMAQ":
         if ck.get("format") != CHECKPOINT_FORMAT:
             raise ValueError(f"not a WISMAQ warm-start checkpoint (format {ck.get('format')!r})")
-        cfg_d = dict(ck["config"])
-        cfg_d["hidden"] = tuple(cfg_d["hidden"])
-        cfg = WISMAQConfig(**cfg_d)
+        cfg = WISMAQConfig.from_dict(ck["config"])  # accepts the legacy sma_denominator key
         if overrides:
-            cfg = replace(cfg, **{k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()})
+            cfg = replace(cfg, **upgrade_config_dict(overrides))
         g = torch.Generator().manual_seed(0)
         g.set_state(ck["generator"])
         agent = cls(int(ck["state_dim"]), int(ck["action_dim"]), cfg, g)
@@ -370,6 +435,7 @@ class WISMAQ:
         agent.step, agent.online, agent.alpha = int(ck["step"]), bool(ck["online"]), float(ck["alpha"])
         for v in ck["sma_hist"]:
             agent.sma.push(v)
+        agent.sma_stats.update(ck.get("sma_stats") or {})
         return agent
 
 
@@ -398,13 +464,19 @@ def pretrain_offline(agent: WISMAQ, buf: ReplayBuffer, steps: int | None = None,
     return rows
 
 
-def seed_queue(agent: WISMAQ, buf: ReplayBuffer, capacity: int | None = None) -> QueueBuffer:
+def seed_queue(agent: WISMAQ, buf: ReplayBuffer, capacity: int | None = None, fill: bool = False) -> QueueBuffer:
     """The online queue: capacity = max(reduced_scale x N, min_queue) and filled with a random
-    ``reduced_scale`` sample of the offline data (the reference's ``downsample``)."""
+    ``reduced_scale`` sample of the offline data (the reference's ``downsample``). ``fill``: seed
+    min(capacity, N) distinct offline transitions instead (a given ``capacity`` starts full, as the
+    reference's queue does)."""
     c = agent.cfg
     n_seed = max(1, int(buf.n * c.reduced_scale))
     cap = capacity if capacity is not None else max(n_seed, c.min_queue)
     q = agent.make_queue(cap)
+    if fill:
+        idx = torch.randperm(buf.n, generator=agent.g)[:min(cap, buf.n)]
+        q.add_batch(buf.obs[idx], buf.act[idx], buf.rew[idx], buf.next_obs[idx], buf.not_done[idx])
+        return q
     idx = torch.randint(buf.n, (min(n_seed, cap),), generator=agent.g)
     q.add_batch(buf.obs[idx], buf.act[idx], buf.rew[idx], buf.next_obs[idx], buf.not_done[idx])
     return q
@@ -474,26 +546,36 @@ def fit_scorer(buf: ReplayBuffer, steps: int, seed: int, percentile: float = 99.
 
 
 def train_wismaq(dataset, steps: int | None, seed: int, out_dir: str | Path, hparams: Mapping[str, Any] | None = None,
-                 *, ood_vae_steps: int | None = None, progress=None, queue_capacity: int | None = None) -> Path:
+                 *, ood_vae_steps: int | None = None, progress=None, queue_capacity: int | None = None,
+                 warm_start: str | Path | None = None) -> Path:
     """Offline phase on ``dataset`` (a Regula export / dict / Dataset) and a WISMAQ bundle with its
-    warm-start checkpoint (online queue seeded, see :func:`seed_queue`)."""
+    warm-start checkpoint (online queue seeded, see :func:`seed_queue`). ``warm_start``: a WISMAQ
+    bundle whose agent (networks, optimizers, its normalization) continues, offline again (the
+    nightly retrain with ``warm_start``); ``hparams`` then override its config."""
     import time
 
     from policies.rl.common import load_dataset, set_seed
 
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
-    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in (hparams or {}).items()}
-    cfg = WISMAQConfig(**kw)
     g = set_seed(seed)
-    buf = ReplayBuffer(ds, g)
-    agent = WISMAQ(ds.obs_dim, ds.act_dim, cfg, g)
+    if warm_start is not None:
+        agent, mean, std, _ = load_checkpoint(warm_start, hparams or None)
+        agent.g = g
+        agent.online, agent.alpha = False, agent.cfg.alpha  # offline again: TD3+BC with its BC weight
+        cfg = agent.cfg
+        buf = ReplayBuffer(ds, g, norm=(mean, std))
+    else:
+        cfg = WISMAQConfig.from_dict(hparams or {})
+        buf = ReplayBuffer(ds, g)
+        agent = WISMAQ(ds.obs_dim, ds.act_dim, cfg, g)
     steps = cfg.offline_steps if steps is None else int(steps)
     rows = pretrain_offline(agent, buf, steps, progress=progress, log_every=max(1, min(500, steps // 20 or 1)))
     queue = seed_queue(agent, buf, queue_capacity)
     n_vae = ood_vae_steps if ood_vae_steps is not None else min(20_000, max(1_000, steps))
     scorer, thr, ood_info = fit_scorer(buf, n_vae, seed)
     training = {"phase": "offline", "steps": steps, "seed": seed, "batch_size": cfg.batch_size,
+                "warm_start": str(warm_start) if warm_start is not None else None,
                 "final_metrics": {k: v for k, v in (rows[-1] if rows else {}).items() if k != "step"},
                 "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
     data_info = {"sha256": ds.sha256, "source": ds.source, "n_transitions": len(ds), "has_spec": ds.spec is not None}
