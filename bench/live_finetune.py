@@ -92,27 +92,32 @@ def _gate_row(rep: dict) -> dict:
 
 
 def plot(result: dict, png: Path) -> None:
+    """Per day: the live periods (the served policy, exploration on) beside the gate's closed-loop
+    replays of each held-out day (incumbent, candidate, RBC; deterministic, no exploration)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    periods = result["periods"]
+    periods, cycles = result["periods"], result["cycles"]
+    every = result["settings"]["every_days"]
     x = [p["day"] for p in periods]
-    fig, axes = plt.subplots(1, 3, figsize=(14, 3.6))
-    for ax, key, label in zip(axes, ("energy_kwh", "tdis_kh_per_zone", "mean_reward"),
-                              ("HVAC energy per period (kWh)", "discomfort (Kh/zone)", "mean reward")):
-        ax.plot(x, [p[key] for p in periods], marker="o", label="live, served policy")
-        rbc = [c.get("simulated", {}).get("rbc", {}).get(key) for c in result["cycles"]]
-        if key != "mean_reward" and any(v is not None for v in rbc):
-            ax.plot([c["day"] for c in result["cycles"]], rbc, "k--", marker="x", label="RBC, held-out day (gate)")
-        for c in result["cycles"]:
-            if c["outcome"] == "promoted":
-                ax.axvline(c["day"], color="g", alpha=0.3)
+    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+    for ax, key, label in zip(axes, ("energy_kwh", "tdis_kh_per_zone"),
+                              ("HVAC energy per day (kWh)", "discomfort per day (Kh/zone)")):
+        ax.plot(x, [p[key] / p.get("days", every) for p in periods], marker="o", label="live, served policy (per day)")
+        for who, style in (("incumbent", "b--"), ("candidate", "r-."), ("rbc", "k:")):
+            pts = [(c["day"], c["simulated"][who][key]) for c in cycles if c.get("simulated") and who in c["simulated"]]
+            if pts:
+                ax.plot(*zip(*pts), style, marker="x", label=f"gate replay of the held-out day: {who}")
+        for c in cycles:
+            ax.axvline(c["day"], color="g" if c["outcome"] == "promoted" else "0.85", lw=3 if c["outcome"] == "promoted" else 1,
+                       zorder=0)
         ax.set_title(label, fontsize=9)
         ax.set_xlabel("live day")
     axes[0].legend(fontsize=7)
-    fig.suptitle("Live WISMAQ fine-tuning (green: a fine-tune promoted by the gate)")
+    fig.suptitle("Live WISMAQ fine-tuning: every 2 days a fine-tune is gated (green line: promoted, grey: rejected)",
+                 fontsize=10)
     fig.tight_layout()
     fig.savefig(png, dpi=90)
     plt.close(fig)
@@ -190,7 +195,7 @@ def main(argv=None) -> dict:
                         break
                     prog.advance(task)
                 day += chunk
-                periods.append({"day": day, "served_by": serving, **_kpi_row(kpi.result())})
+                periods.append({"day": day, "days": chunk, "served_by": serving, **_kpi_row(kpi.result())})
                 if day < a.live_days:  # the last period only measures what the last fine-tune left serving
                     prog.update(task, info=f"fine-tune after day {day}")
                     rep = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_cfg, run_dir / "models",
