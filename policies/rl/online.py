@@ -243,7 +243,9 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
         k = run_period(site, eval_pol, start=_date(em, ed, 0), days=eval_days, seed=seed + 1000, comfort=comfort)
         row = {"day": day, **{f: k.get(f) for f in KPI_FIELDS}, "updates": n_updates, "transitions": n_trans,
                "wall_s": round(time.perf_counter() - t0, 1)}
-        row.update({f"train_{k2}": v for k2, v in last_metrics.items() if k2 in ("critic_loss", "q_mean", "wismaq_term")})
+        # the last update's losses and SMAs, and WISMAQ's cumulative SMA-term counts (n_*)
+        row.update({f"train_{k2}": (v if math.isfinite(v) else None) for k2, v in last_metrics.items()
+                    if k2 in ("critic_loss", "q_mean", "wismaq_term", "q_sma", "q_sma_ref") or k2.startswith("n_")})
         return row
 
     curve: list[dict] = []
