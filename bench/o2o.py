@@ -31,6 +31,7 @@ timings) and ``<json stem>.png`` (learning curves).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -208,6 +209,9 @@ def summarize(r: dict, last: int = 5) -> dict:
            "kept_at_switch": r.get("r3", {}).get("kept_pretrained_performance")}
     if "sma" in r:
         out["sma_active_share"] = r["sma"]["active_share"]
+        off = r["sma"].get("offline")
+        if isinstance(off, dict):
+            out["sma_offline_active_share"] = off["active_share"]
     return out
 
 
@@ -264,7 +268,7 @@ def plot(result: dict, png: Path) -> None:
     q = result.get("online_queue", {}).get("rule", "")
     fig.suptitle(f"offline-to-online fine-tuning, {st['online_days']} simulated days; {st['offline_steps']} offline steps, "
                  f"nets {'-'.join(map(str, st['hidden']))}, WISMAQ K={st['ensemble']}, SMA form {st.get('sma_form', '?')}"
-                 + (f"; online queue: {q}" if q else ""))
+                 + (" (term on offline too)" if st.get("sma_offline") else "") + (f"; online queue: {q}" if q else ""))
     fig.tight_layout()
     fig.savefig(png, dpi=110)
     plt.close(fig)
@@ -293,6 +297,9 @@ def parse_args(argv=None):
                         "reference's 5 %% of a one-year buffer spans 18.25 days: use that with a short data set")
     p.add_argument("--sma-form", default="symmetric", choices=("symmetric", "abs", "paper"),
                    help="WISMAQ's eq. 5.2 for negative Q (policies/rl/wismaq.py sign note); online only")
+    p.add_argument("--sma-offline", action="store_true",
+                   help="WISMAQ: apply the SMA term in the offline phase too (sma_offline=True, the reference's "
+                        "'ISMAQ'; --sma-form then also applies offline); part of the offline bundle's cache key")
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--collapse-tol", type=float, default=0.10)
@@ -357,10 +364,15 @@ def main(argv=None) -> dict:
             if name in ("wismaq", "td3bc_ft"):
                 hp = dict(base, n_ensemble=args.ensemble, window=args.window, sma_lag=max(1, args.window - 1)) if name == "wismaq" else dict(base, n_ensemble=1,
                                                                                       sma_term=False, cer=False)
+                if name == "wismaq" and args.sma_offline:  # only then in the key: old bundles keep theirs
+                    hp.update(sma_offline=True, sma_form=args.sma_form)
                 bdir = work / "bundles" / f"{name}-{_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
+                off_sma = None
                 if not (bdir / "manifest.json").is_file():
-                    train_wismaq(raw, args.offline_steps, args.seed, bdir, hp, progress=off_prog,
-                                 ood_vae_steps=min(2000, max(200, args.offline_steps)))
+                    with _count_offline_sma() as off_sma:
+                        train_wismaq(raw, args.offline_steps, args.seed, bdir, hp, progress=off_prog,
+                                     ood_vae_steps=min(2000, max(200, args.offline_steps)))
+                    off_sma = off_sma.summary()
                 prog.update(task, completed=args.offline_steps)
                 start = bdir if qcap is None else with_queue(bdir, raw, qcap, args.seed)
                 off_s = time.perf_counter() - t0
@@ -391,10 +403,14 @@ def main(argv=None) -> dict:
                                    eval_every_days=args.eval_every, eval_days=args.eval_days,
                                    updates_per_tick=args.updates_per_tick, comfort=comfort, progress=on_prog,
                                    overrides={"sma_form": args.sma_form} if name == "wismaq" else None,
-                                   out_dir=(work / "bundles" / f"{name}-online-{args.seed}") if name != "awac" else None)
+                                   out_dir=(work / "bundles" / f"{name}{'-smaoff' if name == 'wismaq' and args.sma_offline else ''}-online-{args.seed}")
+                                   if name != "awac" else None)
             if name == "wismaq":
                 res["sma"] = sma_activity(res["curve"], snaps, tpd)
                 res["sma"]["form"] = args.sma_form
+                res["sma"]["sma_offline"] = bool(args.sma_offline)
+                res["sma"]["offline"] = (off_sma if off_sma is not None else
+                                         "offline bundle from the cache: not counted in this run")
             res["offline_wall_s"] = round(off_s, 1)
             if res["first_online"] is not None:
                 res["r3"] = r3_verdict(res["pretrained"], res["first_online"], args.collapse_tol)
@@ -411,6 +427,51 @@ def main(argv=None) -> dict:
     print(json.dumps({"summary": result["summary"], "rbc_eval": result["rbc_eval"], "json": str(args.json),
                       "png": str(png), "wall_s": result["wall_s"]}, indent=2, default=str))
     return result
+
+
+class _OfflineSMACount:
+    """Exact counts of WISMAQ's offline policy updates: with the SMA history full (term finite) and
+    with L_WISMAQ > 0 (the agent itself counts online updates only)."""
+
+    def __init__(self):
+        self.n = self.ready = self.on = 0
+        self.term_sum = 0.0
+
+    def add(self, term) -> None:
+        self.n += 1
+        t = float(term)
+        if math.isfinite(t):
+            self.ready += 1
+            if t > 0.0:
+                self.on += 1
+                self.term_sum += t
+
+    def summary(self) -> dict:
+        n = self.n
+        return {"policy_updates": n, "sma_ready": self.ready, "sma_on": self.on,
+                "ready_share": round(self.ready / n, 4) if n else None,
+                "active_share": round(self.on / n, 4) if n else None,
+                "mean_term_when_on": round(self.term_sum / self.on, 4) if self.on else None}
+
+
+@contextlib.contextmanager
+def _count_offline_sma():
+    """Wraps ``WISMAQ.actor_loss`` while an offline phase trains (counting only, the loss unchanged)."""
+    from policies.rl.wismaq import WISMAQ
+
+    cnt, orig = _OfflineSMACount(), WISMAQ.actor_loss
+
+    def actor_loss(self, batch, head=None):
+        loss, info = orig(self, batch, head)
+        if not self.online:
+            cnt.add(info["wismaq_term"])
+        return loss, info
+
+    WISMAQ.actor_loss = actor_loss
+    try:
+        yield cnt
+    finally:
+        WISMAQ.actor_loss = orig
 
 
 def with_queue(bdir: Path, raw: dict, capacity: int, seed: int) -> Path:

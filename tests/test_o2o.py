@@ -54,3 +54,20 @@ def test_sma_activity_shares_per_evaluation_chunk():
     assert curve[2]["train_q_sma"] == -3.0 and curve[2]["train_q_sma_ref"] is None
     assert tot == {"policy_updates_online": 80, "sma_ready": 60, "sma_on": 16, "ready_share": 0.75, "active_share": 0.2,
                    "mean_term_when_on": 0.25}
+
+
+def test_offline_sma_counter_counts_and_restores():
+    from bench.o2o import _count_offline_sma
+    from policies.rl.wismaq import WISMAQ
+
+    orig = WISMAQ.actor_loss
+    with _count_offline_sma() as cnt:
+        assert WISMAQ.actor_loss is not orig
+        for t in (float("nan"), -0.5, 0.0, 0.25, 0.75):
+            cnt.add(torch.tensor(t))
+    assert WISMAQ.actor_loss is orig
+    assert cnt.summary() == {"policy_updates": 5, "sma_ready": 4, "sma_on": 2, "ready_share": 0.8,
+                             "active_share": 0.4, "mean_term_when_on": 0.5}
+    from bench.o2o import parse_args
+
+    assert parse_args(["--json", "x.json", "--sma-offline"]).sma_offline and not parse_args(["--json", "x.json"]).sma_offline
