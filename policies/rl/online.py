@@ -317,7 +317,7 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
     pushed into the bounded queue (the oldest leave first) and followed by
     ``updates_per_transition`` x (transitions of the tick) gradient updates, every batch holding
     the newest transition (CER). Nothing here acts: the actions are the ones the serving policy
-    wrote (exploration noise included, ``service.behaviour``). ``max_updates`` caps the total
+    wrote (with ``REGULA_EXPLORATION_NOISE``, pi(s) + eps). ``max_updates`` caps the total
     (the replay is then thinned evenly). ``continuing``: not_done = 1 for every transition (use
     it when the offline phase was trained with terminals off).
 
@@ -372,6 +372,9 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
             owed -= 1.0
         if progress is not None:
             progress(hi, len(ds), last_metrics)
+    while n_updates < total:  # what float rounding of the per-tick share left owed
+        last_metrics = learner.train_step()
+        n_updates += 1
     training = {"phase": "online-from-log", "seed": seed, "updates": n_updates, "transitions": len(ds),
                 "ticks": len(bounds) - 1, "updates_per_transition": per_transition, "continuing": continuing,
                 "policy_decided_share": round(own_share, 4), "bc_alpha": agent.alpha,
