@@ -108,6 +108,16 @@ class Operator:
             time.sleep(0.05)
         pytest.fail(f"simulated clock never reached {t}")
 
+    def wait_silent(self, addr: str, obj: str, timeout: float = 30) -> None:
+        """Until ``addr`` stops answering: the sim handles SIGUSR1 on its event loop, between steps,
+        so under load a tick or two can still be answered after the signal was sent."""
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            if not self.c.read_sync(addr, obj, timeout_s=0.3).ok:
+                return
+            time.sleep(0.02)
+        pytest.fail(f"{addr} still answers {timeout:.0f} s after it was muted")
+
     def slots(self, addr: str, obj: str) -> list:
         r = self.c.read_sync(addr, obj, "priority-array")
         assert r.ok, (obj, r)
@@ -179,6 +189,7 @@ def test_daemon_controls_bms_sim_for_a_day(tmp_path):
 
         # 3. A device stops answering: its zones degrade at once and recover when it returns.
         sim.send_signal(signal.SIGUSR1)
+        op.wait_silent(dev1, next(o for _z, a, o in points if a == dev1))
         t_mute = op.clock()
         op.wait_clock(t_mute + timedelta(minutes=36), daemon)
         sim.send_signal(signal.SIGUSR2)
