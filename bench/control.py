@@ -27,12 +27,13 @@ import shutil
 import sys
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench.datasets import cache_key, simulated_dataset  # noqa: E402
 
 TRAIN_WEATHER = "USA_IL_Chicago-OHare.Intl.AP.725300_TMY3.epw"
 EVAL_WEATHER = "USA_IL_University.of.Illinois-Willard.AP.725315_TMY3.epw"
@@ -45,10 +46,6 @@ SEASONS = {"summer": (7, 10), "winter": (1, 23)}
 KPI_KEYS = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "tdis_cold_kh_per_zone",
             "tdis_warm_kh_per_zone", "comfort_violation_pct", "safe_airflow_violations", "fallback_share",
             "fallbacks_by_reason", "decisions_by_source", "mean_reward", "ticks", "wall_s")
-
-
-def _key(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _progress():
@@ -95,40 +92,18 @@ def generate_dataset(args, site, work: Path) -> tuple[Path, dict]:
     """The native year with behaviour variability -> <work>/data/native-<key>.npz (cached)."""
     from adapters.factory import with_adapter_options
     from service.behaviour import BehaviourNoise
-    from service.export import export_dataset
-    from service.simulate import Controller, run_simulation, ticks_per_day
-    from service.store.db import Store
+    from service.simulate import ticks_per_day
 
     spec = {"controller": "native", "days": args.train_days, "noise": args.noise, "seed": args.seed,
             "weather": TRAIN_WEATHER, "reward": site.reward.model_dump(), "start": [1, 1],
             "adapter": site.adapter.options, "v": 1}
-    d = work / "data"
-    d.mkdir(parents=True, exist_ok=True)
-    out = d / f"native-{_key(spec)}.npz"
-    meta_path = out.with_suffix(".json")
-    if out.is_file() and meta_path.is_file():
-        return out, json.loads(meta_path.read_text())
-    db = out.with_suffix(".db")
-    db.unlink(missing_ok=True)
-    store = Store(f"sqlite:///{db}")
-    store.upgrade()
-    run_name = f"bench dataset native noise={args.noise} seed={args.seed}"
-    gsite = with_adapter_options(site, weather=TRAIN_WEATHER)
-    t0 = time.perf_counter()
     with _progress() as prog:
         task = prog.add_task(f"dataset native, {args.train_days:g} d Chicago", total=int(args.train_days * ticks_per_day(site)))
-        kpis = run_simulation(gsite, Controller.parse("native"), days=args.train_days, store=store, run_name=run_name,
-                              weather=TRAIN_WEATHER, start_month=1, start_day=1, seed=args.seed, comfort=comfort_model(),
-                              behaviour=BehaviourNoise(seed=args.seed, profile="native", scale=args.noise),
-                              on_tick=lambda r: prog.advance(task))
-    gen_s = time.perf_counter() - t0
-    info = export_dataset(store, out, site_id=store.site_id(run_name))
-    store.close()
-    db.unlink(missing_ok=True)
-    meta = {"spec": spec, "dataset": info, "generation_wall_s": round(gen_s, 1),
-            "kpis": {k: kpis.get(k) for k in KPI_KEYS if k in kpis}}
-    meta_path.write_text(json.dumps(meta, indent=2))
-    return out, meta
+        return simulated_dataset(with_adapter_options(site, weather=TRAIN_WEATHER), "native", days=args.train_days,
+                                 seed=args.seed, start=(1, 1), weather=TRAIN_WEATHER, comfort=comfort_model(),
+                                 behaviour=BehaviourNoise(seed=args.seed, profile="native", scale=args.noise), spec=spec,
+                                 prefix="native", run_name=f"bench dataset native noise={args.noise} seed={args.seed}",
+                                 work=work, kpi_keys=KPI_KEYS, on_tick=lambda r: prog.advance(task))
 
 
 def training_dataset(path: Path, episode_ends: str) -> tuple[Path, dict]:
@@ -180,7 +155,7 @@ def train_all(args, data: Path, work: Path) -> dict[str, dict]:
     digest = hashlib.sha256(data.read_bytes()).hexdigest()[:12]
     out: dict[str, dict] = {}
     for algo in args.algos:
-        key = _key({"algo": algo, "steps": args.steps, "seed": args.seed, "data": digest,
+        key = cache_key({"algo": algo, "steps": args.steps, "seed": args.seed, "data": digest,
                     "ood": args.ood_percentile, "ood_vae_steps": args.ood_vae_steps, "v": 1})
         bdir = work / "bundles" / f"{algo}-{key}"
         info_path = bdir.with_suffix(".json")
@@ -224,7 +199,7 @@ def evaluate(args, site, bundles: dict[str, dict], work: Path) -> dict[str, dict
         overall = prog.add_task("closed loops", total=len(jobs))
         for season, ctl, spec in jobs:
             m, d = SEASONS[season]
-            key = _key({"spec": spec, "season": season, "start": [m, d], "days": args.days, "weather": args.eval_weather,
+            key = cache_key({"spec": spec, "season": season, "start": [m, d], "days": args.days, "weather": args.eval_weather,
                         "reward": site.reward.model_dump(), "adapter": site.adapter.options, "v": 1})
             path = runs / f"{season}-{ctl}-{key}.json"
             if not path.is_file():

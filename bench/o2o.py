@@ -32,7 +32,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import hashlib
 import json
 import math
 import sys
@@ -45,12 +44,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from bench.datasets import cache_key, simulated_dataset  # noqa: E402
+
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
 METHODS = ("wismaq", "td3bc_ft", "awac")
-
-
-def _key(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
 def _progress():
@@ -83,36 +80,16 @@ def comfort_model():
 def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None, start=(1, 1)) -> tuple[Path, dict]:
     """The RBC run with behaviour variability -> export .npz (cached by its settings)."""
     from service.behaviour import BehaviourNoise
-    from service.export import export_dataset
-    from service.simulate import Controller, run_simulation, ticks_per_day
-    from service.store.db import Store
+    from service.simulate import ticks_per_day
 
     spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": list(start),
             "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1}
-    d = work / "data"
-    d.mkdir(parents=True, exist_ok=True)
-    out = d / f"rbc-{_key(spec)}.npz"
-    meta_path = out.with_suffix(".json")
-    if out.is_file() and meta_path.is_file():
-        return out, json.loads(meta_path.read_text())
-    db = out.with_suffix(".db")
-    db.unlink(missing_ok=True)
-    store = Store(f"sqlite:///{db}")
-    store.upgrade()
-    run_name = f"o2o dataset rbc seed={seed}"
-    t0 = time.perf_counter()
     task = prog.add_task(f"RBC dataset, {days:g} d", total=int(days * ticks_per_day(site)), info="") if prog else None
-    kpis = run_simulation(site, Controller.parse("rbc"), days=days, store=store, run_name=run_name, start_month=start[0],
-                          start_day=start[1], seed=seed, comfort=comfort,
-                          behaviour=BehaviourNoise(seed=seed, profile="native", scale=1.0),
-                          on_tick=(lambda r: prog.advance(task)) if prog else None)
-    info = export_dataset(store, out, site_id=store.site_id(run_name))
-    store.close()
-    db.unlink(missing_ok=True)
-    meta = {"spec": spec, "dataset": info, "generation_wall_s": round(time.perf_counter() - t0, 1),
-            "kpis": {k: kpis.get(k) for k in ("energy_kwh", "tdis_kh_per_zone", "mean_reward")}}
-    meta_path.write_text(json.dumps(meta, indent=2, default=str))
-    return out, meta
+    return simulated_dataset(site, "rbc", days=days, seed=seed, start=tuple(start),
+                             behaviour=BehaviourNoise(seed=seed, profile="native", scale=1.0), spec=spec, prefix="rbc",
+                             run_name=f"o2o dataset rbc seed={seed}", work=work, comfort=comfort,
+                             kpi_keys=("energy_kwh", "tdis_kh_per_zone", "mean_reward"),
+                             on_tick=(lambda r: prog.advance(task)) if prog else None)
 
 
 def continuing(path: Path) -> dict:
@@ -366,7 +343,7 @@ def main(argv=None) -> dict:
                                                                                       sma_term=False, cer=False)
                 if name == "wismaq" and args.sma_offline:  # only then in the key: old bundles keep theirs
                     hp.update(sma_offline=True, sma_form=args.sma_form)
-                bdir = work / "bundles" / f"{name}-{_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
+                bdir = work / "bundles" / f"{name}-{cache_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
                 off_sma = None
                 if not (bdir / "manifest.json").is_file():
                     with _count_offline_sma() as off_sma:

@@ -35,6 +35,15 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+def print_json(obj, json_out: Optional[Path] = None, *, sort_keys: bool = False) -> None:
+    """Print a report as JSON and, with ``--json FILE``, write it there too."""
+    text = json.dumps(obj, indent=2, sort_keys=sort_keys, default=str)
+    print(text)
+    if json_out:
+        json_out.parent.mkdir(parents=True, exist_ok=True)
+        json_out.write_text(text + "\n")
+
+
 def _load_site_or_exit(path: Path):
     try:
         return load_site(path)
@@ -120,11 +129,7 @@ def simulate(
                               on_tick=lambda r: prog.advance(task))
     if store is not None:
         store.close()
-    text = json.dumps(kpis, indent=2, sort_keys=True)
-    print(text)
-    if json_out:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(text + "\n")
+    print_json(kpis, json_out, sort_keys=True)
 
 
 @app.command()

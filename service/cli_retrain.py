@@ -13,27 +13,16 @@ def _learning_cli(json_out: Optional[Path], site_file: Optional[Path], run_name:
     """Open the store, run ``run(store, site, site_id, registry, settings, comfort)``, print and
     write the JSON report; exit 1 when the job failed."""
     from policies.comfort_gbdt import load_default_comfort
-    from service.cli import _load_site_or_exit, _settings, fail
+    from service.cli import print_json
     from service.registry import PolicyRegistry
-    from service.store.db import Store
 
-    s = _settings(site_file)
-    site = _load_site_or_exit(s.site_file)
-    store = Store(s.database_url)
+    s, site, store, site_id = _open(site_file, run_name)
     try:
-        store.check_schema()
-        site_id = store.site_id(run_name or site.site.name)
-        if site_id is None:
-            fail(f"no site {run_name or site.site.name!r} in the store")
         comfort, _ = load_default_comfort(s.model_dir, site.site.comfort_model)
         report = run(store, site, site_id, PolicyRegistry(store, site_id), s, comfort)
     finally:
         store.close()
-    text = json.dumps(report, indent=2, default=str)
-    print(text)
-    if json_out:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(text + "\n")
+    print_json(report, json_out)
     if report["outcome"] == "failed":
         raise typer.Exit(1)
 
@@ -145,6 +134,7 @@ def shadow_report_cmd(model: int = typer.Option(...), json_out: Optional[Path] =
                       simulate: bool = typer.Option(True, help="On a simulated building, also score the candidate closed-loop"),
                       site_file: Optional[Path] = typer.Option(None, "--site"),
                       run_name: Optional[str] = typer.Option(None)) -> None:
+    from service.cli import print_json
     from service.shadow import shadow_report
     from service.simulate import Controller, run_simulation
 
@@ -158,10 +148,7 @@ def shadow_report_cmd(model: int = typer.Option(...), json_out: Optional[Path] =
         report = _registry_call(lambda: shadow_report(store, site_id, model, simulate=sim))
     finally:
         store.close()
-    text = json.dumps(report, indent=2, default=str)
-    print(text)
-    if json_out:
-        json_out.write_text(text + "\n")
+    print_json(report, json_out)
 
 
 @model_app.command("list")

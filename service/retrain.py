@@ -223,6 +223,24 @@ def _guarded(report: dict, group: str, what: str, work: Path, t0: float, body: C
     return report
 
 
+def _export_split(store: Store, work: Path, site_id: int, zone_ids: set[str], since: datetime,
+                  holdout_start: datetime, until: datetime, report: dict, min_train: int | None) -> dict:
+    """The window's transitions -> ``work/train.npz`` (before ``holdout_start``) and
+    ``work/holdout.npz`` (from it); the counts go in ``report["data"]``. NotEnoughData when the
+    held-out part is empty or the training part has fewer than ``min_train`` (None: no minimum)."""
+    train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
+                                zone_ids=zone_ids)
+    hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
+                               zone_ids=zone_ids)
+    report.setdefault("data", {}).update(train=train_info, holdout=hold_info, since=since.isoformat(),
+                                         holdout_start=holdout_start.isoformat())
+    if min_train is not None and train_info["transitions"] < min_train:
+        raise NotEnoughData(f"{train_info['transitions']} training transitions < {min_train}")
+    if hold_info["transitions"] == 0:
+        raise NotEnoughData("no held-out transitions")
+    return train_info
+
+
 def retrain_group(
     store: Store,
     site: SiteConfig,
@@ -248,15 +266,8 @@ def retrain_group(
         nonlocal candidate
         zone_ids = _group_zone_ids(site, group)
         since, holdout_start, until = _window(store, site_id, cfg)
-        train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
-                                    zone_ids=zone_ids)
-        hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
-                                   zone_ids=zone_ids)
-        report["data"] = {"train": train_info, "holdout": hold_info, "holdout_start": holdout_start.isoformat()}
-        if candidate is None and train_info["transitions"] < cfg.min_transitions:
-            raise NotEnoughData(f"{train_info['transitions']} training transitions < {cfg.min_transitions}")
-        if hold_info["transitions"] == 0:
-            raise NotEnoughData("no held-out transitions")
+        _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
+                      cfg.min_transitions if candidate is None else None)
         inc_rec = _incumbent(registry, group)
         if candidate is None:
             warm = Path(inc_rec.path) if cfg.warm_start and inc_rec and inc_rec.algorithm == cfg.algorithm else None
@@ -334,17 +345,10 @@ def finetune_group(
         report["parent"] = {"id": inc_rec.id, "version": inc_rec.version}
         zone_ids = _group_zone_ids(site, group)
         since, holdout_start, until, anchor = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
-        train_info = export_dataset(store, work / "live.npz", site_id=site_id, since=since, until=holdout_start,
-                                    zone_ids=zone_ids)
-        hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
-                                   zone_ids=zone_ids)
-        report["data"] = {"train": train_info, "holdout": hold_info, "since": since.isoformat(), "since_anchor": anchor,
-                          "holdout_start": holdout_start.isoformat()}
-        if train_info["transitions"] < cfg.min_transitions:
-            raise NotEnoughData(f"{train_info['transitions']} new transitions < {cfg.min_transitions}")
-        if hold_info["transitions"] == 0:
-            raise NotEnoughData("no held-out transitions")
-        out = fine_tune_candidate(Path(inc_rec.path), work / "live.npz", _new_bundle_dir(model_dir, group, "wismaq-ft"),
+        report["data"] = {"since_anchor": anchor}
+        train_info = _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
+                                   cfg.min_transitions)
+        out = fine_tune_candidate(Path(inc_rec.path), work / "train.npz", _new_bundle_dir(model_dir, group, "wismaq-ft"),
                                   cfg)
         _gate_and_decide(store, site, registry, group, out, inc_rec, work / "holdout.npz", holdout_start,
                          cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
