@@ -1,0 +1,42 @@
+"""The golden run: the recorded 2-day simulated run (rbc resumed part-way, and a policy bundle;
+one operator override, one degraded reading) replayed on today's code gives the same rows.
+
+Compared row for row, exactly (floats by their repr). A difference means the tick's behaviour
+changed: if that is intended, regenerate with ``tests/golden/make_golden.py`` and say why in the
+commit; see that script for what the run is.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.golden.make_golden import FIXTURE, golden_runs, read_fixture
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory):
+    return golden_runs(tmp_path_factory.mktemp("golden"))
+
+
+@pytest.mark.parametrize("run", ["rbc", "policy"])
+@pytest.mark.parametrize("table", ["ticks", "observations", "decisions", "transitions"])
+def test_golden_run_rows_identical(replayed, run, table):
+    expected = read_fixture(FIXTURE)[run][table]
+    got = replayed[run][table]
+    assert len(got) == len(expected), f"{run}/{table}: {len(got)} rows, recorded {len(expected)}"
+    for k, (g, e) in enumerate(zip(got, expected)):
+        if g != e:
+            diff = {c: (g.get(c), e.get(c)) for c in sorted(set(g) | set(e)) if g.get(c) != e.get(c)}
+            pytest.fail(f"{run}/{table} row {k} ({e.get('tick_time')}, {e.get('zone_id')}) differs "
+                        f"(now, recorded): {diff}")
+
+
+def test_golden_run_has_what_it_claims(replayed):
+    """The fixture exercises an override, a degraded reading, the policy and its fallback."""
+    for run in ("rbc", "policy"):
+        sources = {d["source"] for d in replayed[run]["decisions"]}
+        assert {"override", "hold"} <= sources
+        assert [o["degraded_reason"] for o in replayed[run]["observations"] if not o["valid"]] == ["jump:zone_air_temp_c"]
+        assert any(d["clamps"] for d in replayed[run]["decisions"])
+        assert any(d["written"] for d in replayed[run]["decisions"])
+    assert {"policy", "rbc"} <= {d["source"] for d in replayed["policy"]["decisions"]}
