@@ -112,3 +112,32 @@ def denormalize_actions(actions_unit: np.ndarray, supply_airflow_max_cfm: np.nda
     out[:, 1] = _from_unit(u[:, 1], *DEADBAND_RANGE_C)
     out[:, 2] = _from_unit(u[:, 2], *AIRFLOW_FRACTION_RANGE) * np.asarray(supply_airflow_max_cfm, dtype=np.float64)
     return out
+
+
+# The zone readings that go into a state as they are (the rest comes from the site and the clock).
+READING_FIELDS: tuple[str, ...] = (
+    "zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
+    "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm",
+)
+
+
+def build_states(col: dict[str, np.ndarray], outdoor_air_temp_c: float, outdoor_rh_pct: float,
+                 comfort_index: np.ndarray, ts: datetime, safe_floor_cfm: np.ndarray,
+                 supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
+    """Raw state vectors (policies.features.STATE_NAMES) of every zone at one tick."""
+    n = len(comfort_index)
+    hour, weekday, month, hsin, hcos = calendar_features(ts)
+    states = np.full((n, STATE_DIM), np.nan)
+    for f in READING_FIELDS:
+        states[:, STATE_INDEX[f]] = col[f]
+    states[:, STATE_INDEX["outdoor_air_temp_c"]] = outdoor_air_temp_c
+    states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct
+    states[:, STATE_INDEX["comfort_index"]] = comfort_index
+    states[:, STATE_INDEX["hour"]] = hour
+    states[:, STATE_INDEX["weekday"]] = weekday
+    states[:, STATE_INDEX["month"]] = month
+    states[:, STATE_INDEX["hour_sin"]] = hsin
+    states[:, STATE_INDEX["hour_cos"]] = hcos
+    states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = safe_floor_cfm
+    states[:, STATE_INDEX["supply_airflow_max_cfm"]] = supply_airflow_max_cfm
+    return states

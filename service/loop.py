@@ -20,7 +20,7 @@ import numpy as np
 
 from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand, ZoneReading
 from policies.comfort import ComfortModel, IsoPmvComfort, comfort_inputs
-from policies.features import STATE_DIM, STATE_INDEX, calendar_features, denormalize_actions, normalize_actions
+from policies.features import READING_FIELDS, build_states, denormalize_actions, normalize_actions
 from policies.guard import SafetyGuard
 from policies.power import PowerModel
 from policies.rbc import RBCConfig, rbc_actions
@@ -33,10 +33,8 @@ from service.store.db import Store, TickBatch
 
 log = logging.getLogger(__name__)
 
-REQUIRED_FIELDS = (
-    "zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
-    "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm",
-)
+# The zone readings a tick needs (each one is also a state feature).
+REQUIRED_FIELDS = READING_FIELDS
 # Physically possible ranges of each reading; outside them a sensor is broken, not the room.
 PLAUSIBLE = {
     "zone_air_temp_c": (-20.0, 60.0),
@@ -746,28 +744,6 @@ class ControlLoop:
         for t in times:
             self.replay[t] = {d.zone_id: d for d in self.store.decisions_at(self.site_id, t)}
         return len(times)
-
-
-def build_states(col: dict[str, np.ndarray], outdoor_air_temp_c: float, outdoor_rh_pct: float,
-                 comfort_index: np.ndarray, ts: datetime, safe_floor_cfm: np.ndarray,
-                 supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
-    """Raw state vectors (policies.features.STATE_NAMES) of every zone at one tick."""
-    n = len(comfort_index)
-    hour, weekday, month, hsin, hcos = calendar_features(ts)
-    states = np.full((n, STATE_DIM), np.nan)
-    for f in REQUIRED_FIELDS:
-        states[:, STATE_INDEX[f]] = col[f]
-    states[:, STATE_INDEX["outdoor_air_temp_c"]] = outdoor_air_temp_c
-    states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct
-    states[:, STATE_INDEX["comfort_index"]] = comfort_index
-    states[:, STATE_INDEX["hour"]] = hour
-    states[:, STATE_INDEX["weekday"]] = weekday
-    states[:, STATE_INDEX["month"]] = month
-    states[:, STATE_INDEX["hour_sin"]] = hsin
-    states[:, STATE_INDEX["hour_cos"]] = hcos
-    states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = safe_floor_cfm
-    states[:, STATE_INDEX["supply_airflow_max_cfm"]] = supply_airflow_max_cfm
-    return states
 
 
 def _denorm(a_unit: np.ndarray, maxflow: np.ndarray) -> np.ndarray:
