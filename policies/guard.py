@@ -12,12 +12,10 @@ One vectorized implementation (:meth:`SafetyGuard.check_many`) serves a whole si
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Mapping, Protocol, Sequence
 
 import numpy as np
-
-from adapters.base import ZoneCommand
-from service.site import GuardConfig, ZoneConfig
+from pydantic import BaseModel, ConfigDict, Field
 
 # Clamp reasons, in the order they are applied.
 NON_FINITE_TEMP = "non_finite_temp"
@@ -31,9 +29,61 @@ AIRFLOW_MAX = "airflow_max"
 SAFE_AIRFLOW_FLOOR = "safe_airflow_floor"
 
 
+class GuardConfig(BaseModel):
+    """The ``[guard]`` table of the site file."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    max_temp_step_c_per_tick: float = Field(default=2.0, gt=0, le=20)
+    max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
+    min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
+    max_deadband_c: float = Field(default=12.0, ge=1, le=20)
+    # A zone whose readings fail this many ticks in a row is handed back to the BMS (and alerted).
+    relinquish_after_failed_ticks: int = Field(default=5, ge=1, le=1000)
+
+
+class ZoneLimits(Protocol):
+    """What the guard needs of a zone (the site file's zone satisfies it)."""
+
+    id: str
+    setpoint_min_c: float
+    setpoint_max_c: float
+    supply_airflow_max_cfm: float
+
+    @property
+    def safe_airflow_floor_cfm(self) -> float: ...
+
+
+class SetpointsLike(Protocol):
+    """Anything carrying one zone's three setpoints (a proposal, a BMS command, :class:`Setpoints`)."""
+
+    zone_id: str
+    zone_temp_setpoint_c: float
+    deadband_c: float
+    supply_airflow_setpoint_cfm: float
+
+
+@dataclass(frozen=True, slots=True)
+class Setpoints:
+    """One zone's guarded setpoints, in the guard's own terms. The thermostat pair is
+    ``zone_temp_setpoint_c -/+ deadband_c / 2``."""
+
+    zone_id: str
+    zone_temp_setpoint_c: float
+    deadband_c: float
+    supply_airflow_setpoint_cfm: float
+
+    @property
+    def heating_setpoint_c(self) -> float:
+        return self.zone_temp_setpoint_c - self.deadband_c / 2.0
+
+    @property
+    def cooling_setpoint_c(self) -> float:
+        return self.zone_temp_setpoint_c + self.deadband_c / 2.0
+
+
 @dataclass(frozen=True, slots=True)
 class GuardResult:
-    command: ZoneCommand
+    command: Setpoints
     clamps: tuple[str, ...]
 
     @property
@@ -41,20 +91,20 @@ class GuardResult:
         return bool(self.clamps)
 
 
-def default_command(zone: ZoneConfig, deadband_c: float) -> ZoneCommand:
+def default_command(zone: ZoneLimits, deadband_c: float) -> Setpoints:
     """A safe starting point when nothing has been written yet: mid-band, airflow at the floor."""
     centre = min(max(22.5, zone.setpoint_min_c + deadband_c / 2), zone.setpoint_max_c - deadband_c / 2)
-    return ZoneCommand(zone.id, centre, deadband_c, zone.safe_airflow_floor_cfm)
+    return Setpoints(zone.id, centre, deadband_c, zone.safe_airflow_floor_cfm)
 
 
 class SafetyGuard:
     """Stateful per zone: remembers the last safe command for rate limits and NaN fallback."""
 
-    def __init__(self, zones: dict[str, ZoneConfig], config: GuardConfig, default_deadband_c: float):
+    def __init__(self, zones: Mapping[str, ZoneLimits], config: GuardConfig, default_deadband_c: float):
         self.zones = zones
         self.config = config
         self.default_deadband_c = default_deadband_c
-        self.last_safe: dict[str, ZoneCommand] = {}
+        self.last_safe: dict[str, SetpointsLike] = {}
         ids = list(zones)
         self._row = {z: i for i, z in enumerate(ids)}
         self._sp_min = np.array([zones[z].setpoint_min_c for z in ids])
@@ -62,7 +112,7 @@ class SafetyGuard:
         self._flow_max = np.array([zones[z].supply_airflow_max_cfm for z in ids])
         self._floor = np.array([zones[z].safe_airflow_floor_cfm for z in ids])
 
-    def seed_last_safe(self, command: ZoneCommand) -> None:
+    def seed_last_safe(self, command: SetpointsLike) -> None:
         """Start rate limiting from what is in force (e.g. the BMS's current setpoints)."""
         res = self.check(command, rate_limit=False)
         self.last_safe[command.zone_id] = res.command
@@ -131,15 +181,15 @@ class SafetyGuard:
             clamps[k] = tuple(reason for reason, m in masks if m[k])
         if commit:
             for k, z in enumerate(zone_ids):
-                self.last_safe[z] = ZoneCommand(z, float(p[k, 0]), float(p[k, 1]), float(p[k, 2]))
+                self.last_safe[z] = Setpoints(z, float(p[k, 0]), float(p[k, 1]), float(p[k, 2]))
         return p, clamps
 
-    def check(self, proposed: ZoneCommand, *, rate_limit: bool = True, commit: bool = False) -> GuardResult:
+    def check(self, proposed: SetpointsLike, *, rate_limit: bool = True, commit: bool = False) -> GuardResult:
         safe, clamps = self.check_many([proposed.zone_id], _as_row(proposed), rate_limit=rate_limit, commit=commit)
-        return GuardResult(ZoneCommand(proposed.zone_id, float(safe[0, 0]), float(safe[0, 1]), float(safe[0, 2])),
+        return GuardResult(Setpoints(proposed.zone_id, float(safe[0, 0]), float(safe[0, 1]), float(safe[0, 2])),
                            clamps[0])
 
-    def unsafe_mask(self, commands: Sequence[ZoneCommand]) -> np.ndarray:
+    def unsafe_mask(self, commands: Sequence[SetpointsLike]) -> np.ndarray:
         """The same post-check as :meth:`is_safe`, vectorized over many commands."""
         if not commands:
             return np.zeros(0, dtype=bool)
@@ -154,7 +204,7 @@ class SafetyGuard:
                   & (v[:, 2] >= self._floor[rows] - eps) & (v[:, 2] <= self._flow_max[rows] + eps))
         return ~ok
 
-    def is_safe(self, cmd: ZoneCommand) -> bool:
+    def is_safe(self, cmd: SetpointsLike) -> bool:
         """Independent post-check used by tests and the loop's final assertion."""
         zone = self.zones[cmd.zone_id]
         eps = 1e-9
@@ -162,8 +212,8 @@ class SafetyGuard:
         return bool(
             np.all(np.isfinite(vals))
             and cmd.deadband_c > 0
-            and cmd.heating_setpoint_c >= zone.setpoint_min_c - eps
-            and cmd.cooling_setpoint_c <= zone.setpoint_max_c + eps
+            and cmd.zone_temp_setpoint_c - cmd.deadband_c / 2.0 >= zone.setpoint_min_c - eps
+            and cmd.zone_temp_setpoint_c + cmd.deadband_c / 2.0 <= zone.setpoint_max_c + eps
             and cmd.supply_airflow_setpoint_cfm >= zone.safe_airflow_floor_cfm - eps
             and cmd.supply_airflow_setpoint_cfm <= zone.supply_airflow_max_cfm + eps
         )
@@ -176,6 +226,6 @@ def _num(x) -> float:
         return float("nan")
 
 
-def _as_row(cmd: ZoneCommand) -> np.ndarray:
+def _as_row(cmd: SetpointsLike) -> np.ndarray:
     """A command's three values as floats; anything that is not a number becomes NaN."""
     return np.array([[_num(cmd.zone_temp_setpoint_c), _num(cmd.deadband_c), _num(cmd.supply_airflow_setpoint_cfm)]])

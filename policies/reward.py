@@ -11,9 +11,22 @@ occupied zones unless the site asks otherwise: nobody feels an empty room.
 
 from __future__ import annotations
 
-import numpy as np
+from typing import Literal
 
-from service.site import RewardConfig
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class RewardConfig(BaseModel):
+    """Weights of eq. 2.1 / A.1: r = -alpha*ReLU(|TC|-TC_c) - beta*P - delta*ReLU(A_safe - airflow)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+    alpha: float = Field(default=1.0, ge=0)
+    beta_per_kw: float = Field(default=0.1, ge=0)
+    delta_per_cfm: float = Field(default=0.01, ge=0)
+    comfort_threshold: float = Field(default=0.5, ge=0, le=3)
+    # eq. 2.1 uses |TC| itself; eq. A.1 uses ReLU(|TC| - TC_c). "band" selects A.1.
+    comfort_term: Literal["abs", "band"] = "band"
 
 
 def comfort_penalty(comfort_index: np.ndarray, cfg: RewardConfig) -> np.ndarray:

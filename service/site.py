@@ -11,6 +11,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+# Each layer owns its part of the file: the guard's and the reward's tables live with them.
+from policies.guard import GuardConfig  # noqa: F401 - re-exported: the site file's [guard]
+from policies.reward import RewardConfig  # noqa: F401 - re-exported: the site file's [reward]
+
 # 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
 SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
 
@@ -67,26 +71,6 @@ class ZoneConfig(_Strict):
     def group(self) -> str:
         """The zone group a policy serves: the floor."""
         return f"floor-{self.floor}"
-
-
-class GuardConfig(_Strict):
-    max_temp_step_c_per_tick: float = Field(default=2.0, gt=0, le=20)
-    max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
-    min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
-    max_deadband_c: float = Field(default=12.0, ge=1, le=20)
-    # A zone whose readings fail this many ticks in a row is handed back to the BMS (and alerted).
-    relinquish_after_failed_ticks: int = Field(default=5, ge=1, le=1000)
-
-
-class RewardConfig(_Strict):
-    """Weights of eq. 2.1 / A.1: r = -alpha*ReLU(|TC|-TC_c) - beta*P - delta*ReLU(A_safe - airflow)."""
-
-    alpha: float = Field(default=1.0, ge=0)
-    beta_per_kw: float = Field(default=0.1, ge=0)
-    delta_per_cfm: float = Field(default=0.01, ge=0)
-    comfort_threshold: float = Field(default=0.5, ge=0, le=3)
-    # eq. 2.1 uses |TC| itself; eq. A.1 uses ReLU(|TC| - TC_c). "band" selects A.1.
-    comfort_term: Literal["abs", "band"] = "band"
 
 
 class SiteSection(_Strict):

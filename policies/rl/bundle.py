@@ -153,10 +153,7 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     files = {n: _sha256(out / n) for n in names}
     created = datetime.now(timezone.utc)
     version = f"{algorithm}-{created:%Y%m%dT%H%M%SZ}-{files[ACTOR_FILE][:8]}"
-    try:
-        from service import __version__ as regula_version
-    except Exception:  # noqa: BLE001
-        regula_version = "unknown"
+    regula_version = _regula_version()
     manifest = {
         "format": FORMAT,
         "algorithm": algorithm,
@@ -278,3 +275,13 @@ def load_bundle(path: str | Path) -> PolicyBundle:
     if a.shape != (1, ACTION_DIM) or sc.shape != (1,):
         raise BundleError(f"bundle actor/scorer return shapes {a.shape}, {sc.shape}; expected (1, 3), (1,)")
     return bundle
+
+
+def _regula_version() -> str:
+    """The installed distribution's version (package metadata: no import of the service)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("regula")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return "unknown"
