@@ -255,7 +255,7 @@ def spawn(accelerated: bool):
         proc.kill()
         raise SystemExit("the daemon never became ready")
     sys.path.insert(0, str(REPO))
-    from service.auth import create_token
+    from service.api.auth import create_token
     from service.store.db import Store
 
     store = Store(f"sqlite:///{(tmp / 'regula.db').as_posix()}")

@@ -1,14 +1,14 @@
 """Closed-loop control benchmark: offline RL trained on the building's own history vs three rules.
 
 1. Dataset: a ``native`` year (the building's own schedules, Chicago O'Hare TMY3) with operator
-   behaviour variability (service.behaviour, profile ``native``), run through the same loop,
+   behaviour variability (service.sim.behaviour, profile ``native``), run through the same loop,
    replay store and export as ``regula dataset generate``. The reward is computed at tick time
    with the benchmark's reward weights (a copy of the site with its RewardConfig replaced).
 2. Training: BC, BCQ, BCM, TD3+BC, RUBICON (policies.rl.train.train), seeded, on that dataset.
 3. Evaluation: closed loops of ``--days`` days on weather not used in training (Champaign IL,
    University of Illinois-Willard TMY3), a summer and a winter fortnight, with the HVAC hard-sized
    from the Chicago design (EnergyPlusOptions.sizing_weather): only the weather changes. Controllers
-   native, rbc, rbc_min_airflow and policy:BUNDLE for each algorithm (service.simulate).
+   native, rbc, rbc_min_airflow and policy:BUNDLE for each algorithm (service.sim.simulate).
 
 Everything is cached under ``--workdir`` keyed by its settings (dataset, bundles, each run's KPIs),
 so an interrupted run resumes. Prints the result JSON (and writes it to ``--json FILE``) and PNGs.
@@ -91,8 +91,8 @@ def comfort_model():
 def generate_dataset(args, site, work: Path) -> tuple[Path, dict]:
     """The native year with behaviour variability -> <work>/data/native-<key>.npz (cached)."""
     from adapters.factory import with_adapter_options
-    from service.behaviour import BehaviourNoise
-    from service.simulate import ticks_per_day
+    from service.sim.behaviour import BehaviourNoise
+    from service.sim.simulate import ticks_per_day
 
     spec = {"controller": "native", "days": args.train_days, "noise": args.noise, "seed": args.seed,
             "weather": TRAIN_WEATHER, "reward": site.reward.model_dump(), "start": [1, 1],
@@ -182,7 +182,7 @@ def evaluate(args, site, bundles: dict[str, dict], work: Path) -> dict[str, dict
     import torch
 
     from adapters.factory import with_adapter_options
-    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.sim.simulate import Controller, run_simulation, ticks_per_day
 
     torch.set_num_threads(args.threads)
     esite = with_adapter_options(site, weather=args.eval_weather, sizing_weather=TRAIN_WEATHER)

@@ -18,8 +18,8 @@ def simulated_dataset(site, controller: str, *, days: float, seed: int, start: t
                       spec: dict, prefix: str, run_name: str, work: Path, comfort, kpi_keys: Iterable[str],
                       weather: str | None = None, on_tick: Callable | None = None) -> tuple[Path, dict]:
     """``<work>/data/<prefix>-<key(spec)>.npz`` and its ``.json`` metadata; generated when missing."""
-    from service.export import export_dataset
-    from service.simulate import Controller, run_simulation
+    from service.learning.export import export_dataset
+    from service.sim.simulate import Controller, run_simulation
     from service.store.db import Store
 
     d = work / "data"

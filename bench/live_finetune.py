@@ -12,7 +12,7 @@ the service's path end to end:
 3. The office runs under the registry's promoted policy (``ControlLoop``, ``controller="auto"``,
    one registry snapshot per tick, exploration noise as ``REGULA_EXPLORATION_NOISE``, the guard,
    the OOD fallback to the RBC); every transition goes to the store.
-4. Every ``--every-days`` the fine-tune job runs (``service.retrain.finetune_group``): export of
+4. Every ``--every-days`` the fine-tune job runs (``service.learning.retrain.finetune_group``): export of
    the transitions since the incumbent was last trained, WISMAQ online updates in a child process,
    the gate (FQE on the newest held-out day, a closed-loop replay of that day against the
    incumbent and the RBC, safety), then promotion at the next tick boundary or rejection.
@@ -130,11 +130,11 @@ def main(argv=None) -> dict:
     torch.set_num_threads(a.threads)
     from adapters.base import SimulationFinished
     from adapters.factory import make_adapter, with_adapter_options
-    from service.kpi import KpiAccumulator
+    from service.sim.kpi import KpiAccumulator
     from service.loop import ControlLoop
-    from service.registry import ALL_GROUPS, PolicyRegistry
-    from service.retrain import FineTuneConfig, RetrainConfig, finetune_group, simulated_replay, train_candidate
-    from service.simulate import ticks_per_day
+    from service.learning.registry import ALL_GROUPS, PolicyRegistry
+    from service.learning.retrain import FineTuneConfig, RetrainConfig, finetune_group, simulated_replay, train_candidate
+    from service.sim.simulate import ticks_per_day
     from service.store.db import Store
 
     t_start = time.perf_counter()
@@ -157,7 +157,7 @@ def main(argv=None) -> dict:
         # The gate's safety check of the pre-trained policy on its own history, for context: the
         # bench promotes it by hand (the nightly gate would judge it against the RBC first).
         from policies.rl.bundle import load_bundle
-        from service.gate import GateConfig, policy_fn, safety_check
+        from service.learning.gate import GateConfig, policy_fn, safety_check
 
         hist_arrays = dict(np.load(hist))
         pre_safety = safety_check(hist_arrays, policy_fn(load_bundle(bundle)), site,

@@ -79,8 +79,8 @@ def comfort_model():
 
 def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None, start=(1, 1)) -> tuple[Path, dict]:
     """The RBC run with behaviour variability -> export .npz (cached by its settings)."""
-    from service.behaviour import BehaviourNoise
-    from service.simulate import ticks_per_day
+    from service.sim.behaviour import BehaviourNoise
+    from service.sim.simulate import ticks_per_day
 
     spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": list(start),
             "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1}
@@ -301,7 +301,8 @@ def main(argv=None) -> dict:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
     from policies.rl.common import ReplayBuffer, load_dataset, set_seed
-    from policies.rl.online import OnlineStart, _date, fine_tune_online, run_period
+    from policies.rl.online import OnlineStart, _date
+    from service.sim.finetune import fine_tune_online, run_period
     from policies.rl.wismaq import WISMAQConfig, seed_queue, train_wismaq
 
     t_all = time.perf_counter()
@@ -309,7 +310,7 @@ def main(argv=None) -> dict:
     comfort = comfort_model()
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
-    from service.simulate import ticks_per_day
+    from service.sim.simulate import ticks_per_day
 
     tpd = ticks_per_day(site)
     qcap = None if args.queue_days is None else int(round(args.queue_days * tpd * len(site.zones)))

@@ -29,8 +29,8 @@ from bench.synthetic import SyntheticBuilding, synthetic_site  # noqa: E402
 from policies.comfort import IsoPmvComfort  # noqa: E402
 from service.loop import ControlLoop  # noqa: E402
 from service.metrics import Metrics  # noqa: E402
-from service.persist import SpoolPersister  # noqa: E402
-from service.spool import Spool  # noqa: E402
+from service.store.persist import SpoolPersister  # noqa: E402
+from service.store.spool import Spool  # noqa: E402
 from service.store.db import Store  # noqa: E402
 
 PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
@@ -41,7 +41,7 @@ def tiny_bundle(out: Path, seed: int = 0) -> Path:
     from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
     from policies.rl.train import train
 
-    from service.behaviour import BehaviourNoise
+    from service.sim.behaviour import BehaviourNoise
 
     rng = np.random.default_rng(seed)
     site = synthetic_site(64)
@@ -52,7 +52,7 @@ def tiny_bundle(out: Path, seed: int = 0) -> Path:
     states = []
     for _ in range(60):
         loop.tick()
-        states.append(np.array([p.state for p in loop.pending.values()]))
+        states.append(np.array([p.state for p in loop.transitions.pending.values()]))
     obs = np.concatenate(states[:-1]).astype(np.float32)
     nxt = np.concatenate(states[1:]).astype(np.float32)
     n = len(obs)

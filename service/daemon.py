@@ -26,14 +26,15 @@ from apscheduler.schedulers.background import BackgroundScheduler
 from adapters.base import AdapterError, SimulationFinished
 from adapters.factory import make_adapter
 from service.loop import ControlLoop
+from service.control.names import Controller, Mode
 from service.metrics import Metrics
-from service.modes import MODES, ModeStore
-from service.registry import PolicyRegistry
-from service.shadow import ShadowBoard
+from service.control.modes import MODES, ModeStore
+from service.learning.registry import PolicyRegistry
+from service.learning.shadow import ShadowBoard
 from service.settings import Settings
 from service.site import SiteConfig, SiteFileError, load_site
-from service.persist import SpoolPersister
-from service.spool import Spool
+from service.store.persist import SpoolPersister
+from service.store.spool import Spool
 from service.store.db import Store, StoreError
 
 log = logging.getLogger(__name__)
@@ -84,7 +85,7 @@ class Daemon:
         self.scheduler: BackgroundScheduler | None = None
         self._worker: threading.Thread | None = None
         self._stop = threading.Event()
-        self._tick_lock = threading.Lock()
+        self._tick_lock = threading.RLock()  # also the actuator's: API writes never land mid-tick
         self._retrain_lock = threading.Lock()  # one learning job (retrain or fine-tune) at a time
         self.last_retrain: dict | None = None
         self.last_finetune: dict | None = None
@@ -115,10 +116,10 @@ class Daemon:
         comfort = self._load_comfort()
         self.adapter = make_adapter(self.site)
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
-                                controller="auto", metrics=self.metrics, modes=self._modes_for_tick,
+                                controller=Controller.AUTO, metrics=self.metrics, modes=self._modes_for_tick,
                                 policy_snapshot=self._policy_snapshot, persister=self.persister,
                                 shadow_snapshot=self._shadow_snapshot,
-                                exploration_noise=self.settings.exploration_noise)
+                                exploration_noise=self.settings.exploration_noise, lock=self._tick_lock)
         if self.site_id is not None:
             self._resume_with_retries()
         if not schedule:
@@ -146,7 +147,7 @@ class Daemon:
 
     def nightly_retrain(self, groups: list[str] | None = None) -> dict:
         """Retrain every zone group; never raises (a failure leaves the incumbents serving)."""
-        from service.retrain import RetrainConfig, retrain_site
+        from service.learning.retrain import RetrainConfig, retrain_site
 
         s = self.settings
         cfg = RetrainConfig(algorithm=s.retrain_algorithm, steps=s.retrain_steps, time_budget_s=s.retrain_time_budget_s,
@@ -157,7 +158,7 @@ class Daemon:
 
     def fine_tune(self, groups: list[str] | None = None) -> dict:
         """Fine-tune the promoted WISMAQ policies on their live transitions, gated; never raises."""
-        from service.retrain import FineTuneConfig, finetune_site
+        from service.learning.retrain import FineTuneConfig, finetune_site
 
         s = self.settings
         cfg = FineTuneConfig(time_budget_s=s.finetune_time_budget_s, memory_limit_mb=s.retrain_memory_mb,
@@ -203,7 +204,7 @@ class Daemon:
             if self._upgrade:
                 self.store.upgrade()
             self.store.check_schema()
-            self.site_id = self.store.ensure_site(self.site, controller="auto")
+            self.site_id = self.store.ensure_site(self.site, controller=str(Controller.AUTO))
             self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
             self.modes = ModeStore(self.store, self.site_id)
             self.shadows = ShadowBoard(self.store, self.site_id)
@@ -233,7 +234,9 @@ class Daemon:
         """A simulated building restarts from its first day: re-apply the stored decisions
         (deterministic replay). A live BMS goes on in real time: restore (s_t, a_t)."""
         if self.site.adapter.kind == "energyplus":
-            n = self.loop.load_replay()
+            from service.sim.replay import resume_by_replay  # the simulated building only
+
+            n = resume_by_replay(self.loop)
             if n:
                 log.warning("resuming: re-applying %d stored ticks to the simulated building", n)
         else:
@@ -265,13 +268,13 @@ class Daemon:
     def _modes_for_tick(self) -> dict[str, str]:
         modes = self.modes.current() if self.modes is not None else {}
         for scope in {"site", *(z.group for z in self.site.zones)}:
-            in_force = modes.get(scope) or ("auto" if scope == "site" else modes.get("site", "auto"))
+            in_force = modes.get(scope) or (Mode.AUTO if scope == "site" else modes.get("site", Mode.AUTO))
             for m in MODES:
                 self.metrics.control_mode.labels(scope, m).set(1.0 if m == in_force else 0.0)
         return modes
 
     def stop(self) -> None:
-        from service.retrain import stop_training
+        from service.learning.retrain import stop_training
 
         self._stop.set()
         if stop_training():  # a learning job must not hold the shutdown up; its incumbent serves on
@@ -374,7 +377,7 @@ class _Server(uvicorn.Server):
 
 
 def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = True, exit_when_done: bool = False) -> None:
-    from service.app import create_app
+    from service.api.app import create_app
 
     daemon = Daemon(settings, max_ticks=max_ticks)
     try:

@@ -24,6 +24,7 @@ import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, ProcessCollector
 
 from service import __version__
+from service.control.names import Source
 
 try:  # no *_created series beside every counter/histogram (prometheus-client >= 0.17)
     from prometheus_client import disable_created_metrics
@@ -40,7 +41,7 @@ COMFORT_VIOLATION_PMV = 0.5  # |PMV| above this is a violation (the KPI's comfor
 MAX_PER_ZONE_SERIES = 1000  # per-zone series only where the cardinality is sane (as the loop does)
 
 TICK_OUTCOMES = ("ok", "degraded", "all_degraded", "read_failed", "failed")
-DECISION_SOURCES = ("policy", "rbc", "override", "hold", "relinquish", "native")
+DECISION_SOURCES = tuple(Source)
 BMS_OPERATIONS = ("read", "write", "relinquish")
 FALLBACK_REASONS = ("policy_error", "non_finite_action", "out_of_distribution")
 RETRAIN_OUTCOMES = ("promoted", "rejected", "failed", "skipped")
@@ -162,7 +163,7 @@ class Metrics:
         self.active_overrides = Gauge("regula_active_overrides", "Active operator overrides", registry=r)
         self.control_mode = Gauge("regula_control_mode", "1 for the mode in force per scope", ["scope", "mode"], registry=r)
 
-        # ---- fault tolerance (service.spool / service.persist / the loop's relinquish after failures)
+        # ---- fault tolerance (service.store.spool / service.store.persist / the loop's relinquish after failures)
         self.spool_bytes = Gauge("regula_spool_bytes", "Size of the local spool awaiting the store", registry=r)
         self.spool_max_bytes = Gauge("regula_spool_max_bytes", "Size limit of the local spool", registry=r)
         self.spool_max_bytes.set(DEFAULT_SPOOL_MAX_BYTES)

@@ -317,7 +317,7 @@ def test_modes_get_set_persist(api):
     assert decision(api, "core_mid")["source"] == "relinquish"
     assert decision(api, "core_bot")["source"] != "relinquish"
     # survives a restart: a new process reads the same store
-    from service.modes import ModeStore
+    from service.control.modes import ModeStore
     from service.store.db import Store
 
     other = Store(api.daemon.settings.database_url)

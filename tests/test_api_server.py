@@ -35,7 +35,7 @@ class Harness:
     """A stepped daemon (no scheduler job: tests call ``tick()``), an HTTP server and tokens."""
 
     def __init__(self, tmp: Path, *, ticks: int = 2, settings: dict | None = None, days: int = 2):
-        from service.auth import create_token
+        from service.api.auth import create_token
         from service.daemon import Daemon
 
         self.tmp = tmp
@@ -57,7 +57,7 @@ class Harness:
     def _serve(self) -> None:
         import uvicorn
 
-        from service.app import create_app
+        from service.api.app import create_app
 
         self.app = create_app(self.daemon)
         config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
@@ -191,7 +191,7 @@ def serve_app(app):
 
 
 def test_cors_open_only_for_configured_origins(tmp_path):
-    from service.app import create_app
+    from service.api.app import create_app
 
     class D:  # create_app needs only these attributes to mount
         settings = Settings(data_dir=tmp_path, api_cors_origins=["http://console.example"])
@@ -226,8 +226,8 @@ def test_token_cli_prints_once_and_stores_only_a_hash(tmp_path, monkeypatch):
     import typer
     from typer.testing import CliRunner
 
-    from service.auth import TokenVerifier
-    from service.cli_token import register
+    from service.api.auth import TokenVerifier
+    from service.cli.token import register
     from service.store.db import Store
 
     monkeypatch.setenv("REGULA_DATA_DIR", str(tmp_path))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from adapters.bacnet import BACnetOptions, PointSpec, load_point_map
-from service.bms_sim import bacnet_site
+from service.sim.bms_sim import bacnet_site
 from service.site import load_site, parse_site
 from tests.conftest import EXAMPLE_SITE
 

@@ -24,7 +24,7 @@ import pytest
 import tomli_w
 
 from adapters.bacnet_client import BACnetClient, priority_slots
-from service.bms_sim import bacnet_site
+from service.sim.bms_sim import bacnet_site
 from service.site import load_site
 from tests.conftest import EXAMPLE_SITE, REPO
 
@@ -312,7 +312,7 @@ def test_readproperty_fallback_and_error_classes(tmp_path):
         time.sleep(1.2)
         assert c.read_sync(dev0, "analog-value,1").value >= hb1 + 1
         # discovery drafts a point map that names the zones' points
-        from service.cli_bacnet import _as_csv, _discover
+        from service.cli.bacnet import _as_csv, _discover
 
         rows = _discover(dev0, f"127.0.0.1:{port + 3}", 2.0)
         known = {(r["zone_id"], r["point"]) for r in rows if r["known"] == "yes"}

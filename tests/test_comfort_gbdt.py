@@ -271,7 +271,7 @@ def test_threads_do_not_change_predictions(model):
 def test_cli_train_and_eval(tmp_path, monkeypatch):
     from typer.testing import CliRunner
 
-    from service.cli_comfort import app
+    from service.cli.comfort import app
 
     runner = CliRunner()
     monkeypatch.setenv("REGULA_MODEL_DIR", str(tmp_path / "env_models"))

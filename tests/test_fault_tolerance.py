@@ -18,7 +18,7 @@ from sqlalchemy import create_engine, func, select
 
 from service.daemon import Daemon
 from service.settings import Settings
-from service.spool import UNCONFIRMED, Spool
+from service.store.spool import UNCONFIRMED, Spool
 from service.store.db import TickBatch
 from service.store.models import Decision, Tick, Transition
 from tests.conftest import EXAMPLE_SITE, REPO, short_site

@@ -17,12 +17,12 @@ from sqlalchemy import select
 from policies.comfort import IsoPmvComfort
 from policies.rl.bundle import load_bundle
 from policies.rl.fqe import FQEConfig
-from service.behaviour import BehaviourNoise
-from service.export import export_dataset
-from service.gate import GateConfig
-from service.registry import ALL_GROUPS, PolicyRegistry
-from service.retrain import FineTuneConfig, RetrainConfig, finetune_group, finetune_site, train_candidate
-from service.simulate import Controller, run_simulation
+from service.sim.behaviour import BehaviourNoise
+from service.learning.export import export_dataset
+from service.learning.gate import GateConfig
+from service.learning.registry import ALL_GROUPS, PolicyRegistry
+from service.learning.retrain import FineTuneConfig, RetrainConfig, finetune_group, finetune_site, train_candidate
+from service.sim.simulate import Controller, run_simulation
 from service.store.db import Store
 from service.store.models import AuditRecord, ModelRecord
 from tests.conftest import short_site
@@ -202,7 +202,7 @@ def test_daemon_learning_jobs_are_counted_and_never_raise(live, tmp_path, monkey
     def boom(*a, **k):
         raise RuntimeError("store went away")
 
-    monkeypatch.setattr("service.retrain.finetune_site", boom)
+    monkeypatch.setattr("service.learning.retrain.finetune_site", boom)
     report = d.fine_tune()
     assert report["outcome"] == "failed" and "store went away" in report["error"]
     assert d.metrics.retrain_runs.labels("finetune", "failed")._value.get() == 1

@@ -11,13 +11,13 @@ import pytest
 from sqlalchemy import select
 
 from policies.comfort import IsoPmvComfort
-from service.behaviour import BehaviourNoise
-from service.export import export_dataset
-from service.gate import GateConfig
-from service.registry import ALL_GROUPS, PolicyRegistry
-from service.retrain import RetrainConfig, retrain_group, simulated_replay
-from service.shadow import ShadowBoard, shadow_report
-from service.simulate import Controller, run_simulation
+from service.sim.behaviour import BehaviourNoise
+from service.learning.export import export_dataset
+from service.learning.gate import GateConfig
+from service.learning.registry import ALL_GROUPS, PolicyRegistry
+from service.learning.retrain import RetrainConfig, retrain_group, simulated_replay
+from service.learning.shadow import ShadowBoard, shadow_report
+from service.sim.simulate import Controller, run_simulation
 from service.store.db import Store
 from service.store.models import AuditRecord, ModelRecord, ShadowDecision
 from policies.rl.fqe import FQEConfig

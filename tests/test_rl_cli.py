@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from policies.features import STATE_DIM, FeatureSpec
 from policies.rl.bundle import load_bundle
-from service.cli_train import app
+from service.cli.train import app
 
 torch.set_num_threads(1)
 

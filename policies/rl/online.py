@@ -1,12 +1,13 @@
 """Online fine-tuning on the simulated office (dissertation ch. 5, algorithm 5's outer loop).
 
-    res = fine_tune_online("bundles/wismaq-0", site, days=30, seed=0, algo="wismaq",
+    res = fine_tune_online("bundles/wismaq-0", env, days=30, seed=0, algo="wismaq", ticks_per_day=160,
                            start_month=7, start_day=10, out_dir="bundles/wismaq-0-ft")
 
-The learning policy (actor + Gaussian exploration noise) runs the building through
-:class:`service.loop.ControlLoop` exactly as the service would (guard, rate limits, RBC fallback for
-zones it does not decide). The loop forms the transitions (s_t, a_t, r_t, s_t+1) itself; they are
-taken from its persister hand-off (:class:`_Capture`: ``begin(batch)`` sees ``batch.transitions``),
+The learner does not build its environment: ``env`` (:class:`Environment`) runs the building with
+the learning policy (actor + Gaussian exploration noise) and hands over the transitions
+(s_t, a_t, r_t, s_t+1) each tick formed. On the simulated office that is the service's own control
+loop (guard, rate limits, RBC fallback for zones the policy does not decide):
+``service.sim.finetune`` (which also offers ``fine_tune_online`` with a site). The transitions are
 normalized with the bundle's statistics, pushed into the bounded online queue, and each tick is
 followed by ``updates_per_tick`` gradient updates. The online period is simulated in chunks of
 ``eval_every_days`` days; after each chunk the deterministic actor (no noise) is evaluated on a
@@ -97,55 +98,19 @@ class LearningPolicy:
         return a, score
 
 
-class _Capture:
-    """A persister that keeps each tick's transitions (formed by the loop) and stores nothing."""
-
-    def __init__(self):
-        self.new: list[dict] = []
-
-    def begin(self, batch) -> None:
-        self.new.extend(batch.transitions)
-
-    def confirm(self, tick_time, written, failed) -> None:
-        pass
-
-    def commit(self, batch) -> None:
-        pass
-
-
 def _date(month: int, day: int, offset_days: int) -> date:
     return date(SIM_YEAR, month, day) + timedelta(days=offset_days)
 
 
-def run_period(site, policy, *, start: date, days: int, seed: int, comfort=None,
-               on_tick: Callable[[Any, list[dict]], None] | None = None) -> dict:
-    """``days`` of closed-loop control from ``start`` with ``policy`` deciding every group; KPIs."""
-    from adapters.base import SimulationFinished
-    from adapters.factory import make_adapter, with_adapter_options
-    from service.kpi import KpiAccumulator
-    from service.loop import ControlLoop
-    from service.simulate import ticks_per_day
+class Environment(Protocol):
+    """Runs ``days`` of closed-loop control of a building from ``start`` with ``policy`` deciding
+    every zone group (``None``: the rule-based controller), calls ``on_tick(report, transitions)``
+    after every tick with the transitions the tick formed (dicts with ``state``, ``action``,
+    ``reward``, ``next_state``, ``done``), and returns the period's KPIs (:data:`KPI_FIELDS`).
+    The simulated office's is ``service.sim.finetune.SiteEnvironment``."""
 
-    s = with_adapter_options(site, days=int(days), start_month=start.month, start_day=start.day, seed=seed)
-    adapter = make_adapter(s)
-    cap = _Capture()
-    try:
-        loop = ControlLoop(s, adapter, None, persister=cap, comfort=comfort,
-                           controller="policy" if policy is not None else "rbc",
-                           policies=(lambda group: policy) if policy is not None else None)
-        kpi = KpiAccumulator(len(s.zones), {z.id: z.safe_airflow_floor_cfm for z in s.zones}, s.site.summer_months)
-        for _ in range(int(days * ticks_per_day(s))):
-            try:
-                report = loop.tick()
-            except SimulationFinished:
-                break
-            kpi.add(report)
-            if on_tick is not None:
-                on_tick(report, cap.new)
-            cap.new = []
-        return kpi.result()
-    finally:
-        adapter.close()
+    def __call__(self, policy: Any, *, start: date, days: int, seed: int,
+                 on_tick: Callable[[Any, list[dict]], None] | None = None) -> dict: ...
 
 
 def transitions_to_arrays(trs: list[dict], mean: np.ndarray, std: np.ndarray):
@@ -180,14 +145,15 @@ class _DenormScorer(nn.Module):
         return self.raw(s * self.std + self.mean, a)
 
 
-def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site, days: int, seed: int,
-                     algo: str = "wismaq", *, start_month: int = 7, start_day: int = 10,
+def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", env: Environment, days: int, seed: int,
+                     algo: str = "wismaq", *, ticks_per_day: int, start_month: int = 7, start_day: int = 10,
                      eval_every_days: int = 1, eval_days: int = 1, eval_start: tuple[int, int] | None = None,
-                     updates_per_tick: int | None = 8, comfort=None, overrides: Mapping[str, Any] | None = None,
+                     updates_per_tick: int | None = 8, overrides: Mapping[str, Any] | None = None,
                      ood_gate: bool = False, out_dir: str | Path | None = None, progress=None,
                      eval_pretrained: bool = True, continuing: bool = True,
                      pretrained_eval: dict | None = None) -> dict:
-    """Fine-tune online for ``days`` simulated days; return learning curves (+ a bundle when asked).
+    """Fine-tune online for ``days`` days of ``env`` (``ticks_per_day`` ticks a day); return
+    learning curves (+ a bundle when asked).
 
     ``updates_per_tick``: gradient updates after each tick (None: one per new transition, the
     reference's one update per environment step). ``eval_start`` (month, day): the fixed evaluation
@@ -197,8 +163,6 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
     Returns {"algo", "curve": [{"day", <KPI_FIELDS>, "updates", "transitions", "wall_s"}...],
     "pretrained": {...}, "first_online": {...}, "bundle": path | None, "wall_s"}.
     """
-    from service.simulate import ticks_per_day
-
     t0 = time.perf_counter()
     torch.manual_seed(seed)
     src_bundle = None
@@ -232,15 +196,14 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
                                  version=f"{algo}-online")
     eval_pol = LearningPolicy(learner, mean, std, explore=False, version=f"{algo}-eval")
     em, ed = eval_start if eval_start is not None else (start_month, start_day)
-    tpd = ticks_per_day(site)
-    total = int(days * tpd)
+    total = int(days * ticks_per_day)
     done_ticks = 0
     n_updates = 0
     n_trans = 0
     last_metrics: dict[str, float] = {}
 
     def evaluate(day: int) -> dict:
-        k = run_period(site, eval_pol, start=_date(em, ed, 0), days=eval_days, seed=seed + 1000, comfort=comfort)
+        k = env(eval_pol, start=_date(em, ed, 0), days=eval_days, seed=seed + 1000)
         row = {"day": day, **{f: k.get(f) for f in KPI_FIELDS}, "updates": n_updates, "transitions": n_trans,
                "wall_s": round(time.perf_counter() - t0, 1)}
         # the last update's losses and SMAs, and WISMAQ's cumulative SMA-term counts (n_*)
@@ -275,8 +238,7 @@ def fine_tune_online(bundle_or_agent: "str | Path | OnlineStart | Learner", site
     day = 0
     while day < days:
         chunk = min(eval_every_days, days - day)
-        run_period(site, explore_pol, start=_date(start_month, start_day, day), days=chunk, seed=seed + day,
-                   comfort=comfort, on_tick=on_tick)
+        env(explore_pol, start=_date(start_month, start_day, day), days=chunk, seed=seed + day, on_tick=on_tick)
         day += chunk
         curve.append(evaluate(day))
 
@@ -311,7 +273,7 @@ def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path
                        continuing: bool = False, overrides: Mapping[str, Any] | None = None,
                        alpha_by_behaviour: bool = True, progress=None) -> Path:
     """Algorithm 5's online phase on transitions the building already logged (the daemon's store
-    export, ``service.export``), continuing from a WISMAQ bundle's warm-start checkpoint.
+    export, ``service.learning.export``), continuing from a WISMAQ bundle's warm-start checkpoint.
 
     The log is replayed in tick order, as the transitions arrived: each tick's transitions are
     pushed into the bounded queue (the oldest leave first) and followed by

@@ -1,4 +1,11 @@
-"""The operator API (/api/v1) and the console (/console): mounted by service.app.create_app.
+"""The HTTP side of the daemon: health, readiness and metrics (``app``), the operator API (/api/v1:
+thin routers in ``routes``, typed dependencies in ``deps``, shapes in ``schemas``, the logic in
+``ops`` on store query functions, immediate override apply through the loop's actuator in
+``apply``, tokens in ``auth``) and the console (/console). May import ``service.store``,
+``service.control``, ``service.learning`` (registry), ``service.site`` and ``policies``; it does not
+import the daemon that mounts it (the daemon is typed by a protocol).
+
+The operator API (/api/v1) and the console (/console): mounted by service.api.app.create_app.
 
 Bearer tokens (``regula token create --role viewer|operator|admin --name NAME``), roles
 viewer < operator < admin; 401 without/invalid token, 403 below the role. Every error is
@@ -39,7 +46,7 @@ from fastapi.staticfiles import StaticFiles
 
 from service.api import errors
 from service.api.middleware import BodyLimit, SecurityHeaders
-from service.auth import TokenVerifier
+from service.api.auth import TokenVerifier
 
 STATIC_DIR = Path(__file__).resolve().parent.parent / "static"
 

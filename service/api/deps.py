@@ -1,15 +1,21 @@
-"""FastAPI dependencies: the daemon and the caller's role."""
+"""FastAPI dependencies, typed (``Annotated[T, Depends(...)]``, the full-stack FastAPI template's
+style): the daemon and its parts a route needs (store, site, model registry, actuator) and the
+caller's role. Routers declare what they use (``store: StoreDep``, ``_: Viewer``) and stay thin."""
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Annotated, Any, Callable
 
 from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
+from service.api.auth import ROLE_RANK, Principal
 from service.api.errors import ApiError
-from service.auth import ROLE_RANK, Principal
+from service.control.actuator import Actuator
+from service.learning.registry import PolicyRegistry
+from service.site import SiteConfig
+from service.store.db import Store
 
 bearer = HTTPBearer(auto_error=False, description="`regula token create --role viewer|operator|admin --name NAME`")
 
@@ -19,6 +25,32 @@ _CHALLENGE = {"WWW-Authenticate": "Bearer"}
 # The dependencies are async on purpose: a sync one costs a thread-pool hop on every request.
 async def get_daemon(request: Request):
     return request.app.state.daemon
+
+
+DaemonDep = Annotated[Any, Depends(get_daemon)]  # service.daemon.Daemon (not imported: it mounts the API)
+
+
+async def get_store(daemon: DaemonDep) -> Store:
+    return daemon.store
+
+
+async def get_site(daemon: DaemonDep) -> SiteConfig:
+    return daemon.site
+
+
+async def get_registry(daemon: DaemonDep) -> PolicyRegistry | None:
+    return daemon.registry
+
+
+async def get_actuator(daemon: DaemonDep) -> Actuator | None:
+    """The loop's one path to the BMS (None while the daemon is not running)."""
+    return daemon.loop.actuator if daemon.loop is not None else None
+
+
+StoreDep = Annotated[Store, Depends(get_store)]
+SiteDep = Annotated[SiteConfig, Depends(get_site)]
+RegistryDep = Annotated[PolicyRegistry | None, Depends(get_registry)]
+ActuatorDep = Annotated[Actuator | None, Depends(get_actuator)]
 
 
 async def principal(request: Request, creds: HTTPAuthorizationCredentials | None = Depends(bearer)) -> Principal:
@@ -50,3 +82,7 @@ def require(role: str) -> Callable[..., Principal]:
 viewer = require("viewer")
 operator = require("operator")
 admin = require("admin")
+
+Viewer = Annotated[Principal, Depends(viewer)]
+Operator = Annotated[Principal, Depends(operator)]
+Admin = Annotated[Principal, Depends(admin)]

@@ -15,14 +15,14 @@ from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
 
-from sqlalchemy import bindparam, insert, select, update
-
 from adapters.base import ZoneCommand
 from policies.guard import default_command
 from service.api.errors import ApiError, conflict, not_found
-from service.modes import MODES
-from service.registry import ALL_GROUPS, RegistryError, audit
-from service.store.models import AuditRecord, Decision, ModelRecord, Observation, Override, Tick
+from service.control.names import Mode
+from service.control.modes import MODES
+from service.learning.registry import ALL_GROUPS, RegistryError
+from service.store import queries
+from service.store.models import ModelRecord, Override, Tick
 
 MAX_PAGE = 2000
 MAX_RANGE = timedelta(days=366)
@@ -129,7 +129,7 @@ def modes_in_force(daemon) -> dict[str, str]:
 
 
 def mode_for(zone, modes: dict[str, str]) -> str:
-    return modes.get(zone.group) or modes.get("site") or "auto"
+    return modes.get(zone.group) or modes.get("site") or Mode.AUTO
 
 
 def deadband_limits(daemon, zone) -> tuple[float, float]:
@@ -177,7 +177,7 @@ def site_summary(daemon) -> dict:
                 tick_minutes=daemon.site.site.tick_minutes, clock=clock(daemon, tick),
                 clock_kind="simulated" if simulated(daemon) else "wall", zones=len(daemon.site.zones),
                 groups=groups(daemon), last_tick=tick, ticks_done=daemon.ticks_done,
-                control_mode=modes.get("site") or "auto", comfort_model=daemon.site.site.comfort_model)
+                control_mode=modes.get("site") or Mode.AUTO, comfort_model=daemon.site.site.comfort_model)
 
 
 def zones_status(daemon, zone_id: str | None = None) -> list[dict]:
@@ -185,17 +185,7 @@ def zones_status(daemon, zone_id: str | None = None) -> list[dict]:
     tick = last_tick(daemon)
     now = clock(daemon, tick)
     zones = [zone_cfg(daemon, zone_id)] if zone_id is not None else list(daemon.site.zones)
-    obs: dict[str, Observation] = {}
-    dec: dict[str, Decision] = {}
-    with daemon.store.sessions() as s:
-        if tick is not None:
-            q = select(Observation).where(Observation.site_id == sid, Observation.tick_time == tick.tick_time)
-            qd = select(Decision).where(Decision.site_id == sid, Decision.tick_time == tick.tick_time)
-            if zone_id is not None:
-                q = q.where(Observation.zone_id == zone_id)
-                qd = qd.where(Decision.zone_id == zone_id)
-            obs = {o.zone_id: o for o in s.scalars(q)}
-            dec = {d.zone_id: d for d in s.scalars(qd)}
+    obs, dec = queries.rows_at_tick(daemon.store, sid, tick.tick_time, zone_id) if tick is not None else ({}, {})
     active = daemon.store.active_overrides(sid, now) if now is not None else {}
     modes = modes_in_force(daemon)
     out = []
@@ -225,14 +215,7 @@ def history(daemon, zone_id: str, since: datetime | None, until: datetime | None
                        [{"field": "query.since", "message": "range too long", "type": "range"}])
     sid = daemon.site_id
     lo = max(since, after) if after is not None else since
-    with daemon.store.sessions() as s:
-        q = (select(Observation, Decision)
-             .outerjoin(Decision, (Decision.site_id == Observation.site_id) & (Decision.zone_id == Observation.zone_id)
-                        & (Decision.tick_time == Observation.tick_time))
-             .where(Observation.site_id == sid, Observation.zone_id == zone_id, Observation.tick_time < until,
-                    (Observation.tick_time > lo) if after is not None else (Observation.tick_time >= lo))
-             .order_by(Observation.tick_time).limit(limit + 1))
-        rows = s.execute(q).all()
+    rows = queries.zone_history(daemon.store, sid, zone_id, lo, until, after=after is not None, limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     items = []
@@ -252,19 +235,8 @@ def decisions(daemon, zone_id: str | None, source: str | None, since: datetime |
               cursor: int | None, limit: int) -> dict:
     if zone_id is not None:
         zone_cfg(daemon, zone_id)
-    q = select(Decision).where(Decision.site_id == daemon.site_id)
-    if zone_id is not None:
-        q = q.where(Decision.zone_id == zone_id)
-    if source is not None:
-        q = q.where(Decision.source == source)
-    if since is not None:
-        q = q.where(Decision.tick_time >= naive_utc(since))
-    if until is not None:
-        q = q.where(Decision.tick_time < naive_utc(until))
-    if cursor is not None:
-        q = q.where(Decision.id < cursor)
-    with daemon.store.sessions() as s:
-        rows = list(s.scalars(q.order_by(Decision.id.desc()).limit(limit + 1)))
+    rows = queries.decision_page(daemon.store, daemon.site_id, zone_id=zone_id, source=source, since=naive_utc(since),
+                                 until=naive_utc(until), cursor=cursor, limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     return dict(items=rows, next_cursor=rows[-1].id if more and rows else None)
@@ -274,52 +246,23 @@ def list_overrides(daemon, zone_id: str | None, status: str | None, cursor: int 
     if zone_id is not None:
         zone_cfg(daemon, zone_id)
     now = clock(daemon)
-    q = select(Override).where(Override.site_id == daemon.site_id)
-    if zone_id is not None:
-        q = q.where(Override.zone_id == zone_id)
-    if status == "cancelled":
-        q = q.where(Override.cancelled_at.is_not(None))
-    elif status in ("active", "expired", "scheduled"):
-        q = q.where(Override.cancelled_at.is_(None))
-        if now is not None:
-            if status == "active":
-                q = q.where(Override.starts_at <= now, Override.expires_at > now)
-            elif status == "expired":
-                q = q.where(Override.expires_at <= now)
-            else:
-                q = q.where(Override.starts_at > now, Override.expires_at > now)
-        elif status != "active":
-            q = q.where(False)
-    if cursor is not None:
-        q = q.where(Override.id < cursor)
-    with daemon.store.sessions() as s:
-        rows = list(s.scalars(q.order_by(Override.id.desc()).limit(limit + 1)))
+    rows = queries.override_page(daemon.store, daemon.site_id, zone_id=zone_id, status=status, now=now, cursor=cursor,
+                                 limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     return dict(items=[override_dict(o, now) for o in rows], next_cursor=rows[-1].id if more and rows else None)
 
 
 def get_override(daemon, override_id: int) -> dict:
-    with daemon.store.sessions() as s:
-        o = s.get(Override, override_id)
+    o = queries.get_override(daemon.store, override_id)
     if o is None or o.site_id != daemon.site_id:
         raise not_found(f"override {override_id}")
     return override_dict(o, clock(daemon))
 
 
-def audit_log(daemon, action: str | None, actor: str | None, target: str | None, cursor: int | None,
+def audit_log(store, action: str | None, actor: str | None, target: str | None, cursor: int | None,
               limit: int) -> dict:
-    q = select(AuditRecord)
-    if action is not None:
-        q = q.where(AuditRecord.action == action)
-    if actor is not None:
-        q = q.where(AuditRecord.actor == actor)
-    if target is not None:
-        q = q.where(AuditRecord.target == target)
-    if cursor is not None:
-        q = q.where(AuditRecord.id < cursor)
-    with daemon.store.sessions() as s:
-        rows = list(s.scalars(q.order_by(AuditRecord.id.desc()).limit(limit + 1)))
+    rows = queries.audit_page(store, action=action, actor=actor, target=target, cursor=cursor, limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     return dict(items=rows, next_cursor=rows[-1].id if more and rows else None)
@@ -373,7 +316,7 @@ def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
         raise ApiError(422, "override_rejected", "; ".join(p["message"] for p in problems), problems)
     if body.apply_now:
         mode = mode_for(zone, modes_in_force(daemon))
-        if mode in ("hold", "relinquish"):
+        if mode in (Mode.HOLD, Mode.RELINQUISH):
             raise conflict(f"zone {zone.id} is in mode {mode!r}: nothing is written to it, so apply_now is refused",
                            {"control_mode": mode})
     now = require_clock(daemon)
@@ -398,39 +341,6 @@ def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
                 deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
                 reason=body.reason, created_by=actor, created_at=datetime.utcnow(), starts_at=now, expires_at=expires,
                 cancelled_at=None)
-
-
-_T = Override.__table__
-# Built once: a statement object memoizes its cache key, so the hot path skips SQL compilation.
-_SEL_OLDER = (select(_T).where(_T.c.site_id == bindparam("p_site"), _T.c.zone_id == bindparam("p_zone"),
-                               _T.c.cancelled_at.is_(None), _T.c.expires_at > bindparam("p_now"))
-              .order_by(_T.c.id))
-_INSERT = insert(_T).returning(_T.c.id)
-_SUPERSEDE = (update(_T).where(_T.c.id.in_(bindparam("p_ids", expanding=True)))
-              .values(cancelled_at=bindparam("p_cancelled")))
-_AUDIT = insert(AuditRecord.__table__)
-
-
-def _insert_overrides(conn, items: list[dict]) -> list[tuple[SimpleNamespace, list]]:
-    """Insert overrides in order, each superseding the zone's older active ones (audited)."""
-    out = []
-    audits = []
-    for values in items:
-        now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
-        older = conn.execute(_SEL_OLDER, {"p_site": values["site_id"], "p_zone": values["zone_id"], "p_now": now}).all()
-        row = SimpleNamespace(id=conn.execute(_INSERT, values).scalar_one(), **values)
-        if older:
-            conn.execute(_SUPERSEDE, {"p_ids": [o.id for o in older], "p_cancelled": now})
-            for o in older:
-                before = _audit_view(o, now)
-                after = {**before, "cancelled_at": now.isoformat(), "status": "cancelled", "superseded_by": row.id}
-                audits.append(dict(at=wall, actor=actor, action="override.supersede", target=f"override:{o.id}",
-                                   before=before, after=after))
-        audits.append(dict(at=wall, actor=actor, action="override.create", target=f"override:{row.id}",
-                           before=None, after=_audit_view(row, now)))
-        out.append((row, older))
-    conn.execute(_AUDIT, audits)
-    return out
 
 
 class OverrideWriter:
@@ -458,7 +368,7 @@ class OverrideWriter:
 
     def _commit(self, batch) -> None:
         with _override_lock, self.daemon.store.engine.begin() as conn:
-            results = _insert_overrides(conn, [v for v, _ in batch])
+            results = queries.insert_overrides(conn, [v for v, _ in batch], _audit_view)
         bump(self.daemon)
         for (_, fut), res in zip(batch, results):
             fut.set_result(res)
@@ -505,27 +415,24 @@ def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, l
 def cancel_override(daemon, override_id: int, actor: str) -> dict:
     now = require_clock(daemon)
     wall = datetime.utcnow()
-    with _override_lock, daemon.store.sessions.begin() as s:
-        o = s.get(Override, override_id)
-        if o is None or o.site_id != daemon.site_id:
+
+    def check(o) -> None:
+        if o is None:
             raise not_found(f"override {override_id}")
         status = override_status(o, now)
         if status in ("cancelled", "expired"):
             raise conflict(f"override {override_id} is already {status}", {"status": status})
-        before = _audit_view(o, now)
-        o.cancelled_at = now
-        audit(s, actor, "override.cancel", f"override:{o.id}", before, _audit_view(o, now), wall)
+
+    with _override_lock:
+        o = queries.cancel_override(daemon.store, daemon.site_id, override_id, now, actor, wall, check, _audit_view)
     bump(daemon)
     return override_dict(o, now)
 
 
 # ------------------------------------------------------------------------------------ modes
 def modes_view(daemon) -> dict:
-    with daemon.store.sessions() as s:
-        from service.store.models import ControlMode
-
-        rows = {r.scope: r for r in s.scalars(select(ControlMode).where(ControlMode.site_id == daemon.site_id))}
-    site_mode = rows["site"].mode if "site" in rows else "auto"
+    rows = queries.control_modes(daemon.store, daemon.site_id)
+    site_mode = rows["site"].mode if "site" in rows else Mode.AUTO
     scopes = []
     for scope in ["site", *groups(daemon)]:
         r = rows.get(scope)
@@ -581,8 +488,7 @@ def register_model(daemon, path: str, zone_group: str | None, actor: str) -> Mod
 
 
 def _model(daemon, model_id: int) -> ModelRecord:
-    with daemon.store.sessions() as s:
-        m = s.get(ModelRecord, model_id)
+    m = queries.get_model(daemon.store, model_id)
     if m is None or m.site_id != daemon.site_id or m.kind != "policy":
         raise not_found(f"model {model_id}")
     return m

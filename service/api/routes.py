@@ -6,12 +6,12 @@ import asyncio
 from datetime import datetime
 from typing import Literal
 
-from fastapi import APIRouter, Depends, Path, Query, Response
+from fastapi import APIRouter, Path, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
 from service.api import ops
 from service.api.apply import apply_override_now
-from service.api.deps import admin, get_daemon, operator, viewer
+from service.api.deps import Admin, DaemonDep, Operator, StoreDep, Viewer
 from service.api.errors import AUTH, ERR_404, ERR_409, READ, WRITE, ApiError
 from service.api.schemas import (
     AppliedOut,
@@ -25,6 +25,7 @@ from service.api.schemas import (
     ModeOut,
     ModeSet,
     ModesOut,
+    Source,
     OverrideCreate,
     OverrideCreated,
     OverrideOut,
@@ -35,7 +36,6 @@ from service.api.schemas import (
     SiteOut,
     ZoneOut,
 )
-from service.auth import Principal
 
 MAX_ID = 2**31 - 1
 # Fresh parameter objects per use: FastAPI binds a FieldInfo to the first parameter it serves.
@@ -53,26 +53,26 @@ def Limit():
 
 def Cursor():
     return Query(None, ge=1, le=MAX_ID, description="next_cursor of the previous page")
-SourceQ = Literal["policy", "rbc", "override", "hold", "native", "relinquish"]
+SourceQ = Source  # the decision sources (service.control.names.Source)
 
 router = APIRouter(prefix="/api/v1")
 
 
 # ------------------------------------------------------------------------------------ reads
 @router.get("/me", tags=["auth"], summary="The caller's token name and role", response_model=Me, responses=AUTH)
-def me(who: Principal = Depends(viewer)):
+def me(*, who: Viewer):
     return {"name": who.name, "role": who.role}
 
 
 @router.get("/sites", tags=["read"], summary="The site this daemon controls", response_model=list[SiteOut],
             responses=AUTH)
-def sites(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def sites(*, _: Viewer, daemon: DaemonDep):
     return [ops.site_summary(daemon)]
 
 
 @router.get("/sites/{site_id}", tags=["read"], summary="One site", response_model=SiteOut,
             responses={**READ, **ERR_404})
-def site(site_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def site(*, site_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
     if site_id != daemon.site_id:
         raise ops.not_found(f"site {site_id}")
     return ops.site_summary(daemon)
@@ -80,7 +80,7 @@ def site(site_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends
 
 @router.get("/zones", tags=["read"], response_model=list[ZoneOut], responses=AUTH,
             summary="Every zone: latest observation, comfort, power, last decision, active override")
-async def zones(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+async def zones(*, _: Viewer, daemon: DaemonDep):
     # Served pre-serialized from a cache invalidated by ticks and mutations (see ops.zones_json).
     body = ops.zones_json_cached(daemon)
     if body is None:
@@ -90,31 +90,31 @@ async def zones(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
 
 @router.get("/zones/{zone_id}", tags=["read"], summary="One zone", response_model=ZoneOut,
             responses={**READ, **ERR_404})
-def zone(zone_id: str = ZonePath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def zone(*, zone_id: str = ZonePath(), _: Viewer, daemon: DaemonDep):
     return ops.zones_status(daemon, zone_id)[0]
 
 
 @router.get("/zones/{zone_id}/history", tags=["read"], response_model=HistoryPage, responses={**READ, **ERR_404},
             summary="A zone's observations and decisions over a time range (site clock), oldest first, paged")
-def zone_history(
+def zone_history(*,
     zone_id: str = ZonePath(),
     since: datetime | None = Query(None, description="Start (inclusive); default until - 24 h"),
     until: datetime | None = Query(None, description="End (exclusive); default just after the last tick"),
     after: datetime | None = Query(None, description="next_cursor of the previous page"),
     limit: int = Query(500, ge=1, le=ops.MAX_PAGE),
-    _: Principal = Depends(viewer), daemon=Depends(get_daemon),
+    _: Viewer, daemon: DaemonDep,
 ):
     return ops.history(daemon, zone_id, since, until, after, limit)
 
 
 @router.get("/decisions", tags=["read"], response_model=DecisionPage, responses={**READ, **ERR_404},
             summary="The decision log, newest first")
-def decision_log(
+def decision_log(*,
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     source: SourceQ | None = Query(None),
     since: datetime | None = Query(None), until: datetime | None = Query(None),
     cursor: int | None = Cursor(), limit: int = Limit(),
-    _: Principal = Depends(viewer), daemon=Depends(get_daemon),
+    _: Viewer, daemon: DaemonDep,
 ):
     return ops.decisions(daemon, zone_id, source, since, until, cursor, limit)
 
@@ -122,18 +122,18 @@ def decision_log(
 # ------------------------------------------------------------------------------------ overrides
 @router.get("/overrides", tags=["overrides"], response_model=OverridePage, responses={**READ, **ERR_404},
             summary="Overrides, newest first")
-def overrides(
+def overrides(*,
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     status: Literal["active", "scheduled", "expired", "cancelled"] | None = Query(None),
     cursor: int | None = Cursor(), limit: int = Limit(),
-    _: Principal = Depends(viewer), daemon=Depends(get_daemon),
+    _: Viewer, daemon: DaemonDep,
 ):
     return ops.list_overrides(daemon, zone_id, status, cursor, limit)
 
 
 @router.get("/overrides/{override_id}", tags=["overrides"], response_model=OverrideOut,
             responses={**READ, **ERR_404}, summary="One override")
-def override(override_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def override(*, override_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
     return ops.get_override(daemon, override_id)
 
 
@@ -149,7 +149,7 @@ def override(override_id: int = IdPath(), _: Principal = Depends(viewer), daemon
         "(decision source `override`) until it expires on the site clock; `apply_now` also writes it at once "
         "through the guard (its per-tick rate limit may pace the first step; refused with 409 in hold/relinquish)."),
 )
-async def create_override(body: OverrideCreate, who: Principal = Depends(operator), daemon=Depends(get_daemon)):
+async def create_override(*, body: OverrideCreate, who: Operator, daemon: DaemonDep):
     if body.apply_now:  # reads the modes from the store
         values = await run_in_threadpool(ops.prepare_override, daemon, body, who.actor,
                                          daemon.settings.api_max_override_hours)
@@ -164,14 +164,14 @@ async def create_override(body: OverrideCreate, who: Principal = Depends(operato
 @router.post("/overrides/{override_id}/cancel", tags=["overrides"], response_model=OverrideOut,
              responses={**READ, **ERR_404, **ERR_409},
              summary="Cancel an override early (the next tick goes back to the policy / RBC)")
-def cancel_override(override_id: int = IdPath(), who: Principal = Depends(operator), daemon=Depends(get_daemon)):
+def cancel_override(*, override_id: int = IdPath(), who: Operator, daemon: DaemonDep):
     return ops.cancel_override(daemon, override_id, who.actor)
 
 
 # ------------------------------------------------------------------------------------ modes
 @router.get("/modes", tags=["modes"], response_model=ModesOut, responses=AUTH,
             summary="Control modes: the site's and each zone group's")
-def modes(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def modes(*, _: Viewer, daemon: DaemonDep):
     return ops.modes_view(daemon)
 
 
@@ -179,33 +179,33 @@ def modes(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
             summary="Set the control mode of the site or a zone group (persists across restarts)",
             description="auto (policy, RBC fallback) / rbc (rules only) / hold (keep the last safe setpoints) / "
                         "relinquish (hand control back to the BMS). Takes effect at the next tick.")
-def set_mode(body: ModeSet, scope: str = Path(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$"),
-             who: Principal = Depends(admin), daemon=Depends(get_daemon)):
+def set_mode(*, body: ModeSet, scope: str = Path(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$"),
+             who: Admin, daemon: DaemonDep):
     return ops.set_mode(daemon, scope, body.mode, who.actor)
 
 
 # ------------------------------------------------------------------------------------ registry
 @router.get("/models", tags=["registry"], response_model=ModelsOut, responses=AUTH,
             summary="Policy bundles with their metrics, and which is promoted per zone group")
-def models(_: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def models(*, _: Viewer, daemon: DaemonDep):
     return ops.models_view(daemon)
 
 
 @router.post("/models", tags=["registry"], status_code=201, response_model=ModelOut, responses={**WRITE, **ERR_404},
              summary="Register a bundle (verified: checksums, feature spec)")
-async def register_model(body: ModelRegister, who: Principal = Depends(admin), daemon=Depends(get_daemon)):
+async def register_model(*, body: ModelRegister, who: Admin, daemon: DaemonDep):
     return await run_in_threadpool(ops.register_model, daemon, body.path, body.zone_group, who.actor)
 
 
 @router.post("/models/rollback", tags=["registry"], response_model=RollbackOut, responses={**WRITE, **ERR_404, **ERR_409},
              summary="Back to the group's previously promoted bundle (or the RBC), at the next tick")
-def rollback(body: RollbackIn | None = None, who: Principal = Depends(admin), daemon=Depends(get_daemon)):
+def rollback(*, body: RollbackIn | None = None, who: Admin, daemon: DaemonDep):
     return ops.rollback_model(daemon, (body or RollbackIn()).zone_group, who.actor)
 
 
 @router.get("/models/{model_id}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
             summary="One registered bundle")
-def model(model_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depends(get_daemon)):
+def model(*, model_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
     return ops.get_model(daemon, model_id)
 
 
@@ -214,8 +214,8 @@ def model(model_id: int = IdPath(), _: Principal = Depends(viewer), daemon=Depen
              summary="Promote a bundle for a zone group; takes effect at the next tick boundary",
              description="Re-verified first: a bundle that fails verification is refused with 422 "
                          "`verification_failed`.")
-async def promote(body: PromoteIn | None = None, model_id: int = IdPath(), who: Principal = Depends(admin),
-                  daemon=Depends(get_daemon)):
+async def promote(*, body: PromoteIn | None = None, model_id: int = IdPath(), who: Admin,
+                  daemon: DaemonDep):
     group = (body or PromoteIn()).zone_group
     return await run_in_threadpool(ops.promote_model, daemon, model_id, group, who.actor)
 
@@ -223,12 +223,12 @@ async def promote(body: PromoteIn | None = None, model_id: int = IdPath(), who: 
 # ------------------------------------------------------------------------------------ audit
 @router.get("/audit", tags=["audit"], response_model=AuditPage, responses=READ,
             summary="Every mutation: who, when, what, before and after; newest first")
-def audit_log(
+def audit_log(*,
     action: str | None = Query(None, max_length=64), actor: str | None = Query(None, max_length=200),
     target: str | None = Query(None, max_length=200), cursor: int | None = Cursor(), limit: int = Limit(),
-    _: Principal = Depends(admin), daemon=Depends(get_daemon),
+    _: Admin, store: StoreDep,
 ):
-    return ops.audit_log(daemon, action, actor, target, cursor, limit)
+    return ops.audit_log(store, action, actor, target, cursor, limit)
 
 
 __all__ = ["router", "ApiError"]

@@ -7,6 +7,8 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, TypeAdapter, WithJsonSchema, model_validator
 
+from service.control import names
+
 # Times out: ISO 8601 without an offset. Tick, override and history times are on the site clock
 # (simulated time for the simulated building); created_at / at / updated_at are UTC wall time.
 Time = Annotated[
@@ -20,8 +22,9 @@ Finite = Annotated[float, Field(allow_inf_nan=False)]
 ZoneId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 Scope = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$")]
 Group = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^(\*|floor--?[0-9]{1,3})$")]
-Mode = Literal["auto", "rbc", "hold", "relinquish"]
-Source = Literal["policy", "rbc", "override", "hold", "native", "relinquish"]
+# The names are defined once (service.control.names); as Literals the OpenAPI schema stays an enum of strings.
+Mode = Literal[tuple(m.value for m in names.Mode)]  # type: ignore[valid-type]
+Source = Literal[tuple(s.value for s in names.Source)]  # type: ignore[valid-type]
 
 
 class _Out(BaseModel):

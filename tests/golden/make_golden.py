@@ -109,7 +109,7 @@ def dump_rows(db_path: Path) -> dict[str, list[dict]]:
 def run_one(controller: str, db_path: Path, *, stop_after: int | None = None) -> dict[str, list[dict]]:
     """One golden run into a fresh SQLite store; returns its rows."""
     from policies.comfort import IsoPmvComfort
-    from service.simulate import Controller, run_simulation
+    from service.sim.simulate import Controller, run_simulation
     from service.store.db import Store
     from service.store.models import Override
 
@@ -144,7 +144,7 @@ def train_bundle(workdir: Path) -> None:
     import torch
 
     from policies.rl.train import train
-    from service.export import export_dataset
+    from service.learning.export import export_dataset
     from service.store.db import Store
 
     torch.set_num_threads(1)

@@ -14,13 +14,14 @@ from datetime import datetime
 
 from sqlalchemy import select
 
-from service.registry import audit
+from service.control.names import Mode
+from service.store.queries import audit
 from service.store.db import Store
 from service.store.models import ControlMode
 
 log = logging.getLogger(__name__)
 
-MODES = ("auto", "rbc", "hold", "relinquish")
+MODES = tuple(Mode)
 
 
 class ModeStore:

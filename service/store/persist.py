@@ -17,7 +17,7 @@ from datetime import datetime
 from typing import Callable, Protocol
 
 from service.metrics import Metrics
-from service.spool import Spool, SpoolFull
+from service.store.spool import Spool, SpoolFull
 from service.store.db import Store, TickBatch
 
 log = logging.getLogger(__name__)

@@ -7,7 +7,7 @@ import json
 
 import typer
 
-from service.auth import ROLES, TokenError, create_token, list_tokens, revoke_token
+from service.api.auth import ROLES, TokenError, create_token, list_tokens, revoke_token
 
 
 def _store():

@@ -16,7 +16,8 @@ from typing import Any, Callable
 from sqlalchemy import select
 
 from service.store.db import Store
-from service.store.models import AuditRecord, ModelRecord
+from service.store.models import ModelRecord
+from service.store.queries import audit
 
 log = logging.getLogger(__name__)
 
@@ -41,12 +42,6 @@ def bundle_digest(path: str | Path) -> str:
         return hashlib.sha256((Path(path) / "manifest.json").read_bytes()).hexdigest()
     except OSError as exc:
         raise RegistryError(f"bundle {path}: {exc.strerror}") from None
-
-
-def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
-          now: datetime | None = None) -> None:
-    session.add(AuditRecord(at=now or datetime.utcnow(), actor=actor, action=action, target=target,
-                            before=before, after=after))
 
 
 def _summary(m: ModelRecord | None) -> dict | None:

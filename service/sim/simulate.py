@@ -14,8 +14,11 @@ from typing import Callable
 
 from adapters.base import SimulationFinished
 from adapters.factory import make_adapter, with_adapter_options
-from service.kpi import KpiAccumulator
-from service.loop import ControlLoop, TickReport
+from service.sim.kpi import KpiAccumulator
+from service.sim.replay import resume_by_replay
+from service.control.report import TickReport
+from service.control.names import Controller as ControllerKind
+from service.loop import ControlLoop
 from service.site import SiteConfig
 from service.store.db import Store
 
@@ -31,14 +34,14 @@ class Controller:
 
     @classmethod
     def parse(cls, spec: str) -> "Controller":
-        if spec in ("native", "rbc", "rbc_min_airflow"):
-            return cls(spec)
+        if spec in (ControllerKind.NATIVE, ControllerKind.RBC, ControllerKind.RBC_MIN_AIRFLOW):
+            return cls(ControllerKind(spec))
         if spec.startswith("policy:") and len(spec) > len("policy:"):
-            return cls("policy", Path(spec.split(":", 1)[1]))
+            return cls(ControllerKind.POLICY, Path(spec.split(":", 1)[1]))
         raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow or policy:PATH")
 
     def __str__(self) -> str:
-        return f"policy:{self.bundle_path}" if self.kind == "policy" else self.kind
+        return f"policy:{self.bundle_path}" if self.kind == ControllerKind.POLICY else str(self.kind)
 
 
 def ticks_per_day(site: SiteConfig) -> int:
@@ -68,7 +71,7 @@ def run_simulation(
     site = with_adapter_options(site, days=n_days, weather=weather, start_month=start_month,
                                 start_day=start_day, seed=seed)
     policies = None
-    if controller.kind == "policy":
+    if controller.kind == ControllerKind.POLICY:
         from policies.rl.bundle import load_bundle
 
         bundle = load_bundle(controller.bundle_path)
@@ -79,9 +82,9 @@ def run_simulation(
     adapter = make_adapter(site)
     try:
         loop = ControlLoop(site, adapter, store, site_id=site_id, comfort=comfort,
-                           controller="policy" if controller.kind == "policy" else controller.kind,
+                           controller=controller.kind,
                            policies=policies, behaviour=behaviour)
-        resumed = loop.load_replay()
+        resumed = resume_by_replay(loop)
         if resumed:
             log.info("resuming run %r: re-applying %d stored ticks", run_name or site.site.name, resumed)
         kpi = KpiAccumulator(len(site.zones), {z.id: z.safe_airflow_floor_cfm for z in site.zones}, site.site.summer_months)

@@ -3,7 +3,7 @@
 For each zone group (floor by default): export the training window of transitions from the store
 (the most recent ``holdout_days`` held out), train the configured algorithm in a separate process
 within a time and memory budget, then pass the candidate through the gate
-(:mod:`service.gate`). A candidate that passes is registered and promoted (atomically, effective
+(:mod:`service.learning.gate`). A candidate that passes is registered and promoted (atomically, effective
 at the next tick boundary, recorded in the audit log, reversible with ``rollback``); one that
 fails is registered as ``rejected`` with the report. A failure anywhere leaves the incumbent
 untouched. The last ``keep_bundles`` bundle directories of a group are kept.
@@ -33,9 +33,10 @@ from typing import Callable
 import numpy as np
 from sqlalchemy import func, select
 
-from service.export import export_dataset
-from service.gate import GateConfig, evaluate, policy_fn, rbc_policy
-from service.registry import ALL_GROUPS, PolicyRegistry, audit
+from service.learning.export import export_dataset
+from service.learning.gate import GateConfig, evaluate, policy_fn, rbc_policy
+from service.learning.registry import ALL_GROUPS, PolicyRegistry
+from service.store.queries import audit
 from service.site import SiteConfig
 from service.store.db import Store
 from service.store.models import ModelRecord, Transition
@@ -109,9 +110,9 @@ def stop_training() -> int:
 
 
 def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_mb: int) -> Path:
-    """``python -m service.retrain_worker ARGS`` with a time and memory limit; RetrainError on
+    """``python -m service.learning.retrain_worker ARGS`` with a time and memory limit; RetrainError on
     overrun, crash or memory exhaustion."""
-    cmd = [sys.executable, "-m", "service.retrain_worker", *args, "--out", str(out)]
+    cmd = [sys.executable, "-m", "service.learning.retrain_worker", *args, "--out", str(out)]
     p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                          preexec_fn=_limit_memory(memory_limit_mb))
     with _children_lock:
@@ -379,7 +380,7 @@ def _json_safe(obj):
 
 def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | None, datetime, float], dict]:
     """Closed-loop replays of a held-out period on the simulated building (gate check (b))."""
-    from service.simulate import Controller, run_simulation
+    from service.sim.simulate import Controller, run_simulation
 
     def run(candidate: Path, incumbent: Path | None, start: datetime, days: float) -> dict:
         def one(spec: str) -> dict:

@@ -23,7 +23,7 @@ from datetime import datetime
 
 from sqlalchemy import select
 
-from service.registry import audit
+from service.store.queries import audit
 from service.store.auth_models import ApiToken
 
 ROLES = ("viewer", "operator", "admin")

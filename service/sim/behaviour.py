@@ -10,7 +10,9 @@ commissioning. :class:`BehaviourNoise` reproduces that on the simulated office, 
   to the schedules. ``random`` keeps every zone in back-to-back episodes; ``mixed`` is between.
 * under ``rbc`` control, Gaussian noise is added to the rule's actions.
 
-Everything still passes the guard: the data never holds an unsafe action.
+It wraps the deciding part of the tick (:meth:`BehaviourNoise.around` -> :class:`BehaviourDecider`);
+the production tick has no such flag. Everything still passes the guard: the data never holds
+an unsafe action.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from policies.features import STATE_INDEX
+from service.control.decide import Decider
 
 PROFILES = {
     # episode probability per zone-tick, temp offset span (degC), deadband range, airflow fraction range
@@ -37,6 +40,13 @@ class BehaviourNoise:
     duration_ticks: tuple[int, int] = (7, 53)  # about 1 h to 8 h of 9-minute ticks
     rbc_sigma: tuple[float, float, float] = (0.5, 0.5, 0.05)  # degC, degC, fraction of max airflow
     _episodes: dict[int, tuple[int, np.ndarray]] = field(default_factory=dict)  # zone row -> (ticks left, action)
+
+    def around(self, decider: Decider) -> "BehaviourDecider":
+        """``decider`` with this variability: the same state, the RBC and native hooks replaced."""
+        wrapped = BehaviourDecider.__new__(BehaviourDecider)
+        wrapped.__dict__.update(decider.__dict__)
+        wrapped.behaviour = self
+        return wrapped
 
     def __post_init__(self) -> None:
         if self.profile not in PROFILES:
@@ -84,3 +94,15 @@ class BehaviourNoise:
         noise = self.rng.normal(0.0, 1.0, actions.shape) * np.array([st, sd, 0.0]) * self.scale
         noise[:, 2] = self.rng.normal(0.0, sf * self.scale, len(actions)) * maxflow
         return actions + noise
+
+
+class BehaviourDecider(Decider):
+    """The tick's decision with a logged building's behaviour variability (:class:`BehaviourNoise`)."""
+
+    behaviour: BehaviourNoise
+
+    def rbc(self, states: np.ndarray, idx: list[int], maxflow_cfm: np.ndarray) -> np.ndarray:
+        return self.behaviour.perturb(super().rbc(states, idx, maxflow_cfm), maxflow_cfm[idx])
+
+    def native_episodes(self, states: np.ndarray, native_idx: list[int], maxflow_cfm: np.ndarray):
+        return self.behaviour.native_episodes(states, native_idx, maxflow_cfm)

@@ -20,6 +20,7 @@ from typing import Callable
 
 import orjson
 
+from service.control.names import NOT_WRITTEN
 from service.store.db import TickBatch
 
 log = logging.getLogger(__name__)
@@ -113,7 +114,7 @@ class Spool:
         for b in batches:
             if b.tick["tick_time"] not in confirmed:
                 for d in b.decisions:
-                    if d.get("write_error") is None and d["source"] not in ("hold", "native", "relinquish"):
+                    if d.get("write_error") is None and d["source"] not in NOT_WRITTEN:
                         d["written"] = False
                         d["write_error"] = UNCONFIRMED
         return batches

@@ -1,4 +1,4 @@
-"""The ``regula`` command line."""
+"""The ``regula`` command line: the app, its core commands, and the mounting of the others."""
 
 from __future__ import annotations
 
@@ -9,51 +9,14 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
+from service.cli.common import _load_site_or_exit, _settings, console, fail, print_json, progress
 from service.settings import Settings
-from service.site import SiteFileError, load_site
 
 app = typer.Typer(help="Regula: supervisory HVAC control with offline-RL policies behind a safety guard.",
                   no_args_is_help=True, add_completion=False)
 db_app = typer.Typer(help="The store's schema.", no_args_is_help=True)
 app.add_typer(db_app, name="db")
-console = Console(stderr=True)
-
-
-def _settings(site_file: Optional[Path]) -> Settings:
-    s = Settings()
-    if site_file is not None:
-        s.site_file = site_file
-    return s
-
-
-def fail(message: str, code: int = 2) -> None:
-    """Print an error (no markup: messages carry brackets) and exit."""
-    console.print(message, style="red", markup=False, highlight=False, soft_wrap=True)
-    raise typer.Exit(code)
-
-
-def print_json(obj, json_out: Optional[Path] = None, *, sort_keys: bool = False) -> None:
-    """Print a report as JSON and, with ``--json FILE``, write it there too."""
-    text = json.dumps(obj, indent=2, sort_keys=sort_keys, default=str)
-    print(text)
-    if json_out:
-        json_out.parent.mkdir(parents=True, exist_ok=True)
-        json_out.write_text(text + "\n")
-
-
-def _load_site_or_exit(path: Path):
-    try:
-        return load_site(path)
-    except SiteFileError as exc:
-        fail(str(exc))
-
-
-def progress() -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), console=console)
 
 
 @app.callback()
@@ -100,7 +63,7 @@ def simulate(
     comfort_kind: Optional[str] = typer.Option(None, "--comfort", help="gbdt | iso (default: the site's)"),
 ) -> None:
     """Closed-loop control of the simulated building as fast as possible; prints and writes KPIs."""
-    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
 
     s = _settings(site_file)
@@ -138,7 +101,7 @@ def export(
     run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: all)"),
 ) -> None:
     """Transitions in the store -> an offline-RL dataset with its feature and action spec."""
-    from service.export import export_dataset
+    from service.learning.export import export_dataset
     from service.store.db import Store
 
     s = Settings()
@@ -168,7 +131,12 @@ def db_upgrade() -> None:
 
 def _mount() -> None:
     """The commands other parts of the project provide."""
-    from service import cli_bacnet, cli_comfort, cli_dataset, cli_retrain, cli_token, cli_train
+    from service.cli import bacnet as cli_bacnet
+    from service.cli import comfort as cli_comfort
+    from service.cli import dataset as cli_dataset
+    from service.cli import retrain as cli_retrain
+    from service.cli import token as cli_token
+    from service.cli import train as cli_train
 
     app.add_typer(cli_comfort.app, name="comfort", help="Comfort model: train and evaluate.")
     app.add_typer(cli_dataset.app, name="dataset", help="Offline datasets from the simulated building.")
@@ -184,6 +152,3 @@ def _mount() -> None:
 
 _mount()
 
-
-if __name__ == "__main__":  # pragma: no cover
-    app()

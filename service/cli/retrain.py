@@ -13,8 +13,8 @@ def _learning_cli(json_out: Optional[Path], site_file: Optional[Path], run_name:
     """Open the store, run ``run(store, site, site_id, registry, settings, comfort)``, print and
     write the JSON report; exit 1 when the job failed."""
     from policies.comfort_gbdt import load_default_comfort
-    from service.cli import print_json
-    from service.registry import PolicyRegistry
+    from service.cli.common import print_json
+    from service.learning.registry import PolicyRegistry
 
     s, site, store, site_id = _open(site_file, run_name)
     try:
@@ -40,7 +40,7 @@ def retrain(
     run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
 ) -> None:
     """Export, train (separate process, time/memory budget), gate, and promote or reject."""
-    from service.retrain import RetrainConfig, retrain_site
+    from service.learning.retrain import RetrainConfig, retrain_site
 
     cfg = RetrainConfig(algorithm=algo, steps=steps, seed=seed, time_budget_s=time_budget_s, warm_start=warm_start)
     _learning_cli(json_out, site_file, run_name, lambda store, site, site_id, reg, s, comfort: retrain_site(
@@ -61,7 +61,7 @@ def finetune(
     run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
 ) -> None:
     """WISMAQ online fine-tuning of the promoted policies on their live transitions, gated."""
-    from service.retrain import FineTuneConfig, finetune_site
+    from service.learning.retrain import FineTuneConfig, finetune_site
 
     cfg = FineTuneConfig(seed=seed, holdout_days=holdout_days, max_window_days=max_window_days,
                          updates_per_transition=updates_per_transition, max_updates=max_updates,
@@ -76,7 +76,7 @@ model_app = typer.Typer(help="The model registry: register, promote, roll back, 
 
 
 def _open(site_file: Optional[Path], run_name: Optional[str]):
-    from service.cli import _load_site_or_exit, _settings, fail
+    from service.cli.common import _load_site_or_exit, _settings, fail
     from service.store.db import Store
 
     s = _settings(site_file)
@@ -91,8 +91,8 @@ def _open(site_file: Optional[Path], run_name: Optional[str]):
 
 
 def _registry_call(fn):
-    from service.cli import fail
-    from service.registry import RegistryError
+    from service.cli.common import fail
+    from service.learning.registry import RegistryError
 
     try:
         return fn()
@@ -106,7 +106,7 @@ def shadow_start(model: int = typer.Option(..., help="Registered model id"),
                  group: Optional[str] = typer.Option(None, help="Zone group (default: every group)"),
                  site_file: Optional[Path] = typer.Option(None, "--site"),
                  run_name: Optional[str] = typer.Option(None)) -> None:
-    from service.shadow import ShadowBoard
+    from service.learning.shadow import ShadowBoard
 
     _, _, store, site_id = _open(site_file, run_name)
     try:
@@ -120,7 +120,7 @@ def shadow_start(model: int = typer.Option(..., help="Registered model id"),
 def shadow_stop(run: int = typer.Option(..., help="Shadow run id"),
                 site_file: Optional[Path] = typer.Option(None, "--site"),
                 run_name: Optional[str] = typer.Option(None)) -> None:
-    from service.shadow import ShadowBoard
+    from service.learning.shadow import ShadowBoard
 
     _, _, store, site_id = _open(site_file, run_name)
     try:
@@ -134,9 +134,9 @@ def shadow_report_cmd(model: int = typer.Option(...), json_out: Optional[Path] =
                       simulate: bool = typer.Option(True, help="On a simulated building, also score the candidate closed-loop"),
                       site_file: Optional[Path] = typer.Option(None, "--site"),
                       run_name: Optional[str] = typer.Option(None)) -> None:
-    from service.cli import print_json
-    from service.shadow import shadow_report
-    from service.simulate import Controller, run_simulation
+    from service.cli.common import print_json
+    from service.learning.shadow import shadow_report
+    from service.sim.simulate import Controller, run_simulation
 
     s, site, store, site_id = _open(site_file, run_name)
     sim = None
@@ -153,7 +153,7 @@ def shadow_report_cmd(model: int = typer.Option(...), json_out: Optional[Path] =
 
 @model_app.command("list")
 def model_list(site_file: Optional[Path] = typer.Option(None, "--site"), run_name: Optional[str] = typer.Option(None)) -> None:
-    from service.registry import PolicyRegistry
+    from service.learning.registry import PolicyRegistry
 
     _, _, store, site_id = _open(site_file, run_name)
     try:
@@ -167,7 +167,7 @@ def model_list(site_file: Optional[Path] = typer.Option(None, "--site"), run_nam
 @model_app.command("register")
 def model_register(bundle: Path = typer.Argument(...), group: Optional[str] = typer.Option(None),
                    site_file: Optional[Path] = typer.Option(None, "--site"), run_name: Optional[str] = typer.Option(None)) -> None:
-    from service.registry import PolicyRegistry
+    from service.learning.registry import PolicyRegistry
 
     _, _, store, site_id = _open(site_file, run_name)
     try:
@@ -181,7 +181,7 @@ def model_register(bundle: Path = typer.Argument(...), group: Optional[str] = ty
 def model_promote(model: int = typer.Argument(...), group: Optional[str] = typer.Option(None),
                   site_file: Optional[Path] = typer.Option(None, "--site"), run_name: Optional[str] = typer.Option(None)) -> None:
     """Promote without the gate (an operator's decision, audited). Takes effect at the next tick."""
-    from service.registry import PolicyRegistry
+    from service.learning.registry import PolicyRegistry
 
     _, _, store, site_id = _open(site_file, run_name)
     try:
@@ -195,7 +195,7 @@ def model_promote(model: int = typer.Argument(...), group: Optional[str] = typer
 def model_rollback(group: Optional[str] = typer.Option(None, help="Zone group (default: the all-groups slot)"),
                    site_file: Optional[Path] = typer.Option(None, "--site"), run_name: Optional[str] = typer.Option(None)) -> None:
     """Back to the previously promoted bundle (or the RBC); effective at the next tick boundary."""
-    from service.registry import PolicyRegistry
+    from service.learning.registry import PolicyRegistry
 
     _, _, store, site_id = _open(site_file, run_name)
     try:

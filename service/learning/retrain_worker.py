@@ -1,5 +1,5 @@
 """The training half of a retrain or a fine-tune, run in its own process
-(``python -m service.retrain_worker``) so a tick is never delayed by it and a crash or an overrun
+(``python -m service.learning.retrain_worker``) so a tick is never delayed by it and a crash or an overrun
 cannot touch the daemon.
 
     --algo A --data D --steps N --out O [--warm-start BUNDLE]    offline training (nightly)

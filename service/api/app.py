@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 from fastapi import FastAPI, Response
 from fastapi.responses import JSONResponse
@@ -11,11 +11,18 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from service import __version__
 
-if TYPE_CHECKING:
-    from service.daemon import Daemon
+class ServedDaemon(Protocol):
+    """What the HTTP side needs of the daemon (service.daemon.Daemon): typed here so that the
+    API does not import the daemon that mounts it."""
+
+    metrics: Any
+    settings: Any
+    store: Any
+
+    def readiness(self) -> dict[str, dict]: ...
 
 
-def create_app(daemon: "Daemon") -> FastAPI:
+def create_app(daemon: ServedDaemon) -> FastAPI:
     app = FastAPI(title="Regula", version=__version__, docs_url="/docs", redoc_url=None)
     app.state.daemon = daemon
 

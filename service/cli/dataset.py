@@ -12,9 +12,13 @@ from typing import Optional
 
 import typer
 
+from service.control.names import Controller as ControllerName
+
 app = typer.Typer(help="Offline datasets from the simulated building.", no_args_is_help=True)
 
-CONTROLLERS = ("native", "rbc", "rbc_min_airflow", "mixed", "random")
+# The simulate controllers without a policy, plus the behaviour profiles run under native control.
+BEHAVIOUR_PROFILES = ("mixed", "random")
+CONTROLLERS = (ControllerName.NATIVE, ControllerName.RBC, ControllerName.RBC_MIN_AIRFLOW, *BEHAVIOUR_PROFILES)
 
 
 @app.command()
@@ -33,10 +37,10 @@ def generate(
 ) -> None:
     """Simulate ``days`` under ``controller`` with behaviour variability, store, export."""
     from policies.comfort_gbdt import load_default_comfort
-    from service.behaviour import BehaviourNoise
-    from service.cli import _load_site_or_exit, _settings, console, fail, progress
-    from service.export import export_dataset
-    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.sim.behaviour import BehaviourNoise
+    from service.cli.common import _load_site_or_exit, _settings, console, fail, progress
+    from service.learning.export import export_dataset
+    from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
 
     if controller not in CONTROLLERS:
@@ -46,8 +50,8 @@ def generate(
     comfort, reason = load_default_comfort(s.model_dir, comfort_kind or site.site.comfort_model)
     if reason:
         console.print(f"comfort model: falling back to ISO PMV ({reason})", style="yellow", markup=False)
-    base = "native" if controller in ("mixed", "random") else controller
-    profile = controller if controller in ("mixed", "random") else "native"
+    base = ControllerName.NATIVE if controller in BEHAVIOUR_PROFILES else controller
+    profile = controller if controller in BEHAVIOUR_PROFILES else "native"
     behaviour = BehaviourNoise(seed=seed, profile=profile, scale=noise) if noise > 0 or profile != "native" else None
     out.parent.mkdir(parents=True, exist_ok=True)
     db = out.with_suffix(".db")

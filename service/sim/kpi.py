@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from policies.rbc import SUMMER_BAND_C, WINTER_BAND_C
-from service.loop import TickReport
+from service.control.report import TickReport
+from service.control.names import Source
 
 
 @dataclass
@@ -81,7 +82,7 @@ class KpiAccumulator:
 
     def result(self) -> dict:
         occ = max(self.occupied_zone_ticks, 1)
-        decided = sum(self.sources[s] for s in ("policy", "rbc", "override"))
+        decided = sum(self.sources[s] for s in (Source.POLICY, Source.RBC, Source.OVERRIDE))
         policy_fallbacks = sum(self.fallbacks.values())
         return {
             "energy_kwh": round(self.electricity_kwh + self.gas_kwh, 3),

@@ -12,7 +12,8 @@ from typing import Any, Callable
 import numpy as np
 from sqlalchemy import func, select
 
-from service.registry import PolicyRegistry, RegistryError, _load, audit
+from service.learning.registry import PolicyRegistry, RegistryError, _load
+from service.store.queries import audit
 from service.store.db import Store
 from service.store.models import ModelRecord, ShadowDecision, ShadowRun, Tick
 

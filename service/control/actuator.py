@@ -1,0 +1,140 @@
+"""The one path to the BMS: post-check -> write -> last safe values, and relinquish, under one lock
+(and the tick's read, with its metrics).
+
+The tick and the API's immediate apply of an override both write through :class:`Actuator`:
+nothing reaches the adapter that the guard did not return and :meth:`SafetyGuard.unsafe_mask`
+did not pass right before the write, and a write that the BMS confirms becomes the zone's last
+safe value (the base of the next rate limit). The lock is the tick's: the daemon holds it for a
+whole tick, so an immediate apply never lands between a tick's guard and its write.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand
+from policies.guard import SafetyGuard, SetpointsLike
+from service.metrics import Metrics
+
+log = logging.getLogger(__name__)
+
+
+def as_command(s: SetpointsLike) -> ZoneCommand:
+    """The guard's safe values as the BMS command the adapters take."""
+    return ZoneCommand(s.zone_id, float(s.zone_temp_setpoint_c), float(s.deadband_c),
+                       float(s.supply_airflow_setpoint_cfm))
+
+
+@dataclass
+class WriteOutcome:
+    written: set[str] = field(default_factory=set)
+    failed: dict[str, str] = field(default_factory=dict)  # zone -> reason (write_error:..., outranked:...)
+    unsafe: list[ZoneCommand] = field(default_factory=list)  # refused by the post-check (a broken guard)
+
+
+class Actuator:
+    def __init__(self, adapter: BMSAdapter, guard: SafetyGuard, metrics: Metrics, lock: "threading.RLock | None" = None):
+        self.adapter = adapter
+        self.guard = guard
+        self.metrics = metrics
+        self.lock = lock if lock is not None else threading.RLock()
+        self.relinquished: set[str] = set()  # zones handed back to the BMS's own control
+        self.fail_streak: dict[str, int] = {}
+
+    def read(self) -> SiteReading:
+        """One read of every zone; a failed read is counted and raised (nothing is written then)."""
+        try:
+            with self.metrics.bms_latency.labels("read").time():
+                return self.adapter.read_zones()
+        except SimulationFinished:
+            raise
+        except AdapterError as exc:
+            self.metrics.bms_errors.labels("read").inc()
+            log.error("BMS read failed, nothing written this tick: %s", exc)
+            self.metrics.ticks.labels("read_failed").inc()
+            raise
+
+    def seed_from_readings(self, zone_ids: list[str], valid: np.ndarray, col: dict[str, np.ndarray]) -> None:
+        """Rate limits start from what the BMS has in force now (the first tick)."""
+        for i in np.flatnonzero(valid):
+            h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
+            self.guard.seed_last_safe(ZoneCommand(zone_ids[i], (h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]))
+
+    def write(self, commands: Sequence[ZoneCommand]) -> WriteOutcome:
+        """Post-check, write, remember what was written as the last safe values."""
+        with self.lock:
+            commands = list(commands)
+            out = WriteOutcome()
+            unsafe_mask = self.guard.unsafe_mask(commands)
+            out.unsafe = [c for c, bad in zip(commands, unsafe_mask) if bad]
+            if out.unsafe:  # cannot happen unless the guard is broken; refuse the whole write then
+                log.critical("guard post-check failed for %s; nothing written", [c.zone_id for c in out.unsafe])
+                commands = []
+            if commands:
+                try:
+                    with self.metrics.bms_latency.labels("write").time():
+                        result = self.adapter.write_setpoints(commands)
+                    out.failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+                except AdapterError as exc:
+                    out.failed = {c.zone_id: f"write_error:{exc}" for c in commands}
+                if out.failed:
+                    self.metrics.bms_errors.labels("write").inc(len(out.failed))
+            out.written = {c.zone_id for c in commands} - set(out.failed)
+            for c in commands:
+                if c.zone_id in out.written:
+                    self.guard.last_safe[c.zone_id] = c
+            return out
+
+    def relinquish(self, zone_ids: list[str], *, failing: bool = False) -> None:
+        """Hand zones back to the BMS's own control (once); a failure is counted and logged."""
+        if not zone_ids:
+            return
+        with self.lock:
+            try:
+                self.adapter.relinquish(zone_ids)
+                self.relinquished.update(zone_ids)
+                if failing:
+                    self.metrics.zones_relinquished.inc(len(zone_ids))
+                    log.error("zones %s failed %d ticks in a row: relinquished to the BMS", zone_ids,
+                              self.guard.config.relinquish_after_failed_ticks)
+            except AdapterError as exc:
+                self.metrics.bms_errors.labels("relinquish").inc()
+                log.error("relinquish of failing zones failed: %s" if failing else "relinquish failed: %s", exc)
+
+    def relinquish_failing(self, zone_ids: list[str], valid: np.ndarray, *, native: bool) -> None:
+        """After N failed ticks in a row a zone goes back to the BMS's own control."""
+        limit = self.guard.config.relinquish_after_failed_ticks
+        give_back = []
+        for i, zid in enumerate(zone_ids):
+            if valid[i]:
+                self.fail_streak[zid] = 0
+                continue
+            self.fail_streak[zid] = self.fail_streak.get(zid, 0) + 1
+            if self.fail_streak[zid] >= limit and zid not in self.relinquished and not native:
+                give_back.append(zid)
+        self.relinquish(give_back, failing=True)
+
+    def apply_one(self, proposed: SetpointsLike) -> dict:
+        """Between ticks (an override applied now): guard with the per-tick rate limit, then the
+        same write path. Returns {written, command, clamps, error} (the API's AppliedOut)."""
+        with self.lock:
+            res = self.guard.check(proposed)
+            cmd = as_command(res.command)
+            out = dict(written=False, clamps=list(res.clamps), error=None,
+                       command=dict(zone_temp_setpoint_c=cmd.zone_temp_setpoint_c, deadband_c=cmd.deadband_c,
+                                    supply_airflow_setpoint_cfm=cmd.supply_airflow_setpoint_cfm,
+                                    heating_setpoint_c=cmd.heating_setpoint_c, cooling_setpoint_c=cmd.cooling_setpoint_c))
+            w = self.write([cmd])
+            if w.unsafe:  # only a broken guard gets here; nothing was written
+                out["error"] = "guard post-check failed: nothing written"
+            elif cmd.zone_id in w.failed:
+                out["error"] = w.failed[cmd.zone_id][:300]
+            else:
+                out["written"] = True
+                self.relinquished.discard(cmd.zone_id)
+            return out

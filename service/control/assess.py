@@ -1,0 +1,64 @@
+"""What the readings mean: comfort (the site's model and ISO PMV), HVAC power, the state vectors,
+and the reward / episode end of the step that led here."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from policies.comfort import ComfortModel, comfort_inputs
+from policies.features import build_states
+from policies.power import PowerModel
+from policies.reward import RewardConfig, episode_done, reward
+from service.control.readings import ReadingFrame
+
+
+@dataclass
+class ZoneArrays:
+    """Per-zone constants of the site, in the loop's zone order."""
+
+    floor_cfm: np.ndarray
+    maxflow_cfm: np.ndarray
+    area_m2: np.ndarray
+    height_m: np.ndarray
+
+    @classmethod
+    def of(cls, zones, zone_ids) -> "ZoneArrays":
+        return cls(np.array([zones[z].safe_airflow_floor_cfm for z in zone_ids]),
+                   np.array([zones[z].supply_airflow_max_cfm for z in zone_ids]),
+                   np.array([zones[z].area_m2 for z in zone_ids]),
+                   np.array([zones[z].height_m for z in zone_ids]))
+
+
+@dataclass
+class Assessment:
+    comfort_index: np.ndarray  # NaN where the reading is unusable
+    iso_pmv: np.ndarray
+    power_w: np.ndarray
+    states: np.ndarray  # (n, STATE_DIM) raw
+    rewards: np.ndarray
+    dones: np.ndarray
+
+
+def assess(frame: ReadingFrame, arrays: ZoneArrays, comfort: ComfortModel, iso: ComfortModel, power: PowerModel,
+           summer_months, reward_cfg: RewardConfig) -> Assessment:
+    n = len(frame.valid)
+    col, v = frame.col, frame.valid
+    month = frame.ts.month
+    comfort_index = np.full(n, np.nan)
+    iso_pmv = np.full(n, np.nan)
+    if v.any():
+        inputs = comfort_inputs(col["zone_air_temp_c"][v], col["zone_rh_pct"][v], col["supply_airflow_cfm"][v],
+                                arrays.area_m2[v], arrays.height_m[v], month, summer_months)
+        comfort_index[v] = comfort.predict(**inputs)
+        iso_pmv[v] = comfort_index[v] if comfort.name == iso.name else iso.predict(**inputs)
+    power_w = power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"],
+                                 frame.reheat_w)
+    states = build_states(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts,
+                          arrays.floor_cfm, arrays.maxflow_cfm)
+    # reward eq. 2.1/A.1 on the outcome of the previous step
+    occupied = np.nan_to_num(col["occupancy_people"]) > 0
+    rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg)
+    dones = episode_done(comfort_index, occupied, reward_cfg)
+    return Assessment(comfort_index, iso_pmv, power_w, states, rewards, dones)

@@ -1,0 +1,203 @@
+"""The decision of one tick: modes -> policy per zone group -> RBC -> overrides -> guard.
+
+A degraded zone holds (nothing written); a zone in mode ``hold`` holds; ``relinquish`` (or the
+``native`` controller) hands the zone to the BMS and only observes it. The other zones get their
+group's policy (one batched forward pass per group) where it is sure (finite action, OOD score
+within the bundle's threshold), the RBC (algorithm 4) otherwise, then any active operator
+override, and everything passes the guard. Simulation and learning wrap this from outside
+(``service.sim.behaviour``, ``service.sim.replay``, ``service.learning.exploration``).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from datetime import datetime
+from typing import Callable, Mapping
+
+import numpy as np
+
+from adapters.base import ZoneCommand
+from policies.features import denormalize_actions
+from policies.rbc import RBCConfig, rbc_actions
+from service.control.actuator import Actuator
+from service.control.names import Controller, Mode, Source
+from service.control.ports import NoOverrides, OverrideSource, Policy
+from service.control.report import ZoneOutcome
+from service.metrics import Metrics
+from service.site import ZoneConfig
+
+log = logging.getLogger(__name__)
+
+PolicyFor = Callable[[str], "Policy | None"]
+
+
+@dataclass
+class Decision:
+    outcomes: list[ZoneOutcome]
+    versions: dict[str, str | None] = field(default_factory=dict)  # zone -> "algorithm:version"
+    persist: bool = True  # False: a stored decision re-applied (service.sim.replay)
+    to_release: list[str] = field(default_factory=list)
+
+
+@dataclass
+class _Work:
+    """The decision being built for the live zones of one tick."""
+
+    n: int
+    outcomes: list = field(init=False)
+    proposed: np.ndarray = field(init=False)
+    source: list = field(init=False)
+    fallback: list = field(init=False)
+    ood: np.ndarray = field(init=False)
+    versions: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        self.outcomes = [None] * self.n
+        self.proposed = np.full((self.n, 3), np.nan)
+        self.source = [Source.HOLD] * self.n
+        self.fallback = [None] * self.n
+        self.ood = np.full(self.n, np.nan)
+
+
+class Decider:
+    def __init__(self, zones: Mapping[str, ZoneConfig], zone_ids: list[str], controller: Controller,
+                 actuator: Actuator, metrics: Metrics, rbc_config: RBCConfig, *,
+                 policy_source: Callable[[], PolicyFor], modes: Callable[[], dict[str, str]],
+                 overrides: OverrideSource | None = None, comfort=None):
+        self.zones, self.zone_ids = zones, zone_ids
+        self.index = {z: i for i, z in enumerate(zone_ids)}
+        self.controller = controller
+        self.actuator = actuator
+        self.metrics = metrics
+        self.rbc_config = rbc_config
+        self.policy_source = policy_source  # called once per tick: a promotion never lands mid-tick
+        self.modes = modes
+        self.overrides = overrides or NoOverrides()
+        self.comfort = comfort  # for the model-info metric
+
+    # ---------------------------------------------------------------- hooks (wrapped by sim)
+    def rbc(self, states: np.ndarray, idx: list[int], maxflow_cfm: np.ndarray) -> np.ndarray:
+        return rbc_actions(states[idx], self.rbc_config)
+
+    def native_episodes(self, states: np.ndarray, native_idx: list[int], maxflow_cfm: np.ndarray):
+        """Zones the BMS's operators take over this tick (none in service): {row: action}, [ended rows]."""
+        return {}, []
+
+    # ---------------------------------------------------------------- the decision
+    def decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None],
+               maxflow_cfm: np.ndarray) -> Decision:
+        w = _Work(len(self.zone_ids))
+        native = self.controller == Controller.NATIVE
+        self.actuator.relinquish_failing(self.zone_ids, valid, native=native)
+        modes = self.modes() if self.controller == Controller.AUTO else {}
+        policy_for = self.policy_source()
+        self.metrics.observe_models(self.comfort, policy_for, {z.group for z in self.zones.values()})
+        for i, zid in enumerate(self.zone_ids):
+            if not valid[i]:
+                w.outcomes[i] = ZoneOutcome(zid, False, reasons[i], Source.HOLD, None)
+        live, native_idx, to_release = self._by_mode(w, modes)
+        if native and native_idx:
+            # Operator episodes in a logged BMS history: written like overrides, then given back.
+            started, ended = self.native_episodes(states, native_idx, maxflow_cfm)
+            for i, action in started.items():
+                w.outcomes[i], w.proposed[i], w.source[i] = None, action, Source.OVERRIDE
+                live.append(i)
+            to_release.extend(self.zone_ids[i] for i in ended)
+        self.actuator.relinquish(to_release)
+        if self.controller in (Controller.AUTO, Controller.POLICY) and live:
+            self._policies(w, live, modes, policy_for, states, maxflow_cfm)
+        for reason in w.fallback:
+            if reason:
+                self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
+        rbc_idx = [i for i in live if w.source[i] not in (Source.POLICY, Source.OVERRIDE)]
+        if rbc_idx:
+            w.proposed[rbc_idx] = self.rbc(states, rbc_idx, maxflow_cfm)
+            for i in rbc_idx:
+                w.source[i] = Source.RBC
+        self._overrides(w, ts)
+        self._guard(w, live)
+        return Decision(w.outcomes, w.versions)
+
+    def mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
+        mode = modes.get(zone.group) or modes.get("site") or Mode.AUTO
+        if self.controller in (Controller.RBC, Controller.RBC_MIN_AIRFLOW) and mode == Mode.AUTO:
+            return Mode.RBC
+        return mode
+
+    def _by_mode(self, w: _Work, modes: dict[str, str]) -> tuple[list[int], list[int], list[str]]:
+        """Relinquished / native and held zones are decided here; the rest stay live."""
+        native = self.controller == Controller.NATIVE
+        live, native_idx, to_release = [], [], []
+        for i in (i for i in range(w.n) if w.outcomes[i] is None):
+            zone = self.zones[self.zone_ids[i]]
+            mode = self.mode(zone, modes)
+            if native or mode == Mode.RELINQUISH:
+                if not native and zone.id not in self.actuator.relinquished:
+                    to_release.append(zone.id)
+                w.outcomes[i] = ZoneOutcome(zone.id, True, None, Source.NATIVE if native else Source.RELINQUISH, None)
+                native_idx.append(i)
+                continue
+            if mode == Mode.HOLD:
+                w.outcomes[i] = ZoneOutcome(zone.id, True, None, Source.HOLD, None)
+                continue
+            self.actuator.relinquished.discard(zone.id)
+            live.append(i)
+        return live, native_idx, to_release
+
+    def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
+                  states: np.ndarray, maxflow_cfm: np.ndarray) -> None:
+        """Each group's policy where it is sure; the reason where it is not (RBC then)."""
+        groups: dict[str, list[int]] = {}
+        for i in live:
+            zone = self.zones[self.zone_ids[i]]
+            if self.mode(zone, modes) == Mode.AUTO:
+                groups.setdefault(zone.group, []).append(i)
+        for group, idx in groups.items():
+            policy = policy_for(group)
+            if policy is None:
+                continue
+            try:
+                a_unit, score = policy.act(states[idx])
+                a_raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow_cfm[idx])
+            except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
+                log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
+                for i in idx:
+                    w.fallback[i] = f"policy_error:{type(exc).__name__}"
+                continue
+            for k, i in enumerate(idx):
+                w.ood[i] = score[k]
+                if not np.all(np.isfinite(a_raw[k])):
+                    w.fallback[i] = "non_finite_action"
+                elif not np.isfinite(score[k]) or score[k] > policy.ood_threshold:
+                    w.fallback[i] = "out_of_distribution"
+                else:
+                    w.proposed[i] = a_raw[k]
+                    w.source[i] = Source.POLICY
+                    w.versions[self.zone_ids[i]] = f"{policy.algorithm}:{policy.version}"
+
+    def _overrides(self, w: _Work, ts: datetime) -> None:
+        for zid, ov in self.overrides.active(ts).items():
+            i = self.index.get(zid)
+            if i is None or w.outcomes[i] is not None:
+                continue  # degraded, held or relinquished zones take no override this tick
+            for col, value in enumerate((ov.zone_temp_setpoint_c, ov.deadband_c, ov.supply_airflow_setpoint_cfm)):
+                if value is not None:
+                    w.proposed[i, col] = value
+            w.source[i] = Source.OVERRIDE
+
+    def _guard(self, w: _Work, live: list[int]) -> None:
+        if not live:
+            return
+        live_ids = [self.zone_ids[i] for i in live]
+        safe, clamps = self.actuator.guard.check_many(live_ids, w.proposed[live])
+        counts: dict[str, int] = {}
+        for k, i in enumerate(live):
+            zid = live_ids[k]
+            for c in clamps[k]:
+                counts[c] = counts.get(c, 0) + 1
+            w.outcomes[i] = ZoneOutcome(zid, True, w.fallback[i], w.source[i],
+                                        ZoneCommand(zid, float(safe[k, 0]), float(safe[k, 1]), float(safe[k, 2])),
+                                        clamps[k], proposed=tuple(w.proposed[i]), ood_score=float(w.ood[i]))
+        for c, k in counts.items():
+            self.metrics.guard_clamps.labels(c).inc(k)

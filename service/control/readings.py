@@ -1,0 +1,119 @@
+"""Validation of one tick's readings: which zones are usable, and why the others are not.
+
+A zone whose reading is missing, NaN, stale, physically impossible or jumps impossibly is
+*degraded*: it holds its last safe values this tick (nothing is written to it). One bad zone
+never blocks the rest; an unusable outdoor reading degrades every zone.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Mapping
+
+import numpy as np
+
+from adapters.base import SiteReading, ZoneReading
+from policies.features import READING_FIELDS
+from service.metrics import Metrics
+from service.site import ZoneConfig
+
+# The zone readings a tick needs (each one is also a state feature).
+REQUIRED_FIELDS = READING_FIELDS
+# Physically possible ranges of each reading; outside them a sensor is broken, not the room.
+PLAUSIBLE = {
+    "zone_air_temp_c": (-20.0, 60.0),
+    "zone_rh_pct": (0.0, 100.0),
+    # The reference model's reheat coils have no discharge-temperature cap: EnergyPlus reports up to
+    # ~80 degC at morning warm-up and 100-130 degC at a low VAV minimum. Above 150 the sensor is broken.
+    "supply_air_temp_c": (-10.0, 150.0),
+    "heating_setpoint_c": (0.0, 45.0),
+    "cooling_setpoint_c": (0.0, 50.0),
+    "occupancy_people": (0.0, 1e5),
+}
+MAX_TEMP_JUMP_C_PER_TICK = 8.0
+
+
+@dataclass
+class ReadingFrame:
+    """One tick's readings as per-zone columns, with each zone's verdict."""
+
+    reading: SiteReading
+    valid: np.ndarray  # (n,) bool
+    reasons: list[str | None]  # why a zone is degraded (None: valid)
+    col: dict[str, np.ndarray]  # REQUIRED_FIELDS -> (n,) values, NaN where missing
+    reheat_w: np.ndarray
+    outdoor_ok: bool
+
+    @property
+    def ts(self) -> datetime:
+        return self.reading.timestamp
+
+    @property
+    def outdoor_air_temp_c(self) -> float:
+        return self.reading.outdoor_air_temp_c if self.outdoor_ok else np.nan
+
+    @property
+    def outdoor_rh_pct(self) -> float:
+        return self.reading.outdoor_rh_pct if self.outdoor_ok else np.nan
+
+
+class ReadingValidator:
+    """Stateful per zone: remembers the last valid temperature for the jump check."""
+
+    def __init__(self, zones: Mapping[str, ZoneConfig], zone_ids: list[str], tick_period: timedelta, metrics: Metrics):
+        self.zones = zones
+        self.zone_ids = zone_ids
+        self.tick_period = tick_period
+        self.metrics = metrics
+        self.last_temp: dict[str, float] = {}
+
+    def check_zone(self, zid: str, r: ZoneReading | None, ts: datetime, error: str | None) -> str | None:
+        """Why this zone's reading cannot be used (None: it can)."""
+        if r is None:
+            return f"missing:{error}" if error else "missing"
+        for f in REQUIRED_FIELDS:
+            v = getattr(r, f)
+            if v is None:
+                return f"missing:{f}"
+            if not math.isfinite(v):
+                return f"non_finite:{f}"
+        for f, (lo, hi) in PLAUSIBLE.items():
+            if not lo <= getattr(r, f) <= hi:
+                return f"impossible:{f}"
+        zone = self.zones[zid]
+        if r.supply_airflow_cfm < 0 or r.supply_airflow_cfm > 3 * zone.supply_airflow_max_cfm:
+            return "impossible:supply_airflow_cfm"
+        if r.supply_airflow_setpoint_cfm < 0:
+            return "impossible:supply_airflow_setpoint_cfm"
+        if r.sampled_at is not None and ts - r.sampled_at > 2 * self.tick_period:
+            return "stale"
+        prev = self.last_temp.get(zid)
+        if prev is not None and abs(r.zone_air_temp_c - prev) > MAX_TEMP_JUMP_C_PER_TICK:
+            return "jump:zone_air_temp_c"
+        return None
+
+    def frame(self, reading: SiteReading) -> ReadingFrame:
+        ts = reading.timestamp
+        n = len(self.zone_ids)
+        outdoor_ok = all(v is not None and math.isfinite(v) for v in (reading.outdoor_air_temp_c, reading.outdoor_rh_pct))
+        valid = np.zeros(n, dtype=bool)
+        reasons: list[str | None] = [None] * n
+        raw = np.full((n, len(REQUIRED_FIELDS)), np.nan)
+        reheat = np.full(n, np.nan)
+        for i, zid in enumerate(self.zone_ids):
+            r = reading.zones.get(zid)
+            reason = "outdoor_invalid" if not outdoor_ok else self.check_zone(zid, r, ts, reading.zone_errors.get(zid))
+            if r is not None:
+                raw[i] = [getattr(r, f) if getattr(r, f) is not None else np.nan for f in REQUIRED_FIELDS]
+                if r.reheat_power_w is not None:
+                    reheat[i] = r.reheat_power_w
+            reasons[i] = reason
+            valid[i] = reason is None
+            if reason is None:
+                self.last_temp[zid] = r.zone_air_temp_c
+            else:
+                self.metrics.degraded.labels(reason.split(":")[0]).inc()
+        col = {f: raw[:, j] for j, f in enumerate(REQUIRED_FIELDS)}
+        return ReadingFrame(reading, valid, reasons, col, reheat, outdoor_ok)

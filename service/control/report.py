@@ -1,0 +1,123 @@
+"""What one tick hands back: per-zone outcomes and the tick report (plus the pending step and the
+phase stopwatch the loop keeps)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from datetime import datetime
+
+import numpy as np
+
+from adapters.base import ZoneCommand
+
+
+@dataclass
+class Pending:
+    """(s_t, a_t) waiting for s_{t+1}."""
+
+    tick_time: datetime
+    state: np.ndarray
+    action_raw: np.ndarray | None  # None for native: taken from the next reading
+    source: str
+    policy_version: str | None
+
+
+@dataclass
+class ZoneOutcome:
+    zone_id: str
+    valid: bool
+    reason: str | None
+    source: str
+    command: ZoneCommand | None
+    clamps: tuple[str, ...] = ()
+    written: bool = False
+    proposed: tuple[float, float, float] | None = None  # before the guard
+    ood_score: float = float("nan")
+
+
+@dataclass
+class TickReport:
+    tick_time: datetime
+    outcome: str
+    duration_s: float
+    zone_ids: list[str]
+    valid: np.ndarray
+    comfort_index: np.ndarray
+    iso_pmv: np.ndarray
+    occupancy_people: np.ndarray
+    zone_air_temp_c: np.ndarray
+    power_estimate_w: np.ndarray
+    month: int
+    tick_hours: float
+    hvac_electricity_kwh: float | None
+    hvac_gas_kwh: float | None
+    outcomes: list[ZoneOutcome] = field(default_factory=list)
+    transitions: int = 0
+    rewards: list[float] = field(default_factory=list)
+    unsafe_writes: int = 0
+    timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
+
+
+def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict], unsafe_writes: int,
+                 watch: "Stopwatch", tick_period) -> TickReport:
+    """The report of a tick (frame: service.control.readings.ReadingFrame, a: its Assessment)."""
+    r = frame.reading
+    return TickReport(
+        tick_time=frame.ts, outcome=tick_outcome(int(frame.valid.sum()), len(frame.valid)),
+        duration_s=watch.elapsed(), zone_ids=[o.zone_id for o in outcomes], valid=frame.valid,
+        comfort_index=a.comfort_index, iso_pmv=a.iso_pmv, occupancy_people=frame.col["occupancy_people"],
+        zone_air_temp_c=frame.col["zone_air_temp_c"], power_estimate_w=a.power_w, month=int(frame.ts.month),
+        tick_hours=tick_period.total_seconds() / 3600.0, hvac_electricity_kwh=r.hvac_electricity_kwh,
+        hvac_gas_kwh=r.hvac_gas_kwh, outcomes=outcomes, transitions=len(transitions),
+        rewards=[t["reward"] for t in transitions], unsafe_writes=unsafe_writes, timings=dict(watch.timings))
+
+
+def tick_outcome(n_valid: int, n: int) -> str:
+    return "ok" if n_valid == n else ("degraded" if n_valid else "all_degraded")
+
+
+class Stopwatch:
+    """Seconds per phase of one tick (``TickReport.timings``)."""
+
+    def __init__(self, t0: float):
+        self.t0 = t0
+        self.timings: dict[str, float] = {}
+        self._lap_t = t0
+
+    def lap(self, phase: str) -> None:
+        now = time.perf_counter()
+        self.timings[phase] = self.timings.get(phase, 0.0) + now - self._lap_t
+        self._lap_t = now
+
+    def elapsed(self) -> float:
+        return time.perf_counter() - self.t0
+
+
+def observe_tick(m, report: TickReport, col: dict[str, np.ndarray], floor_cfm: np.ndarray) -> None:
+    """The tick's metrics (service.metrics.Metrics)."""
+    m.tick_duration.labels(report.outcome).observe(report.duration_s)
+    m.ticks.labels(report.outcome).inc()
+    m.last_success.set(time.time())
+    m.zones_controlled.set(int(report.valid.sum()))
+    m.zones_degraded.set(int((~report.valid).sum()))
+    m.observe_report(report)  # occupancy, comfort violations, per-zone decisions, tick period
+    for o in report.outcomes:
+        m.decisions.labels(o.source).inc()
+    if report.hvac_electricity_kwh:
+        m.hvac_energy.labels("electricity").inc(report.hvac_electricity_kwh)
+    if report.hvac_gas_kwh:
+        m.hvac_energy.labels("natural_gas").inc(report.hvac_gas_kwh)
+    if len(report.zone_ids) > 1000:  # per-zone series only where the cardinality is sane
+        return
+    for i, zid in enumerate(report.zone_ids):
+        if not report.valid[i]:
+            continue
+        m.zone_air_temp.labels(zid).set(col["zone_air_temp_c"][i])
+        m.zone_heating_sp.labels(zid).set(col["heating_setpoint_c"][i])
+        m.zone_cooling_sp.labels(zid).set(col["cooling_setpoint_c"][i])
+        m.zone_airflow.labels(zid).set(col["supply_airflow_cfm"][i])
+        m.zone_airflow_sp.labels(zid).set(col["supply_airflow_setpoint_cfm"][i])
+        m.zone_safe_airflow.labels(zid).set(floor_cfm[i])
+        m.zone_comfort.labels(zid).set(report.comfort_index[i])
+        m.zone_power.labels(zid).set(report.power_estimate_w[i])

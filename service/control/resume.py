@@ -1,0 +1,48 @@
+"""After a restart on a live BMS: the pending step (s_t, a_t) of the last stored tick, so the first
+tick after the restart completes its transition (when it comes within one tick period)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from adapters.base import ZoneCommand
+from policies.features import READING_FIELDS, build_states
+from service.control.assess import ZoneArrays
+from service.control.names import BMS_OWN
+from service.control.ports import StoredTick
+from service.control.readings import ReadingValidator
+from service.control.report import Pending
+from service.control.transitions import Transitions
+
+
+def _nan(v) -> float:
+    return np.nan if v is None else v
+
+
+def restore_pending(last: StoredTick, zone_ids: list[str], arrays: ZoneArrays, transitions: Transitions,
+                    validator: ReadingValidator, last_safe: dict) -> int:
+    """Fill ``transitions.pending``, the last safe values and the jump check's last temperatures
+    from ``last``; the number of zones restored."""
+    obs, decs = last.observations, last.decisions
+    col = {f: np.array([_nan(obs[z].values[f]) if z in obs else np.nan for z in zone_ids]) for f in READING_FIELDS}
+    comfort = np.array([_nan(obs[z].comfort_index) if z in obs else np.nan for z in zone_ids])
+    any_obs = next(iter(obs.values()), None)
+    out_t = _nan(any_obs.outdoor_air_temp_c) if any_obs else np.nan
+    out_rh = _nan(any_obs.outdoor_rh_pct) if any_obs else np.nan
+    states = build_states(col, out_t, out_rh, comfort, last.tick_time, arrays.floor_cfm, arrays.maxflow_cfm)
+    restored = 0
+    for i, zid in enumerate(zone_ids):
+        o, d = obs.get(zid), decs.get(zid)
+        if o is None or d is None or not o.valid:
+            continue
+        if d.source in BMS_OWN:
+            a_raw = None
+        elif d.written and d.temp_setpoint_c is not None:
+            a_raw = np.array([d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm])
+            last_safe[zid] = ZoneCommand(zid, d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm)
+        else:
+            continue
+        transitions.pending[zid] = Pending(last.tick_time, states[i], a_raw, d.source, d.policy_version)
+        validator.last_temp[zid] = o.zone_air_temp_c
+        restored += 1
+    return restored

@@ -1,0 +1,116 @@
+"""The rows one tick persists (service.store.db.TickBatch): the tick, every zone's observation and
+decision, the transitions it completed, and what shadow candidates would have decided."""
+
+from __future__ import annotations
+
+import logging
+import math
+from datetime import datetime
+from typing import Callable
+
+import numpy as np
+
+from policies.features import denormalize_actions
+from policies.guard import SafetyGuard
+from service.control.assess import Assessment
+from service.control.readings import REQUIRED_FIELDS, ReadingFrame
+from service.control.report import ZoneOutcome, tick_outcome
+from service.store.db import TickBatch
+
+log = logging.getLogger(__name__)
+
+
+def _f(x):
+    return None if x is None or not np.isfinite(x) else float(x)
+
+
+def _column(values: np.ndarray) -> list:
+    return [v if math.isfinite(v) else None for v in np.asarray(values, dtype=float).tolist()]
+
+
+def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> list[dict]:
+    r = frame.reading
+    columns = {k: _column(frame.col[k]) for k in REQUIRED_FIELDS}
+    columns.update(comfort_index=_column(a.comfort_index), iso_pmv=_column(a.iso_pmv),
+                   power_estimate_w=_column(a.power_w))
+    constant = dict(site_id=site_id, tick_time=r.timestamp, outdoor_air_temp_c=_f(r.outdoor_air_temp_c),
+                    outdoor_rh_pct=_f(r.outdoor_rh_pct))
+    keys = list(columns)
+    valid_list = frame.valid.tolist()
+    return [dict(constant, zone_id=zid, valid=valid_list[i], degraded_reason=frame.reasons[i], **dict(zip(keys, vals)))
+            for i, (zid, vals) in enumerate(zip(zone_ids, zip(*columns.values())))]
+
+
+def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> list[dict]:
+    nan3 = (math.nan, math.nan, math.nan)
+    proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float)
+    final = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
+                      if o.command is not None else nan3 for o in outcomes], dtype=float)
+    dcols = {
+        "proposed_temp_setpoint_c": _column(proposed[:, 0]), "proposed_deadband_c": _column(proposed[:, 1]),
+        "proposed_airflow_setpoint_cfm": _column(proposed[:, 2]), "temp_setpoint_c": _column(final[:, 0]),
+        "deadband_c": _column(final[:, 1]), "airflow_setpoint_cfm": _column(final[:, 2]),
+        "ood_score": _column(np.array([o.ood_score for o in outcomes], dtype=float)),
+    }
+    dkeys = list(dcols)
+    return [dict(site_id=site_id, zone_id=o.zone_id, tick_time=ts, source=str(o.source),
+                 policy_version=versions.get(o.zone_id), clamps=list(o.clamps), fallback_reason=o.reason,
+                 written=False, write_error=None, **dict(zip(dkeys, vals)))
+            for o, vals in zip(outcomes, zip(*dcols.values()))]
+
+
+def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], versions: dict,
+               transitions: list[dict], zone_ids: list[str], site_id, seq: int, started_at: datetime) -> TickBatch:
+    r = frame.reading
+    n_valid = int(frame.valid.sum())
+    tick = dict(
+        site_id=site_id, tick_time=r.timestamp, seq=seq, started_at=started_at, duration_s=0.0,
+        outcome=tick_outcome(n_valid, len(frame.valid)), zones_ok=n_valid, zones_degraded=len(frame.valid) - n_valid,
+        outdoor_air_temp_c=_f(r.outdoor_air_temp_c),
+        hvac_electricity_kwh=_f(r.hvac_electricity_kwh) if r.hvac_electricity_kwh is not None else None,
+        hvac_gas_kwh=_f(r.hvac_gas_kwh) if r.hvac_gas_kwh is not None else None,
+    )
+    return TickBatch(tick=tick, observations=_observations(frame, a, zone_ids, site_id),
+                     decisions=_decisions(r.timestamp, outcomes, versions, site_id), transitions=transitions)
+
+
+def mark_written(batch: TickBatch, written: set[str], failed: dict[str, str]) -> None:
+    for d in batch.decisions:
+        d["written"] = d["zone_id"] in written
+        if d["zone_id"] in failed:
+            d["write_error"] = failed[d["zone_id"]][:300]
+
+
+def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, states: np.ndarray, valid: np.ndarray,
+                outcomes: list[ZoneOutcome], zones, zone_ids: list[str], maxflow_cfm: np.ndarray,
+                guard: SafetyGuard, site_id) -> list[dict]:
+    """What each shadow candidate would decide for the valid zones of its group: through the
+    guard's bounds (no state change), logged only - this never reaches the adapter."""
+    if snapshot is None:
+        return []
+    rows: list[dict] = []
+    for model_id, group, policy in snapshot(ts):
+        idx = [i for i in np.flatnonzero(valid) if group is None or zones[zone_ids[i]].group == group]
+        if not idx:
+            continue
+        try:
+            a_unit, score = policy.act(states[idx])
+        except Exception:  # noqa: BLE001 - a broken shadow never disturbs control
+            log.exception("shadow model %s failed", model_id)
+            continue
+        raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow_cfm[idx])
+        ids = [zone_ids[i] for i in idx]
+        safe, clamps = guard.check_many(ids, raw, rate_limit=False, commit=False)
+        for k, i in enumerate(idx):
+            live = outcomes[i].command
+            rows.append(dict(
+                site_id=site_id, zone_id=ids[k], tick_time=ts, model_id=model_id,
+                temp_setpoint_c=float(safe[k, 0]), deadband_c=float(safe[k, 1]), airflow_setpoint_cfm=float(safe[k, 2]),
+                ood_score=float(score[k]) if np.isfinite(score[k]) else None,
+                would_fall_back=bool(not np.isfinite(score[k]) or score[k] > policy.ood_threshold),
+                clamps=list(clamps[k]), live_source=str(outcomes[i].source),
+                live_temp_setpoint_c=live.zone_temp_setpoint_c if live else None,
+                live_deadband_c=live.deadband_c if live else None,
+                live_airflow_setpoint_cfm=live.supply_airflow_setpoint_cfm if live else None,
+            ))
+    return rows

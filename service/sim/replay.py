@@ -1,0 +1,52 @@
+"""The resume of a stored run on the (deterministic) simulated building: up to the last stored
+tick, the stored decisions are re-applied instead of deciding again, and nothing is stored twice.
+A wrapper around the tick's decision (:class:`ReplayingDecider`), installed by
+:func:`resume_by_replay`."""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+import numpy as np
+
+from adapters.base import ZoneCommand
+from service.control.decide import Decision
+from service.control.names import Source
+from service.control.ports import StoredDecision
+from service.control.report import ZoneOutcome
+
+
+class ReplayingDecider:
+    def __init__(self, inner, stored: dict[datetime, dict[str, StoredDecision]], zone_ids: list[str]):
+        self.inner, self.stored, self.zone_ids = inner, stored, zone_ids
+
+    def __getattr__(self, name: str):
+        return getattr(self.inner, name)
+
+    def decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None],
+               maxflow_cfm: np.ndarray) -> Decision:
+        replay = self.stored.get(ts)
+        if replay is None:
+            return self.inner.decide(ts, states, valid, reasons, maxflow_cfm)
+        out, versions = [], {}
+        for i, zid in enumerate(self.zone_ids):
+            d = replay.get(zid)
+            if d is None or not valid[i]:
+                out.append(ZoneOutcome(zid, bool(valid[i]), reasons[i], Source.HOLD, None))
+                continue
+            cmd = None
+            if d.temp_setpoint_c is not None:
+                cmd = ZoneCommand(zid, d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm)
+            versions[zid] = d.policy_version
+            out.append(ZoneOutcome(zid, True, d.fallback_reason, d.source, cmd, tuple(d.clamps)))
+        return Decision(out, versions, persist=False)
+
+
+def resume_by_replay(loop) -> int:
+    """Install the replay of this run's stored decisions on ``loop`` (a ControlLoop with a store
+    and a site id); the number of stored ticks."""
+    if loop.resume is None:
+        return 0
+    stored = loop.resume.decisions_by_tick()
+    loop.decider = ReplayingDecider(loop.decider, stored, loop.zone_ids)
+    return len(stored)

@@ -1,0 +1,53 @@
+"""The store behind the control loop's protocols (service.control.ports): the overrides in force
+and the state to resume from, as plain values (no ORM rows reach the tick)."""
+
+from __future__ import annotations
+
+import logging
+from datetime import datetime
+
+from policies.features import READING_FIELDS
+from service.control.ports import StoredDecision, StoredObservation, StoredTick
+from service.metrics import Metrics
+from service.store.db import Store
+
+log = logging.getLogger(__name__)
+
+
+class StoreOverrides:
+    def __init__(self, store: Store, site_id: int, metrics: Metrics):
+        self.store, self.site_id, self.metrics = store, site_id, metrics
+
+    def active(self, ts: datetime) -> dict:
+        try:
+            ov = self.store.active_overrides(self.site_id, ts)
+        except Exception:  # noqa: BLE001 - the store being down must not stop control
+            log.warning("overrides unavailable this tick (store error)")
+            return {}
+        self.metrics.active_overrides.set(len(ov))
+        return ov
+
+
+def stored_decision(d) -> StoredDecision:
+    return StoredDecision(d.source, bool(d.written), d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm,
+                          d.policy_version, d.fallback_reason, tuple(d.clamps or ()))
+
+
+class StoreResume:
+    def __init__(self, store: Store, site_id: int):
+        self.store, self.site_id = store, site_id
+
+    def last_tick(self) -> StoredTick | None:
+        last = self.store.last_tick(self.site_id)
+        if last is None:
+            return None
+        obs = {o.zone_id: StoredObservation(bool(o.valid), o.zone_air_temp_c, o.comfort_index, o.outdoor_air_temp_c,
+                                            o.outdoor_rh_pct, {f: getattr(o, f) for f in READING_FIELDS})
+               for o in self.store.observations_at(self.site_id, last.tick_time)}
+        decs = {d.zone_id: stored_decision(d) for d in self.store.decisions_at(self.site_id, last.tick_time)}
+        return StoredTick(last.tick_time, last.seq, obs, decs)
+
+    def decisions_by_tick(self) -> dict[datetime, dict[str, StoredDecision]]:
+        """Every stored decision of the site, by tick (the replay of a simulated run)."""
+        return {t: {d.zone_id: stored_decision(d) for d in self.store.decisions_at(self.site_id, t)}
+                for t in self.store.stored_tick_times(self.site_id)}

@@ -1,0 +1,173 @@
+"""The store's query functions for the operator API and the audit trail: every SELECT / INSERT /
+UPDATE the API needs, by name (the API shapes the rows; it writes no SQL)."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from types import SimpleNamespace
+from typing import Callable
+
+from sqlalchemy import bindparam, insert, select, update
+
+from service.store.db import Store
+from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override
+
+
+def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
+          now: datetime | None = None) -> None:
+    """One audit record, in the caller's transaction."""
+    session.add(AuditRecord(at=now or datetime.utcnow(), actor=actor, action=action, target=target,
+                            before=before, after=after))
+
+
+def record_audit(store: Store, actor: str, action: str, target: str, before: dict | None, after: dict | None,
+                 now: datetime | None = None) -> None:
+    """One audit record, in its own transaction."""
+    with store.sessions.begin() as s:
+        audit(s, actor, action, target, before, after, now)
+
+
+def rows_at_tick(store: Store, site_id: int, tick_time: datetime,
+                 zone_id: str | None = None) -> tuple[dict[str, Observation], dict[str, Decision]]:
+    """The observations and decisions of one tick, by zone (one zone when ``zone_id``)."""
+    q = select(Observation).where(Observation.site_id == site_id, Observation.tick_time == tick_time)
+    qd = select(Decision).where(Decision.site_id == site_id, Decision.tick_time == tick_time)
+    if zone_id is not None:
+        q = q.where(Observation.zone_id == zone_id)
+        qd = qd.where(Decision.zone_id == zone_id)
+    with store.sessions() as s:
+        return {o.zone_id: o for o in s.scalars(q)}, {d.zone_id: d for d in s.scalars(qd)}
+
+
+def zone_history(store: Store, site_id: int, zone_id: str, lo: datetime, until: datetime, *, after: bool,
+                 limit: int) -> list[tuple[Observation, Decision | None]]:
+    """A zone's observations with their decisions in [lo, until) (``after``: (lo, until)), oldest first."""
+    q = (select(Observation, Decision)
+         .outerjoin(Decision, (Decision.site_id == Observation.site_id) & (Decision.zone_id == Observation.zone_id)
+                    & (Decision.tick_time == Observation.tick_time))
+         .where(Observation.site_id == site_id, Observation.zone_id == zone_id, Observation.tick_time < until,
+                (Observation.tick_time > lo) if after else (Observation.tick_time >= lo))
+         .order_by(Observation.tick_time).limit(limit))
+    with store.sessions() as s:
+        return [tuple(r) for r in s.execute(q).all()]
+
+
+def decision_page(store: Store, site_id: int, *, zone_id: str | None, source: str | None, since: datetime | None,
+                  until: datetime | None, cursor: int | None, limit: int) -> list[Decision]:
+    """Decisions, newest first, below the id ``cursor``."""
+    q = select(Decision).where(Decision.site_id == site_id)
+    if zone_id is not None:
+        q = q.where(Decision.zone_id == zone_id)
+    if source is not None:
+        q = q.where(Decision.source == source)
+    if since is not None:
+        q = q.where(Decision.tick_time >= since)
+    if until is not None:
+        q = q.where(Decision.tick_time < until)
+    if cursor is not None:
+        q = q.where(Decision.id < cursor)
+    with store.sessions() as s:
+        return list(s.scalars(q.order_by(Decision.id.desc()).limit(limit)))
+
+
+def override_page(store: Store, site_id: int, *, zone_id: str | None, status: str | None, now: datetime | None,
+                  cursor: int | None, limit: int) -> list[Override]:
+    """Overrides, newest first, by status at ``now`` (active / scheduled / expired / cancelled)."""
+    q = select(Override).where(Override.site_id == site_id)
+    if zone_id is not None:
+        q = q.where(Override.zone_id == zone_id)
+    if status == "cancelled":
+        q = q.where(Override.cancelled_at.is_not(None))
+    elif status in ("active", "expired", "scheduled"):
+        q = q.where(Override.cancelled_at.is_(None))
+        if now is not None:
+            if status == "active":
+                q = q.where(Override.starts_at <= now, Override.expires_at > now)
+            elif status == "expired":
+                q = q.where(Override.expires_at <= now)
+            else:
+                q = q.where(Override.starts_at > now, Override.expires_at > now)
+        elif status != "active":
+            q = q.where(False)
+    if cursor is not None:
+        q = q.where(Override.id < cursor)
+    with store.sessions() as s:
+        return list(s.scalars(q.order_by(Override.id.desc()).limit(limit)))
+
+
+def get_override(store: Store, override_id: int) -> Override | None:
+    with store.sessions() as s:
+        return s.get(Override, override_id)
+
+
+def get_model(store: Store, model_id: int) -> ModelRecord | None:
+    with store.sessions() as s:
+        return s.get(ModelRecord, model_id)
+
+
+def audit_page(store: Store, *, action: str | None, actor: str | None, target: str | None, cursor: int | None,
+               limit: int) -> list[AuditRecord]:
+    q = select(AuditRecord)
+    if action is not None:
+        q = q.where(AuditRecord.action == action)
+    if actor is not None:
+        q = q.where(AuditRecord.actor == actor)
+    if target is not None:
+        q = q.where(AuditRecord.target == target)
+    if cursor is not None:
+        q = q.where(AuditRecord.id < cursor)
+    with store.sessions() as s:
+        return list(s.scalars(q.order_by(AuditRecord.id.desc()).limit(limit)))
+
+
+def control_modes(store: Store, site_id: int) -> dict[str, ControlMode]:
+    with store.sessions() as s:
+        return {r.scope: r for r in s.scalars(select(ControlMode).where(ControlMode.site_id == site_id))}
+
+
+_T = Override.__table__
+# Built once: a statement object memoizes its cache key, so the hot path skips SQL compilation.
+_SEL_OLDER = (select(_T).where(_T.c.site_id == bindparam("p_site"), _T.c.zone_id == bindparam("p_zone"),
+                               _T.c.cancelled_at.is_(None), _T.c.expires_at > bindparam("p_now"))
+              .order_by(_T.c.id))
+_INSERT = insert(_T).returning(_T.c.id)
+_SUPERSEDE = (update(_T).where(_T.c.id.in_(bindparam("p_ids", expanding=True)))
+              .values(cancelled_at=bindparam("p_cancelled")))
+_AUDIT = insert(AuditRecord.__table__)
+
+
+def insert_overrides(conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
+    """Insert overrides in order, each superseding the zone's older active ones, audited
+    (``view(row, now)``: the audit record's picture of an override)."""
+    out = []
+    audits = []
+    for values in items:
+        now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
+        older = conn.execute(_SEL_OLDER, {"p_site": values["site_id"], "p_zone": values["zone_id"], "p_now": now}).all()
+        row = SimpleNamespace(id=conn.execute(_INSERT, values).scalar_one(), **values)
+        if older:
+            conn.execute(_SUPERSEDE, {"p_ids": [o.id for o in older], "p_cancelled": now})
+            for o in older:
+                before = view(o, now)
+                after = {**before, "cancelled_at": now.isoformat(), "status": "cancelled", "superseded_by": row.id}
+                audits.append(dict(at=wall, actor=actor, action="override.supersede", target=f"override:{o.id}",
+                                   before=before, after=after))
+        audits.append(dict(at=wall, actor=actor, action="override.create", target=f"override:{row.id}",
+                           before=None, after=view(row, now)))
+        out.append((row, older))
+    conn.execute(_AUDIT, audits)
+    return out
+
+
+def cancel_override(store: Store, site_id: int, override_id: int, now: datetime, actor: str, wall: datetime,
+                    check: Callable[[Override | None], None], view: Callable) -> Override:
+    """Cancel one override of the site at ``now``, audited; ``check(row or None)`` raises to refuse
+    (inside the transaction: nothing changes then)."""
+    with store.sessions.begin() as s:
+        o = s.get(Override, override_id)
+        o = o if o is not None and o.site_id == site_id else None
+        check(o)
+        before = view(o, now)
+        o.cancelled_at = now
+        audit(s, actor, "override.cancel", f"override:{o.id}", before, view(o, now), wall)
+    return o
