@@ -1,17 +1,24 @@
-"""The one interface the control loop depends on.
+"""The one interface the control loop depends on, and what an adapter is built from.
 
 An adapter reads every configured zone, writes guarded setpoints and can hand
 control back to the BMS's own logic. The loop never imports a protocol library
 (bacpypes3, pyenergyplus): it only sees these dataclasses.
+
+An adapter is built from an :class:`AdapterSite`: the site file's ``[adapter]`` table
+(:class:`AdapterConfig`, owned here and composed into the site file by ``service.site``), the tick,
+the timezone and each zone's :class:`AdapterZone` (its id and its ``points`` table). Anything that
+can produce one (:class:`SupportsAdapterSite`, e.g. the service's ``SiteConfig``) may be passed to
+an adapter's constructor instead.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from datetime import datetime
-from typing import Any, Protocol, Sequence, TypeVar, runtime_checkable
+from typing import Any, Literal, Mapping, Protocol, Sequence, TypeVar, runtime_checkable
 
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 OptionsT = TypeVar("OptionsT", bound=BaseModel)
 
@@ -28,6 +35,57 @@ def parse_options(model: type[OptionsT], kind: str, options: dict[str, Any] | No
             got_s = "" if isinstance(got, dict) else f" (got {got!r})"
             lines.append(f"  adapter.options.{loc}: {e['msg']}{got_s}")
         raise ValueError("\n".join(lines)) from None
+
+
+class AdapterConfig(BaseModel):
+    """The site file's ``[adapter]`` table: which adapter, and its options (validated by the adapter)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    kind: Literal["energyplus", "bacnet"] = "energyplus"
+    options: dict[str, Any] = Field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class AdapterZone:
+    """One zone as an adapter sees it: its id and its point table (the keys depend on the adapter)."""
+
+    zone_id: str
+    points: Mapping[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class AdapterSite:
+    """Everything an adapter is built from (the adapter parts of a site file)."""
+
+    adapter: AdapterConfig
+    zones: tuple[AdapterZone, ...]
+    tick_minutes: float
+    timezone: str = "UTC"
+
+    @property
+    def zone_ids(self) -> tuple[str, ...]:
+        return tuple(z.zone_id for z in self.zones)
+
+    def with_options(self, options: Mapping[str, Any]) -> "AdapterSite":
+        """The same site with ``adapter.options`` replaced."""
+        return dataclasses.replace(self, adapter=AdapterConfig(kind=self.adapter.kind, options=dict(options)))
+
+
+@runtime_checkable
+class SupportsAdapterSite(Protocol):
+    """A site description that knows its adapter parts (the service's ``SiteConfig``)."""
+
+    def adapter_site(self) -> AdapterSite: ...
+
+
+def as_adapter_site(site: AdapterSite | SupportsAdapterSite) -> AdapterSite:
+    """``site`` itself, or the adapter parts of a richer site description."""
+    if isinstance(site, AdapterSite):
+        return site
+    if isinstance(site, SupportsAdapterSite):
+        return site.adapter_site()
+    raise TypeError(f"an adapter is built from an AdapterSite (or a site with adapter_site()), not {type(site).__name__}")
 
 
 class AdapterError(RuntimeError):

@@ -1,34 +1,46 @@
-"""Build the adapter a site file names. Protocol libraries are imported only here, lazily."""
+"""Build the adapter a site names. Protocol libraries are imported only here, lazily."""
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Protocol, TypeVar
 
-from adapters.base import BMSAdapter
-from service.site import AdapterConfig, SiteConfig
+from adapters.base import AdapterConfig, AdapterSite, BMSAdapter, SupportsAdapterSite, as_adapter_site
 
 
-def with_adapter_options(site: SiteConfig, **options: Any) -> SiteConfig:
+class _HasAdapter(Protocol):
+    """A pydantic site description holding an ``[adapter]`` table (the service's ``SiteConfig``)."""
+
+    adapter: AdapterConfig
+
+    def model_copy(self, *, update: dict[str, Any] | None = None, deep: bool = False) -> Any: ...
+
+
+SiteT = TypeVar("SiteT", bound=_HasAdapter)
+
+
+def with_adapter_options(site: SiteT, **options: Any) -> SiteT:
     """A copy of the site with some adapter options replaced (``None`` values are ignored)."""
     merged = {**site.adapter.options, **{k: v for k, v in options.items() if v is not None}}
     return site.model_copy(update={"adapter": AdapterConfig(kind=site.adapter.kind, options=merged)})
 
 
-def make_adapter(site: SiteConfig) -> BMSAdapter:
-    options = dict(site.adapter.options)
+def make_adapter(site: AdapterSite | SupportsAdapterSite) -> BMSAdapter:
+    """The adapter of ``site.adapter.kind``, wrapped in fault injection when its options ask for it."""
+    spec = as_adapter_site(site)
+    options = dict(spec.adapter.options)
     faults = options.pop("fault_injection", None)
     if faults is not None:  # chaos drills only: wrap the real adapter
         from adapters.faults import FaultInjectingAdapter, FaultInjection
 
-        inner = make_adapter(site.model_copy(update={"adapter": AdapterConfig(kind=site.adapter.kind, options=options)}))
+        inner = make_adapter(spec.with_options(options))
         return FaultInjectingAdapter(inner, FaultInjection.model_validate(faults))
-    kind = site.adapter.kind
+    kind = spec.adapter.kind
     if kind == "energyplus":
         from adapters.energyplus import EnergyPlusBuilding
 
-        return EnergyPlusBuilding(site)
+        return EnergyPlusBuilding(spec)
     if kind == "bacnet":
         from adapters.bacnet import BACnetAdapter
 
-        return BACnetAdapter(site)
+        return BACnetAdapter(spec)
     raise ValueError(f"unknown adapter kind {kind!r}")

@@ -2,7 +2,7 @@
 
 A server process (``--serve``) holds N analog inputs and N commandable analog values; this
 process is the client, on its own port (one port per process). Measured with the adapter's own
-request helpers (adapters.bacnet_client) and its batching:
+request helpers (adapters.bacnet.client) and its batching:
 
 * ``read_rpm``: N present values in ReadPropertyMultiple requests of 40 objects, concurrently;
 * ``read_rp``: N present values, one ReadProperty each, 8 in flight (the fallback);
@@ -69,7 +69,7 @@ def _free_udp_pair() -> int:
 
 
 def bench(n_points: list[int], repeat: int) -> dict:
-    from adapters.bacnet_client import BACnetClient, ObjRef
+    from adapters.bacnet.client import BACnetClient, ObjRef
 
     top = max(n_points)
     port = _free_udp_pair()

@@ -78,7 +78,7 @@ def _guess(name: str) -> tuple[str, str]:
 
 
 def _discover(address: str, local: str, timeout: float) -> list[dict[str, Any]]:
-    from adapters.bacnet_client import BACnetClient, ObjRef
+    from adapters.bacnet.client import BACnetClient, ObjRef
 
     host, _, lport = local.rpartition(":")
     client = BACnetClient(host or "0.0.0.0", int(lport or 47809), 4194300, "regula-discover")

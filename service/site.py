@@ -11,6 +11,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+# The [adapter] table and what an adapter is built from belong to the adapters; the site file
+# composes them (the options themselves are validated by the adapter when it is built).
+from adapters.base import AdapterConfig, AdapterSite, AdapterZone
+
 # 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
 SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
 
@@ -110,11 +114,6 @@ class SiteSection(_Strict):
         return v
 
 
-class AdapterConfig(_Strict):
-    kind: Literal["energyplus", "bacnet"] = "energyplus"
-    options: dict[str, Any] = Field(default_factory=dict)
-
-
 class SiteConfig(_Strict):
     site: SiteSection
     adapter: AdapterConfig = AdapterConfig()
@@ -140,6 +139,11 @@ class SiteConfig(_Strict):
     @property
     def zone_ids(self) -> tuple[str, ...]:
         return tuple(z.id for z in self.zones)
+
+    def adapter_site(self) -> AdapterSite:
+        """The parts of this site its adapter is built from (:func:`adapters.factory.make_adapter`)."""
+        return AdapterSite(adapter=self.adapter, zones=tuple(AdapterZone(z.id, z.points) for z in self.zones),
+                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone)
 
 
 def _format_errors(path: Path, err: ValidationError) -> str:

@@ -23,7 +23,7 @@ from pathlib import Path
 import pytest
 import tomli_w
 
-from adapters.bacnet_client import BACnetClient, priority_slots
+from adapters.bacnet.client import BACnetClient, priority_slots
 from service.bms_sim import bacnet_site
 from service.site import load_site
 from tests.conftest import EXAMPLE_SITE, REPO

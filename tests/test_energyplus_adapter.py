@@ -191,7 +191,7 @@ def test_a_failing_simulation_is_an_adapter_error(tmp_path, monkeypatch):
 def test_example_site_writer_round_trips():
     import tomllib
 
-    from adapters.energyplus_site import medium_office_zone_id, to_toml
+    from adapters.energyplus import medium_office_zone_id, to_toml
 
     assert medium_office_zone_id("Core_bottom") == ("core_bot", 1)
     assert medium_office_zone_id("Perimeter_top_ZN_4") == ("perim_top_4", 3)

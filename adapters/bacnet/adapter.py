@@ -2,7 +2,7 @@
 
 ``BACnetAdapter(site)`` validates ``[adapter.options]`` (:class:`BACnetOptions`) and the point map
 (each zone's ``points`` table and/or a CSV ``point_list``), then starts one bacpypes3 Application on
-its own event loop in a daemon thread (:class:`adapters.bacnet_client.BACnetClient`).
+its own event loop in a daemon thread (:class:`adapters.bacnet.client.BACnetClient`).
 
 Point map. Per zone, in the site file::
 
@@ -97,389 +97,23 @@ timestamp is the site-local wall clock.
 from __future__ import annotations
 
 import asyncio
-import csv
 import logging
 import math
 import threading
 import time
 from dataclasses import dataclass, field
 from datetime import datetime
-from pathlib import Path
 from typing import Any, Sequence
 from zoneinfo import ZoneInfo
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from adapters.bacnet.client import BACnetClient, ObjRef, Result, priority_slots
+from adapters.bacnet.options import READ_POINTS, SITE_POINTS, WRITE_POINTS, BACnetOptions, PointSpec
+from adapters.bacnet.points import load_point_map
+from adapters.base import (AdapterError, AdapterSite, SimulationFinished, SiteReading, SupportsAdapterSite,
+                           WriteResult, ZoneCommand, ZoneReading, as_adapter_site)
 
-from adapters.base import (AdapterError, SimulationFinished, SiteReading, WriteResult, ZoneCommand, ZoneReading,
-                           parse_options)
-from adapters.bacnet_client import BACnetClient, ObjRef, Result, parse_object_id, priority_slots
-
-log = logging.getLogger(__name__)
-
-__all__ = ["BACnetAdapter", "BACnetOptions", "PointSpec", "DeviceOptions", "load_point_map", "PointMap",
-           "READ_POINTS", "WRITE_POINTS", "SITE_POINTS", "UNITS"]
-
-# Reading point name -> ZoneReading field (same names).
-READ_POINTS = (
-    "zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
-    "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm", "reheat_power_w",
-)
-# Writable point -> (ZoneCommand attribute, read-back field).
-WRITE_POINTS = {
-    "heating_setpoint": ("heating_setpoint_c", "heating_setpoint_c"),
-    "cooling_setpoint": ("cooling_setpoint_c", "cooling_setpoint_c"),
-    "supply_airflow_setpoint": ("supply_airflow_setpoint_cfm", "supply_airflow_setpoint_cfm"),
-}
-SITE_POINTS = ("outdoor_air_temp_c", "outdoor_rh_pct", "hvac_electricity_kwh", "hvac_gas_kwh")
-_DEVICE_KEYS = ("device", "device_address", "device_instance")
-
-# units -> (quantity, to_regula(x), from_regula(y))
-UNITS: dict[str, tuple[str, Any, Any]] = {
-    "degC": ("temperature", lambda x: x, lambda y: y),
-    "degF": ("temperature", lambda x: (x - 32.0) * 5.0 / 9.0, lambda y: y * 9.0 / 5.0 + 32.0),
-    "cfm": ("airflow", lambda x: x, lambda y: y),
-    "L/s": ("airflow", lambda x: x * 2.118880003, lambda y: y / 2.118880003),
-    "m3/s": ("airflow", lambda x: x * 2118.880003, lambda y: y / 2118.880003),
-    "m3/h": ("airflow", lambda x: x * 2118.880003 / 3600.0, lambda y: y * 3600.0 / 2118.880003),
-    "W": ("power", lambda x: x, lambda y: y),
-    "kW": ("power", lambda x: x * 1000.0, lambda y: y / 1000.0),
-    "kWh": ("energy", lambda x: x, lambda y: y),
-    "Wh": ("energy", lambda x: x / 1000.0, lambda y: y * 1000.0),
-    "MWh": ("energy", lambda x: x * 1000.0, lambda y: y / 1000.0),
-    "J": ("energy", lambda x: x / 3.6e6, lambda y: y * 3.6e6),
-    "MJ": ("energy", lambda x: x / 3.6, lambda y: y * 3.6),
-    "%": ("humidity", lambda x: x, lambda y: y),
-    "fraction": ("humidity", lambda x: x * 100.0, lambda y: y / 100.0),
-    "people": ("count", lambda x: x, lambda y: y),
-}
-_QUANTITY = {
-    "zone_air_temp_c": "temperature", "supply_air_temp_c": "temperature", "heating_setpoint_c": "temperature",
-    "cooling_setpoint_c": "temperature", "heating_setpoint": "temperature", "cooling_setpoint": "temperature",
-    "outdoor_air_temp_c": "temperature", "zone_rh_pct": "humidity", "outdoor_rh_pct": "humidity",
-    "supply_airflow_cfm": "airflow", "supply_airflow_setpoint_cfm": "airflow", "supply_airflow_setpoint": "airflow",
-    "occupancy_people": "count", "reheat_power_w": "power", "hvac_electricity_kwh": "energy",
-    "hvac_gas_kwh": "energy",
-}
-
-
-# --------------------------------------------------------------------------------------------
-# Options
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-def _check_address(v: str) -> str:
-    host, sep, port = v.rpartition(":")
-    if not sep or not host:
-        raise ValueError(f"device address {v!r}: expected HOST:PORT such as '10.0.0.5:47808'")
-    try:
-        p = int(port)
-    except ValueError:
-        raise ValueError(f"device address {v!r}: port {port!r} is not an integer") from None
-    if not 1 <= p <= 65535:
-        raise ValueError(f"device address {v!r}: port {p} outside 1..65535")
-    return v
-
-
-class DeviceOptions(_Strict):
-    """One BACnet device: where it is and how patiently to talk to it."""
-
-    address: str
-    instance: int | None = Field(default=None, ge=0, le=4194302)
-    timeout_s: float | None = Field(default=None, gt=0, le=30)
-    retries: int | None = Field(default=None, ge=0, le=5)
-    # False: never try ReadPropertyMultiple on this device (it is also learnt from a reject).
-    use_rpm: bool = True
-
-    @field_validator("address")
-    @classmethod
-    def _addr(cls, v: str) -> str:
-        return _check_address(v)
-
-
-class PointSpec(_Strict):
-    object: str
-    units: str | None = None
-    scale: float = 1.0
-    offset: float = 0.0
-    # Device name (options.devices) or address; default: the zone's device.
-    device: str | None = None
-    # Energy meters only: a cumulative total (the reading is the difference since the last read).
-    cumulative: bool = True
-
-    @model_validator(mode="before")
-    @classmethod
-    def _coerce(cls, v: Any) -> Any:
-        if isinstance(v, str):
-            return {"object": v}
-        if isinstance(v, dict) and "object" not in v and "object_type" in v:
-            v = dict(v)
-            v["object"] = f"{v.pop('object_type')},{v.pop('object_instance', '')}"
-        return v
-
-    @field_validator("object")
-    @classmethod
-    def _obj(cls, v: str) -> str:
-        return str(parse_object_id(v))
-
-    @field_validator("units")
-    @classmethod
-    def _units(cls, v: str | None) -> str | None:
-        if v is not None and v not in UNITS:
-            raise ValueError(f"unknown units {v!r}; one of {', '.join(UNITS)}")
-        return v
-
-    @field_validator("scale")
-    @classmethod
-    def _scale(cls, v: float) -> float:
-        if v == 0 or not math.isfinite(v):
-            raise ValueError("scale must be finite and non-zero")
-        return v
-
-    @property
-    def ref(self) -> ObjRef:
-        return parse_object_id(self.object)
-
-    def to_regula(self, raw: float) -> float:
-        x = raw * self.scale + self.offset
-        return UNITS[self.units][1](x) if self.units else x
-
-    def from_regula(self, value: float) -> float:
-        y = UNITS[self.units][2](value) if self.units else value
-        return (y - self.offset) / self.scale
-
-
-class BACnetOptions(_Strict):
-    """``[adapter.options]`` of a site whose adapter kind is ``bacnet``."""
-
-    # Our own BACnet/IP endpoint (one port per process) and device object.
-    local_address: str = "0.0.0.0"
-    local_port: int = Field(default=47808, ge=1, le=65535)
-    device_instance: int = Field(default=599, ge=0, le=4194302)
-    device_name: str = Field(default="regula", min_length=1, max_length=64)
-    # Our command priority: 9..16 (1-8 belong to life safety, equipment and operators).
-    priority: int = Field(default=13, ge=9, le=16)
-    write_deadband_c: float = Field(default=0.05, ge=0, le=2)
-    write_deadband_cfm: float = Field(default=5.0, ge=0, le=10_000)
-    # Defaults for every device (per device in [adapter.options.devices.NAME]).
-    timeout_s: float = Field(default=2.0, gt=0, le=30)
-    retries: int = Field(default=1, ge=0, le=5)
-    rpm_max_objects: int = Field(default=40, ge=1, le=500)
-    devices: dict[str, DeviceOptions] = Field(default_factory=dict)
-    site_points: dict[str, PointSpec] = Field(default_factory=dict)
-    # Default device for site / heartbeat / clock points (name or address); default: the only device.
-    site_device: str | None = None
-    point_list: str | None = None
-    heartbeat_point: PointSpec | None = None
-    heartbeat_interval_s: float = Field(default=15.0, ge=0.5, le=600)
-    clock_point: PointSpec | None = None
-    clock_wait_s: float = Field(default=0.0, ge=0, le=3600)
-    finished_point: PointSpec | None = None
-    # A simulator in lockstep: written (a counter, at our priority) when a reading has been consumed.
-    tick_ack_point: PointSpec | None = None
-
-    @field_validator("site_points")
-    @classmethod
-    def _site_points(cls, v: dict[str, PointSpec]) -> dict[str, PointSpec]:
-        unknown = sorted(set(v) - set(SITE_POINTS))
-        if unknown:
-            raise ValueError(f"unknown site point(s) {unknown}; allowed: {', '.join(SITE_POINTS)}")
-        return v
-
-    @classmethod
-    def parse(cls, options: dict[str, Any] | None) -> "BACnetOptions":
-        return parse_options(cls, "bacnet", options)
-
-
-# --------------------------------------------------------------------------------------------
-# The point map
-
-
-@dataclass(frozen=True)
-class Device:
-    key: str  # name or address
-    address: str
-    instance: int | None
-    timeout_s: float
-    retries: int
-    use_rpm: bool
-
-
-@dataclass
-class PointMap:
-    devices: dict[str, Device]
-    # zone id -> point name -> (device key, PointSpec)
-    zones: dict[str, dict[str, tuple[str, PointSpec]]]
-    site: dict[str, tuple[str, PointSpec]]
-    heartbeat: tuple[str, PointSpec] | None = None
-    clock: tuple[str, PointSpec] | None = None
-    finished: tuple[str, PointSpec] | None = None
-    tick_ack: tuple[str, PointSpec] | None = None
-
-
-def _resolve_csv(path: str) -> Path:
-    p = Path(path).expanduser()
-    if p.is_file():
-        return p
-    q = Path(__file__).resolve().parent.parent / "sites" / path
-    if q.is_file():
-        return q
-    raise ValueError(f"adapter.options.point_list: {path!r} is not a file (looked in the working directory and sites/)")
-
-
-def read_point_csv(path: str | Path) -> list[dict[str, str]]:
-    p = _resolve_csv(str(path))
-    required = {"zone_id", "point", "device_address", "object_type", "object_instance"}
-    with p.open(newline="", encoding="utf-8-sig") as fh:
-        rows = list(csv.DictReader(fh))
-        header = set(rows[0].keys()) if rows else set()
-    if not rows:
-        raise ValueError(f"{p}: the point list is empty")
-    missing = required - header
-    if missing:
-        raise ValueError(f"{p}: missing column(s) {sorted(missing)}; header is {sorted(header)}")
-    return [{k.strip(): (v or "").strip() for k, v in r.items() if k} for r in rows]
-
-
-def load_point_map(site: Any, opts: BACnetOptions) -> PointMap:
-    """Validate every zone's points (+ the CSV point list) into a :class:`PointMap` (ValueError)."""
-    errors: list[str] = []
-    devices: dict[str, Device] = {}
-
-    def dev_from_opts(name: str, d: DeviceOptions) -> Device:
-        return Device(name, d.address, d.instance, d.timeout_s or opts.timeout_s,
-                      opts.retries if d.retries is None else d.retries, d.use_rpm)
-
-    for name, d in opts.devices.items():
-        devices[name] = dev_from_opts(name, d)
-    by_addr = {d.address: k for k, d in devices.items()}
-
-    def device_key(ref: str | None, instance: Any = None, where: str = "") -> str | None:
-        if ref is None:
-            return None
-        if ref in devices:
-            return ref
-        if ref in by_addr:
-            return by_addr[ref]
-        try:
-            _check_address(ref)
-        except ValueError as exc:
-            errors.append(f"{where}: {exc} (nor a device name in adapter.options.devices: {sorted(opts.devices)})")
-            return None
-        inst = None
-        if instance not in (None, ""):
-            try:
-                inst = int(instance)
-            except (TypeError, ValueError):
-                errors.append(f"{where}: device_instance {instance!r} is not an integer")
-        devices[ref] = Device(ref, ref, inst, opts.timeout_s, opts.retries, True)
-        by_addr[ref] = ref
-        return ref
-
-    zone_ids = [z.id for z in site.zones]
-    zones: dict[str, dict[str, tuple[str, PointSpec]]] = {z: {} for z in zone_ids}
-    site_pts: dict[str, tuple[str, PointSpec]] = {}
-    allowed = set(READ_POINTS) | set(WRITE_POINTS)
-
-    def add(target: dict, zid: str, name: str, dkey: str | None, raw: Any, where: str) -> None:
-        if name in target:
-            errors.append(f"{where}: point {name!r} of {zid!r} is defined twice")
-            return
-        try:
-            spec = PointSpec.model_validate(raw)
-        except ValidationError as err:
-            errors.extend(f"{where}.{name}: {e['msg']}" for e in err.errors())
-            return
-        if spec.device is not None:
-            dkey = device_key(spec.device, None, f"{where}.{name}.device")
-        if dkey is None:
-            errors.append(f"{where}.{name}: no device (set device / device_address for the zone or the point)")
-            return
-        if spec.units and UNITS[spec.units][0] != _QUANTITY.get(name, UNITS[spec.units][0]):
-            errors.append(f"{where}.{name}: units {spec.units!r} are not a {_QUANTITY[name]}")
-            return
-        target[name] = (dkey, spec)
-
-    for z in site.zones:
-        pts = dict(z.points)
-        where = f"zones.{z.id}.points"
-        zdev = device_key(pts.get("device") or pts.get("device_address"), pts.get("device_instance"), where)
-        for name, raw in pts.items():
-            if name in _DEVICE_KEYS:
-                continue
-            if name not in allowed:
-                errors.append(f"{where}: unknown point {name!r}; allowed: {', '.join(sorted(allowed))}")
-                continue
-            add(zones[z.id], z.id, name, zdev, raw, where)
-
-    if opts.point_list:
-        try:
-            rows = read_point_csv(opts.point_list)
-        except ValueError as exc:
-            errors.append(str(exc))
-            rows = []
-        for i, r in enumerate(rows, start=2):
-            where = f"{opts.point_list}:{i}"
-            zid, name = r["zone_id"], r["point"]
-            dkey = device_key(r["device_address"], r.get("device_instance"), where)
-            raw: dict[str, Any] = {"object": f"{r['object_type']},{r['object_instance']}"}
-            for k in ("units",):
-                if r.get(k):
-                    raw[k] = r[k]
-            for k in ("scale", "offset"):
-                if r.get(k):
-                    try:
-                        raw[k] = float(r[k])
-                    except ValueError:
-                        errors.append(f"{where}: {k} {r[k]!r} is not a number")
-            if zid.lower() in ("site", "_site", ""):
-                if name not in SITE_POINTS:
-                    errors.append(f"{where}: unknown site point {name!r}; allowed: {', '.join(SITE_POINTS)}")
-                    continue
-                add(site_pts, "site", name, dkey, raw, where)
-            elif zid not in zones:
-                errors.append(f"{where}: zone {zid!r} is not in the site file")
-            elif name not in allowed:
-                errors.append(f"{where}: unknown point {name!r}; allowed: {', '.join(sorted(allowed))}")
-            else:
-                add(zones[zid], zid, name, dkey, raw, where)
-
-    if opts.site_device is not None:
-        default_dev = device_key(opts.site_device, None, "adapter.options.site_device")
-    elif len(devices) == 1:
-        default_dev = next(iter(devices))
-    else:
-        default_dev = None
-    for name, spec in opts.site_points.items():
-        add(site_pts, "site", name, default_dev, spec.model_dump(), "adapter.options.site_points")
-
-    def single(spec: PointSpec | None, what: str) -> tuple[str, PointSpec] | None:
-        if spec is None:
-            return None
-        dkey = device_key(spec.device, None, f"adapter.options.{what}.device") if spec.device else default_dev
-        if dkey is None:
-            errors.append(f"adapter.options.{what}: no device (set its device, or adapter.options.site_device)")
-            return None
-        return dkey, spec
-
-    hb = single(opts.heartbeat_point, "heartbeat_point")
-    clock = single(opts.clock_point, "clock_point")
-    fin = single(opts.finished_point, "finished_point")
-    ack = single(opts.tick_ack_point, "tick_ack_point")
-
-    for zid, pts in zones.items():
-        if "zone_air_temp_c" not in pts:
-            errors.append(f"zones.{zid}.points: no zone_air_temp_c point (every zone needs at least its temperature)")
-    if errors:
-        head = f"BACnet point map: {len(errors)} error(s)"
-        raise ValueError("\n".join([head, *("  " + e for e in errors[:50])]))
-    return PointMap(devices, zones, site_pts, hb, clock, fin, ack)
-
-
-# --------------------------------------------------------------------------------------------
-# The adapter
+# The package's logger name, as before the split into modules (log configuration refers to it).
+log = logging.getLogger("adapters.bacnet")
 
 
 @dataclass
@@ -498,14 +132,15 @@ class _Stats:
 class BACnetAdapter:
     """A BMS over BACnet/IP. See the module docstring for the point map and the discipline."""
 
-    def __init__(self, site: Any, *, client: BACnetClient | None = None) -> None:
+    def __init__(self, site: AdapterSite | SupportsAdapterSite, *, client: BACnetClient | None = None) -> None:
+        site = as_adapter_site(site)
         if site.adapter.kind != "bacnet":
             raise ValueError(f"site adapter kind is {site.adapter.kind!r}, not 'bacnet'")
-        self.site = site
+        self.site: AdapterSite = site
         self.options = opts = BACnetOptions.parse(site.adapter.options)
         self.points = load_point_map(site, opts)
-        self.zone_ids = tuple(z.id for z in site.zones)
-        self._tz = ZoneInfo(site.site.timezone)
+        self.zone_ids = site.zone_ids
+        self._tz = ZoneInfo(site.timezone)
         self.priority = opts.priority
         self.stats = _Stats()
         self._lock = threading.RLock()
