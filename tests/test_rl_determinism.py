@@ -29,7 +29,7 @@ def _weights(algo: str, seed: int, steps: int = 12) -> dict:
     agent, buf, _ = build(algo, load_dataset(_data()), seed, hp)
     for _ in range(steps):
         agent.update(buf.sample(agent.cfg.batch_size))
-    return {f"{k}.{n}": t.clone() for k, sd in agent.state_dict().items() for n, t in sd.items()}
+    return {f"{k}.{n}": t.clone() for k, sd in agent.module_states().items() for n, t in sd.items()}
 
 
 @pytest.mark.parametrize("algo", ["bcq", "bcm", "td3bc", "rubicon", "bc"])

@@ -1,7 +1,12 @@
-"""Offline-RL policies for Regula: BCQ, BCM, TD3+BC, RUBICON and VAE behaviour cloning.
+"""Offline-RL policies for Regula: BCQ, BCM, TD3+BC, RUBICON, WISMAQ and VAE behaviour cloning.
 
-Single-file algorithms (``bcq.py``, ``bcm.py``, ``td3bc.py``, ``rubicon.py``, ``bc.py``) on shared
-pieces (``common.py``); ``train.train`` writes a policy bundle, ``bundle.load_bundle`` reads one.
+Single-file algorithms (``bcq.py``, ``bcm.py``, ``td3bc.py``, ``rubicon.py``, ``bc.py``,
+``wismaq.py``) on shared pieces (``common.py``: networks, data, replay; ``algorithm.py``: the
+:class:`~policies.rl.algorithm.Algorithm` protocol every one satisfies and the state code they
+share), registered by name in ``registry.py``; a variant overrides one loss (BCM the critic target
+of BCQ, RUBICON the actor loss of TD3+BC). ``train.train`` writes a policy bundle,
+``bundle.load_bundle`` reads one; ``fqe.py`` evaluates a policy offline. These modules import
+torch, numpy and ``policies`` (features, RBC) only - never ``service`` or ``adapters``.
 
 This package file imports nothing eagerly, so ``from policies.rl.bundle import load_bundle`` (the
 serving path) never loads the training code; the names below resolve lazily.
@@ -14,7 +19,8 @@ from typing import Any
 
 _LAZY = {
     "train": ("policies.rl.train", "train"),
-    "ALGORITHMS": ("policies.rl.train", "ALGORITHMS"),
+    "ALGORITHMS": ("policies.rl.registry", "ALGORITHMS"),
+    "Algorithm": ("policies.rl.algorithm", "Algorithm"),
     "load_dataset": ("policies.rl.common", "load_dataset"),
     "DatasetError": ("policies.rl.common", "DatasetError"),
     "load_bundle": ("policies.rl.bundle", "load_bundle"),

@@ -11,6 +11,7 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn as nn
 
+from policies.rl.algorithm import AgentState, optimize
 from policies.rl.common import VAE, MeanLatentDecoder, VAEScore, make_adam
 
 
@@ -27,7 +28,7 @@ class BCConfig:
         return asdict(self)
 
 
-class BC:
+class BC(AgentState):
     name = "bc"
     Config = BCConfig
 
@@ -40,22 +41,20 @@ class BC:
     def modules(self) -> dict[str, nn.Module]:
         return {"vae": self.vae}
 
-    def state_dict(self) -> dict:
-        return {"vae": self.vae.state_dict()}
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"opt": self.opt}
 
     def update(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         s, a = batch["obs"], batch["act"]
         if noise is None:
             noise = torch.randn(s.shape[0], self.vae.latent_dim, generator=self.g)
         loss = self.vae.loss(s, a, noise, self.cfg.kl_weight)  # L_recon + lambda L_KL
-        self.opt.zero_grad(set_to_none=True)
-        loss.backward()
-        self.opt.step()
+        optimize(self.opt, loss)
         self.step += 1
         return {"vae_loss": loss.detach()}
 
-    def export_policy(self) -> nn.Module:
-        return MeanLatentDecoder(self.vae)
+    def export_policy(self, generator: torch.Generator | None = None) -> nn.Module:
+        return MeanLatentDecoder(self.vae)  # deterministic: no draws to fix
 
     def export_scorer(self) -> nn.Module:
         return VAEScore(self.vae)

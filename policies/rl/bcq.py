@@ -15,6 +15,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from policies.rl.algorithm import AgentState, optimize, with_target
 from policies.rl.common import MLP, VAE, EnsembleMLP, VAEScore, make_adam, soft_update
 
 
@@ -62,7 +63,7 @@ class Perturbation(nn.Module):
         return (a + self.phi * self.net(torch.cat([s, a], -1))).clamp(-1.0, 1.0)
 
 
-class BCQ:
+class BCQ(AgentState):
     name = "bcq"
     Config = BCQConfig
 
@@ -71,14 +72,9 @@ class BCQ:
         self.state_dim, self.action_dim = state_dim, action_dim
         latent = cfg.latent_mult * action_dim
         self.vae = VAE(state_dim, action_dim, latent, cfg.vae_hidden, cfg.latent_clip)
-        self.actor = Perturbation(state_dim, action_dim, cfg.hidden, cfg.phi)
-        self.actor_target = Perturbation(state_dim, action_dim, cfg.hidden, cfg.phi)
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.critic = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)  # Q_theta1, Q_theta2 fused
-        self.critic_target = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
-            p.requires_grad_(False)
+        self.actor, self.actor_target = with_target(lambda: Perturbation(state_dim, action_dim, cfg.hidden, cfg.phi))
+        # Q_theta1, Q_theta2 fused
+        self.critic, self.critic_target = with_target(lambda: EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2))
         self.vae_opt = make_adam(self.vae.parameters(), cfg.vae_lr)
         self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
@@ -89,8 +85,8 @@ class BCQ:
         return {"vae": self.vae, "actor": self.actor, "actor_target": self.actor_target,
                 "critic": self.critic, "critic_target": self.critic_target}
 
-    def state_dict(self) -> dict:
-        return {k: m.state_dict() for k, m in self.modules().items()}
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"vae_opt": self.vae_opt, "actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
 
     # -- noise drawn up front so a test can fix it
     def draw_noise(self, batch_size: int) -> dict[str, torch.Tensor]:
@@ -134,26 +130,20 @@ class BCQ:
         # 1) generative model G_omega: L_VAE = L_recon + lambda_KL L_KL
         with self._train_precision():
             vae_loss = self.vae.loss(s, a, noise["eps"], cfg.kl_weight).float()
-        self.vae_opt.zero_grad(set_to_none=True)
-        vae_loss.backward()
-        self.vae_opt.step()
+        optimize(self.vae_opt, vae_loss)
         # 2) critics: both regress on the target y of eq. 2.2 (eq. 2.3 for BCM)
         y = self.compute_target(batch, noise)
         with self._train_precision():
             q = self.critic(torch.cat([s, a], -1)).float()  # (2, B, 1)
         critic_loss = F.mse_loss(q, y.unsqueeze(0).expand_as(q), reduction="none").mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        optimize(self.critic_opt, critic_loss)
         # 3) perturbation model: phi <- argmax_phi sum Q_theta1(s, a + xi_phi(s, a, Phi)), a ~ G(s)
         with self._train_precision():
             with torch.no_grad():
                 sampled = self.vae.decode(s, noise["z_cur"])
             perturbed = self.actor(s, sampled)
             actor_loss = -self.critic.member(torch.cat([s, perturbed], -1), 0, detach=True).float().mean()
-        self.actor_opt.zero_grad(set_to_none=True)
-        actor_loss.backward()
-        self.actor_opt.step()
+        optimize(self.actor_opt, actor_loss)
         # 4) target networks: theta' <- tau theta + (1 - tau) theta'
         soft_update(self.critic_target, self.critic, cfg.tau)
         soft_update(self.actor_target, self.actor, cfg.tau)

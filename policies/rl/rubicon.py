@@ -33,6 +33,7 @@ class RUBICONConfig(TD3BCConfig):
 class RUBICON(TD3BC):
     name = "rubicon"
     Config = RUBICONConfig
+    needs_rbc = True  # eq. 4.4 needs pi_rbc(s) in every batch
     actor_keys = ("actor_loss", "bc_lambda", "rbc_chosen", "q_buffer", "q_rbc")
 
     def actor_loss(self, batch: dict[str, torch.Tensor]):

@@ -8,11 +8,13 @@ with lambda = alpha / mean|Q| (eq. 4.1, 4.2). States are normalized by the repla
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Any, Mapping
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from policies.rl.algorithm import AgentState, optimize, with_target
 from policies.rl.common import MLP, EnsembleMLP, make_adam, soft_update
 
 
@@ -41,7 +43,7 @@ class TD3BCConfig:
         return asdict(self)
 
 
-class TD3BC:
+class TD3BC(AgentState):
     name = "td3bc"
     Config = TD3BCConfig
     actor_keys: tuple[str, ...] = ("actor_loss", "bc_lambda")
@@ -49,14 +51,9 @@ class TD3BC:
     def __init__(self, state_dim: int, action_dim: int, cfg: TD3BCConfig, generator: torch.Generator):
         self.cfg, self.g = cfg, generator
         self.state_dim, self.action_dim = state_dim, action_dim
-        self.actor = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
-        self.actor_target = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
-        self.actor_target.load_state_dict(self.actor.state_dict())
-        self.critic = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)  # Q_theta1, Q_theta2 fused
-        self.critic_target = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
-            p.requires_grad_(False)
+        self.actor, self.actor_target = with_target(lambda: MLP(state_dim, action_dim, cfg.hidden, out_act="tanh"))
+        # Q_theta1, Q_theta2 fused
+        self.critic, self.critic_target = with_target(lambda: EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=2))
         self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
         self.step = 0
@@ -67,8 +64,16 @@ class TD3BC:
         return {"actor": self.actor, "actor_target": self.actor_target,
                 "critic": self.critic, "critic_target": self.critic_target}
 
-    def state_dict(self) -> dict:
-        return {k: m.state_dict() for k, m in self.modules().items()}
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
+
+    def counters(self) -> dict[str, Any]:
+        # the delayed actor's last metrics: an update between two actor steps reports them again
+        return {**super().counters(), "last_actor": dict(self._last_actor)}
+
+    def load_counters(self, counters: Mapping[str, Any]) -> None:
+        super().load_counters(counters)
+        self._last_actor = dict(counters["last_actor"])
 
     def _autocast(self, enabled: bool):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
@@ -103,24 +108,20 @@ class TD3BC:
         with self._autocast(c.precision == "bf16"):
             q = self.critic(torch.cat([s, a], -1)).float()  # (2, B, 1)
         critic_loss = F.mse_loss(q, y.unsqueeze(0).expand_as(q), reduction="none").mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        optimize(self.critic_opt, critic_loss)
         # delayed policy update (every d steps) and target networks
         if self.step % c.policy_freq == 0:
             with self._autocast(c.precision == "bf16"):
                 loss, info = self.actor_loss(batch)
             loss = loss.float()
-            self.actor_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.actor_opt.step()
+            optimize(self.actor_opt, loss)
             soft_update(self.critic_target, self.critic, c.tau)
             soft_update(self.actor_target, self.actor, c.tau)
             self._last_actor = {"actor_loss": loss.detach(), **info}
         return {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean(), **self._last_actor}
 
-    def export_policy(self) -> nn.Module:
-        return self.actor
+    def export_policy(self, generator: torch.Generator | None = None) -> nn.Module:
+        return self.actor  # deterministic: no draws to fix
 
     def export_scorer(self) -> nn.Module | None:
         return None  # train.py fits a separate (s, a) VAE: see bundle notes

@@ -19,16 +19,10 @@ import numpy as np
 import torch
 
 from policies.rl import bundle as bundle_mod
-from policies.rl.bc import BC
-from policies.rl.bcm import BCM
-from policies.rl.bcq import BCQ
+from policies.rl.algorithm import Algorithm
 from policies.rl.common import NORM_EPS, Dataset, EvalFn, ReplayBuffer, VAEScore, fit_vae, load_dataset, set_seed
-from policies.rl.rubicon import RUBICON
-from policies.rl.td3bc import TD3BC
-from policies.rl.wismaq import WISMAQ
+from policies.rl.registry import ALGORITHMS, algorithm  # noqa: F401 - ALGORITHMS re-exported (callers import it here)
 
-ALGORITHMS: dict[str, type] = {"bcq": BCQ, "bcm": BCM, "td3bc": TD3BC, "rubicon": RUBICON, "bc": BC}
-ALGORITHMS["wismaq"] = WISMAQ  # offline phase only here; online: policies.rl.online / wismaq.train_wismaq
 OOD_PERCENTILE = 99.0
 OOD_CALIBRATION_PAIRS = 20_000
 WEIGHTS_FILE = "weights.pt"  # every network of the agent (targets, VAE), for a warm start
@@ -37,9 +31,7 @@ WEIGHTS_FORMAT = "regula-weights/1"
 
 def make_config(algo: str, overrides: Mapping[str, Any] | None = None):
     """The algorithm's frozen config with ``overrides`` (unknown keys raise ValueError)."""
-    if algo not in ALGORITHMS:
-        raise ValueError(f"unknown algorithm {algo!r}; choose from {sorted(ALGORITHMS)}")
-    cls = ALGORITHMS[algo].Config
+    cls = algorithm(algo).Config
     names = {f.name: f for f in fields(cls)}
     kw: dict[str, Any] = {}
     for k, v in (overrides or {}).items():
@@ -50,7 +42,7 @@ def make_config(algo: str, overrides: Mapping[str, Any] | None = None):
 
 
 def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None = None,
-          warm_start: "str | Path | None" = None):
+          warm_start: "str | Path | None" = None) -> tuple[Algorithm, ReplayBuffer, torch.Generator]:
     """(algorithm instance, replay buffer, generator) - seeded, ready to ``update``.
 
     ``warm_start``: a bundle of the same algorithm written by :func:`train`; its networks and its
@@ -59,8 +51,9 @@ def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None
     g = set_seed(seed)
     ck = load_weights(warm_start, algo) if warm_start is not None else None
     norm = (ck["mean"].numpy(), ck["std"].numpy()) if ck is not None else None
-    buf = ReplayBuffer(ds, g, with_rbc=(algo == "rubicon"), norm=norm)
-    agent = ALGORITHMS[algo](ds.obs_dim, ds.act_dim, cfg, g)
+    cls = algorithm(algo)
+    buf = ReplayBuffer(ds, g, with_rbc=cls.needs_rbc, norm=norm)
+    agent = cls(ds.obs_dim, ds.act_dim, cfg, g)
     if ck is not None:
         try:
             for name, module in agent.modules().items():
@@ -87,11 +80,8 @@ def load_weights(bundle_dir: "str | Path", algo: str) -> dict:
     return ck
 
 
-def _policy_fn(agent, buf: ReplayBuffer, eval_gen: torch.Generator) -> Callable[[np.ndarray], np.ndarray]:
-    if isinstance(agent, BCQ):
-        pol = agent.export_policy(eval_gen)  # fixed latent draws from a generator of its own
-    else:
-        pol = agent.export_policy()
+def _policy_fn(agent: Algorithm, buf: ReplayBuffer, eval_gen: torch.Generator) -> Callable[[np.ndarray], np.ndarray]:
+    pol = agent.export_policy(eval_gen)  # any draws it fixes (BCQ's latents) come from a generator of its own
     mean, std = torch.from_numpy(buf.mean), torch.from_numpy(buf.std)
 
     def act(states_raw: np.ndarray) -> np.ndarray:
@@ -193,7 +183,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
         scorer = VAEScore(vae)
         ood_info = {"method": "vae_negative_elbo", "model": f"separate (s, a) VAE 256-256, {n_vae} steps",
                     "score": score_desc, "calibration_set": "held-out 10% of the (s, a) pairs"}
-    policy = agent.export_policy(ood_gen) if isinstance(agent, BCQ) else agent.export_policy()
+    policy = agent.export_policy(ood_gen)
     with torch.no_grad():
         s, a = buf.obs[calib], buf.act[calib]
         data_scores = scorer(s, a).double().numpy()
@@ -207,7 +197,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_curves(rows, out / "curves.csv", out / "curves.png", title=f"{algo} seed {seed}")
-    torch.save({"format": WEIGHTS_FORMAT, "algorithm": algo, "config": cfg.to_dict(), "modules": agent.state_dict(),
+    torch.save({"format": WEIGHTS_FORMAT, "algorithm": algo, "config": cfg.to_dict(), "modules": agent.module_states(),
                 "mean": torch.from_numpy(buf.mean), "std": torch.from_numpy(buf.std)}, out / WEIGHTS_FILE)
     final = {k: v for k, v in last_log.items() if k != "step"}
     training = {"steps": steps, "seed": seed, "batch_size": bs, "wall_s": round(time.perf_counter() - t0, 2),

@@ -58,6 +58,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from policies.rl.algorithm import AgentState, optimize, with_target
 from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_adam, soft_update
 
 CHECKPOINT_FILE = "warmstart.pt"
@@ -262,7 +263,7 @@ class QueueBuffer:
 # ----------------------------------------------------------------------------------- agent
 
 
-class WISMAQ:
+class WISMAQ(AgentState):
     name = "wismaq"
     Config = WISMAQConfig
     actor_keys: tuple[str, ...] = ("actor_loss", "bc_lambda", "wismaq_term", "q_sma", "q_sma_ref")
@@ -271,15 +272,9 @@ class WISMAQ:
         self.cfg, self.g = cfg, generator
         self.state_dim, self.action_dim = state_dim, action_dim
         k2 = 2 * cfg.n_ensemble
-        self.actor = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
-        self.actor_target = MLP(state_dim, action_dim, cfg.hidden, out_act="tanh")
-        self.actor_target.load_state_dict(self.actor.state_dict())
+        self.actor, self.actor_target = with_target(lambda: MLP(state_dim, action_dim, cfg.hidden, out_act="tanh"))
         # {Q_{i,theta1}, Q_{i,theta2}}_{i=1..K} as 2K members: head i = members (2i, 2i+1)
-        self.critic = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=k2)
-        self.critic_target = EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=k2)
-        self.critic_target.load_state_dict(self.critic.state_dict())
-        for p in (*self.actor_target.parameters(), *self.critic_target.parameters()):
-            p.requires_grad_(False)
+        self.critic, self.critic_target = with_target(lambda: EnsembleMLP(state_dim + action_dim, 1, cfg.hidden, n=k2))
         self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
         self.step = 0
@@ -304,8 +299,22 @@ class WISMAQ:
         return {"actor": self.actor, "actor_target": self.actor_target,
                 "critic": self.critic, "critic_target": self.critic_target}
 
-    def state_dict(self) -> dict:
-        return {k: m.state_dict() for k, m in self.modules().items()}
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
+
+    def counters(self) -> dict[str, Any]:
+        return {**super().counters(), "online": self.online, "alpha": self.alpha, "sma_hist": list(self.sma.hist),
+                "sma_stats": dict(self.sma_stats), "last_actor": dict(self._last_actor)}
+
+    def load_counters(self, counters: Mapping[str, Any]) -> None:
+        super().load_counters(counters)
+        self.online, self.alpha = bool(counters["online"]), float(counters["alpha"])
+        self.sma = SMATracker(self.cfg.window, self.cfg.sma_lag)
+        for v in counters["sma_hist"]:
+            self.sma.push(v)
+        self.sma_stats.update(counters.get("sma_stats") or {})
+        if "last_actor" in counters:  # a warm-start checkpoint does not carry the last metrics
+            self._last_actor = dict(counters["last_actor"])
 
     # -- one update, algorithm 5 top to bottom
     def _heads(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -345,16 +354,12 @@ class WISMAQ:
         w = m.unsqueeze(1)  # (K, 1, B, 1)
         se = (q - y.unsqueeze(1)).pow(2) * w
         critic_loss = (se.sum(dim=(2, 3)) / w.sum(dim=(2, 3)).clamp_min(1.0)).sum()
-        self.critic_opt.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_opt.step()
+        optimize(self.critic_opt, critic_loss)
 
         if self.step % c.policy_freq == 0:  # delayed policy update
             ab = actor_batch if actor_batch is not None else {k: v[0] for k, v in hb.items()}
             loss, info = self.actor_loss(ab)
-            self.actor_opt.zero_grad(set_to_none=True)
-            loss.backward()
-            self.actor_opt.step()
+            optimize(self.actor_opt, loss)
             # theta'_{i,j} <- tau theta_{i,j} + (1 - tau) theta'_{i,j};  phi' <- tau phi + (1 - tau) phi'
             soft_update(self.critic_target, self.critic, c.tau)
             soft_update(self.actor_target, self.actor, c.tau)
@@ -401,8 +406,8 @@ class WISMAQ:
         return loss, info
 
     # -- acting / export
-    def export_policy(self) -> nn.Module:
-        return self.actor
+    def export_policy(self, generator: torch.Generator | None = None) -> nn.Module:
+        return self.actor  # deterministic: no draws to fix
 
     def export_scorer(self) -> nn.Module | None:
         return None  # train.py / save_wismaq_bundle fit a separate (s, a) VAE
@@ -412,11 +417,13 @@ class WISMAQ:
 
     # -- warm-start checkpoint
     def checkpoint(self) -> dict:
+        """:meth:`state_dict` in the warm-start file's flat layout (``CHECKPOINT_FORMAT``)."""
+        st = self.state_dict()
+        c = st["counters"]
         return {"format": CHECKPOINT_FORMAT, "config": self.cfg.to_dict(), "state_dim": self.state_dim,
-                "action_dim": self.action_dim, "modules": self.state_dict(),
-                "actor_opt": self.actor_opt.state_dict(), "critic_opt": self.critic_opt.state_dict(),
-                "step": self.step, "online": self.online, "alpha": self.alpha, "sma_hist": list(self.sma.hist),
-                "sma_stats": dict(self.sma_stats), "generator": self.g.get_state()}
+                "action_dim": self.action_dim, "modules": st["modules"],
+                "actor_opt": st["optimizers"]["actor_opt"], "critic_opt": st["optimizers"]["critic_opt"],
+                **{k: c[k] for k in ("step", "online", "alpha", "sma_hist", "sma_stats")}, "generator": st["generator"]}
 
     @classmethod
     def from_checkpoint(cls, ck: Mapping[str, Any], overrides: Mapping[str, Any] | None = None) -> "WISMAQ":
@@ -425,17 +432,12 @@ class WISMAQ:
         cfg = WISMAQConfig.from_dict(ck["config"])  # accepts the legacy sma_denominator key
         if overrides:
             cfg = replace(cfg, **upgrade_config_dict(overrides))
-        g = torch.Generator().manual_seed(0)
-        g.set_state(ck["generator"])
-        agent = cls(int(ck["state_dim"]), int(ck["action_dim"]), cfg, g)
-        for k, mod in agent.modules().items():
-            mod.load_state_dict(ck["modules"][k])
-        agent.actor_opt.load_state_dict(ck["actor_opt"])
-        agent.critic_opt.load_state_dict(ck["critic_opt"])
-        agent.step, agent.online, agent.alpha = int(ck["step"]), bool(ck["online"]), float(ck["alpha"])
-        for v in ck["sma_hist"]:
-            agent.sma.push(v)
-        agent.sma_stats.update(ck.get("sma_stats") or {})
+        agent = cls(int(ck["state_dim"]), int(ck["action_dim"]), cfg, torch.Generator().manual_seed(0))
+        agent.load_state_dict({
+            "modules": ck["modules"], "optimizers": {"actor_opt": ck["actor_opt"], "critic_opt": ck["critic_opt"]},
+            "counters": {"step": ck["step"], "online": ck["online"], "alpha": ck["alpha"], "sma_hist": ck["sma_hist"],
+                         "sma_stats": ck.get("sma_stats")},
+            "generator": ck["generator"]})
         return agent
 
 
