@@ -21,7 +21,7 @@ import torch
 from policies.rl import bundle as bundle_mod
 from policies.rl.algorithm import Algorithm
 from policies.rl.common import NORM_EPS, Dataset, EvalFn, ReplayBuffer, VAEScore, fit_vae, load_dataset, set_seed
-from policies.rl.registry import ALGORITHMS, algorithm  # noqa: F401 - ALGORITHMS re-exported (callers import it here)
+from policies.rl.registry import ALGORITHMS, algorithm  # noqa: F401 - ALGORITHMS stays importable from here
 
 OOD_PERCENTILE = 99.0
 OOD_CALIBRATION_PAIRS = 20_000
