@@ -7,7 +7,8 @@ defaults that satisfies :class:`Algorithm`: ``update`` (one gradient step on a b
 and a symmetric ``state_dict`` / ``load_state_dict`` that carries networks, optimizers, step
 counters and the sampling generator, so training resumes exactly. :class:`AgentState` writes that
 state code once; an algorithm lists its ``optimizers()`` and, where it has more than the step
-counter, extends ``counters()`` / ``load_counters()``.
+counter, extends ``counters()`` / ``load_counters()``. :func:`with_target` builds a network with
+its frozen target; one optimizer step is :func:`policies.rl.common.optimize`.
 """
 
 from __future__ import annotations
@@ -68,13 +69,6 @@ def with_target(make: Callable[[], M]) -> tuple[M, M]:
     for p in target.parameters():
         p.requires_grad_(False)
     return net, target
-
-
-def optimize(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-    """One optimizer step on ``loss`` (gradients reset to None first)."""
-    opt.zero_grad(set_to_none=True)
-    loss.backward()
-    opt.step()
 
 
 def _same_keys(what: str, got: Mapping[str, Any], want: Mapping[str, Any]) -> None:

@@ -11,8 +11,8 @@ from dataclasses import asdict, dataclass
 import torch
 import torch.nn as nn
 
-from policies.rl.algorithm import AgentState, optimize
-from policies.rl.common import VAE, MeanLatentDecoder, VAEScore, make_adam
+from policies.rl.algorithm import AgentState
+from policies.rl.common import VAE, MeanLatentDecoder, VAEScore, make_adam, optimize
 
 
 @dataclass(frozen=True)

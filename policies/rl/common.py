@@ -388,6 +388,13 @@ class MeanLatentDecoder(nn.Module):
         return self.decoder(torch.cat([s, z], -1))
 
 
+def optimize(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One optimizer step on ``loss`` (gradients reset to None first)."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    opt.step()
+
+
 def fit_vae(buf: ReplayBuffer, steps: int, batch_size: int = 256, hidden: tuple[int, ...] = (256, 256),
             lr: float = 1e-3, generator: torch.Generator | None = None,
             indices: torch.Tensor | None = None) -> VAE:
@@ -401,8 +408,5 @@ def fit_vae(buf: ReplayBuffer, steps: int, batch_size: int = 256, hidden: tuple[
     for _ in range(steps):
         idx = pool[torch.randint(pool.numel(), (batch_size,), generator=g)]
         eps = torch.randn(batch_size, 2 * act_dim, generator=g)
-        loss = vae.loss(buf.obs[idx], buf.act[idx], eps)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
+        optimize(opt, vae.loss(buf.obs[idx], buf.act[idx], eps))
     return vae.eval()

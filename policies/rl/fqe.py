@@ -17,7 +17,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from policies.rl.common import MLP, NORM_EPS, make_adam, soft_update
+from policies.rl.algorithm import with_target
+from policies.rl.common import MLP, NORM_EPS, make_adam, optimize, soft_update
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]  # raw states (N, S) -> actions in [-1, 1] (N, A)
 
@@ -58,19 +59,14 @@ def fqe_value(data: Mapping[str, np.ndarray], policy: PolicyFn, cfg: FQEConfig =
         g = torch.Generator().manual_seed(seed * 1000 + k)
         torch.manual_seed(seed * 1000 + k)
         boot = torch.randint(0, n, (n,), generator=g)
-        q = MLP(obs.shape[1] + act.shape[1], 1, cfg.hidden)
-        q_target = MLP(obs.shape[1] + act.shape[1], 1, cfg.hidden)
-        q_target.load_state_dict(q.state_dict())
+        q, q_target = with_target(lambda: MLP(obs.shape[1] + act.shape[1], 1, cfg.hidden))
         opt = make_adam(q.parameters(), cfg.lr)
         for _ in range(cfg.steps):
             idx = boot[torch.randint(0, n, (min(cfg.batch_size, n),), generator=g)]
             s, a, r, d, s2, a2 = s_all[idx], a_all[idx], r_all[idx], d_all[idx], s2_all[idx], pi2_all[idx]
             with torch.no_grad():
                 y = r + cfg.gamma * (1.0 - d) * q_target(torch.cat([s2, a2], 1)).squeeze(1)
-            loss = F.mse_loss(q(torch.cat([s, a], 1)).squeeze(1), y)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
+            optimize(opt, F.mse_loss(q(torch.cat([s, a], 1)).squeeze(1), y))
             soft_update(q_target, q, cfg.tau)
         with torch.no_grad():
             values.append(float(q(torch.cat([s_all, pi_s_t], 1)).mean()))

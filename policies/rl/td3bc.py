@@ -14,8 +14,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.rl.algorithm import AgentState, optimize, with_target
-from policies.rl.common import MLP, EnsembleMLP, make_adam, soft_update
+from policies.rl.algorithm import AgentState, with_target
+from policies.rl.common import MLP, EnsembleMLP, make_adam, optimize, soft_update
 
 
 @dataclass(frozen=True)

@@ -58,8 +58,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.rl.algorithm import AgentState, optimize, with_target
-from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_adam, soft_update
+from policies.rl.algorithm import AgentState, with_target
+from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_adam, optimize, soft_update
 
 CHECKPOINT_FILE = "warmstart.pt"
 CHECKPOINT_FORMAT = "regula-wismaq-warmstart/1"
