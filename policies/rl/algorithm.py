@@ -18,6 +18,8 @@ from typing import Any, Callable, ClassVar, Mapping, Protocol, TypeVar, runtime_
 import torch
 import torch.nn as nn
 
+from policies.rl.common import optimize, soft_update
+
 M = TypeVar("M", bound=nn.Module)
 
 
@@ -123,3 +125,46 @@ class AgentState:
         self.load_counters(state["counters"])
         if state.get("generator") is not None:
             self.g.set_state(state["generator"])
+
+
+class ActorCritic(AgentState):
+    """A deterministic actor and a critic ensemble, their targets and Adams, with TD3's delayed
+    actor step: the pieces TD3+BC (so RUBICON) and WISMAQ share, each with its own losses.
+
+    Between two delayed actor steps an update reports the actor's last metrics again (NaN before
+    the first); they are part of the state so a resumed run logs the same rows.
+    """
+
+    actor_keys: ClassVar[tuple[str, ...]] = ("actor_loss",)
+    actor: nn.Module
+    actor_target: nn.Module
+    critic: nn.Module
+    critic_target: nn.Module
+    actor_opt: torch.optim.Optimizer
+    critic_opt: torch.optim.Optimizer
+
+    def _reset_actor_metrics(self) -> None:
+        self._last_actor: dict[str, torch.Tensor] = {k: torch.tensor(float("nan")) for k in self.actor_keys}
+
+    def modules(self) -> dict[str, nn.Module]:
+        return {"actor": self.actor, "actor_target": self.actor_target,
+                "critic": self.critic, "critic_target": self.critic_target}
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
+
+    def counters(self) -> dict[str, Any]:
+        return {**super().counters(), "last_actor": dict(self._last_actor)}
+
+    def load_counters(self, counters: Mapping[str, Any]) -> None:
+        super().load_counters(counters)
+        if "last_actor" in counters:  # a WISMAQ warm-start checkpoint does not carry them
+            self._last_actor = dict(counters["last_actor"])
+
+    def actor_step(self, loss: torch.Tensor, info: Mapping[str, torch.Tensor], tau: float) -> None:
+        """The delayed policy update: one actor step on ``loss``, then both targets
+        theta' <- tau theta + (1 - tau) theta' (critic first, then actor)."""
+        optimize(self.actor_opt, loss)
+        soft_update(self.critic_target, self.critic, tau)
+        soft_update(self.actor_target, self.actor, tau)
+        self._last_actor = {"actor_loss": loss.detach(), **info}

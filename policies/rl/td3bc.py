@@ -8,14 +8,13 @@ with lambda = alpha / mean|Q| (eq. 4.1, 4.2). States are normalized by the repla
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Mapping
 
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.rl.algorithm import AgentState, with_target
-from policies.rl.common import MLP, EnsembleMLP, make_adam, optimize, soft_update
+from policies.rl.algorithm import ActorCritic, with_target
+from policies.rl.common import MLP, EnsembleMLP, make_adam, optimize
 
 
 @dataclass(frozen=True)
@@ -43,7 +42,7 @@ class TD3BCConfig:
         return asdict(self)
 
 
-class TD3BC(AgentState):
+class TD3BC(ActorCritic):
     name = "td3bc"
     Config = TD3BCConfig
     actor_keys: tuple[str, ...] = ("actor_loss", "bc_lambda")
@@ -57,23 +56,7 @@ class TD3BC(AgentState):
         self.actor_opt = make_adam(self.actor.parameters(), cfg.actor_lr)
         self.critic_opt = make_adam(self.critic.parameters(), cfg.critic_lr)
         self.step = 0
-        # the actor's metrics repeat between its delayed updates (NaN until the first one)
-        self._last_actor: dict[str, torch.Tensor] = {k: torch.tensor(float("nan")) for k in self.actor_keys}
-
-    def modules(self) -> dict[str, nn.Module]:
-        return {"actor": self.actor, "actor_target": self.actor_target,
-                "critic": self.critic, "critic_target": self.critic_target}
-
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
-
-    def counters(self) -> dict[str, Any]:
-        # the delayed actor's last metrics: an update between two actor steps reports them again
-        return {**super().counters(), "last_actor": dict(self._last_actor)}
-
-    def load_counters(self, counters: Mapping[str, Any]) -> None:
-        super().load_counters(counters)
-        self._last_actor = dict(counters["last_actor"])
+        self._reset_actor_metrics()  # the actor's metrics repeat between its delayed updates
 
     def _autocast(self, enabled: bool):
         return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
@@ -113,11 +96,7 @@ class TD3BC(AgentState):
         if self.step % c.policy_freq == 0:
             with self._autocast(c.precision == "bf16"):
                 loss, info = self.actor_loss(batch)
-            loss = loss.float()
-            optimize(self.actor_opt, loss)
-            soft_update(self.critic_target, self.critic, c.tau)
-            soft_update(self.actor_target, self.actor, c.tau)
-            self._last_actor = {"actor_loss": loss.detach(), **info}
+            self.actor_step(loss.float(), info, c.tau)  # and the target networks
         return {"critic_loss": critic_loss.detach(), "q_mean": q.detach().mean(), **self._last_actor}
 
     def export_policy(self, generator: torch.Generator | None = None) -> nn.Module:

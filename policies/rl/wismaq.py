@@ -58,8 +58,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.rl.algorithm import AgentState, with_target
-from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_adam, optimize, soft_update
+from policies.rl.algorithm import ActorCritic, with_target
+from policies.rl.common import MLP, NORM_EPS, EnsembleMLP, ReplayBuffer, make_adam, optimize
 
 CHECKPOINT_FILE = "warmstart.pt"
 CHECKPOINT_FORMAT = "regula-wismaq-warmstart/1"
@@ -263,7 +263,7 @@ class QueueBuffer:
 # ----------------------------------------------------------------------------------- agent
 
 
-class WISMAQ(AgentState):
+class WISMAQ(ActorCritic):
     name = "wismaq"
     Config = WISMAQConfig
     actor_keys: tuple[str, ...] = ("actor_loss", "bc_lambda", "wismaq_term", "q_sma", "q_sma_ref")
@@ -283,7 +283,7 @@ class WISMAQ(AgentState):
         self.sma = SMATracker(cfg.window, cfg.sma_lag)
         # online policy updates; of them, those with the SMA history full (w + d) and with L_WISMAQ > 0
         self.sma_stats = {"policy_updates_online": 0, "sma_ready": 0, "sma_on": 0, "sma_term_sum": 0.0}
-        self._last_actor: dict[str, torch.Tensor] = {k: torch.tensor(float("nan")) for k in self.actor_keys}
+        self._reset_actor_metrics()
 
     # -- phases
     def go_online(self) -> None:
@@ -295,16 +295,9 @@ class WISMAQ(AgentState):
     def sma_active(self) -> bool:
         return self.cfg.sma_term and (self.online or self.cfg.sma_offline)
 
-    def modules(self) -> dict[str, nn.Module]:
-        return {"actor": self.actor, "actor_target": self.actor_target,
-                "critic": self.critic, "critic_target": self.critic_target}
-
-    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
-        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
-
     def counters(self) -> dict[str, Any]:
         return {**super().counters(), "online": self.online, "alpha": self.alpha, "sma_hist": list(self.sma.hist),
-                "sma_stats": dict(self.sma_stats), "last_actor": dict(self._last_actor)}
+                "sma_stats": dict(self.sma_stats)}
 
     def load_counters(self, counters: Mapping[str, Any]) -> None:
         super().load_counters(counters)
@@ -313,8 +306,6 @@ class WISMAQ(AgentState):
         for v in counters["sma_hist"]:
             self.sma.push(v)
         self.sma_stats.update(counters.get("sma_stats") or {})
-        if "last_actor" in counters:  # a warm-start checkpoint does not carry the last metrics
-            self._last_actor = dict(counters["last_actor"])
 
     # -- one update, algorithm 5 top to bottom
     def _heads(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
@@ -359,11 +350,8 @@ class WISMAQ(AgentState):
         if self.step % c.policy_freq == 0:  # delayed policy update
             ab = actor_batch if actor_batch is not None else {k: v[0] for k, v in hb.items()}
             loss, info = self.actor_loss(ab)
-            optimize(self.actor_opt, loss)
-            # theta'_{i,j} <- tau theta_{i,j} + (1 - tau) theta'_{i,j};  phi' <- tau phi + (1 - tau) phi'
-            soft_update(self.critic_target, self.critic, c.tau)
-            soft_update(self.actor_target, self.actor, c.tau)
-            self._last_actor = {"actor_loss": loss.detach(), **info}
+            # then theta'_{i,j} <- tau theta_{i,j} + (1 - tau) theta'_{i,j};  phi' <- tau phi + (1 - tau) phi'
+            self.actor_step(loss, info, c.tau)
             if self.online:
                 self._count_sma(info["wismaq_term"])
         out = {"critic_loss": critic_loss.detach() / K, "q_mean": q.detach().mean(), **self._last_actor}
