@@ -14,6 +14,9 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 # Each layer owns its part of the file: the guard's and the reward's tables live with them.
 from policies.guard import GuardConfig  # noqa: F401 - re-exported: the site file's [guard]
 from policies.reward import RewardConfig  # noqa: F401 - re-exported: the site file's [reward]
+# The [adapter] table and what an adapter is built from belong to the adapters; the site file
+# composes them (the options themselves are validated by the adapter when it is built).
+from adapters.base import AdapterConfig, AdapterSite, AdapterZone
 
 # 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
 SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
@@ -94,11 +97,6 @@ class SiteSection(_Strict):
         return v
 
 
-class AdapterConfig(_Strict):
-    kind: Literal["energyplus", "bacnet"] = "energyplus"
-    options: dict[str, Any] = Field(default_factory=dict)
-
-
 class SiteConfig(_Strict):
     site: SiteSection
     adapter: AdapterConfig = AdapterConfig()
@@ -124,6 +122,11 @@ class SiteConfig(_Strict):
     @property
     def zone_ids(self) -> tuple[str, ...]:
         return tuple(z.id for z in self.zones)
+
+    def adapter_site(self) -> AdapterSite:
+        """The parts of this site its adapter is built from (:func:`adapters.factory.make_adapter`)."""
+        return AdapterSite(adapter=self.adapter, zones=tuple(AdapterZone(z.id, z.points) for z in self.zones),
+                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone)
 
 
 def _format_errors(path: Path, err: ValidationError) -> str:
