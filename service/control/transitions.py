@@ -67,4 +67,4 @@ class Transitions:
             else:
                 continue  # nothing known to be in force: no transition for this step
             if finite_state[i]:
-                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, o.source, versions.get(o.zone_id))
+                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, str(o.source), versions.get(o.zone_id))
