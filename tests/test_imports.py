@@ -10,15 +10,11 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
-import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("service", "adapters", "policies", "migrations")
 FORBIDDEN = {("policies", "service"), ("policies", "adapters"), ("adapters", "service"), ("adapters", "policies")}
 # Moved out of adapters/ by the adapters half of issue #13 (branch adapt); delete with it.
-PENDING_ON_ADAPT = "adapters/factory.py"
-
-
 def _module(path: Path) -> str:
     parts = list(path.relative_to(ROOT).with_suffix("").parts)
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
@@ -107,11 +103,7 @@ def _circles(edges: dict[str, set[str]]) -> list[list[str]]:
 
 def test_imports_point_one_way():
     _, bad = _graph()
-    pending = [b for b in bad if b.startswith(PENDING_ON_ADAPT + ":")]
-    rest = [b for b in bad if b not in pending]
-    assert rest == [], "forbidden imports:\n" + "\n".join(rest)
-    if pending:
-        pytest.xfail(f"{PENDING_ON_ADAPT} leaves adapters/ on branch adapt (issue #13): " + "; ".join(pending))
+    assert bad == [], "forbidden imports:\n" + "\n".join(bad)
 
 
 def test_no_import_circles():
