@@ -14,6 +14,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 # The [adapter] table and what an adapter is built from belong to the adapters; the site file
 # composes them (the options themselves are validated by the adapter when it is built).
 from adapters.base import AdapterConfig, AdapterSite, AdapterZone
+# The lowest supply-air temperature the guard ever lets through (documented there).
+from policies.ahu_guard import SAT_DEW_POINT_SAFE_MIN_C
 
 # 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
 SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
@@ -75,6 +77,9 @@ class ZoneConfig(_Strict):
 
 class GuardConfig(_Strict):
     max_temp_step_c_per_tick: float = Field(default=2.0, gt=0, le=20)
+    # AHU supply-air temperature: at most this change per tick (G36 trim & respond moves at most
+    # 0.6 K per 2 min = 2.7 K per 9-min tick, so 3 K never slows it; a mode change takes ticks).
+    max_sat_step_c_per_tick: float = Field(default=3.0, gt=0, le=30)
     max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
     min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
     max_deadband_c: float = Field(default=12.0, ge=1, le=20)
@@ -91,6 +96,25 @@ class RewardConfig(_Strict):
     comfort_threshold: float = Field(default=0.5, ge=0, le=3)
     # eq. 2.1 uses |TC| itself; eq. A.1 uses ReLU(|TC| - TC_c). "band" selects A.1.
     comfort_term: Literal["abs", "band"] = "band"
+
+
+
+
+class AhuConfig(_Strict):
+    """One air handler (``[[ahus]]``): the zones it serves, its SAT bounds, adapter points."""
+
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    zones: tuple[str, ...] = Field(min_length=1, max_length=10_000)
+    sat_min_c: float = Field(default=SAT_DEW_POINT_SAFE_MIN_C, ge=SAT_DEW_POINT_SAFE_MIN_C, le=30)
+    sat_max_c: float = Field(default=18.0, ge=SAT_DEW_POINT_SAFE_MIN_C, le=40)
+    # Adapter point names for this AHU (EnergyPlus: ``air_loop``).
+    points: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _bounds(self) -> "AhuConfig":
+        if self.sat_min_c >= self.sat_max_c:
+            raise ValueError(f"sat_min_c ({self.sat_min_c}) must be below sat_max_c ({self.sat_max_c})")
+        return self
 
 
 class SiteSection(_Strict):
@@ -120,6 +144,7 @@ class SiteConfig(_Strict):
     guard: GuardConfig = GuardConfig()
     reward: RewardConfig = RewardConfig()
     zones: tuple[ZoneConfig, ...] = Field(min_length=1, max_length=100_000)
+    ahus: tuple[AhuConfig, ...] = Field(default=(), max_length=10_000)
 
     @model_validator(mode="after")
     def _unique_zones(self) -> "SiteConfig":
@@ -128,7 +153,25 @@ class SiteConfig(_Strict):
             if z.id in seen:
                 raise ValueError(f"duplicate zone id {z.id!r}")
             seen.add(z.id)
+        served: dict[str, str] = {}
+        ahu_ids: set[str] = set()
+        for k, a in enumerate(self.ahus):
+            if a.id in ahu_ids:
+                raise ValueError(f"ahus.{k}.id: duplicate AHU id {a.id!r}")
+            ahu_ids.add(a.id)
+            for zid in a.zones:
+                if zid not in seen:
+                    raise ValueError(f"ahus.{k}.zones: AHU {a.id!r} serves {zid!r}, which is not a zone of this site")
+                if zid in served:
+                    raise ValueError(f"ahus.{k}.zones: zone {zid!r} is served by both {served[zid]!r} and {a.id!r}")
+                served[zid] = a.id
         return self
+
+    def ahu(self, ahu_id: str) -> AhuConfig:
+        for a in self.ahus:
+            if a.id == ahu_id:
+                return a
+        raise KeyError(ahu_id)
 
     def zone(self, zone_id: str) -> ZoneConfig:
         for z in self.zones:
