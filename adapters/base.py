@@ -55,6 +55,15 @@ class AdapterZone:
 
 
 @dataclass(frozen=True, slots=True)
+class AdapterAhu:
+    """One air handler as an adapter sees it: its id, the zone ids it serves, its point table."""
+
+    ahu_id: str
+    zones: tuple[str, ...]
+    points: Mapping[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
 class AdapterSite:
     """Everything an adapter is built from (the adapter parts of a site file)."""
 
@@ -62,6 +71,7 @@ class AdapterSite:
     zones: tuple[AdapterZone, ...]
     tick_minutes: float
     timezone: str = "UTC"
+    ahus: tuple[AdapterAhu, ...] = ()
 
     @property
     def zone_ids(self) -> tuple[str, ...]:
@@ -117,6 +127,30 @@ class ZoneReading:
 
 
 @dataclass(frozen=True, slots=True)
+class AhuReading:
+    """One air handler's points at one instant. Missing points are ``None``, never invented."""
+
+    ahu_id: str
+    # The supply-air temperature setpoint in force (written or the AHU's own schedule).
+    sat_setpoint_c: float | None
+    # Measured supply air at the supply fan / coil outlet.
+    supply_air_temp_c: float | None
+    mixed_air_temp_c: float | None
+    outdoor_air_temp_c: float | None
+    fan_power_w: float | None = None
+    supply_airflow_cfm: float | None = None
+    sampled_at: datetime | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class AhuCommand:
+    """A guarded supply-air temperature setpoint for one air handler."""
+
+    ahu_id: str
+    sat_setpoint_c: float
+
+
+@dataclass(frozen=True, slots=True)
 class SiteReading:
     """Everything one read returns: site weather, each zone, metered energy since the last read."""
 
@@ -130,6 +164,9 @@ class SiteReading:
     hvac_gas_kwh: float | None = None
     # zone id -> why it could not be read (timeouts, unknown object, ...).
     zone_errors: dict[str, str] = field(default_factory=dict)
+    # Air handlers the site declares (``[[ahus]]``), where the adapter reads them.
+    ahus: dict[str, AhuReading] = field(default_factory=dict)
+    ahu_errors: dict[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True)
@@ -181,4 +218,20 @@ class BMSAdapter(Protocol):
 
     def close(self) -> None:
         """Release connections, threads and temporary files."""
+        ...
+
+
+@runtime_checkable
+class AhuAdapter(Protocol):
+    """What an adapter with air-handler points adds to :class:`BMSAdapter`: AHU readings come
+    in ``SiteReading.ahus``; the supply-air temperature setpoint is written and relinquished
+    here. Relinquish returns the AHU to its own logic (in the reference model its schedule,
+    12.8 degC)."""
+
+    def write_ahus(self, commands: Sequence[AhuCommand]) -> WriteResult:
+        """Write guarded SAT setpoints; only the AHUs named are touched."""
+        ...
+
+    def relinquish_ahus(self, ahu_ids: Sequence[str] | None = None) -> None:
+        """Hand the AHUs (all when ``None``) back to their own control."""
         ...

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 # The [adapter] table and what an adapter is built from belong to the adapters; the site file
 # composes them (the options themselves are validated by the adapter when it is built).
-from adapters.base import AdapterConfig, AdapterSite, AdapterZone
+from adapters.base import AdapterAhu, AdapterConfig, AdapterSite, AdapterZone
 # The lowest supply-air temperature the guard ever lets through (documented there).
 from policies.ahu_guard import SAT_DEW_POINT_SAFE_MIN_C
 
@@ -186,7 +186,8 @@ class SiteConfig(_Strict):
     def adapter_site(self) -> AdapterSite:
         """The parts of this site its adapter is built from (:func:`adapters.factory.make_adapter`)."""
         return AdapterSite(adapter=self.adapter, zones=tuple(AdapterZone(z.id, z.points) for z in self.zones),
-                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone)
+                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone,
+                           ahus=tuple(AdapterAhu(a.id, tuple(a.zones), a.points) for a in self.ahus))
 
 
 def _format_errors(path: Path, err: ValidationError) -> str:

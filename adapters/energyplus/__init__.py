@@ -2,15 +2,17 @@
 
 Owns everything EnergyPlus: the ``[adapter.options]`` of an ``energyplus`` site (``options``), the
 edited copy of the model and its hard sizing (``model``), EnergyPlus in its own thread stepped tick
-by tick (``simulation``), the :class:`adapters.base.BMSAdapter` on top (``building``) and the
-example site generator (``example_site``). It may import :mod:`adapters.base`, pyenergyplus, numpy
+by tick (``simulation``), the :class:`adapters.base.BMSAdapter` on top (``building``), the air
+handlers' SAT points (``ahu``) and the example site generator (``example_site``). It may import :mod:`adapters.base`, pyenergyplus, numpy
 and pydantic; never ``service``, ``policies`` or the other adapters. The public names are
 re-exported here (``from adapters.energyplus import EnergyPlusBuilding``).
 """
 
+from adapters.energyplus.ahu import AirLoopMap, discover_air_loops
 from adapters.energyplus.building import EnergyPlusBuilding, describe_model
 from adapters.energyplus.example_site import (
     DESIGN_M2_PER_PERSON,
+    medium_office_ahus,
     medium_office_site,
     medium_office_zone_id,
     to_toml,
@@ -47,6 +49,9 @@ __all__ = [
     "J_PER_KWH",
     "std_air_density",
     "medium_office_site",
+    "medium_office_ahus",
+    "discover_air_loops",
+    "AirLoopMap",
     "medium_office_zone_id",
     "write_example_site",
     "to_toml",

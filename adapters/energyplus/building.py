@@ -36,6 +36,10 @@ How the copy of the model is edited: :mod:`adapters.energyplus.model`.
 Writing: ``write_setpoints`` stores the actuator values; they are applied at the next tick's
 first ``callback_begin_zone_timestep_after_init_heat_balance`` and persist until changed.
 ``relinquish`` resets the actuators so the model's own schedules ("native" BMS) rule again.
+
+Air handlers: a site's AHUs (``points.air_loop`` = the EnergyPlus AirLoopHVAC) are read into
+``SiteReading.ahus`` and written with ``write_ahus`` / ``relinquish_ahus`` (one SAT schedule per
+loop, see :mod:`adapters.energyplus.ahu`); ``relinquish()`` of all zones hands the AHUs back too.
 """
 
 from __future__ import annotations
@@ -51,6 +55,8 @@ import numpy as np
 from adapters.base import (
     AdapterError,
     AdapterSite,
+    AhuCommand,
+    AhuReading,
     SupportsAdapterSite,
     as_adapter_site,
     SiteReading,
@@ -58,6 +64,7 @@ from adapters.base import (
     ZoneCommand,
     ZoneReading,
 )
+from adapters.energyplus.ahu import AirLoopPoints
 from adapters.energyplus.model import _conditioned_zones, _convert_to_epjson
 from adapters.energyplus.options import (
     DEFAULT_MODEL,
@@ -96,11 +103,15 @@ class EnergyPlusBuilding:
             if not isinstance(name, str) or not name:
                 raise ValueError(f"zone {z.zone_id!r}: points.zone must name the EnergyPlus zone (got {name!r})")
             zones[z.zone_id] = name
+        served = {a.ahu_id: [zones[z] for z in a.zones if z in zones] for a in site.ahus}
+        ahu_points = AirLoopPoints({a.ahu_id: a.points.get("air_loop") for a in site.ahus}, served)
         self.site: AdapterSite = site
         self.options = opts
         self.zone_ids: tuple[str, ...] = tuple(zones)
+        #: AHU ids of the site, in site-file order
+        self.ahu_ids: tuple[str, ...] = tuple(a.ahu_id for a in site.ahus)
         self._rng = np.random.default_rng(opts.seed)
-        self._sim = _Simulation(opts, zones)
+        self._sim = _Simulation(opts, zones, ahu_points)
         sim = self._sim
         #: zone id -> EnergyPlus zone name, as spelled in the model
         self.energyplus_zones: dict[str, str] = {zid: zm.zone for zid, zm in sim.zone_maps.items()}
@@ -118,6 +129,7 @@ class EnergyPlusBuilding:
         self.start: datetime = opts.start
         self._first: dict[str, Any] | None = sim.first_observation
         self._pending: dict[tuple[str, str], float | None] = {}
+        self._pending_ahu: dict[str, float | None] = {}
         self.ticks = 0  # ticks advanced so far (the first reading is tick 0)
         self._closed = False
 
@@ -177,6 +189,37 @@ class EnergyPlusBuilding:
         for zid in ids:
             for what in ("htg", "clg", "min_frac"):
                 self._pending[(zid, what)] = None
+        if zone_ids is None:  # everything back to the building (SIGTERM, shutdown): the AHUs too
+            self.relinquish_ahus()
+
+    # -- AhuAdapter ----------------------------------------------------------------------------
+
+    def write_ahus(self, commands: Sequence[AhuCommand]) -> WriteResult:
+        """Store SAT setpoints; applied like zone commands at the next tick's first timestep."""
+        if self._closed:
+            raise AdapterError("the EnergyPlus building is closed")
+        written: list[str] = []
+        failed: dict[str, str] = {}
+        for cmd in commands:
+            if cmd.ahu_id not in self._sim.ahu_points.actuators:
+                failed[cmd.ahu_id] = "unknown ahu id"
+            elif not math.isfinite(cmd.sat_setpoint_c):
+                failed[cmd.ahu_id] = f"non-finite SAT setpoint {cmd.sat_setpoint_c}"
+            else:
+                self._pending_ahu[cmd.ahu_id] = float(cmd.sat_setpoint_c)
+                written.append(cmd.ahu_id)
+        return WriteResult(written=tuple(written), failed=failed)
+
+    def relinquish_ahus(self, ahu_ids: Sequence[str] | None = None) -> None:
+        """Back to the loop's own SAT schedule (the actuator is reset)."""
+        if self._closed:
+            raise AdapterError("the EnergyPlus building is closed")
+        ids = self.ahu_ids if ahu_ids is None else tuple(ahu_ids)
+        unknown = [a for a in ids if a not in self._sim.ahu_points.actuators]
+        if unknown:
+            raise AdapterError(f"relinquish_ahus: unknown ahu id(s) {unknown}")
+        for a in ids:
+            self._pending_ahu[a] = None
 
     def close(self) -> None:
         if self._closed:
@@ -195,7 +238,10 @@ class EnergyPlusBuilding:
     def _take_actions(self) -> list[tuple[int, float | None]]:
         acts = self._sim.actuators
         out = [(acts[zid][what], value) for (zid, what), value in self._pending.items()]
+        ahu_acts = self._sim.ahu_points.actuators
+        out += [(ahu_acts[a], value) for a, value in self._pending_ahu.items()]
         self._pending = {}
+        self._pending_ahu = {}
         return out
 
     def _reading(self, obs: dict[str, Any]) -> SiteReading:
@@ -222,6 +268,14 @@ class EnergyPlusBuilding:
                 supply_airflow_setpoint_cfm=None if frac is None else frac * max_cfm,
                 reheat_power_w=v["reheat_w"],
             )
+        ahus = {}
+        for aid, v in obs.get("ahus", {}).items():
+            mdot = v["mdot"]
+            ahus[aid] = AhuReading(
+                ahu_id=aid, sat_setpoint_c=v["sat_sp"], supply_air_temp_c=v["sat"], mixed_air_temp_c=v["mat"],
+                outdoor_air_temp_c=v["oat"], fan_power_w=v["fan_w"],
+                supply_airflow_cfm=None if mdot is None else mdot * to_cfm,
+            )
         e = obs["energy"]
         return SiteReading(
             timestamp=ts,
@@ -230,6 +284,7 @@ class EnergyPlusBuilding:
             zones=zones,
             hvac_electricity_kwh=None if e["elec"] is None else e["elec"] / J_PER_KWH,
             hvac_gas_kwh=None if e["gas"] is None else e["gas"] / J_PER_KWH,
+            ahus=ahus,
         )
 
 

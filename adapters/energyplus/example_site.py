@@ -18,10 +18,13 @@ import re
 from pathlib import Path
 from typing import Any
 
+from adapters.energyplus.ahu import discover_air_loops
 from adapters.energyplus.building import describe_model
-from adapters.energyplus.options import DEFAULT_MODEL, DEFAULT_WEATHER
+from adapters.energyplus.model import _convert_to_epjson
+from adapters.energyplus.options import DEFAULT_MODEL, DEFAULT_WEATHER, EnergyPlusOptions
 
-__all__ = ["medium_office_site", "write_example_site", "medium_office_zone_id", "DESIGN_M2_PER_PERSON"]
+__all__ = ["medium_office_site", "medium_office_ahus", "write_example_site", "medium_office_zone_id",
+           "DESIGN_M2_PER_PERSON"]
 
 # Design occupant density of the DOE medium office: 5.38 people / 100 m2 = 18.58 m2 per person.
 DESIGN_M2_PER_PERSON = 18.58
@@ -30,6 +33,24 @@ SETPOINT_MAX_C = 28.0
 TIMESTEPS_PER_HOUR = 20
 TICKS_TIMESTEPS = 3  # 3 x 3 min = 9 min per tick
 _FLOORS = {"bot": 1, "bottom": 1, "mid": 2, "top": 3}
+# SAT bounds of the example AHUs: the model's design 12.8 degC (the guard's dew-point-safe floor)
+# up to G36's 35 degC warm-up / setback supply (policies.g36).
+SAT_MIN_C = 12.8
+SAT_MAX_C = 35.0
+
+
+def medium_office_ahus(model: str = DEFAULT_MODEL) -> list[dict[str, Any]]:
+    """``[[ahus]]`` entries for the model's air loops (one per floor in the medium office)."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory(prefix="regula-eplus-probe-") as tmp:
+        loops = discover_air_loops(_convert_to_epjson(EnergyPlusOptions(model=model).model_path(), Path(tmp)))
+    out = []
+    for m in sorted(loops.values(), key=lambda m: m.loop):
+        zones = sorted((medium_office_zone_id(z) for z in m.zones), key=lambda zf: (not zf[0].startswith("core"), zf[0]))
+        out.append({"id": m.loop.lower(), "zones": [zid for zid, _ in zones], "sat_min_c": SAT_MIN_C,
+                    "sat_max_c": SAT_MAX_C, "points": {"air_loop": m.loop}})
+    return out
 
 
 def medium_office_zone_id(ep_zone: str) -> tuple[str, int]:
@@ -99,6 +120,7 @@ def medium_office_site(
             },
         },
         "zones": zones,
+        "ahus": medium_office_ahus(model),
     }
 
 
@@ -120,7 +142,7 @@ def _toml_table(lines: list[str], header: str, table: dict[str, Any]) -> None:
     lines.append(f"[{header}]")
     subtables = {}
     for k, v in table.items():
-        if isinstance(v, dict) and header != "[zones]":
+        if isinstance(v, dict) and header not in ("[zones]", "[ahus]"):
             subtables[k] = v
         else:
             lines.append(f"{k} = {_toml_value(v)}")
@@ -134,11 +156,13 @@ def to_toml(data: dict[str, Any], header_comment: str = "") -> str:
     if lines:
         lines.append("")
     for key, value in data.items():
-        if key == "zones":
+        if key in ("zones", "ahus"):
             continue
         _toml_table(lines, key, value)
     for zone in data.get("zones", []):
         _toml_table(lines, "[zones]", zone)
+    for ahu in data.get("ahus", []):
+        _toml_table(lines, "[ahus]", ahu)
     return "\n".join(lines).rstrip() + "\n"
 
 
@@ -152,7 +176,9 @@ def write_example_site(path: str | Path, **kwargs: Any) -> Path:
         'variables "Zone Floor Area" / "Zone Air Volume", supply_airflow_max_cfm = the autosized VAV\n'
         "terminal maximum flow (sizing run with this weather file),\n"
         f"design occupancy = area / {DESIGN_M2_PER_PERSON} m2 per person.\n"
-        "One tick = 3 EnergyPlus timesteps of 3 min. Timestamps are EnergyPlus' local standard time."
+        "One tick = 3 EnergyPlus timesteps of 3 min. Timestamps are EnergyPlus' local standard time.\n"
+        "[[ahus]]: the model's air loops (adapters.energyplus.ahu), SAT between the design 12.8 degC\n"
+        "and G36's 35 degC warm-up supply."
     )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 from adapters.base import AdapterError, SimulationFinished
+from adapters.energyplus.ahu import AirLoopPoints
 from adapters.energyplus.model import (
     _apply_hard_sizes,
     _conditioned_zones,
@@ -126,9 +127,12 @@ class ModelZoneInfo:
 class _Simulation:
     """EnergyPlus in a daemon thread, stepped tick by tick from the caller's thread."""
 
-    def __init__(self, opts: EnergyPlusOptions, zones: dict[str, str]) -> None:
-        """``zones``: zone id -> EnergyPlus zone name (validated against the model here)."""
+    def __init__(self, opts: EnergyPlusOptions, zones: dict[str, str],
+                 ahu_points: AirLoopPoints | None = None) -> None:
+        """``zones``: zone id -> EnergyPlus zone name (validated against the model here);
+        ``ahu_points``: the site's air handlers (adapters.energyplus.ahu), if any."""
         self.opts = opts
+        self.ahu_points = ahu_points or AirLoopPoints({})
         self._api = _api()
         self._state: Any = None
         self._thread: threading.Thread | None = None
@@ -180,6 +184,8 @@ class _Simulation:
                 if not isinstance(v, (int, float)):
                     raise AdapterError(f"sizing pass with {sizing_path.name}: no maximum air flow for {zm.terminal}")
                 self.hard_sized_terminal_m3s[zid] = float(v)
+        # After the sizing pass (its cache key is the model without them): one SAT schedule per loop.
+        self.ahu_points.prepare(model, model_path.name)
         # EnergyPlus takes the site elevation from the weather file for weather-file run periods.
         elevation = _epw_elevation(weather_path)
         if elevation is None:
@@ -203,6 +209,7 @@ class _Simulation:
                     api.exchange.request_variable(st, var, key)
         for var, key in _SITE_VARS.values():
             api.exchange.request_variable(st, var, key)
+        self.ahu_points.request(api.exchange, st)
         api.runtime.callback_begin_zone_timestep_after_init_heat_balance(st, self._on_begin)
         api.runtime.callback_end_zone_timestep_after_zone_reporting(st, self._on_end)
 
@@ -413,6 +420,7 @@ class _Simulation:
         raw = getattr(getattr(ex, "api", None), "getVariableValue", None)
         self._get_value = raw if callable(raw) else ex.get_variable_value
         self._meter_h = {k: ex.get_meter_handle(st, m) for k, m in _METERS.items()}
+        missing += self.ahu_points.init_handles(ex, st)
         if missing:
             raise RuntimeError("the model lacks: " + "; ".join(missing))
         self._handles_ready = True
@@ -423,7 +431,7 @@ class _Simulation:
         for zid, hs in self._zone_h.items():
             zones[zid] = {k: (get(st, h) if h >= 0 else None) for k, h in hs.items()}
         site = {k: (get(st, h) if h >= 0 else None) for k, h in self._site_h.items()}
-        return {"zones": zones, "site": site}
+        return {"zones": zones, "site": site, "ahus": self.ahu_points.observe(get, st)}
 
     # -- caller's thread -----------------------------------------------------------------------
 
