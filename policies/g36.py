@@ -444,10 +444,12 @@ class G36Controller:
         self.modes: dict[str, Mode] = {}
         self._t_s = 0.0
 
-    def decide(self, states_raw: np.ndarray, dt_s: float, fan_on: dict[str, bool] | None = None
-               ) -> tuple[np.ndarray, list[AhuDecision]]:
+    def decide(self, states_raw: np.ndarray, dt_s: float, fan_on: dict[str, bool] | None = None,
+               schedule_shift_h: float = 0.0) -> tuple[np.ndarray, list[AhuDecision]]:
         """Raw states (N, STATE_DIM) in ``zone_ids`` order, ``dt_s`` since the last call ->
-        (actions (N, 3), AHU decisions). ``fan_on``: AHU id -> fan proven on (None: by mode)."""
+        (actions (N, 3), AHU decisions). ``fan_on``: AHU id -> fan proven on (None: by mode).
+        ``schedule_shift_h``: hours the building's schedule runs ahead of the states' clock
+        (1 in daylight-saving time when the states carry standard time, as EnergyPlus' do)."""
         cfg = self.config
         s = np.atleast_2d(np.asarray(states_raw, dtype=np.float64))
         if s.shape[0] != len(self.zone_ids):
@@ -458,7 +460,9 @@ class G36Controller:
                                                   "supply_airflow_cfm", "supply_airflow_setpoint_cfm",
                                                   "supply_airflow_max_cfm", "safe_airflow_floor_cfm",
                                                   "outdoor_air_temp_c", "hour", "weekday")}
-        hour, weekday = float(col["hour"][0]), int(col["weekday"][0])
+        hour, weekday = float(col["hour"][0]) + schedule_shift_h, int(col["weekday"][0])
+        if hour >= 24.0:
+            hour, weekday = hour - 24.0, (weekday + 1) % 7
         actions = np.empty((len(self.zone_ids), 3))
         heat = np.empty(len(self.zone_ids))
         cool = np.empty(len(self.zone_ids))

@@ -88,7 +88,7 @@ def run(
 @app.command()
 def simulate(
     days: float = typer.Option(7.0, min=0.01, max=366, help="Simulated days"),
-    controller: str = typer.Option("rbc", help="native | rbc | rbc_min_airflow | policy:BUNDLE"),
+    controller: str = typer.Option("rbc", help="native | rbc | rbc_min_airflow | g36 | policy:BUNDLE"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the KPIs here"),
     site_file: Optional[Path] = typer.Option(None, "--site"),
     weather: Optional[str] = typer.Option(None, help="EPW file (name in the EnergyPlus package, or a path)"),

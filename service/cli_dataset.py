@@ -14,14 +14,14 @@ import typer
 
 app = typer.Typer(help="Offline datasets from the simulated building.", no_args_is_help=True)
 
-CONTROLLERS = ("native", "rbc", "rbc_min_airflow", "mixed", "random")
+CONTROLLERS = ("native", "rbc", "rbc_min_airflow", "g36", "mixed", "random")
 
 
 @app.command()
 def generate(
     out: Path = typer.Option(..., "--out", help="Dataset file (.npz); its run's KPIs go to <out>.json"),
     days: float = typer.Option(365, min=0.05, max=366),
-    controller: str = typer.Option("native", help="native | rbc | rbc_min_airflow | mixed | random"),
+    controller: str = typer.Option("native", help="native | rbc | rbc_min_airflow | g36 | mixed | random"),
     noise: float = typer.Option(1.0, min=0.0, max=10.0, help="Behaviour variability (0 = deterministic)"),
     seed: int = typer.Option(0),
     weather: Optional[str] = typer.Option(None, help="EPW file (package name or path)"),

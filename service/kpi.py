@@ -6,7 +6,9 @@
 * ``tdis_kh_per_zone``: BOPTEST thermal discomfort - the integral over occupied time of the
   zone air temperature's distance outside the seasonal comfort band (summer June-September
   23-26 degC, otherwise 20-23.5 degC, as algorithm 4), in K.h, summed over zones / zones.
+* ``occupied_outside_band_pct``: share of occupied zone-ticks with the zone air outside that band.
 * ``safe_airflow_violations``: commands written below the zone's safe airflow floor (must be 0).
+* ``ahu_*_ticks``: AHU-ticks decided by the g36 rule, of them SAT written / AHU degraded.
 """
 
 from __future__ import annotations
@@ -37,6 +39,10 @@ class KpiAccumulator:
     tdis_kh: float = 0.0
     tdis_cold_kh: float = 0.0
     tdis_warm_kh: float = 0.0
+    outside_band_ticks: int = 0
+    ahu_ticks: int = 0
+    ahu_written_ticks: int = 0
+    ahu_degraded_ticks: int = 0
     degraded_zone_ticks: int = 0
     safe_airflow_violations: int = 0
     unsafe_writes: int = 0
@@ -68,6 +74,11 @@ class KpiAccumulator:
         self.tdis_cold_kh += float(cold)
         self.tdis_warm_kh += float(warm)
         self.tdis_kh += float(cold + warm)
+        self.outside_band_ticks += int(((t < lo) | (t > hi)).sum())
+        for a in r.ahus:
+            self.ahu_ticks += 1
+            self.ahu_degraded_ticks += int(not a.valid)
+            self.ahu_written_ticks += int(a.written)
         for o in r.outcomes:
             self.sources[o.source] += 1
             if o.reason and o.valid:
@@ -95,6 +106,10 @@ class KpiAccumulator:
             "tdis_kh_per_zone": round(self.tdis_kh / self.n_zones, 3),
             "tdis_cold_kh_per_zone": round(self.tdis_cold_kh / self.n_zones, 3),
             "tdis_warm_kh_per_zone": round(self.tdis_warm_kh / self.n_zones, 3),
+            "occupied_outside_band_pct": round(100.0 * self.outside_band_ticks / occ, 3),
+            "ahu_ticks": self.ahu_ticks,
+            "ahu_written_ticks": self.ahu_written_ticks,
+            "ahu_degraded_ticks": self.ahu_degraded_ticks,
             "safe_airflow_violations": self.safe_airflow_violations + self.unsafe_writes,
             "ticks": self.ticks,
             "zones": self.n_zones,

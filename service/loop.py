@@ -18,7 +18,7 @@ from typing import Callable, Protocol, Sequence
 
 import numpy as np
 
-from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand, ZoneReading
+from adapters.base import AdapterError, AhuAdapter, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand, ZoneReading
 from policies.comfort import ComfortModel, IsoPmvComfort, comfort_inputs
 from policies.features import STATE_DIM, STATE_INDEX, calendar_features, denormalize_actions, normalize_actions
 from policies.guard import SafetyGuard
@@ -26,6 +26,7 @@ from policies.power import PowerModel
 from policies.rbc import RBCConfig, rbc_actions
 from policies.reward import episode_done, reward
 from service.behaviour import BehaviourNoise
+from service.g36_control import AhuOutcome, G36Rule
 from service.metrics import Metrics
 from service.site import SiteConfig, ZoneConfig
 from service.persist import DirectPersister, Persister
@@ -109,6 +110,7 @@ class TickReport:
     rewards: list[float] = field(default_factory=list)
     unsafe_writes: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
+    ahus: list[AhuOutcome] = field(default_factory=list)  # the g36 rule's AHU decisions
 
 
 class ControlLoop:
@@ -134,8 +136,11 @@ class ControlLoop:
         exploration_noise: float = 0.0,
         exploration_seed: int = 0,
     ):
-        if controller not in ("auto", "rbc", "rbc_min_airflow", "native", "policy"):
+        if controller not in ("auto", "rbc", "rbc_min_airflow", "g36", "native", "policy"):
             raise ValueError(f"unknown controller {controller!r}")
+        # The rule that decides where no policy does: the controller itself, or the site's
+        # fallback for a daemon / policy run. Its decisions carry the source "rbc".
+        self.rule = controller if controller in ("rbc", "rbc_min_airflow", "g36") else site.site.fallback_controller
         self.site = site
         self.adapter = adapter
         self.store = store
@@ -150,9 +155,13 @@ class ControlLoop:
         self.modes = modes or (lambda: {})
         self.rbc_config = rbc_config or RBCConfig(
             min_deadband_c=site.site.deadband_c,
-            airflow_mode="safe_floor" if controller == "rbc_min_airflow" else "hold",
+            airflow_mode="safe_floor" if self.rule == "rbc_min_airflow" else "hold",
             summer_months=site.site.summer_months,
         )
+        # Guideline 36 (zones and AHU supply air); None for algorithm 4 and for ``native``.
+        self.g36 = G36Rule(site) if self.rule == "g36" and controller != "native" else None
+        self._g36_actions: np.ndarray | None = None
+        self._ahu_outcomes: list[AhuOutcome] = []
         self.power = power_model or PowerModel()
         # Behaviour variability for dataset generation (service.behaviour); None in service.
         self.behaviour = behaviour
@@ -198,6 +207,10 @@ class ControlLoop:
         self.guard.last_safe = last_safe
         self.rbc_config = RBCConfig(min_deadband_c=site.site.deadband_c, airflow_mode=self.rbc_config.airflow_mode,
                                     summer_months=site.site.summer_months)
+        if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
+            last_sat = self.g36.guard.last_safe
+            self.g36 = G36Rule(site, self.g36.config) if not site.ahus else _reseated(self.g36, site)
+            self.g36.guard.last_safe.update({k: v for k, v in last_sat.items() if k in self.g36.guard.bounds})
         self._zone_arrays()
 
     # ------------------------------------------------------------------ validation
@@ -331,6 +344,8 @@ class ControlLoop:
                 ))
         self._lap("transitions")
         # ---- decide
+        if self.g36 is not None:
+            self._g36_actions, self._ahu_outcomes = self.g36.decide(states, reading)
         outcomes = self._decide(ts, states, valid, reasons, col)
         self._lap("decide_guard")
 
@@ -362,6 +377,8 @@ class ControlLoop:
             if write_failed:
                 self.metrics.bms_errors.labels("write").inc(len(write_failed))
         written_ids = {c.zone_id for c in to_write} - set(write_failed)
+        if self.g36 is not None and ts not in self.replay:
+            self._write_ahus()
         for o in outcomes:
             if o.zone_id in written_ids:
                 o.written = True
@@ -406,7 +423,9 @@ class ControlLoop:
             outcomes=outcomes, transitions=len(transitions), rewards=[t["reward"] for t in transitions],
             unsafe_writes=len(unsafe),
             timings=dict(self._timings),
+            ahus=self._ahu_outcomes,
         )
+        self._ahu_outcomes = []
         self._timings = {}
         self.seq += 1
         self._observe(report, col)
@@ -415,7 +434,7 @@ class ControlLoop:
     # ------------------------------------------------------------------ decide
     def _mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
         mode = modes.get(zone.group) or modes.get("site") or "auto"
-        if self.controller in ("rbc", "rbc_min_airflow") and mode == "auto":
+        if self.controller in ("rbc", "rbc_min_airflow", "g36") and mode == "auto":
             return "rbc"
         return mode
 
@@ -516,7 +535,10 @@ class ControlLoop:
 
         rbc_idx = [i for i in live if source[i] not in ("policy", "override")]
         if rbc_idx:
-            proposed[rbc_idx] = rbc_actions(states[rbc_idx], self.rbc_config)
+            if self._g36_actions is not None:
+                proposed[rbc_idx] = self._g36_actions[rbc_idx]
+            else:
+                proposed[rbc_idx] = rbc_actions(states[rbc_idx], self.rbc_config)
             if self.behaviour is not None:
                 proposed[rbc_idx] = self.behaviour.perturb(proposed[rbc_idx], self._maxflow[rbc_idx])
             for i in rbc_idx:
@@ -546,6 +568,33 @@ class ControlLoop:
             for c, k in counts.items():
                 self.metrics.guard_clamps.labels(c).inc(k)
         return outcomes  # type: ignore[return-value]
+
+    def _write_ahus(self) -> None:
+        """Write the guarded SAT setpoints of the valid AHUs (post-checked once more here)."""
+        cmds = [o.command for o in self._ahu_outcomes if o.valid and o.command is not None]
+        if not cmds:
+            return
+        unsafe = [c.ahu_id for c in cmds if not self.g36.guard.is_safe(c.ahu_id, c.sat_setpoint_c)]
+        failed: dict[str, str] = {}
+        if unsafe:  # cannot happen unless the guard is broken
+            log.critical("SAT guard post-check failed for %s; no SAT written", unsafe)
+            failed = {c.ahu_id: "guard_post_check" for c in cmds}
+        elif not isinstance(self.adapter, AhuAdapter):
+            failed = {c.ahu_id: "adapter_has_no_ahu_points" for c in cmds}
+        else:
+            try:
+                with self.metrics.bms_latency.labels("write").time():
+                    result = self.adapter.write_ahus(cmds)
+                failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+            except AdapterError as exc:
+                failed = {c.ahu_id: f"write_error:{exc}" for c in cmds}
+            if failed:
+                self.metrics.bms_errors.labels("write").inc(len(failed))
+        for o in self._ahu_outcomes:
+            if o.valid and o.command is not None:
+                o.written = o.ahu_id not in failed
+                o.write_error = failed.get(o.ahu_id)
+        self.g36.confirm(self._ahu_outcomes)
 
     def _shadow(self, ts: datetime, states: np.ndarray, valid: np.ndarray, outcomes: list[ZoneOutcome]) -> list[dict]:
         """What each shadow candidate would decide for the valid zones of its group: through the
@@ -768,6 +817,15 @@ def build_states(col: dict[str, np.ndarray], outdoor_air_temp_c: float, outdoor_
     states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = safe_floor_cfm
     states[:, STATE_INDEX["supply_airflow_max_cfm"]] = supply_airflow_max_cfm
     return states
+
+
+def _reseated(rule: G36Rule, site: SiteConfig) -> G36Rule:
+    """The same G36 controller state under a reloaded site file (same zones)."""
+    new = G36Rule(site, rule.config)
+    if [a.id for a in site.ahus] == rule.controller.ahu_ids and all(
+            list(a.zones) == [rule.zone_ids[i] for i in rule.controller.groups[a.id]] for a in site.ahus):
+        new.controller = rule.controller
+    return new
 
 
 def _denorm(a_unit: np.ndarray, maxflow: np.ndarray) -> np.ndarray:

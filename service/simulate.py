@@ -24,18 +24,18 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Controller:
-    """``native`` | ``rbc`` | ``rbc_min_airflow`` | ``policy:PATH``."""
+    """``native`` | ``rbc`` | ``rbc_min_airflow`` | ``g36`` | ``policy:PATH``."""
 
     kind: str
     bundle_path: Path | None = None
 
     @classmethod
     def parse(cls, spec: str) -> "Controller":
-        if spec in ("native", "rbc", "rbc_min_airflow"):
+        if spec in ("native", "rbc", "rbc_min_airflow", "g36"):
             return cls(spec)
         if spec.startswith("policy:") and len(spec) > len("policy:"):
             return cls("policy", Path(spec.split(":", 1)[1]))
-        raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow or policy:PATH")
+        raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow, g36 or policy:PATH")
 
     def __str__(self) -> str:
         return f"policy:{self.bundle_path}" if self.kind == "policy" else self.kind

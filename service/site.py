@@ -125,6 +125,9 @@ class SiteSection(_Strict):
     comfort_model: Literal["gbdt", "iso"] = "gbdt"
     # Season for clothing insulation in the comfort model: clo 0.5 in these months, else 1.0.
     summer_months: tuple[int, ...] = (6, 7, 8, 9)
+    # The rule where no policy decides (daemon, policy runs): algorithm 4 ("rbc"), algorithm 4
+    # with the VAV minimum at the ventilation floor, or Guideline 36 (zones and AHU supply air).
+    fallback_controller: Literal["rbc", "rbc_min_airflow", "g36"] = "rbc"
 
     @field_validator("timezone")
     @classmethod

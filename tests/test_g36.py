@@ -258,3 +258,14 @@ def test_controller_refuses_unknown_zones_and_shape():
     with pytest.raises(ValueError, match="expected 2"):
         ctl.decide(np.zeros((1, STATE_DIM)), 540.0)
     assert math.isfinite(ctl.config.tr_start_c)
+
+
+def test_controller_schedule_shift_for_daylight_saving():
+    # States stamped 05:30 standard time = 06:30 daylight time: occupied by the building's schedule.
+    ctl = G36Controller(["a"], {"ahu1": ["a"]})
+    _, (d,) = ctl.decide(_states([22.0], 24.0, 100.0, 5.5), 540.0, schedule_shift_h=1.0)
+    assert d.mode == Mode.OCCUPIED
+    # Sunday 23:30 standard = Monday 00:30 daylight: unoccupied, 5.5 h to occupancy.
+    ctl = G36Controller(["a"], {"ahu1": ["a"]})
+    _, (d,) = ctl.decide(_states([22.0], 24.0, 100.0, 23.5, weekday=6), 540.0, schedule_shift_h=1.0)
+    assert d.mode == Mode.UNOCCUPIED
