@@ -180,3 +180,16 @@ def test_an_adapter_without_ahu_points_is_never_written(run):
         assert any(o.written for o in r.outcomes)  # the zones are controlled as usual
     finally:
         adapter.close()
+
+
+def test_site_fallback_controller_picks_the_rule_of_a_daemon():
+    site = load_site(SITE_FILE)
+    assert site.site.fallback_controller == "rbc"
+    loop = ControlLoop(site, None, None, comfort=IsoPmvComfort(), controller="auto")
+    assert loop.rule == "rbc" and loop.g36 is None and loop.rbc_config.airflow_mode == "hold"
+    g = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "g36"})})
+    loop = ControlLoop(g, None, None, comfort=IsoPmvComfort(), controller="auto")
+    assert loop.rule == "g36" and loop.g36 is not None
+    assert ControlLoop(g, None, None, comfort=IsoPmvComfort(), controller="native").g36 is None
+    m = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "rbc_min_airflow"})})
+    assert ControlLoop(m, None, None, comfort=IsoPmvComfort(), controller="policy").rbc_config.airflow_mode == "safe_floor"
