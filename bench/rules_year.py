@@ -162,7 +162,7 @@ def plot(results: dict[str, dict[str, dict]], path: Path) -> str:
                         xytext=(5, 4), fontsize=8)
     ax.set_xlabel("tdis [K.h per zone, occupied, outside the seasonal band]")
     ax.set_ylabel("HVAC electricity + gas [MWh]")
-    ax.set_title("Rule baselines, medium office (o Chicago, s Champaign hard-sized from Chicago)")
+    ax.set_title("Rule baselines, DOE medium office\n(circles: Chicago; squares: Champaign, HVAC hard-sized from Chicago)", fontsize=10)
     ax.legend(fontsize=7, ncol=2)
     ax.grid(alpha=0.3)
     fig.tight_layout()
@@ -183,6 +183,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--json", help="write the result JSON here")
     ap.add_argument("--png", help="energy vs tdis plot (default: next to --json)")
     args = ap.parse_args(argv)
+    commit = _git_commit()  # the code the runs start from
     t0 = time.perf_counter()
     results = run_all(args)
     png = Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else
@@ -190,7 +191,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = {
         "benchmark": "bench/rules_year.py",
         "argv": sys.argv[1:] if argv is None else argv,
-        "git_commit": _git_commit(),
+        "git_commit": commit,
         "settings": {"controllers": args.controllers, "weathers": {w: {"weather": WEATHERS[w][0],
                                                                      "sizing_weather": WEATHERS[w][1] or WEATHERS[w][0]}
                                                                  for w in args.weathers},
