@@ -209,7 +209,7 @@ class ControlLoop:
                                     summer_months=site.site.summer_months)
         if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
             last_sat = self.g36.guard.last_safe
-            self.g36 = G36Rule(site, self.g36.config) if not site.ahus else _reseated(self.g36, site)
+            self.g36 = _reseated(self.g36, site)
             self.g36.guard.last_safe.update({k: v for k, v in last_sat.items() if k in self.g36.guard.bounds})
         self._zone_arrays()
 

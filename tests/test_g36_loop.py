@@ -193,3 +193,14 @@ def test_site_fallback_controller_picks_the_rule_of_a_daemon():
     assert ControlLoop(g, None, None, comfort=IsoPmvComfort(), controller="native").g36 is None
     m = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "rbc_min_airflow"})})
     assert ControlLoop(m, None, None, comfort=IsoPmvComfort(), controller="policy").rbc_config.airflow_mode == "safe_floor"
+
+
+def test_apply_site_keeps_the_g36_state_and_takes_new_sat_bounds():
+    site = with_adapter_options(load_site(SITE_FILE), days=1)
+    loop = ControlLoop(site, None, None, comfort=IsoPmvComfort(), controller="g36")
+    ctl = loop.g36.controller
+    loop.g36.guard.last_safe["vav_1"] = 14.0
+    ahus = tuple(a.model_copy(update={"sat_max_c": 20.0}) for a in site.ahus)
+    loop.apply_site(site.model_copy(update={"ahus": ahus}))
+    assert loop.g36.controller is ctl  # optimal-start slopes and T_max carry on
+    assert loop.g36.guard.bounds["vav_1"].sat_max_c == 20.0 and loop.g36.guard.last_safe["vav_1"] == 14.0
