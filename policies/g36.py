@@ -29,7 +29,9 @@ Points Regula does not have, and how they are stood in for:
 * the zone's *cooling loop* (PI output): the box airflow above its minimum as a share of the
   range to its maximum, counted only when the zone is in the upper half of its deadband
   (a reheat box in heating sits at the minimum); see :func:`cooling_loop_signal`;
-* the supply fan status: the AHU's fan power when the adapter reads it, else the schedule;
+* the supply fan status: the AHU's fan power when the adapter reads it, else the mode; G36
+  commands the fan on in every mode but unoccupied, so the SAT setpoint is that mode's whenever
+  G36 would run the fan (the BMS's own night cycle may start it before Regula sees it running);
 * samples come once per tick (9 min), not every 2 min: a request condition seen at a tick is
   taken to hold over that tick (so the 2-minute persistence of §5.6.8.1 is met by one sample),
   and trim & respond runs ``floor(elapsed / tr_period_s)`` times per tick on the latest
@@ -494,12 +496,17 @@ class G36Controller:
         for ahu_id in self.ahu_ids:
             idx = self.groups[ahu_id]
             mode = self.modes[ahu_id]
-            on = (fan_on or {}).get(ahu_id)
-            if on is None:
-                on = mode != Mode.UNOCCUPIED
+            # G36 runs the supply fan in every mode but unoccupied; here the BMS's own schedule and
+            # night-cycle manager start it. Trim & respond follows the fan as measured (reset while
+            # it is off); the SAT setpoint is the one of a fan G36 would have on, so that a fan the
+            # BMS starts (e.g. a night-cycle run in setup mode) gets the mode's SAT at once.
+            commanded = mode != Mode.UNOCCUPIED
+            measured = (fan_on or {}).get(ahu_id)
+            on = commanded if measured is None else measured
             n_req = int(reqs[idx].sum())
             t_max = self.trim_respond[ahu_id].advance(dt_s, on, n_req)
             oat = float(col["outdoor_air_temp_c"][idx[0]])
             avg = float(np.mean(actions[idx, 0]))
-            decisions.append(AhuDecision(ahu_id, mode, n_req, t_max, sat_setpoint_c(mode, on, t_max, oat, avg, cfg)))
+            sat = sat_setpoint_c(mode, on or commanded, t_max, oat, avg, cfg)
+            decisions.append(AhuDecision(ahu_id, mode, n_req, t_max, sat))
         return actions, decisions

@@ -269,3 +269,18 @@ def test_controller_schedule_shift_for_daylight_saving():
     ctl = G36Controller(["a"], {"ahu1": ["a"]})
     _, (d,) = ctl.decide(_states([22.0], 24.0, 100.0, 23.5, weekday=6), 540.0, schedule_shift_h=1.0)
     assert d.mode == Mode.UNOCCUPIED
+
+
+def test_sat_follows_the_mode_g36_would_run_the_fan_in():
+    # Summer night, a zone above the unoccupied cooling setpoint: setup mode. The fan reads off
+    # (the model's night cycle starts it only 1 K later): the SAT is Min_ClgSAT already, while
+    # trim & respond stays reset at SP0 until the fan runs.
+    ctl = G36Controller(["a", "b"], {"ahu1": ["a", "b"]})
+    _, (d,) = ctl.decide(_states([27.0, 25.0], 26.7, 100.0, 1.0, oat=22.0), 540.0, fan_on={"ahu1": False})
+    assert d.mode == Mode.SETUP and d.sat_setpoint_c == 12.8 and d.t_max_c == 18.0
+    # Unoccupied, fan off: the deadband value; a night-cycle run in unoccupied mode: the occupied law.
+    ctl = G36Controller(["a"], {"ahu1": ["a"]})
+    _, (d,) = ctl.decide(_states([22.0], 26.7, 100.0, 1.0, oat=10.0), 540.0, fan_on={"ahu1": False})
+    assert d.mode == Mode.UNOCCUPIED and d.sat_setpoint_c == pytest.approx(21.15)
+    _, (d,) = ctl.decide(_states([22.0], 26.7, 100.0, 1.2, oat=10.0), 540.0, fan_on={"ahu1": True})
+    assert d.sat_setpoint_c == 18.0
