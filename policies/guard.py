@@ -34,6 +34,9 @@ class GuardConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
     max_temp_step_c_per_tick: float = Field(default=2.0, gt=0, le=20)
+    # AHU supply-air temperature: at most this change per tick (G36 trim & respond moves at most
+    # 0.6 K per 2 min = 2.7 K per 9-min tick, so 3 K never slows it; a mode change takes ticks).
+    max_sat_step_c_per_tick: float = Field(default=3.0, gt=0, le=30)
     max_airflow_step_cfm_per_tick: float = Field(default=500.0, gt=0, le=1_000_000)
     min_deadband_c: float = Field(default=1.0, ge=0.5, le=10)
     max_deadband_c: float = Field(default=12.0, ge=1, le=20)

@@ -16,7 +16,9 @@ from policies.guard import GuardConfig  # noqa: F401 - re-exported: the site fil
 from policies.reward import RewardConfig  # noqa: F401 - re-exported: the site file's [reward]
 # The [adapter] table and what an adapter is built from belong to the adapters; the site file
 # composes them (the options themselves are validated by the adapter when it is built).
-from adapters.base import AdapterConfig, AdapterSite, AdapterZone
+from adapters.base import AdapterAhu, AdapterConfig, AdapterSite, AdapterZone
+# The lowest supply-air temperature the guard ever lets through (documented there).
+from policies.ahu_guard import SAT_DEW_POINT_SAFE_MIN_C
 
 # 10 L/s per person (ASHRAE / REHVA / CDC minimum safe ventilation), in cfm.
 SAFE_AIRFLOW_CFM_PER_PERSON = 21.19
@@ -76,6 +78,23 @@ class ZoneConfig(_Strict):
         return f"floor-{self.floor}"
 
 
+class AhuConfig(_Strict):
+    """One air handler (``[[ahus]]``): the zones it serves, its SAT bounds, adapter points."""
+
+    id: str = Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")
+    zones: tuple[str, ...] = Field(min_length=1, max_length=10_000)
+    sat_min_c: float = Field(default=SAT_DEW_POINT_SAFE_MIN_C, ge=SAT_DEW_POINT_SAFE_MIN_C, le=30)
+    sat_max_c: float = Field(default=18.0, ge=SAT_DEW_POINT_SAFE_MIN_C, le=40)
+    # Adapter point names for this AHU (EnergyPlus: ``air_loop``).
+    points: dict[str, Any] = Field(default_factory=dict)
+
+    @model_validator(mode="after")
+    def _bounds(self) -> "AhuConfig":
+        if self.sat_min_c >= self.sat_max_c:
+            raise ValueError(f"sat_min_c ({self.sat_min_c}) must be below sat_max_c ({self.sat_max_c})")
+        return self
+
+
 class SiteSection(_Strict):
     name: str = Field(min_length=1, max_length=200)
     timezone: str = "UTC"
@@ -84,6 +103,9 @@ class SiteSection(_Strict):
     comfort_model: Literal["gbdt", "iso"] = "gbdt"
     # Season for clothing insulation in the comfort model: clo 0.5 in these months, else 1.0.
     summer_months: tuple[int, ...] = (6, 7, 8, 9)
+    # The rule where no policy decides (daemon, policy runs): algorithm 4 ("rbc"), algorithm 4
+    # with the VAV minimum at the ventilation floor, or Guideline 36 (zones and AHU supply air).
+    fallback_controller: Literal["rbc", "rbc_min_airflow", "g36"] = "rbc"
 
     @field_validator("timezone")
     @classmethod
@@ -103,6 +125,7 @@ class SiteConfig(_Strict):
     guard: GuardConfig = GuardConfig()
     reward: RewardConfig = RewardConfig()
     zones: tuple[ZoneConfig, ...] = Field(min_length=1, max_length=100_000)
+    ahus: tuple[AhuConfig, ...] = Field(default=(), max_length=10_000)
 
     @model_validator(mode="after")
     def _unique_zones(self) -> "SiteConfig":
@@ -111,7 +134,25 @@ class SiteConfig(_Strict):
             if z.id in seen:
                 raise ValueError(f"duplicate zone id {z.id!r}")
             seen.add(z.id)
+        served: dict[str, str] = {}
+        ahu_ids: set[str] = set()
+        for k, a in enumerate(self.ahus):
+            if a.id in ahu_ids:
+                raise ValueError(f"ahus.{k}.id: duplicate AHU id {a.id!r}")
+            ahu_ids.add(a.id)
+            for zid in a.zones:
+                if zid not in seen:
+                    raise ValueError(f"ahus.{k}.zones: AHU {a.id!r} serves {zid!r}, which is not a zone of this site")
+                if zid in served:
+                    raise ValueError(f"ahus.{k}.zones: zone {zid!r} is served by both {served[zid]!r} and {a.id!r}")
+                served[zid] = a.id
         return self
+
+    def ahu(self, ahu_id: str) -> AhuConfig:
+        for a in self.ahus:
+            if a.id == ahu_id:
+                return a
+        raise KeyError(ahu_id)
 
     def zone(self, zone_id: str) -> ZoneConfig:
         for z in self.zones:
@@ -126,7 +167,8 @@ class SiteConfig(_Strict):
     def adapter_site(self) -> AdapterSite:
         """The parts of this site its adapter is built from (:func:`adapters.factory.make_adapter`)."""
         return AdapterSite(adapter=self.adapter, zones=tuple(AdapterZone(z.id, z.points) for z in self.zones),
-                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone)
+                           tick_minutes=self.site.tick_minutes, timezone=self.site.timezone,
+                           ahus=tuple(AdapterAhu(a.id, tuple(a.zones), a.points) for a in self.ahus))
 
 
 def _format_errors(path: Path, err: ValidationError) -> str:

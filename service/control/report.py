@@ -57,6 +57,7 @@ class TickReport:
     rewards: list[float] = field(default_factory=list)
     unsafe_writes: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
+    ahus: list = field(default_factory=list)  # the g36 rule's AHU outcomes (service.control.g36.AhuOutcome)
 
 
 def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict], unsafe_writes: int,

@@ -27,18 +27,19 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class Controller:
-    """``native`` | ``rbc`` | ``rbc_min_airflow`` | ``policy:PATH``."""
+    """``native`` | ``rbc`` | ``rbc_min_airflow`` | ``g36`` | ``policy:PATH``."""
 
     kind: str
     bundle_path: Path | None = None
 
     @classmethod
     def parse(cls, spec: str) -> "Controller":
-        if spec in (ControllerKind.NATIVE, ControllerKind.RBC, ControllerKind.RBC_MIN_AIRFLOW):
+        if spec in (ControllerKind.NATIVE, ControllerKind.RBC, ControllerKind.RBC_MIN_AIRFLOW,
+                    ControllerKind.G36):
             return cls(ControllerKind(spec))
         if spec.startswith("policy:") and len(spec) > len("policy:"):
             return cls(ControllerKind.POLICY, Path(spec.split(":", 1)[1]))
-        raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow or policy:PATH")
+        raise ValueError(f"unknown controller {spec!r}: use native, rbc, rbc_min_airflow, g36 or policy:PATH")
 
     def __str__(self) -> str:
         return f"policy:{self.bundle_path}" if self.kind == ControllerKind.POLICY else str(self.kind)
