@@ -18,14 +18,15 @@ app = typer.Typer(help="Offline datasets from the simulated building.", no_args_
 
 # The simulate controllers without a policy, plus the behaviour profiles run under native control.
 BEHAVIOUR_PROFILES = ("mixed", "random")
-CONTROLLERS = (ControllerName.NATIVE, ControllerName.RBC, ControllerName.RBC_MIN_AIRFLOW, *BEHAVIOUR_PROFILES)
+CONTROLLERS = (ControllerName.NATIVE, ControllerName.RBC, ControllerName.RBC_MIN_AIRFLOW, ControllerName.G36,
+               *BEHAVIOUR_PROFILES)
 
 
 @app.command()
 def generate(
     out: Path = typer.Option(..., "--out", help="Dataset file (.npz); its run's KPIs go to <out>.json"),
     days: float = typer.Option(365, min=0.05, max=366),
-    controller: str = typer.Option("native", help="native | rbc | rbc_min_airflow | mixed | random"),
+    controller: str = typer.Option("native", help="native | rbc | rbc_min_airflow | g36 | mixed | random"),
     noise: float = typer.Option(1.0, min=0.0, max=10.0, help="Behaviour variability (0 = deterministic)"),
     seed: int = typer.Option(0),
     weather: Optional[str] = typer.Option(None, help="EPW file (package name or path)"),

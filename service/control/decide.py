@@ -71,6 +71,8 @@ class Decider:
         self.actuator = actuator
         self.metrics = metrics
         self.rbc_config = rbc_config
+        # Rule actions of every zone for this tick (the g36 rule, service.control.g36); None: algorithm 4.
+        self.rule_actions: np.ndarray | None = None
         self.policy_source = policy_source  # called once per tick: a promotion never lands mid-tick
         self.modes = modes
         self.overrides = overrides or NoOverrides()
@@ -78,6 +80,8 @@ class Decider:
 
     # ---------------------------------------------------------------- hooks (wrapped by sim)
     def rbc(self, states: np.ndarray, idx: list[int], maxflow_cfm: np.ndarray) -> np.ndarray:
+        if self.rule_actions is not None:  # the g36 rule has decided every zone this tick
+            return self.rule_actions[idx]
         return rbc_actions(states[idx], self.rbc_config)
 
     def native_episodes(self, states: np.ndarray, native_idx: list[int], maxflow_cfm: np.ndarray):
@@ -121,7 +125,7 @@ class Decider:
 
     def mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
         mode = modes.get(zone.group) or modes.get("site") or Mode.AUTO
-        if self.controller in (Controller.RBC, Controller.RBC_MIN_AIRFLOW) and mode == Mode.AUTO:
+        if self.controller in (Controller.RBC, Controller.RBC_MIN_AIRFLOW, Controller.G36) and mode == Mode.AUTO:
             return Mode.RBC
         return mode
 

@@ -34,5 +34,6 @@ class Controller(StrEnum):
     AUTO = "auto"  # modes decide (the daemon)
     RBC = "rbc"
     RBC_MIN_AIRFLOW = "rbc_min_airflow"  # the RBC with the airflow at the safe floor
+    G36 = "g36"  # ASHRAE Guideline 36 (policies.g36): zones and AHU supply air
     NATIVE = "native"  # observe the BMS's own control
     POLICY = "policy"  # a policy for every group, the RBC as fallback
