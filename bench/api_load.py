@@ -177,7 +177,7 @@ def cpu_seconds(pid: int | None) -> tuple[float, float] | None:
 
 
 async def run(base: str, token: str, rate: float, duration: float, max_in_flight: int, warmup: float,
-              server_pid: int | None = None) -> dict:
+              server_pid: int | None = None, only: str = "both") -> dict:
     limits = httpx.Limits(max_connections=max_in_flight, max_keepalive_connections=max_in_flight)
     headers = {"Authorization": f"Bearer {token}"}
     async with httpx.AsyncClient(base_url=base, headers=headers, limits=limits, timeout=10.0) as client:
@@ -203,7 +203,9 @@ async def run(base: str, token: str, rate: float, duration: float, max_in_flight
             if warmup > 0:  # connections, token cache, SQLite page cache
                 await phase(pool, "warmup", get_zones, min(rate, 50), warmup, max_in_flight)
             out = {}
-            for name, fn in (("GET /api/v1/zones", get_zones), ("POST /api/v1/overrides", post_override)):
+            phases = (("GET /api/v1/zones", get_zones), ("POST /api/v1/overrides", post_override))
+            phases = tuple(p for p in phases if only == "both" or p[0].lower().startswith(only))
+            for name, fn in phases:
                 c0 = cpu_seconds(server_pid)
                 out[name] = await phase(pool, name, fn, rate, duration, max_in_flight)
                 c1 = cpu_seconds(server_pid)
@@ -228,8 +230,9 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def spawn(accelerated: bool):
-    """A daemon on the simulated office in a temp dir, plus an operator token for it."""
+def spawn(accelerated: bool, database_url: str = ""):
+    """A daemon on the simulated office in a temp dir (SQLite there unless ``database_url``),
+    plus an operator token for it."""
     tmp = Path(tempfile.mkdtemp(prefix="regula-bench-"))
     site = tmp / "site.toml"
     src = (REPO / "sites" / "medium-office-chicago.toml").read_text()
@@ -237,6 +240,8 @@ def spawn(accelerated: bool):
     port = free_port()
     env = {**os.environ, "REGULA_DATA_DIR": str(tmp), "REGULA_SITE_FILE": str(site), "REGULA_API_PORT": str(port),
            "REGULA_API_HOST": "127.0.0.1", "REGULA_LOG_LEVEL": "WARNING"}
+    if database_url:
+        env["REGULA_DATABASE_URL"] = database_url
     args = [sys.executable, "-m", "service.cli", "run", "--accelerated" if accelerated else "--wall-clock"]
     log = open(tmp / "daemon.log", "w")  # a file, never a pipe: a full pipe would stall the server
     proc = subprocess.Popen(args, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, text=True)
@@ -258,12 +263,20 @@ def spawn(accelerated: bool):
     from service.api.auth import create_token
     from service.store.db import Store
 
-    store = Store(f"sqlite:///{(tmp / 'regula.db').as_posix()}")
+    store = Store(database_url or f"sqlite:///{(tmp / 'regula.db').as_posix()}")
     try:
         token, _ = create_token(store, "api-load-bench", "operator", created_by="bench")
     finally:
         store.close()
     return proc, base, token
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO, capture_output=True, text=True,
+                              timeout=10).stdout.strip() or None
+    except OSError:
+        return None
 
 
 def main() -> None:
@@ -272,6 +285,8 @@ def main() -> None:
     ap.add_argument("--token", default=os.environ.get("REGULA_TOKEN"), help="operator token (or REGULA_TOKEN)")
     ap.add_argument("--spawn", action="store_true", help="start a daemon on the simulated office for the run")
     ap.add_argument("--accelerated", action="store_true", help="with --spawn: ticks back to back meanwhile")
+    ap.add_argument("--database-url", default="", help="with --spawn: the daemon's store (default SQLite in its temp dir)")
+    ap.add_argument("--only", choices=("both", "get", "post"), default="both", help="which endpoint phases to run")
     ap.add_argument("--rate", type=float, default=200.0)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--warmup", type=float, default=3.0)
@@ -283,7 +298,7 @@ def main() -> None:
         raise SystemExit("bounded: 0 < rate <= 1000, 0 < duration <= 120, 1 <= max-in-flight <= 1024")
     proc = None
     if a.spawn:
-        proc, base, token = spawn(a.accelerated)
+        proc, base, token = spawn(a.accelerated, a.database_url)
         print(f"daemon pid {proc.pid} at {base}", file=sys.stderr, flush=True)
         mode = "spawned, accelerated" if a.accelerated else "spawned, wall-clock"
     else:
@@ -294,7 +309,7 @@ def main() -> None:
             raise SystemExit("an operator token is needed: --token or REGULA_TOKEN")
     try:
         results = asyncio.run(run(base, token, a.rate, a.duration, a.max_in_flight, a.warmup,
-                                  proc.pid if proc is not None else a.server_pid))
+                                  proc.pid if proc is not None else a.server_pid, a.only))
     finally:
         if proc is not None:
             proc.terminate()
@@ -302,7 +317,8 @@ def main() -> None:
                 proc.wait(timeout=30)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    out = {"target": base, "daemon": mode, "rate_rps": a.rate, "duration_s": a.duration, "cpus": os.cpu_count(),
+    out = {"target": base, "daemon": mode, "argv": sys.argv[1:], "commit": _commit(),
+           "database": (a.database_url.split(":", 1)[0] if a.database_url else "sqlite") if a.spawn else "external", "rate_rps": a.rate, "duration_s": a.duration, "cpus": os.cpu_count(),
            "loadavg_1m_after": round(os.getloadavg()[0], 2), "results": results}
     text = json.dumps(out, indent=2)
     print(text)

@@ -376,6 +376,19 @@ class _Server(uvicorn.Server):
             self._captured_signals.clear()
 
 
+def freeze_startup_heap() -> int:
+    """Move everything alive after start-up (torch, the models, the site, the app: millions of
+    objects that live as long as the process) out of the garbage collector's reach. Otherwise each
+    full (generation 2) collection walks all of them, holding the GIL for hundreds of milliseconds:
+    measured as the tail of POST /api/v1/overrides (bench/api_tail.py). Later cycles are still
+    collected. Returns the number of objects frozen."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
+
+
 def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = True, exit_when_done: bool = False) -> None:
     from service.api.app import create_app
 
@@ -389,7 +402,13 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
 
     signal.signal(signal.SIGHUP, lambda *_: daemon.reload_site())
     app = create_app(daemon)
-    config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning", access_log=False)
+    app.openapi()  # built now, so it is frozen with the rest (the first request would build it)
+    frozen = freeze_startup_heap()
+    log.info("froze %d start-up objects out of the garbage collector's reach", frozen)
+    from service.api.http import http_protocol
+
+    config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning", access_log=False,
+                            http=http_protocol())
     server = _Server(config)
     if exit_when_done:
         def _watch() -> None:

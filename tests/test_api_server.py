@@ -60,7 +60,10 @@ class Harness:
         from service.api.app import create_app
 
         self.app = create_app(self.daemon)
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False)
+        from service.api.http import http_protocol
+
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", access_log=False,
+                                http=http_protocol())
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, daemon=True)
         self.thread.start()
@@ -140,7 +143,7 @@ def test_wrong_content_type_is_415_and_405_names_the_methods(server):
         assert r.status_code == 415 and r.json()["error"]["code"] == "unsupported_media_type"
         r = c.patch("/api/v1/overrides")
         assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed"
-        assert set(r.headers["allow"].split(", ")) == {"GET", "HEAD", "POST"}
+        assert set(r.headers["allow"].split(", ")) == {"GET", "POST"}  # HEAD is not routed (FastAPI)
 
 
 def test_body_size_limit_is_413(server):

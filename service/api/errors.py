@@ -86,23 +86,16 @@ WRITE = {**ERR_400, **AUTH, **ERR_413, **ERR_415, **ERR_422}
 
 
 def _allowed_methods(request: Request) -> list[str]:
-    """The methods the OpenAPI document lists for this path (what a client can rely on)."""
-    import re
+    """The methods the router really serves at this path, asked of the router itself (so
+    convertors count: ``/models/rollback`` is not ``/models/{model_id:int}``)."""
+    from starlette.routing import Match
 
-    table = getattr(request.app.state, "_allow_table", None)
-    if table is None:
-        table = []
-        for path, item in request.app.openapi().get("paths", {}).items():
-            rx = re.compile("^" + re.sub(r"\\{[^/]+?\\}", "[^/]+", re.escape(path)) + "$")
-            table.append((rx, {m.upper() for m in item if m in ("get", "post", "put", "patch", "delete")}))
-        request.app.state._allow_table = table
-    methods: set[str] = set()
-    for rx, ms in table:
-        if rx.match(request.url.path):
-            methods |= ms
-    if "GET" in methods:
-        methods.add("HEAD")
-    return sorted(methods)
+    allowed = []
+    for method in ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE"):
+        scope = {**request.scope, "method": method}
+        if any(route.matches(scope)[0] == Match.FULL for route in request.app.router.routes):
+            allowed.append(method)
+    return allowed
 
 
 def _field(loc: tuple | list) -> str:

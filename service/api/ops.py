@@ -23,6 +23,7 @@ from service.control.modes import MODES
 from service.learning.registry import ALL_GROUPS, RegistryError
 from service.store import queries
 from service.store.models import ModelRecord, Override, Tick
+from service.api.schemas import MIN_OVERRIDE_MINUTES
 
 MAX_PAGE = 2000
 MAX_RANGE = timedelta(days=366)
@@ -333,6 +334,11 @@ def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
         if expires <= now:
             raise ApiError(422, "validation_error", f"expires_at must be after the site clock ({now.isoformat()})",
                            [{"field": "body.expires_at", "message": "in the past on the site clock", "type": "past"}])
+        if expires - now < timedelta(minutes=MIN_OVERRIDE_MINUTES):
+            raise ApiError(422, "validation_error",
+                           f"an override lasts at least {MIN_OVERRIDE_MINUTES:g} min (site clock {now.isoformat()})",
+                           [{"field": "body.expires_at", "message": f"at least {MIN_OVERRIDE_MINUTES:g} min after "
+                                                                   "the site clock", "type": "too_short"}])
         if expires - now > longest:
             raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
                            [{"field": "body.expires_at", "message": f"at most {max_hours:g} h after the site clock",

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-from datetime import datetime
 from typing import Literal
 
 from fastapi import APIRouter, Path, Query, Response
@@ -34,6 +33,7 @@ from service.api.schemas import (
     RollbackIn,
     RollbackOut,
     SiteOut,
+    TimeIn,
     ZoneOut,
 )
 
@@ -94,13 +94,19 @@ def zone(*, zone_id: str = ZonePath(), _: Viewer, daemon: DaemonDep):
     return ops.zones_status(daemon, zone_id)[0]
 
 
+_RANGE = (f"until - since is at most {ops.MAX_RANGE.days} days and since < until "
+          "(else 422 validation_error naming query.since)")
+
+
 @router.get("/zones/{zone_id}/history", tags=["read"], response_model=HistoryPage, responses={**READ, **ERR_404},
-            summary="A zone's observations and decisions over a time range (site clock), oldest first, paged")
+            summary="A zone's observations and decisions over a time range (site clock), oldest first, paged",
+            description=f"The range: {_RANGE}.",
+            openapi_extra={"x-regula-max-range-days": ops.MAX_RANGE.days})
 def zone_history(*,
     zone_id: str = ZonePath(),
-    since: datetime | None = Query(None, description="Start (inclusive); default until - 24 h"),
-    until: datetime | None = Query(None, description="End (exclusive); default just after the last tick"),
-    after: datetime | None = Query(None, description="next_cursor of the previous page"),
+    since: TimeIn | None = Query(None, description=f"Start (inclusive); default until - 24 h; {_RANGE}"),
+    until: TimeIn | None = Query(None, description=f"End (exclusive); default just after the last tick; {_RANGE}"),
+    after: TimeIn | None = Query(None, description="next_cursor of the previous page"),
     limit: int = Query(500, ge=1, le=ops.MAX_PAGE),
     _: Viewer, daemon: DaemonDep,
 ):
@@ -112,7 +118,8 @@ def zone_history(*,
 def decision_log(*,
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     source: SourceQ | None = Query(None),
-    since: datetime | None = Query(None), until: datetime | None = Query(None),
+    since: TimeIn | None = Query(None, description="Tick time from (inclusive)"),
+    until: TimeIn | None = Query(None, description="Tick time to (exclusive)"),
     cursor: int | None = Cursor(), limit: int = Limit(),
     _: Viewer, daemon: DaemonDep,
 ):
@@ -203,13 +210,15 @@ def rollback(*, body: RollbackIn | None = None, who: Admin, daemon: DaemonDep):
     return ops.rollback_model(daemon, (body or RollbackIn()).zone_group, who.actor)
 
 
-@router.get("/models/{model_id}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
+# {model_id:int}: /models/rollback is not a model id, so the router (and the Allow header) knows
+# that only POST exists there.
+@router.get("/models/{model_id:int}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
             summary="One registered bundle")
 def model(*, model_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
     return ops.get_model(daemon, model_id)
 
 
-@router.post("/models/{model_id}/promote", tags=["registry"], response_model=ModelOut,
+@router.post("/models/{model_id:int}/promote", tags=["registry"], response_model=ModelOut,
              responses={**WRITE, **ERR_404},
              summary="Promote a bundle for a zone group; takes effect at the next tick boundary",
              description="Re-verified first: a bundle that fails verification is refused with 422 "

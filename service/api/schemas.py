@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
-from datetime import datetime
+import re
+import unicodedata
+from datetime import datetime, timezone
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, PlainSerializer, TypeAdapter, WithJsonSchema, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    BeforeValidator,
+    ConfigDict,
+    Field,
+    PlainSerializer,
+    TypeAdapter,
+    WithJsonSchema,
+    model_validator,
+)
 
 from service.control import names
 
@@ -18,7 +30,61 @@ Time = Annotated[
                     "description": "ISO 8601 local date-time, no offset", "example": "2017-01-01T09:00:00"},
                    mode="serialization"),
 ]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+
+# Times in: an ISO 8601 string only (a bare number is not a date-time), with or without an offset;
+# an offset is taken to UTC here, so an instant that has no UTC form (9999-12-31T23:59:59-14:00)
+# is a validation error on its field instead of an overflow later.
+TIME_IN_PATTERN = r"^\d{4}-\d{2}-\d{2}T\d{2}:\d{2}(:\d{2}(\.\d{1,6})?)?(Z|[+-]\d{2}:\d{2})?$"
+_TIME_IN_RX = re.compile(TIME_IN_PATTERN, re.ASCII)
+
+
+def _parse_time(v: Any) -> Any:
+    if isinstance(v, datetime):  # Python callers
+        return v
+    if not isinstance(v, str) or not _TIME_IN_RX.match(v):
+        raise ValueError("expected an ISO 8601 date-time string YYYY-MM-DDTHH:MM[:SS[.ffffff]][Z|+HH:MM|-HH:MM]")
+    try:
+        return datetime.fromisoformat(v)
+    except ValueError as exc:
+        raise ValueError(f"not a valid date-time: {exc}") from None
+
+
+def _to_naive_utc(t: datetime) -> datetime:
+    if t.tzinfo is None:
+        return t
+    try:
+        return t.astimezone(timezone.utc).replace(tzinfo=None)
+    except OverflowError:
+        raise ValueError("outside 0001-01-01T00:00:00 .. 9999-12-31T23:59:59 once taken to UTC") from None
+
+
+TimeIn = Annotated[
+    datetime, BeforeValidator(_parse_time), AfterValidator(_to_naive_utc),
+    WithJsonSchema({"type": "string", "format": "date-time", "pattern": TIME_IN_PATTERN,
+                    "description": "ISO 8601; without an offset on the site clock, with one taken to UTC"},
+                   mode="validation"),
+]
+
+# Free text in (the override reason): no control characters (NUL, newlines: the process log and the
+# audit export are line based) and no bidirectional controls (they make a reason read differently
+# from what is stored); at least one visible character.
+_BIDI_CONTROLS = frozenset("\u061c\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
+TEXT_PATTERN = (r"^[^\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]*"
+                r"[^\s\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]"
+                r"[^\x00-\x1f\x7f-\x9f\u061c\u200e\u200f\u202a-\u202e\u2066-\u2069]*$")
+
+
+def _check_text(v: str) -> str:
+    for c in v:
+        if unicodedata.category(c) == "Cc" or c in _BIDI_CONTROLS:
+            raise ValueError(f"must not contain control or bidirectional control characters (U+{ord(c):04X})")
+    if not any(not c.isspace() and unicodedata.category(c) not in ("Cf", "Zs", "Zl", "Zp") for c in v):
+        raise ValueError("must contain a visible character, not only whitespace")
+    return v
+
+
+Text = Annotated[str, AfterValidator(_check_text)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 ZoneId = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
 Scope = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$")]
 Group = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^(\*|floor--?[0-9]{1,3})$")]
@@ -32,7 +98,9 @@ class _Out(BaseModel):
 
 
 class _In(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    # Strict: "22" is not a number and true is not 1.0 (JSON has types; a client that sends the
+    # wrong one has a bug it should hear about).
+    model_config = ConfigDict(extra="forbid", strict=True)
 
 
 # ------------------------------------------------------------------------------------ reads
@@ -182,16 +250,37 @@ class OverridePage(_Out):
 
 
 # ------------------------------------------------------------------------------------ overrides
+MIN_OVERRIDE_MINUTES = 1.0  # shorter is not a hold anyone can act on (and 1e-300 min is zero)
+_VALUES = ("zone_temp_setpoint_c", "deadband_c", "supply_airflow_setpoint_cfm")
+# The body's cross-field rules, stated in its JSON schema so generated clients know them: exactly
+# one of duration_minutes / expires_at (not null), at least one value.
+_OVERRIDE_RULES = {"allOf": [
+    {"oneOf": [
+        {"required": ["duration_minutes"], "properties": {"duration_minutes": {"type": "number"},
+                                                          "expires_at": {"type": "null"}}},
+        {"required": ["expires_at"], "properties": {"expires_at": {"type": "string"},
+                                                    "duration_minutes": {"type": "null"}}},
+    ]},
+    {"anyOf": [{"required": [f], "properties": {f: {"type": "number"}}} for f in _VALUES]},
+]}
+
+
 class OverrideCreate(_In):
+    model_config = ConfigDict(json_schema_extra=_OVERRIDE_RULES)
+
     zone_id: ZoneId
     zone_temp_setpoint_c: Finite | None = Field(default=None, ge=-50, le=100,
                                                 description="Zone temperature setpoint (mid-band), degC")
     deadband_c: Finite | None = Field(default=None, gt=0, le=50, description="Heating/cooling split, degC")
     supply_airflow_setpoint_cfm: Finite | None = Field(default=None, ge=0, le=10_000_000)
-    reason: str = Field(min_length=1, max_length=500)
-    duration_minutes: Finite | None = Field(default=None, gt=0, le=1_000_000,
-                                            description="How long to hold (or give expires_at)")
-    expires_at: datetime | None = Field(default=None, description="End time on the site clock (or give duration_minutes)")
+    reason: Text = Field(min_length=1, max_length=500, json_schema_extra={"pattern": TEXT_PATTERN},
+                         description="Why (audited): visible text, no control or bidirectional control characters")
+    duration_minutes: Finite | None = Field(default=None, ge=MIN_OVERRIDE_MINUTES, le=1_000_000,
+                                            description=f"How long to hold, at least {MIN_OVERRIDE_MINUTES:g} min "
+                                                        "(exactly one of duration_minutes / expires_at)")
+    expires_at: TimeIn | None = Field(default=None, description=(
+        f"End time on the site clock, at least {MIN_OVERRIDE_MINUTES:g} min after it "
+        "(exactly one of duration_minutes / expires_at)"))
     apply_now: bool = Field(default=False, description="Write it to the zone now instead of at the next tick")
 
     @model_validator(mode="after")

@@ -1,0 +1,193 @@
+"""Regression tests of the API defects of issue #17 item 6, each against the real uvicorn server in
+front of a real daemon (tests.test_api_server.harness): calendar-edge date-times, strict request
+types, the Allow header, free-text and minimum-length rules, the malformed-Content-Length error
+body, and the domain rules stated in the OpenAPI document."""
+
+from __future__ import annotations
+
+import socket
+from datetime import datetime, timedelta
+
+import pytest
+
+from tests.test_api_server import harness
+
+
+@pytest.fixture(scope="module")
+def api(tmp_path_factory):
+    with harness(tmp_path_factory.mktemp("api-strict"), ticks=1) as h:
+        yield h
+
+
+def body(**kw):
+    return {"zone_id": "core_bot", "zone_temp_setpoint_c": 22.0, "reason": "strict test", "duration_minutes": 30,
+            **kw}
+
+
+def fields(r) -> set[str]:
+    assert r.status_code == 422, r.text
+    err = r.json()["error"]
+    assert err["code"] == "validation_error", err
+    return {d["field"] for d in err["details"]}
+
+
+def site_clock(c) -> datetime:
+    return datetime.fromisoformat(c.get("/api/v1/sites").json()[0]["clock"])
+
+
+def test_aware_times_at_the_calendar_edge_are_422_naming_the_field(api):
+    with api.client("operator") as c:
+        r = c.post("/api/v1/overrides", json=body(duration_minutes=None, expires_at="9999-12-31T23:59:59-14:00"))
+        assert "body.expires_at" in fields(r)
+        assert "UTC" in r.text
+        assert "query.since" in fields(c.get("/api/v1/decisions", params={"since": "9999-12-31T23:59:59-14:00"}))
+        assert "query.until" in fields(c.get("/api/v1/decisions", params={"until": "0001-01-01T00:00:00+14:00"}))
+        r = c.get("/api/v1/zones/core_bot/history?until=0001-01-01T00:00:00%2B14:00")
+        assert "query.until" in fields(r)
+        assert "query.after" in fields(c.get("/api/v1/zones/core_bot/history",
+                                             params={"after": "9999-12-31T23:59:59-14:00"}))
+        # in range, an offset is taken to UTC and works
+        assert c.get("/api/v1/decisions", params={"since": "2000-01-01T00:00:00+02:00"}).status_code == 200
+        clock = site_clock(c)
+        r = c.get("/api/v1/zones/core_bot/history", params={"until": (clock + timedelta(hours=2)).isoformat() + "+02:00"})
+        assert r.status_code == 200, r.text
+        assert datetime.fromisoformat(r.json()["until"]) == clock + timedelta(seconds=0)
+
+
+def test_a_bare_number_is_not_a_date_time(api):
+    with api.client("operator") as c:
+        for q in ("0.5", "0", "1700000000", "true", "2017-01-01", "2017-01-01 09:00:00", "2017-01-01T25:00:00"):
+            assert "query.until" in fields(c.get("/api/v1/zones/core_bot/history", params={"until": q})), q
+            assert "query.since" in fields(c.get("/api/v1/decisions", params={"since": q})), q
+        clock = site_clock(c)
+        for v in (0.5, 1700000000, True):
+            assert "body.expires_at" in fields(c.post("/api/v1/overrides", json=body(duration_minutes=None,
+                                                                                     expires_at=v)))
+        assert c.post("/api/v1/overrides", json=body(duration_minutes=None,
+                                                     expires_at=(clock + timedelta(hours=1)).isoformat())
+                      ).status_code == 201
+
+
+def test_numeric_and_boolean_body_fields_are_strict(api):
+    with api.client("operator") as c:
+        for name, bad in (("zone_temp_setpoint_c", "22"), ("zone_temp_setpoint_c", True), ("deadband_c", "2"),
+                          ("supply_airflow_setpoint_cfm", False), ("duration_minutes", "30"),
+                          ("duration_minutes", True), ("apply_now", "true"), ("apply_now", 1), ("reason", 5),
+                          ("zone_id", 7)):
+            assert f"body.{name}" in fields(c.post("/api/v1/overrides", json=body(**{name: bad}))), (name, bad)
+        r = c.post("/api/v1/overrides", json=body(zone_temp_setpoint_c=22))  # an integer is a number
+        assert r.status_code == 201, r.text
+        assert r.json()["zone_temp_setpoint_c"] == 22.0
+    with api.client("admin") as c:
+        assert "body.mode" in fields(c.put("/api/v1/modes/site", json={"mode": 1}))
+        assert "body.zone_group" in fields(c.post("/api/v1/models/rollback", json={"zone_group": 3}))
+
+
+def test_allow_names_the_methods_that_exist(api):
+    with api.client("admin") as c:
+        for path, methods in (("/api/v1/models/rollback", {"POST"}), ("/api/v1/models/1", {"GET"}),
+                              ("/api/v1/models/1/promote", {"POST"}), ("/api/v1/overrides", {"GET", "POST"}),
+                              ("/api/v1/modes/site", {"PUT"})):
+            r = c.options(path)
+            assert r.status_code == 405 and r.json()["error"]["code"] == "method_not_allowed", (path, r.text)
+            assert set(r.headers["allow"].split(", ")) == methods, (path, r.headers["allow"])
+            for m in methods:  # each one named is routed (not 405)
+                assert c.request(m, path, json={} if m != "GET" else None).status_code != 405, (path, m)
+        r = c.get("/api/v1/models/rollback")
+        assert r.status_code == 405 and r.headers["allow"] == "POST"
+        assert c.get("/api/v1/models/999999").status_code == 404
+
+
+def test_reason_must_be_visible_text(api):
+    with api.client("operator") as c:
+        for bad in (" ", "   \t ", "\u3000", "\u200b", "a\x00b", "line\nbreak", "esc\x1b[31m", "abc\u202eevil",
+                    "\u2066isolate\u2069", "mark\u200f"):
+            assert "body.reason" in fields(c.post("/api/v1/overrides", json=body(reason=bad))), repr(bad)
+        r = c.post("/api/v1/overrides", json=body(reason="  Réunion du comité 会议 🙂 "))
+        assert r.status_code == 201, r.text
+        assert r.json()["reason"] == "  Réunion du comité 会议 🙂 "
+
+
+def test_an_override_lasts_at_least_the_documented_minimum(api):
+    with api.client("operator") as c:
+        for d in (1e-300, 1e-9, 0.5):
+            assert "body.duration_minutes" in fields(c.post("/api/v1/overrides", json=body(duration_minutes=d))), d
+        clock = site_clock(c)
+        r = c.post("/api/v1/overrides", json=body(duration_minutes=None,
+                                                  expires_at=(clock + timedelta(seconds=30)).isoformat()))
+        assert "body.expires_at" in fields(r)
+        assert r.json()["error"]["details"][0]["type"] == "too_short"
+        r = c.post("/api/v1/overrides", json=body(duration_minutes=1))
+        assert r.status_code == 201, r.text
+        o = r.json()
+        assert datetime.fromisoformat(o["expires_at"]) - datetime.fromisoformat(o["starts_at"]) == timedelta(minutes=1)
+        doc = c.get("/openapi.json").json()
+        props = doc["components"]["schemas"]["OverrideCreate"]["properties"]
+        assert props["duration_minutes"]["anyOf"][0]["minimum"] == 1.0
+        assert "at least 1 min" in props["expires_at"]["description"]
+
+
+def raw(api, request: bytes) -> tuple[int, dict[str, str], bytes]:
+    with socket.create_connection(("127.0.0.1", api.port), timeout=10) as s:
+        s.sendall(request)
+        data = b""
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+    head, _, rest = data.partition(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    headers = {k.strip().lower(): v.strip() for k, _, v in (line.partition(":") for line in lines[1:])}
+    return int(lines[0].split(" ")[1]), headers, rest
+
+
+def test_a_malformed_content_length_gets_the_json_error_body(api):
+    import json
+
+    tok = api.tokens["operator"]
+    for cl in (b"abc", b"-1", b"1e3", b"12 34", b"99999999999999999999999", b"5, 6"):
+        req = (b"POST /api/v1/overrides HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer " + tok.encode()
+               + b"\r\nContent-Type: application/json\r\nContent-Length: " + cl + b"\r\n\r\n{}")
+        status, headers, payload = raw(api, req)
+        assert status == 400, (cl, status, payload)
+        assert headers["content-type"] == "application/json", (cl, headers)
+        err = json.loads(payload)["error"]
+        assert err["code"] == "bad_request" and set(err) == {"code", "message", "details"}, (cl, err)
+    status, headers, payload = raw(api, b"GET /api/v1/zones HTTP/1.1\r\nHost: x\r\nBad Header\r\n\r\n")
+    assert status == 400 and json.loads(payload)["error"]["code"] == "bad_request"
+
+
+def test_openapi_states_the_domain_rules(api):
+    import httpx
+    import jsonschema
+
+    doc = httpx.get(f"{api.base}/openapi.json").json()
+    schema = doc["components"]["schemas"]["OverrideCreate"]
+    v = jsonschema.Draft202012Validator(schema)
+    base = {"zone_id": "core_bot", "reason": "r", "zone_temp_setpoint_c": 22.0}
+    assert v.is_valid({**base, "duration_minutes": 30})
+    assert v.is_valid({**base, "expires_at": "2017-01-01T10:00:00"})
+    assert v.is_valid({**base, "expires_at": "2017-01-01T10:00:00", "duration_minutes": None})
+    assert not v.is_valid({**base, "duration_minutes": 30, "expires_at": "2017-01-01T10:00:00"})
+    assert not v.is_valid(base)
+    assert not v.is_valid({"zone_id": "core_bot", "reason": "r", "duration_minutes": 30})
+    assert not v.is_valid({**base, "duration_minutes": 30, "reason": "   "})
+    assert not v.is_valid({**base, "duration_minutes": 30, "reason": "a\u202eb"})
+    assert not v.is_valid({**base, "expires_at": "0.5"})
+    hist = doc["paths"]["/api/v1/zones/{zone_id}/history"]["get"]
+    assert hist["x-regula-max-range-days"] == 366 and "366 days" in hist["description"]
+    params = {p["name"]: p for p in hist["parameters"]}
+    assert "366 days" in params["since"]["description"] and "366 days" in params["until"]["description"]
+    assert params["until"]["schema"]["anyOf"][0]["pattern"].startswith("^\\d{4}")
+    # and the server enforces what the document says
+    with api.client("viewer") as c:
+        r = c.get("/api/v1/zones/core_bot/history", params={"since": "2016-01-01T00:00:00",
+                                                           "until": "2017-01-02T00:00:01"})
+        assert "query.since" in fields(r)
+        r = c.get("/api/v1/zones/core_bot/history", params={"since": "2016-01-01T00:00:00",
+                                                           "until": "2017-01-01T00:00:00"})
+        assert r.status_code == 200, r.text
+    with api.client("operator") as c:
+        r = c.post("/api/v1/overrides", json=body(expires_at="2030-01-01T00:00:00"))
+        assert r.status_code == 422 and "exactly one" in r.text
