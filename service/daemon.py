@@ -37,6 +37,8 @@ from service.store.persist import SpoolPersister
 from service.store.spool import Spool
 from service.store.db import Store, StoreError
 
+from service.control.write_log import log_relinquish
+
 log = logging.getLogger(__name__)
 
 
@@ -287,6 +289,9 @@ class Daemon:
             if self.adapter is not None:
                 try:
                     self.adapter.relinquish(None)
+                    held = self.loop.actuator.outrank_log.held if self.loop is not None else {}
+                    log_relinquish([z.id for z in self.site.zones], getattr(self.adapter, "priority", None),
+                                   "shutdown", held)
                 except AdapterError as exc:
                     log.error("relinquish on shutdown failed: %s", exc)
                 self.adapter.close()

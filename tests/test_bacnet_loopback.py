@@ -261,6 +261,8 @@ def test_sigterm_relinquishes_every_slot(tmp_path):
             assert op.slots(a, o)[12] is None, (z, o)
         assert op.slots(op.dev0, "analog-value,1")[12] is None  # heartbeat
         assert op.slots(op.dev0, "analog-value,2")[12] is None  # tick_ack
+        # and the process log says so, once, naming the zones and the priority
+        assert out.count("shutdown: relinquished priority 13 on 15 zones (") == 1, out[-3000:]
     finally:
         op.close()
         _stop(daemon)

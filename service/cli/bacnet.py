@@ -33,6 +33,12 @@ def bms_sim(
     no_rpm_device: list[int] = typer.Option([], help="Device index that rejects ReadPropertyMultiple (tests)"),
     exit_when_done: bool = typer.Option(False, help="Exit after the run period's last tick"),
     lockstep: bool = typer.Option(False, help="Each tick also waits for the client's tick_ack (tests, slow clients)"),
+    watchdog_intervals: int = typer.Option(0, min=0, max=1000, help=(
+        "BMS heartbeat watchdog: clear the supervised slots after this many scans without a heartbeat change "
+        "(0: off; see README 'BMS watchdog')")),
+    watchdog_interval_s: float = typer.Option(15.0, min=0.1, max=3600, help="Watchdog scan period, s (Regula's "
+                                                                            "heartbeat_interval_s)"),
+    watchdog_priority: int = typer.Option(13, min=1, max=16, help="The priority the watchdog clears (Regula's)"),
     write_site: Optional[Path] = typer.Option(None, help="Also write a Regula site file for this simulator"),
     local_port: Optional[int] = typer.Option(None, help="Regula's own port in --write-site (default port+devices)"),
 ) -> None:
@@ -59,7 +65,8 @@ def bms_sim(
         sim = BMSSim(site, address=address, port=port, accelerate=accelerate, days=days, devices=devices,
                      start_month=start_month, start_day=start_day,
                      instance=instance, hold_until_heartbeat=hold_until_heartbeat, no_rpm_devices=no_rpm_device,
-                     lockstep=lockstep)
+                     lockstep=lockstep, watchdog_intervals=watchdog_intervals,
+                     watchdog_interval_s=watchdog_interval_s, watchdog_priority=watchdog_priority)
     except ValueError as exc:
         typer.echo(f"bms-sim: {exc}", err=True)
         raise typer.Exit(2)

@@ -20,6 +20,7 @@ import numpy as np
 from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand
 from policies.guard import SafetyGuard, SetpointsLike
 from service.metrics import Metrics
+from service.control.write_log import OutrankLog
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +46,7 @@ class Actuator:
         self.lock = lock if lock is not None else threading.RLock()
         self.relinquished: set[str] = set()  # zones handed back to the BMS's own control
         self.fail_streak: dict[str, int] = {}
+        self.outrank_log = OutrankLog()  # outranked / released zones, once per change, in the process log
 
     def read(self) -> SiteReading:
         """One read of every zone; a failed read is counted and raised (nothing is written then)."""
@@ -80,6 +82,7 @@ class Actuator:
                     with self.metrics.bms_latency.labels("write").time():
                         result = self.adapter.write_setpoints(commands)
                     out.failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+                    self.outrank_log.update(result.written, result.outranked, getattr(self.adapter, "priority", None))
                 except AdapterError as exc:
                     out.failed = {c.zone_id: f"write_error:{exc}" for c in commands}
                 if out.failed:

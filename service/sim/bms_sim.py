@@ -37,6 +37,10 @@ brings them back; ``--no-rpm-device K`` makes device K reject ReadPropertyMultip
 ``--hold-until-heartbeat`` keeps the clock at the start until the heartbeat is first written;
 ``--lockstep`` makes each tick also wait for the client's ``tick_ack`` (the adapter's
 ``tick_ack_point``: written when it has consumed a reading), so a slow client never misses a tick.
+
+``--watchdog-intervals N --watchdog-interval-s S [--watchdog-priority P]``: the BMS-side heartbeat
+watchdog (:mod:`service.sim.bms_watchdog`): heartbeat unchanged for N scans S seconds apart -> Null at
+priority P on every zone's commandable point, logged.
 """
 
 from __future__ import annotations
@@ -162,7 +166,8 @@ class BMSSim:
     def __init__(self, site: Any, *, address: str = "127.0.0.1", port: int = 47808, accelerate: float = 60.0,
                  days: int | None = None, devices: int = 1, instance: int = 1001, start_month: int | None = None,
                  start_day: int | None = None, hold_until_heartbeat: bool = False,
-                 no_rpm_devices: Sequence[int] = (), ready_file: Path | None = None, lockstep: bool = False) -> None:
+                 no_rpm_devices: Sequence[int] = (), ready_file: Path | None = None, lockstep: bool = False,
+                 watchdog_intervals: int = 0, watchdog_interval_s: float = 15.0, watchdog_priority: int = 13) -> None:
         from adapters.energyplus import EnergyPlusBuilding
         from adapters.factory import with_adapter_options
         from service.site import AdapterConfig
@@ -180,6 +185,10 @@ class BMSSim:
         self.no_rpm_devices = set(no_rpm_devices)
         self.ready_file = ready_file
         self.lockstep = lockstep
+        if watchdog_intervals < 0 or not watchdog_interval_s > 0 or not 1 <= watchdog_priority <= 16:
+            raise ValueError("watchdog: intervals >= 0 (0: off), interval > 0 s, 1 <= priority <= 16")
+        self.watchdog_args = (watchdog_intervals, watchdog_interval_s, watchdog_priority)
+        self.watchdog = None  # service.sim.bms_watchdog.HeartbeatWatchdog, built with the objects
         self._last_ack: float | None = None
         self.tick_minutes = float(self.site.site.tick_minutes)
         self.building = EnergyPlusBuilding(self.site)
@@ -369,10 +378,23 @@ class BMSSim:
             app.muted = on
         log.warning("devices 1..%d %s", self.n_devices - 1, "muted" if on else "answering again")
 
+    async def _watchdog_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.watchdog.interval_s)
+            self.watchdog.scan()
+
     async def run(self, *, exit_when_done: bool = False) -> None:
         self._build()
         self._publish()
         loop = asyncio.get_running_loop()
+        watchdog_task = None
+        n, every, prio = self.watchdog_args
+        if n > 0:  # the BMS program: clear the supervised slots when the heartbeat stops
+            from service.sim.bms_watchdog import HeartbeatWatchdog
+
+            supervised = [(f"{zo.zone_id}/{name}", obj) for zo in self.zones for name, obj in zo.av.items()]
+            self.watchdog = HeartbeatWatchdog(self.heartbeat, supervised, intervals=n, interval_s=every, priority=prio)
+            watchdog_task = loop.create_task(self._watchdog_loop())
         step = asyncio.Event()
         stop = asyncio.Event()
         for sig, fn in ((signal.SIGUSR1, lambda: self.mute(True)), (signal.SIGUSR2, lambda: self.mute(False)),
@@ -384,6 +406,8 @@ class BMSSim:
         ports = f"{self.port}" if self.n_devices == 1 else f"{self.port}..{self.port + self.n_devices - 1}"
         line = (f"bms-sim: serving {len(self.zones)} zones on {self.n_devices} device(s) at {self.address}:{ports}, "
                 f"instance {self.instance}, clock {self.reading.timestamp.isoformat()}, x{self.accelerate:g}")
+        if self.watchdog is not None:
+            line += (f", watchdog: priority {prio} cleared after {n} x {every:g} s without a heartbeat change")
         print(line, flush=True)
         if self.ready_file is not None:
             self.ready_file.write_text(line + "\n")
@@ -412,6 +436,8 @@ class BMSSim:
                         break
                     await _wait_any(stop, stop, None)
         finally:
+            if watchdog_task is not None:
+                watchdog_task.cancel()
             for app in self.apps:
                 app.close()
             self.building.close()
@@ -459,11 +485,15 @@ def main(argv: Sequence[str] | None = None) -> None:  # pragma: no cover - thin 
     ap.add_argument("--no-rpm-device", type=int, action="append", default=[])
     ap.add_argument("--exit-when-done", action="store_true")
     ap.add_argument("--lockstep", action="store_true")
+    ap.add_argument("--watchdog-intervals", type=int, default=0)
+    ap.add_argument("--watchdog-interval-s", type=float, default=15.0)
+    ap.add_argument("--watchdog-priority", type=int, default=13)
     a = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, stream=sys.stderr)
     sim = BMSSim(load_site(a.site), address=a.address, port=a.port, accelerate=a.accelerate, days=a.days,
                  devices=a.devices, instance=a.instance, hold_until_heartbeat=a.hold_until_heartbeat,
-                 no_rpm_devices=a.no_rpm_device, lockstep=a.lockstep)
+                 no_rpm_devices=a.no_rpm_device, lockstep=a.lockstep, watchdog_intervals=a.watchdog_intervals,
+                 watchdog_interval_s=a.watchdog_interval_s, watchdog_priority=a.watchdog_priority)
     asyncio.run(sim.run(exit_when_done=a.exit_when_done))
 
 
