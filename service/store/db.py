@@ -61,15 +61,62 @@ def _shutdown_socket(dbapi_conn) -> None:
         pass
 
 
+class _Deadlines:
+    """One thread for every statement deadline of the process. (A ``threading.Timer`` per
+    statement started and ended an OS thread per SQL statement: four per API override, hundreds a
+    second under load, each one a turn at the GIL - part of the POST tail on PostgreSQL.)"""
+
+    class Handle:
+        __slots__ = ("owner", "key")
+
+        def __init__(self, owner: "_Deadlines", key: int):
+            self.owner, self.key = owner, key
+
+        def cancel(self) -> None:
+            with self.owner.cond:
+                self.owner.items.pop(self.key, None)
+
+    def __init__(self) -> None:
+        self.cond = threading.Condition()
+        self.items: dict[int, tuple[float, Any]] = {}
+        self.next_key = 0
+        self.thread: threading.Thread | None = None
+
+    def arm(self, dbapi_conn, seconds: float = STATEMENT_DEADLINE_S) -> "_Deadlines.Handle":
+        with self.cond:
+            if self.thread is None or not self.thread.is_alive():
+                self.thread = threading.Thread(target=self._run, name="regula-sql-deadlines", daemon=True)
+                self.thread.start()
+            self.next_key += 1
+            self.items[self.next_key] = (time.monotonic() + seconds, dbapi_conn)
+            if len(self.items) == 1:
+                self.cond.notify()
+            return self.Handle(self, self.next_key)
+
+    def _run(self) -> None:
+        while True:
+            with self.cond:
+                now = time.monotonic()
+                due = [k for k, (t, _c) in self.items.items() if t <= now]
+                conns = [self.items.pop(k)[1] for k in due]
+                if not conns:
+                    first = min((t for t, _c in self.items.values()), default=None)
+                    self.cond.wait(None if first is None else max(0.01, first - now))
+                    continue
+            for c in conns:  # outside the lock: a shutdown may block briefly
+                _shutdown_socket(c)
+
+
+_DEADLINES = _Deadlines()
+
+
 @contextmanager
 def statement_deadline(dbapi_conn, seconds: float = STATEMENT_DEADLINE_S):
-    timer = threading.Timer(seconds, _shutdown_socket, args=(dbapi_conn,))
-    timer.daemon = True
-    timer.start()
+    handle = _DEADLINES.arm(dbapi_conn, seconds)
     try:
         yield
     finally:
-        timer.cancel()
+        handle.cancel()
 
 
 def _guard_postgres(engine: Engine) -> None:
@@ -80,11 +127,8 @@ def _guard_postgres(engine: Engine) -> None:
 
     state = {"down_until": 0.0}
 
-    def _arm(conn) -> threading.Timer:
-        timer = threading.Timer(STATEMENT_DEADLINE_S, _shutdown_socket, args=(conn,))
-        timer.daemon = True
-        timer.start()
-        return timer
+    def _arm(conn) -> "_Deadlines.Handle":
+        return _DEADLINES.arm(conn, STATEMENT_DEADLINE_S)
 
     @event.listens_for(engine, "do_connect")
     def _connect(dialect, conn_rec, cargs, cparams):  # pragma: no cover - trivial
