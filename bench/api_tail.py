@@ -37,6 +37,8 @@ def main() -> None:
     ap.add_argument("--rate", type=float, default=200.0)
     ap.add_argument("--duration", type=float, default=30.0)
     ap.add_argument("--json", type=Path)
+    ap.add_argument("--switch-interval-ms", type=float, default=None,
+                    help="sys.setswitchinterval for the run (default: the interpreter's, 5 ms)")
     ap.add_argument("--no-freeze", action="store_true", help="leave the start-up heap to the collector (the "
                                                              "behaviour before freeze_startup_heap)")
     a = ap.parse_args()
@@ -62,6 +64,8 @@ def main() -> None:
     while daemon.ticks_done < 1 and time.time() < deadline:
         time.sleep(0.2)
 
+    if a.switch_interval_ms is not None:
+        sys.setswitchinterval(a.switch_interval_ms / 1000)
     heap_objects = len(gc.get_objects())
     app = create_app(daemon)
     app.openapi()
@@ -182,7 +186,7 @@ def main() -> None:
     result = {
         "database": daemon.store.engine.dialect.name, "rate_rps": a.rate, "duration_s": a.duration,
         "loadavg_1m": round(os.getloadavg()[0], 2), "heap_objects_at_start": heap_objects,
-        "frozen_objects": frozen, "argv": sys.argv[1:], "client": load,
+        "frozen_objects": frozen, "switch_interval_ms": sys.getswitchinterval() * 1000, "argv": sys.argv[1:], "client": load,
         "server_request": stats([d for _, d in reqs]),
         "gc_pause": {f"gen{g}": stats([p for _, p, gg in gcs if gg == g]) for g in (0, 1, 2)},
         "commit_lock_wait": stats([w for _, w, _, _ in commits]),

@@ -191,3 +191,67 @@ def test_openapi_states_the_domain_rules(api):
     with api.client("operator") as c:
         r = c.post("/api/v1/overrides", json=body(expires_at="2030-01-01T00:00:00"))
         assert r.status_code == 422 and "exactly one" in r.text
+
+
+def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_site, tmp_path):
+    """The override writer's group commit (one read, one insert, one update, one audit insert per
+    batch) leaves the same rows and audit trail as the requests committed one at a time, on both
+    backends: supersedes within the batch, across batches, expired ones left alone."""
+    from sqlalchemy import create_engine, select, text
+
+    from service.api.ops import _audit_view
+    from service.store.queries import insert_overrides
+    from service.store.db import Store
+    from service.store.models import AuditRecord, Override
+
+    t0 = datetime(2017, 1, 1, 9, 0)
+
+    def item(zone, k, minutes, starts=0.0):
+        return dict(site_id=None, zone_id=zone, zone_temp_setpoint_c=20.0 + k, deadband_c=None,
+                    supply_airflow_setpoint_cfm=None, reason=f"r{k}", created_by="token:t",
+                    created_at=datetime(2026, 1, 1, 0, 0, k), starts_at=t0 + timedelta(seconds=starts),
+                    expires_at=t0 + timedelta(seconds=starts, minutes=minutes), cancelled_at=None)
+
+    first = [item("a", 0, 30), item("b", 1, 0.01)]  # b's expires 0.6 s later: not superseded below
+    batch = [item("a", 2, 30, 1), item("b", 3, 30, 2), item("a", 4, 30, 3), item("c", 5, 30, 3),
+             item("a", 6, 30, 4)]
+
+    def run(url, grouped: bool):
+        store = Store(url)
+        store.upgrade()
+        sid = store.ensure_site(example_site, controller="rbc", name="batch")
+        results = []
+        for chunk in ([first, batch] if grouped else [[x] for x in first + batch]):
+            with store.engine.begin() as conn:
+                results += insert_overrides(conn, [{**x, "site_id": sid} for x in chunk], _audit_view)
+        with store.sessions() as s:
+            rows = [(o.id, o.zone_id, o.reason, o.cancelled_at) for o in s.scalars(select(Override).order_by(Override.id))]
+            audit = [(a.action, a.target, a.before, a.after) for a in s.scalars(select(AuditRecord).order_by(AuditRecord.id))]
+        store.close()
+        return [(r.id, [o.id for o in older]) for r, older in results], rows, audit
+
+    if db_url.startswith("sqlite"):
+        other = f"sqlite:///{tmp_path / 'one-by-one.db'}"
+    else:  # a second clean schema in the same database would share the sequences: a fresh database
+        import uuid
+
+        name = f"regula_batch_{uuid.uuid4().hex[:8]}"
+        admin = create_engine(db_url.rsplit("/", 1)[0] + "/postgres", isolation_level="AUTOCOMMIT")
+        with admin.connect() as c:
+            c.execute(text(f'CREATE DATABASE "{name}"'))
+        other = db_url.rsplit("/", 1)[0] + f"/{name}"
+    try:
+        grouped = run(db_url, True)
+        single = run(other, False)
+    finally:
+        if not db_url.startswith("sqlite"):
+            with admin.connect() as c:
+                c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+            admin.dispose()
+    assert grouped == single
+    results, rows, _audit = grouped
+    by_reason = {reason: (oid, cancelled) for oid, _z, reason, cancelled in rows}
+    assert [older for _id, older in results] == [[], [], [by_reason["r0"][0]], [], [by_reason["r2"][0]], [],
+                                                 [by_reason["r4"][0]]]
+    assert by_reason["r1"][1] is None  # expired before r3 arrived: left alone
+    assert by_reason["r6"][1] is None and by_reason["r4"][1] == t0 + timedelta(seconds=4)

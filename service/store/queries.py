@@ -127,26 +127,37 @@ def control_modes(store: Store, site_id: int) -> dict[str, ControlMode]:
 
 _T = Override.__table__
 # Built once: a statement object memoizes its cache key, so the hot path skips SQL compilation.
-_SEL_OLDER = (select(_T).where(_T.c.site_id == bindparam("p_site"), _T.c.zone_id == bindparam("p_zone"),
+_SEL_OLDER = (select(_T).where(_T.c.site_id == bindparam("p_site"), _T.c.zone_id.in_(bindparam("p_zones", expanding=True)),
                                _T.c.cancelled_at.is_(None), _T.c.expires_at > bindparam("p_now"))
               .order_by(_T.c.id))
-_INSERT = insert(_T).returning(_T.c.id)
-_SUPERSEDE = (update(_T).where(_T.c.id.in_(bindparam("p_ids", expanding=True)))
-              .values(cancelled_at=bindparam("p_cancelled")))
+_INSERT = insert(_T).returning(_T.c.id, sort_by_parameter_order=True)
+_SUPERSEDE = update(_T).where(_T.c.id == bindparam("p_id")).values(cancelled_at=bindparam("p_cancelled"))
 _AUDIT = insert(AuditRecord.__table__)
 
 
 def insert_overrides(conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
-    """Insert overrides in order, each superseding the zone's older active ones, audited
-    (``view(row, now)``: the audit record's picture of an override)."""
-    out = []
-    audits = []
-    for values in items:
-        now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
-        older = conn.execute(_SEL_OLDER, {"p_site": values["site_id"], "p_zone": values["zone_id"], "p_now": now}).all()
-        row = SimpleNamespace(id=conn.execute(_INSERT, values).scalar_one(), **values)
+    """Insert a batch of overrides as if one after the other, each superseding its zone's older
+    active ones, audited (``view(row, now)``: the audit record's picture of an override); a later
+    one in the batch supersedes an earlier one of the same zone. A constant number of statements
+    whatever the batch size (one read of the zones' active overrides, one multi-row insert, one
+    update and one audit insert, each executemany): a burst costs the single writer less per
+    request, not more."""
+    active: dict[str, list] = {}  # zone -> its rows not cancelled so far, by id
+    earliest = min(v["starts_at"] for v in items)
+    for o in conn.execute(_SEL_OLDER, {"p_site": items[0]["site_id"], "p_zones": sorted({v["zone_id"] for v in items}),
+                                       "p_now": earliest}):
+        active.setdefault(o.zone_id, []).append(o)
+    ids = [r.id for r in conn.execute(_INSERT, items)] if len(items) > 1 else \
+        [conn.execute(_INSERT, items[0]).scalar_one()]
+    out, audits, cancels = [], [], []
+    for i, values in zip(ids, items):
+        row = SimpleNamespace(id=i, **values)
+        now, actor, wall = row.starts_at, row.created_by, row.created_at
+        zone = active.setdefault(row.zone_id, [])
+        older = [o for o in zone if o.expires_at > now]
         if older:
-            conn.execute(_SUPERSEDE, {"p_ids": [o.id for o in older], "p_cancelled": now})
+            zone[:] = [o for o in zone if o.expires_at <= now]
+            cancels.extend({"p_id": o.id, "p_cancelled": now} for o in older)
             for o in older:
                 before = view(o, now)
                 after = {**before, "cancelled_at": now.isoformat(), "status": "cancelled", "superseded_by": row.id}
@@ -154,7 +165,10 @@ def insert_overrides(conn, items: list[dict], view: Callable) -> list[tuple[Simp
                                    before=before, after=after))
         audits.append(dict(at=wall, actor=actor, action="override.create", target=f"override:{row.id}",
                            before=None, after=view(row, now)))
+        zone.append(row)
         out.append((row, older))
+    if cancels:
+        conn.execute(_SUPERSEDE, cancels)
     conn.execute(_AUDIT, audits)
     return out
 
