@@ -41,7 +41,7 @@ _TIME_IN_RX = re.compile(TIME_IN_PATTERN, re.ASCII)
 def _parse_time(v: Any) -> Any:
     if isinstance(v, datetime):  # Python callers
         return v
-    if not isinstance(v, str) or not _TIME_IN_RX.match(v):
+    if not isinstance(v, str) or not _TIME_IN_RX.fullmatch(v):
         raise ValueError("expected an ISO 8601 date-time string YYYY-MM-DDTHH:MM[:SS[.ffffff]][Z|+HH:MM|-HH:MM]")
     try:
         return datetime.fromisoformat(v)
