@@ -150,7 +150,9 @@ def main() -> None:
     out_json = tmp / "load.json"
     cmd = [sys.executable, str(REPO / "bench" / "api_load.py"), "--base-url", base, "--token", token,
            "--rate", str(a.rate), "--duration", str(a.duration), "--only", "post", "--json", str(out_json)]
+    ticks_before = daemon.ticks_done
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env={**os.environ, "PYTHONPATH": str(REPO)})
+    ticks_during_load = daemon.ticks_done - ticks_before  # each one holds the tick lock and the store's write lock
     load = json.loads(out_json.read_text())["results"]["POST /api/v1/overrides"]
     server.should_exit = True
     th.join(timeout=10)
@@ -186,7 +188,7 @@ def main() -> None:
     result = {
         "database": daemon.store.engine.dialect.name, "rate_rps": a.rate, "duration_s": a.duration,
         "loadavg_1m": round(os.getloadavg()[0], 2), "heap_objects_at_start": heap_objects,
-        "frozen_objects": frozen, "switch_interval_ms": sys.getswitchinterval() * 1000, "argv": sys.argv[1:], "client": load,
+        "frozen_objects": frozen, "ticks_during_load": ticks_during_load, "switch_interval_ms": sys.getswitchinterval() * 1000, "argv": sys.argv[1:], "client": load,
         "server_request": stats([d for _, d in reqs]),
         "gc_pause": {f"gen{g}": stats([p for _, p, gg in gcs if gg == g]) for g in (0, 1, 2)},
         "commit_lock_wait": stats([w for _, w, _, _ in commits]),
