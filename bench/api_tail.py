@@ -98,6 +98,17 @@ def main() -> None:
         commits.append((s - t0, w - s, e - orig, len(batch)))
 
     ops.OverrideWriter._commit = timed_commit
+    store_reads: list[tuple[float, float, str]] = []  # last_tick reads: start, duration, thread
+    orig_last_tick = daemon.store.last_tick
+
+    def timed_last_tick(site_id):
+        s = time.perf_counter()
+        try:
+            return orig_last_tick(site_id)
+        finally:
+            store_reads.append((s - t0, time.perf_counter() - s, threading.current_thread().name))
+
+    daemon.store.last_tick = timed_last_tick
     reqs: list[tuple[float, float]] = []
 
     class Timing:
@@ -137,7 +148,8 @@ def main() -> None:
         sk.bind(("127.0.0.1", 0))
         port = sk.getsockname()[1]
     server = Server(uvicorn.Config(Timing(app), host="127.0.0.1", port=port, log_level="warning", access_log=False))
-    th = threading.Thread(target=server.run, daemon=True)
+    th = threading.Thread(target=server.run, daemon=True, name="uvicorn-loop")
+    loop_thread = th.name
     th.start()
     base = f"http://127.0.0.1:{port}"
     while True:
@@ -195,6 +207,9 @@ def main() -> None:
         "commit_tx": stats([tx for _, _, tx, _ in commits]),
         "commit_batch": stats([b / 1000 for *_, b in commits]),
         "loop_lag_over_5ms": stats([d for _, d in lags]),
+        # the site clock's store read, on the event loop thread (blocks every request meanwhile) or not
+        "last_tick_reads_on_loop": stats([d for _, d, th in store_reads if th == loop_thread]),
+        "last_tick_reads_elsewhere": stats([d for _, d, th in store_reads if th != loop_thread]),
         "slowest_1pct": {"n": len(slow), "min_ms": round(slow[0][1] * 1000, 2) if slow else None,
                          "overlapping": att},
     }

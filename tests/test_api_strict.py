@@ -255,3 +255,34 @@ def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_si
                                                  [by_reason["r4"][0]]]
     assert by_reason["r1"][1] is None  # expired before r3 arrived: left alone
     assert by_reason["r6"][1] is None and by_reason["r4"][1] == t0 + timedelta(seconds=4)
+
+
+def test_the_site_clock_is_revalidated_off_the_caller(api, monkeypatch):
+    """The override path reads the site clock on the event loop: after a tick the last tick is read
+    at once, otherwise an expired cache is served and re-read on another thread."""
+    import threading
+    import time
+
+    from service.api import ops
+
+    reads: list[str] = []
+    real = api.daemon.store.last_tick
+
+    def recording(site_id):
+        reads.append(threading.current_thread().name)
+        return real(site_id)
+
+    monkeypatch.setattr(api.daemon.store, "last_tick", recording)
+    monkeypatch.setattr(ops, "CACHE_TTL_S", 0.05)
+    ops._tick_cache.pop(api.daemon, None)
+    first = ops.last_tick(api.daemon)
+    assert reads == [threading.current_thread().name] and first is not None
+    deadline = time.time() + 10
+    while time.time() < deadline and not any(r == "regula-api-clock" for r in reads):
+        time.sleep(0.06)
+        assert ops.last_tick(api.daemon).tick_time == first.tick_time  # served from the cache
+    assert "regula-api-clock" in reads
+    assert reads.count(threading.current_thread().name) == 1  # the caller read the store once only
+    assert api.tick()  # a tick: the next call reads the new last tick at once
+    assert ops.last_tick(api.daemon).tick_time > first.tick_time
+    assert reads.count(threading.current_thread().name) == 2

@@ -68,14 +68,44 @@ def _key(daemon) -> tuple:
     return (daemon.ticks_done, _versions.get(daemon, 0))
 
 
+_tick_refreshing: "weakref.WeakSet[Any]" = weakref.WeakSet()
+_tick_refresh_lock = threading.Lock()
+
+
 def last_tick(daemon) -> Tick | None:
+    """The last tick (the site clock's base). After a tick: read at once. Otherwise the cached row,
+    re-read in the background once it is CACHE_TTL_S old (stale while revalidating): the override
+    path calls this on the event loop, and a store read there stalls every request in flight
+    (bench/api_tail.py, ``last_tick_reads_on_loop``)."""
     key, now = daemon.ticks_done, time.monotonic()  # API mutations never change the last tick
     hit = _tick_cache.get(daemon)
-    if hit is not None and hit[0] == key and hit[1] > now:
+    if hit is not None and hit[0] == key:
+        if hit[1] <= now:
+            _refresh_last_tick(daemon, key)
         return hit[2]
     tick = daemon.store.last_tick(daemon.site_id)
     _tick_cache[daemon] = (key, now + CACHE_TTL_S, tick)
     return tick
+
+
+def _refresh_last_tick(daemon, key: int) -> None:
+    with _tick_refresh_lock:
+        if daemon in _tick_refreshing:
+            return
+        _tick_refreshing.add(daemon)
+
+    def run() -> None:
+        try:
+            tick = daemon.store.last_tick(daemon.site_id)
+            if daemon.ticks_done == key:  # a tick meanwhile re-reads it itself
+                _tick_cache[daemon] = (key, time.monotonic() + CACHE_TTL_S, tick)
+        except Exception:  # noqa: BLE001 - the store is down: keep the cached row, retry on the next call
+            pass
+        finally:
+            with _tick_refresh_lock:
+                _tick_refreshing.discard(daemon)
+
+    threading.Thread(target=run, name="regula-api-clock", daemon=True).start()
 
 
 def zones_json(daemon) -> bytes:
