@@ -5,6 +5,8 @@
 FROM python:3.11-slim-bookworm AS build
 # Set to a CPU-only PyTorch index to keep the image small (the default index serves CUDA builds).
 ARG PIP_EXTRA_INDEX_URL=""
+# Optional extras, e.g. '[fleet]' for the Ray image of the fleet learning (deploy/k8s/).
+ARG REGULA_EXTRAS=""
 ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
 RUN python -m venv /opt/regula
 WORKDIR /src
@@ -14,7 +16,7 @@ COPY adapters ./adapters
 COPY policies ./policies
 COPY migrations ./migrations
 COPY sites ./sites
-RUN /opt/regula/bin/pip install --upgrade pip && /opt/regula/bin/pip install /src
+RUN /opt/regula/bin/pip install --upgrade pip && /opt/regula/bin/pip install "/src${REGULA_EXTRAS}"
 
 FROM python:3.11-slim-bookworm AS runtime
 LABEL org.opencontainers.image.title="regula" \
