@@ -48,6 +48,10 @@ class Settings(BaseSettings):
     exploration_noise: float = Field(default=0.0, ge=0.0, le=1.0)
     # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
     spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
+    # Partitioned PostgreSQL store (`regula db maintain`): months of partitions created ahead, and
+    # the months kept (older whole-month partitions are dropped); 0 = keep everything.
+    store_partitions_ahead_months: int = Field(default=2, ge=0, le=24)
+    store_retention_months: int = Field(default=0, ge=0)
     # Operator API (service/api): longest override accepted, allowed CORS origins (none by
     # default: the console is served by the same origin), and the largest request body.
     api_max_override_hours: float = Field(default=24.0, gt=0, le=24 * 31)

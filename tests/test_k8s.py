@@ -22,7 +22,7 @@ K8S = REPO / "deploy" / "k8s"
 CRD_FILES = sorted((K8S / "crds").glob("*.yaml"))
 KUBERNETES_VERSION = "1.30.0"  # the oldest minor still supported by the big providers (CronJob timeZone is GA since 1.27)
 # Commands of #16 not built yet on this branch (item 3: the Ray fleet retrain).
-PENDING_COMMANDS = {("fleet", "retrain"), ("db", "maintain")}
+PENDING_COMMANDS = {("fleet", "retrain")}
 
 
 def _manifests() -> list[tuple[str, dict]]:

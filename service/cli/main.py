@@ -129,6 +129,34 @@ def db_upgrade() -> None:
     console.print(f"schema at head on {s.database_url.split('@')[-1]}")
 
 
+@db_app.command("maintain")
+def db_maintain(
+    ahead_months: Optional[int] = typer.Option(None, min=0, max=24,
+                                               help="Months created ahead (default REGULA_STORE_PARTITIONS_AHEAD_MONTHS)"),
+    retention_months: Optional[int] = typer.Option(None, min=0,
+                                                   help="Months kept, 0 = all (default REGULA_STORE_RETENTION_MONTHS)"),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here too"),
+) -> None:
+    """Partitioned PostgreSQL store: create partitions ahead for every site, drop expired months."""
+    from datetime import datetime
+
+    from service.store.db import Store, StoreError
+
+    s = Settings()
+    store = Store(s.database_url)
+    try:
+        store.check_schema()
+        report = store.maintain(datetime.utcnow(), s.store_partitions_ahead_months if ahead_months is None else ahead_months,
+                                s.store_retention_months if retention_months is None else retention_months)
+    except StoreError as exc:
+        fail(str(exc))
+    finally:
+        store.close()
+    for d in report["dropped"]:
+        console.print(f"dropped {d['partition']} ({d['rows']} rows of {d['month']})", markup=False)
+    print_json(report, json_out)
+
+
 def _mount() -> None:
     """The commands other parts of the project provide."""
     from service.cli import bacnet as cli_bacnet

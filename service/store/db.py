@@ -26,6 +26,7 @@ from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.site import SiteConfig
+from service.store import partitions
 from service.store.models import (
     Base,
     Decision,
@@ -256,6 +257,8 @@ class Store:
         self.url = url
         self.engine = make_engine(url)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
+        self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
 
     def close(self) -> None:
         self.engine.dispose()
@@ -266,6 +269,8 @@ class Store:
             cfg = alembic_config(self.url)
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, "head")
+        self._partitioned = None
+        self._partitions_ready.clear()
 
     def check_schema(self) -> None:
         with self.engine.connect() as conn:
@@ -309,10 +314,66 @@ class Store:
                      safe_airflow_floor_cfm=z.safe_airflow_floor_cfm, supply_airflow_max_cfm=z.supply_airflow_max_cfm)
                 for z in site.zones
             ], ("site_id", "zone_id"))
+        if self.partitioned():  # this month and the next, ahead of the first tick
+            this_month = partitions.month_start(now)
+            self.ensure_partitions(site_id, [this_month, partitions.add_months(this_month, 1)])
         return site_id
+
+    # -- partitions (PostgreSQL) ------------------------------------------------------------
+    def partitioned(self) -> bool:
+        if self._partitioned is None:
+            with self.engine.connect() as conn:
+                self._partitioned = partitions.is_partitioned(conn)
+        return self._partitioned
+
+    def ensure_partitions(self, site_id: int, months: Iterable[Any]) -> list[str]:
+        """Create the site's missing month partitions (own transaction); remembered per process."""
+        months = {partitions.month_start(m) for m in months}
+        missing = {m for m in months if (site_id, m) not in self._partitions_ready}
+        if not missing:
+            return []
+        with self.engine.begin() as conn:
+            created = partitions.ensure_partitions(conn, site_id, missing)
+        self._partitions_ready.update((site_id, m) for m in missing)
+        return created
+
+    def maintain(self, now: datetime, ahead_months: int, retention_months: int) -> dict:
+        """Partitions ahead for every site, and retention (see service.store.partitions.maintain)."""
+        if not self.partitioned():
+            raise StoreError("the store is not partitioned (SQLite, or PostgreSQL before `regula db upgrade`): "
+                             "nothing to maintain")
+        with self.engine.begin() as conn:
+            report = partitions.maintain(conn, now, ahead_months, retention_months)
+        self._partitions_ready.clear()  # some may have been dropped
+        return report
+
+    def _tick_partitions(self, batch: TickBatch) -> None:
+        months: dict[int, set] = {}
+        for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions):
+            if rows:
+                site_ids = {r["site_id"] for r in rows}
+                times = {r["tick_time"] for r in rows}
+                for sid in site_ids:
+                    months.setdefault(sid, set()).update(partitions.month_start(t) for t in times)
+        for sid, ms in months.items():
+            self.ensure_partitions(sid, ms)
 
     # -- the tick ---------------------------------------------------------------------------
     def write_tick(self, batch: TickBatch) -> None:
+        if not self.partitioned():
+            return self._write_tick(batch)
+        self._tick_partitions(batch)
+        try:
+            return self._write_tick(batch)
+        except Exception as exc:  # noqa: BLE001 - only a missing partition is retried
+            if "no partition of relation" not in str(exc):
+                raise
+        # A partition this process thought it had was dropped (retention): create it, once more.
+        self._partitions_ready.clear()
+        self._tick_partitions(batch)
+        self._write_tick(batch)
+
+    def _write_tick(self, batch: TickBatch) -> None:
         parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
                  (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
                  (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),

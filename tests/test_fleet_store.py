@@ -1,0 +1,287 @@
+"""The fleet store (migration 0004): the time-series tables partitioned by site, then month, on a
+real PostgreSQL. The migration converts a store with data in place (every row equal, ids kept) and
+back; writes create the partitions they need and no row is ever misfiled; unique keys and every
+ON CONFLICT the store uses keep holding (small INSERT path and bulk COPY path); `regula db
+maintain` creates months ahead and drops expired ones, saying what it dropped; and the queries the
+daemon, the API and the export make prune to one site's partitions (EXPLAIN)."""
+
+from __future__ import annotations
+
+import json
+import re
+from datetime import datetime, timedelta
+from types import SimpleNamespace
+
+import pytest
+from alembic import command
+from sqlalchemy import event, text
+from typer.testing import CliRunner
+
+from policies.features import STATE_DIM
+from service.store import partitions
+from service.store.db import COPY_THRESHOLD_ROWS, Store, StoreError, TickBatch, alembic_config
+from service.store.models import Decision, Observation, Tick, Transition
+
+pytestmark = pytest.mark.postgres
+TABLES = partitions.TIME_SERIES_TABLES
+TICK = timedelta(minutes=9)
+
+
+def tick_batch(site_id: int, t: datetime, n_zones: int) -> TickBatch:
+    zones = [f"z{k:04d}" for k in range(n_zones)]
+    return TickBatch(
+        tick=dict(site_id=site_id, tick_time=t, seq=0, started_at=t, duration_s=0.01, outcome="ok",
+                  zones_ok=n_zones, zones_degraded=0, outdoor_air_temp_c=1.0, hvac_electricity_kwh=1.0,
+                  hvac_gas_kwh=0.5),
+        observations=[dict(site_id=site_id, zone_id=z, tick_time=t, zone_air_temp_c=21.0 + k * 1e-3, valid=True)
+                      for k, z in enumerate(zones)],
+        decisions=[dict(site_id=site_id, zone_id=z, tick_time=t, source="rbc", temp_setpoint_c=22.5, clamps=[],
+                        written=True) for z in zones],
+        transitions=[dict(site_id=site_id, zone_id=z, tick_time=t - TICK, next_tick_time=t, state=[float(k)] * STATE_DIM,
+                          action=[0.0, 0.0, 0.0], action_raw=[22.5, 3.0, 100.0], reward=-1.0, next_state=[2.0] * STATE_DIM,
+                          done=False, source="rbc", policy_version=None) for k, z in enumerate(zones)],
+    )
+
+
+def snapshot(store: Store) -> dict[str, list[str]]:
+    """Every row of every time-series table, as JSON text, in id order."""
+    with store.engine.connect() as c:
+        return {t: list(c.execute(text(f"SELECT row_to_json(r)::text FROM {t} r ORDER BY id")).scalars())
+                for t in TABLES}
+
+
+def relkinds(store: Store) -> dict[str, str]:
+    with store.engine.connect() as c:
+        return {t: c.execute(text("SELECT relkind FROM pg_class WHERE relname = :t"), {"t": t}).scalar()
+                for t in TABLES}
+
+
+def misfiled(store: Store) -> list:
+    """Rows whose partition is not the one of their own site and month."""
+    bad = []
+    with store.engine.connect() as c:
+        for t in TABLES:
+            for part, sid, tt in c.execute(text(f"SELECT tableoid::regclass::text, site_id, tick_time FROM {t}")):
+                if part != partitions.month_partition(t, sid, partitions.month_start(tt)):
+                    bad.append((t, part, sid, tt))
+    return bad
+
+
+def _sites(store: Store, example_site, names) -> list[int]:
+    return [store.ensure_site(example_site, controller="rbc", name=n) for n in names]
+
+
+def test_migration_partitions_a_store_with_data_in_place_and_back(pg_url, example_site):
+    store = Store(pg_url)
+    cfg = alembic_config(pg_url)
+    command.upgrade(cfg, "0003")
+    sids = _sites(store, example_site, ["a", "b", "c"])
+    # Three sites across a month boundary; site a with big ticks (the COPY path), b and c small.
+    t0 = datetime(2026, 1, 31, 23, 30)
+    for k in range(6):
+        store.write_tick(tick_batch(sids[0], t0 + k * TICK, 250))
+        store.write_tick(tick_batch(sids[1], t0 + k * TICK, 3))
+    store.write_tick(tick_batch(sids[2], datetime(2025, 12, 15), 2))
+    before = snapshot(store)
+    counts = {t: len(rows) for t, rows in before.items()}
+    assert counts == {"ticks": 13, "observations": 6 * 253 + 2, "decisions": 6 * 253 + 2, "transitions": 6 * 253 + 2}
+    assert set(relkinds(store).values()) == {"r"}
+
+    store.upgrade()
+    assert set(relkinds(store).values()) == {"p"}
+    assert snapshot(store) == before  # every row, every value, every id
+    assert misfiled(store) == []
+    with store.engine.connect() as c:
+        names = set(c.execute(text("SELECT relname FROM pg_class WHERE relkind IN ('r', 'p')")).scalars())
+        # No default partition at any level: a row without its partition is refused, never misfiled.
+        assert c.execute(text("SELECT count(*) FROM pg_partitioned_table WHERE partdefid <> 0")).scalar() == 0
+    for t in TABLES:
+        assert {f"{t}_s{sids[0]}_m202601", f"{t}_s{sids[0]}_m202602", f"{t}_s{sids[2]}_m202512"} <= names
+        assert f"{t}__plain" not in names
+
+    # The unique natural keys hold on both write paths: a replayed tick duplicates nothing.
+    store.write_tick(tick_batch(sids[0], t0 + 3 * TICK, 250))  # COPY path, rows already there
+    store.write_tick(tick_batch(sids[1], t0 + 3 * TICK, 3))  # INSERT ... ON CONFLICT path
+    assert snapshot(store) == before
+    # New rows continue the old id sequences (now bigint).
+    store.write_tick(tick_batch(sids[0], t0 + 6 * TICK, 250))
+    with store.engine.connect() as c:
+        assert c.execute(text("SELECT data_type FROM information_schema.columns WHERE table_name = 'observations' "
+                              "AND column_name = 'id'")).scalar() == "bigint"
+        new_ids = list(c.execute(text(f"SELECT id FROM observations WHERE tick_time = :t"), {"t": t0 + 6 * TICK}).scalars())
+    assert min(new_ids) > max(json.loads(r)["id"] for r in before["observations"])
+    after = snapshot(store)
+
+    command.downgrade(cfg, "0003")
+    assert set(relkinds(store).values()) == {"r"}
+    assert snapshot(store) == after
+    store.upgrade()
+    assert snapshot(store) == after
+    store.close()
+
+
+def test_sqlite_is_untouched_by_the_partition_migration(tmp_path, example_site):
+    store = Store(f"sqlite:///{tmp_path / 'r.db'}")
+    store.upgrade()
+    assert not store.partitioned()
+    sid = store.ensure_site(example_site, controller="rbc")
+    store.write_tick(tick_batch(sid, datetime(2026, 3, 1), 3))
+    assert store.count(Observation, sid) == 3
+    with pytest.raises(StoreError, match="not partitioned"):
+        store.maintain(datetime(2026, 3, 1), 1, 0)
+    store.close()
+
+
+def test_a_missing_partition_is_created_and_no_row_lands_in_a_wrong_one(pg_url, example_site):
+    store = Store(pg_url)
+    store.upgrade()
+    a, b = _sites(store, example_site, ["a", "b"])
+    store.write_tick(tick_batch(a, datetime(2024, 7, 1, 0, 3), 2))  # July 2024: created on the write
+    # The transitions of a month's first tick belong to the month before: their partition too.
+    with store.engine.connect() as c:
+        assert c.execute(text("SELECT site_id, tick_time FROM transitions")).all()[0][1].month == 6
+    assert misfiled(store) == []
+    # A partition this process believes in is dropped behind its back: the write recreates it.
+    with store.engine.begin() as c:
+        for t in TABLES:
+            c.execute(text(f'DROP TABLE "{partitions.month_partition(t, a, datetime(2024, 7, 1))}"'))
+    store.write_tick(tick_batch(a, datetime(2024, 7, 1, 0, 12), 2))
+    assert store.count(Tick, a) == 1 and misfiled(store) == []
+    # Below the store: PostgreSQL itself refuses a row no partition takes.
+    with store.engine.begin() as c:
+        c.execute(text(f'DROP TABLE "{partitions.site_partition("ticks", b)}"'))
+    with pytest.raises(Exception, match="no partition of relation"):
+        with store.engine.begin() as c:
+            c.execute(text("INSERT INTO ticks (site_id, tick_time, seq, started_at, duration_s, outcome, zones_ok, "
+                           "zones_degraded) VALUES (:s, '2024-07-01', 0, '2024-07-01', 0, 'ok', 0, 0)"), {"s": b})
+    # A site that does not exist gets no partition, and a clear error.
+    with store.engine.begin() as c, pytest.raises(partitions.PartitionError, match="no site with id 999"):
+        partitions.ensure_partitions(c, 999, [datetime(2024, 7, 1)])
+    store.close()
+
+
+def test_db_maintain_creates_ahead_and_retention_drops_old_months(pg_url, example_site, monkeypatch, tmp_path):
+    from service.cli import app
+
+    store = Store(pg_url)
+    store.upgrade()
+    (sid,) = _sites(store, example_site, ["a"])
+    this_month = partitions.month_start(datetime.utcnow())
+    for k in range(4):  # four months of history, 3 zones each
+        store.write_tick(tick_batch(sid, datetime.combine(partitions.add_months(this_month, -k), datetime.min.time())
+                                    + timedelta(days=2), 3))
+    monkeypatch.setenv("REGULA_DATABASE_URL", pg_url)
+    runner = CliRunner()
+
+    r = runner.invoke(app, ["db", "maintain", "--ahead-months", "2"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout[r.stdout.index("{"):])
+    ahead = partitions.month_partition("ticks", sid, partitions.add_months(this_month, 2))
+    assert ahead in report["created"] and report["dropped"] == [] and report["kept_from"] is None
+
+    r = runner.invoke(app, ["db", "maintain", "--ahead-months", "2", "--retention-months", "2"])
+    assert r.exit_code == 0, r.output
+    report = json.loads(r.stdout[r.stdout.index("{"):])
+    assert report["created"] == []
+    old = {partitions.add_months(this_month, -2).isoformat()[:7], partitions.add_months(this_month, -3).isoformat()[:7]}
+    assert {d["month"] for d in report["dropped"]} == old
+    assert {d["table"] for d in report["dropped"]} == set(TABLES)
+    for d in report["dropped"]:
+        assert d["rows"] == (1 if d["table"] == "ticks" else 3)
+        assert f"dropped {d['partition']}" in r.stderr
+    assert store.count(Tick, sid) == 2 and store.count(Observation, sid) == 6
+    r = runner.invoke(app, ["db", "maintain", "--retention-months", "2"])
+    assert json.loads(r.stdout[r.stdout.index("{"):])["dropped"] == []
+
+    monkeypatch.setenv("REGULA_DATABASE_URL", f"sqlite:///{tmp_path / 'r.db'}")
+    Store(f"sqlite:///{tmp_path / 'r.db'}").upgrade()
+    r = runner.invoke(app, ["db", "maintain"])
+    assert r.exit_code == 2 and "not partitioned" in r.stderr
+    store.close()
+
+
+# ------------------------------------------------------------------------ EXPLAIN: pruning
+def _scanned_relations(plan: dict) -> set[str]:
+    out = set()
+    if "Relation Name" in plan:
+        out.add(plan["Relation Name"])
+    for child in plan.get("Plans", []):
+        out |= _scanned_relations(child)
+    return out
+
+
+def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partitions(pg_url, example_site, tmp_path):
+    from service.api import ops
+    from service.export import export_dataset
+
+    store = Store(pg_url)
+    store.upgrade()
+    sids = _sites(store, example_site, ["a", "b", "c"])
+    t0 = datetime(2026, 2, 27)
+    for sid in sids:  # each site over two months
+        for k in range(4):
+            store.write_tick(tick_batch(sid, t0 + k * timedelta(days=1), 3))
+    with store.engine.connect() as c:
+        c.execute(text("ANALYZE"))
+    sid = sids[1]
+
+    captured: list[tuple[str, object]] = []
+
+    @event.listens_for(store.engine, "before_cursor_execute")
+    def _capture(conn, cursor, statement, parameters, context, executemany):
+        if not statement.lstrip().upper().startswith("EXPLAIN"):
+            captured.append((statement, parameters))
+
+    daemon = SimpleNamespace(store=store, site_id=sid, site=SimpleNamespace(zone=lambda z: z), ticks_done=0)
+    store.last_tick(sid)
+    store.stored_tick_times(sid)
+    store.decisions_at(sid, t0)
+    store.observations_at(sid, t0)
+    list(store.transitions(site_id=sid, since=t0, until=t0 + timedelta(days=2)))
+    store.count(Transition, sid)
+    ops.history(daemon, "z0001", since=t0, until=t0 + timedelta(days=3), after=None, limit=100)
+    ops.decisions(daemon, zone_id=None, source=None, since=t0, until=None, cursor=None, limit=50)
+    ops.decisions(daemon, zone_id="z0001", source="rbc", since=None, until=None, cursor=10_000, limit=50)
+    export_dataset(store, tmp_path / "site.npz", site_id=sid)
+    event.remove(store.engine, "before_cursor_execute", _capture)
+
+    checked = 0
+    raw = store.engine.raw_connection()
+    try:
+        cur = raw.cursor()
+        for statement, params in captured:
+            if not re.search(r"\bFROM (ticks|observations|decisions|transitions)\b", statement):
+                continue
+            cur.execute("EXPLAIN (FORMAT JSON) " + statement, params)
+            plan = cur.fetchone()[0][0]["Plan"]
+            scanned = _scanned_relations(plan) & {n for n in _scanned_relations(plan) if re.match(r"[a-z]+_s\d+", n)}
+            assert scanned, (statement, plan)
+            other = {n for n in scanned if not re.match(rf"[a-z]+_s{sid}_m\d{{6}}$", n)}
+            assert not other, f"{statement}\nscans other sites' partitions: {other}"
+            # ... and no scan of the parents themselves (all rows live in month partitions).
+            assert not (_scanned_relations(plan) & set(TABLES)), statement
+            checked += 1
+    finally:
+        raw.close()
+    assert checked >= 9, captured
+    store.close()
+
+
+def test_bulk_copy_path_unique_keys_and_on_conflict_on_partitions(pg_url, example_site):
+    store = Store(pg_url)
+    store.upgrade()
+    (sid,) = _sites(store, example_site, ["big"])
+    t = datetime(2026, 5, 31, 23, 57)  # the transitions fall in the same month, the next tick in June
+    n = COPY_THRESHOLD_ROWS + 300
+    store.write_tick(tick_batch(sid, t, n))
+    store.write_tick(tick_batch(sid, t, n))  # replay through COPY -> staging -> ON CONFLICT
+    store.write_tick(tick_batch(sid, t + TICK, n))  # crosses into June
+    assert store.count(Tick, sid) == 2
+    assert store.count(Observation, sid) == store.count(Decision, sid) == store.count(Transition, sid) == 2 * n
+    assert misfiled(store) == []
+    with store.engine.connect() as c:  # the partitioned unique constraints are real
+        uniq = set(c.execute(text("SELECT conname FROM pg_constraint WHERE contype IN ('u', 'p') AND conrelid = "
+                                  "ANY(ARRAY['ticks'::regclass, 'observations'::regclass, 'decisions'::regclass, "
+                                  "'transitions'::regclass])")).scalars())
+    assert {"uq_ticks_site_time", "uq_obs_site_zone_time", "uq_dec_site_zone_time", "uq_tr_site_zone_time"} <= uniq
+    store.close()
