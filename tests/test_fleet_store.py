@@ -285,3 +285,45 @@ def test_bulk_copy_path_unique_keys_and_on_conflict_on_partitions(pg_url, exampl
                                   "'transitions'::regclass])")).scalars())
     assert {"uq_ticks_site_time", "uq_obs_site_zone_time", "uq_dec_site_zone_time", "uq_tr_site_zone_time"} <= uniq
     store.close()
+
+
+def test_deleting_a_site_drops_its_partitions_as_the_cascade_did(pg_url, example_site):
+    store = Store(pg_url)
+    store.upgrade()
+    a, b = _sites(store, example_site, ["a", "b"])
+    for sid in (a, b):
+        store.write_tick(tick_batch(sid, datetime(2026, 4, 1, 0, 3), 3))
+    with store.engine.begin() as c:
+        c.execute(text("DELETE FROM sites WHERE id = :s"), {"s": a})
+    assert store.count(Observation, a) == 0 and store.count(Tick, a) == 0
+    assert store.count(Observation, b) == 3 and store.count(Transition, b) == 3
+    with store.engine.connect() as c:
+        left = set(c.execute(text("SELECT relname FROM pg_class WHERE relname ~ :p"), {"p": rf"_s{a}(_|$)"}).scalars())
+    assert left == set()
+    with pytest.raises(partitions.PartitionError, match=f"no site with id {a}"):
+        store.write_tick(tick_batch(a, datetime(2026, 4, 1, 0, 12), 3))
+    store.close()
+
+
+def test_binary_copy_stores_exactly_what_the_loop_made(pg_url, example_site):
+    """The loop's own rows (a real tick of a synthetic building) read back value for value."""
+    from bench.fleet_ingest import site_batches, template_rows
+
+    store = Store(pg_url)
+    store.upgrade()
+    (sid,) = _sites(store, example_site, ["loop"])
+    (b,) = site_batches(template_rows(40, seed=3), sid, 40, 1)
+    store.write_tick(b)
+    for model, rows in ((Tick, [b.tick]), (Observation, b.observations), (Decision, b.decisions),
+                        (Transition, b.transitions)):
+        with store.sessions() as s:
+            stored = {(r.zone_id if model is not Tick else None): r for r in
+                      s.query(model).filter(model.site_id == sid)}
+        assert len(stored) == len(rows)
+        for row in rows:
+            got = stored[row.get("zone_id") if model is not Tick else None]
+            for key, value in row.items():
+                want = [float(v) for v in value] if isinstance(value, list) and value and \
+                    not isinstance(value[0], (str, dict)) else value
+                assert getattr(got, key) == want, (model.__name__, key, value, getattr(got, key))
+    store.close()

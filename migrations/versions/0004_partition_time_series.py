@@ -9,6 +9,11 @@ Constraints: the unique natural keys keep their names (they contain both partiti
 primary key becomes (id, site_id, tick_time), as a partitioned table's unique indexes must include
 the partition keys; ``id`` becomes bigint (a fleet passes 2**31 rows within months), its sequence kept.
 There is no default partition: a row no partition takes is refused, never misfiled.
+The foreign key site_id -> sites is replaced by what the partitions already guarantee: a site's
+partition exists only for a site row (service/store/partitions.py checks it), so a row of an unknown
+site has nowhere to go; and ON DELETE CASCADE becomes a trigger on sites that drops the deleted
+site's partitions. The per-row foreign-key check was over half of the server's time for a large
+tick's COPY (10,000 zones, 3 tables: 0.95 s -> 0.41 s, see docs/bench/fleet_ingest.md).
 
 Revision ID: 0004
 Revises: 0003
@@ -30,6 +35,18 @@ TABLES = {
     "decisions": ("uq_dec_site_zone_time", "site_id, zone_id, tick_time", {}),
     "transitions": ("uq_tr_site_zone_time", "site_id, zone_id, tick_time", {"ix_tr_site_time": "site_id, tick_time"}),
 }
+
+
+DROP_SITE_PARTITIONS = """
+CREATE FUNCTION regula_drop_site_partitions() RETURNS trigger LANGUAGE plpgsql AS $$
+DECLARE t text;
+BEGIN
+    FOREACH t IN ARRAY ARRAY['ticks', 'observations', 'decisions', 'transitions'] LOOP
+        EXECUTE format('DROP TABLE IF EXISTS %I', t || '_s' || OLD.id);
+    END LOOP;
+    RETURN OLD;
+END $$
+"""
 
 
 def _columns(conn, table: str) -> str:
@@ -74,8 +91,6 @@ def upgrade() -> None:
         conn.execute(text(f'ALTER SEQUENCE "{table}_id_seq" AS bigint OWNED BY "{table}".id'))
         conn.execute(text(f'ALTER TABLE "{table}" ADD CONSTRAINT "{table}_pkey" PRIMARY KEY (id, site_id, tick_time)'))
         conn.execute(text(f'ALTER TABLE "{table}" ADD CONSTRAINT "{uq}" UNIQUE ({key})'))
-        conn.execute(text(f'ALTER TABLE "{table}" ADD CONSTRAINT "{table}_site_id_fkey" FOREIGN KEY (site_id) '
-                          f"REFERENCES sites (id) ON DELETE CASCADE"))
         for name, cols in indexes.items():
             conn.execute(text(f'CREATE INDEX "{name}" ON "{table}" ({cols})'))
         sites = conn.execute(text(f'SELECT DISTINCT site_id FROM "{old}" UNION SELECT id FROM sites')).scalars()
@@ -93,12 +108,17 @@ def upgrade() -> None:
         _copy_rows(conn, old, table)
         conn.execute(text(f'DROP TABLE "{old}"'))
         conn.execute(text(f'ANALYZE "{table}"'))
+    conn.execute(text(DROP_SITE_PARTITIONS))
+    conn.execute(text("CREATE TRIGGER sites_drop_partitions AFTER DELETE ON sites FOR EACH ROW "
+                      "EXECUTE FUNCTION regula_drop_site_partitions()"))
 
 
 def downgrade() -> None:
     conn = op.get_bind()
     if conn.dialect.name != "postgresql":
         return
+    conn.execute(text("DROP TRIGGER sites_drop_partitions ON sites"))
+    conn.execute(text("DROP FUNCTION regula_drop_site_partitions()"))
     for table, (uq, key, indexes) in TABLES.items():
         old = _move_aside(conn, table, "parted")
         conn.execute(text(f'CREATE TABLE "{table}" (LIKE "{old}" INCLUDING DEFAULTS)'))

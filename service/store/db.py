@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
+import heapq
 import os
 import socket
 import threading
@@ -21,7 +22,7 @@ from typing import Any, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import JSON, Engine, create_engine, event, func, select, text
+from sqlalchemy import JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, create_engine, event, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -62,15 +63,68 @@ def _shutdown_socket(dbapi_conn) -> None:
         pass
 
 
+class _Watchdog:
+    """One thread for every deadline of the process: arming a deadline is a heap push, not a
+    thread start (a Timer thread per statement cost a large tick's write milliseconds)."""
+
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._heap: list[list] = []  # [due, seq, conn, live]
+        self._seq = 0
+        self._thread: threading.Thread | None = None
+
+    def arm(self, seconds: float, dbapi_conn) -> list:
+        with self._cv:
+            self._seq += 1
+            entry = [time.monotonic() + seconds, self._seq, dbapi_conn, True]
+            heapq.heappush(self._heap, entry)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="regula-store-deadlines", daemon=True)
+                self._thread.start()
+            elif self._heap[0] is entry:
+                self._cv.notify()
+        return entry
+
+    @staticmethod
+    def cancel(entry: list) -> None:
+        entry[3] = False  # dropped lazily by the thread
+        entry[2] = None
+
+    def _run(self) -> None:
+        with self._cv:
+            while True:
+                while self._heap and not self._heap[0][3]:
+                    heapq.heappop(self._heap)
+                if not self._heap:
+                    self._cv.wait(timeout=60)
+                    if not self._heap:
+                        self._thread = None
+                        return
+                    continue
+                due = self._heap[0][0] - time.monotonic()
+                if due > 0:
+                    self._cv.wait(timeout=due)
+                    continue
+                entry = heapq.heappop(self._heap)
+                if entry[3]:
+                    conn = entry[2]
+                    entry[3] = False
+                    _shutdown_socket(conn)
+
+
+_WATCHDOG = _Watchdog()
+# A forked child (a bench's writer, a worker) starts with a fresh watchdog: the parent's lock
+# may be held at the fork and its thread does not exist there.
+os.register_at_fork(after_in_child=lambda: _WATCHDOG.__init__())
+
+
 @contextmanager
 def statement_deadline(dbapi_conn, seconds: float = STATEMENT_DEADLINE_S):
-    timer = threading.Timer(seconds, _shutdown_socket, args=(dbapi_conn,))
-    timer.daemon = True
-    timer.start()
+    entry = _WATCHDOG.arm(seconds, dbapi_conn)
     try:
         yield
     finally:
-        timer.cancel()
+        _WATCHDOG.cancel(entry)
 
 
 def _guard_postgres(engine: Engine) -> None:
@@ -81,11 +135,8 @@ def _guard_postgres(engine: Engine) -> None:
 
     state = {"down_until": 0.0}
 
-    def _arm(conn) -> threading.Timer:
-        timer = threading.Timer(STATEMENT_DEADLINE_S, _shutdown_socket, args=(conn,))
-        timer.daemon = True
-        timer.start()
-        return timer
+    def _arm(conn) -> list:
+        return _WATCHDOG.arm(STATEMENT_DEADLINE_S, conn)
 
     @event.listens_for(engine, "do_connect")
     def _connect(dialect, conn_rec, cargs, cparams):  # pragma: no cover - trivial
@@ -102,8 +153,8 @@ def _guard_postgres(engine: Engine) -> None:
         conn.info.setdefault("regula_deadlines", []).append(_arm(conn.connection.driver_connection))
 
     def _disarm(conn) -> None:
-        for timer in conn.info.pop("regula_deadlines", []):
-            timer.cancel()
+        for entry in conn.info.pop("regula_deadlines", []):
+            _WATCHDOG.cancel(entry)
 
     @event.listens_for(engine, "after_cursor_execute")
     def _after(conn, cursor, statement, parameters, context, executemany):  # pragma: no cover - trivial
@@ -119,11 +170,11 @@ def _guard_postgres(engine: Engine) -> None:
     original_ping = engine.dialect.do_ping
 
     def _ping(dbapi_connection):  # the pool's pre-ping bypasses the cursor events
-        timer = _arm(dbapi_connection)
+        entry = _arm(dbapi_connection)
         try:
             return original_ping(dbapi_connection)
         finally:
-            timer.cancel()
+            _WATCHDOG.cancel(entry)
 
     engine.dialect.do_ping = _ping  # type: ignore[method-assign]
 
@@ -190,55 +241,118 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     session.execute(stmt, list(rows))
 
 
-COPY_THRESHOLD_ROWS = 200  # above this, PostgreSQL takes the rows by COPY into a staging table
+COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
 
 
-def _copy_insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
-    """The same idempotent insert by COPY, an order of magnitude faster for a large site's tick.
+def _pg_type(col) -> str:
+    """The PostgreSQL type name binary COPY needs for a column."""
+    t = col.type
+    if isinstance(t, JSON):
+        return "json"
+    if isinstance(t, Boolean):
+        return "bool"
+    if isinstance(t, DateTime):
+        return "timestamp"
+    if isinstance(t, Float):
+        return "float8"
+    if isinstance(t, Integer):
+        return "int8" if col.name == "id" else "int4"
+    if isinstance(t, (String, Text)):
+        return "text"
+    raise StoreError(f"no COPY type for column {col.name} ({t})")  # pragma: no cover - a new column type
 
-    First COPY straight into the table inside a savepoint (the usual case: nothing is there yet);
-    if any row exists already (a retried or replayed tick), roll that back and COPY into a staging
-    table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING."""
-    import orjson
-    from psycopg.errors import UniqueViolation
 
+def _copy_plan(model: type[Base]) -> tuple[str, str, list[str], Any, list[int]]:
     table = model.__table__
     cols = [c for c in table.columns if c.name != "id"]
     names = ", ".join(f'"{c.name}"' for c in cols)
-    json_cols = {c.name for c in cols if isinstance(c.type, JSON)}
     get = itemgetter(*(c.name for c in cols))
-    json_idx = [k for k, c in enumerate(cols) if c.name in json_cols]
+    json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
+    return table.name, names, [_pg_type(c) for c in cols], (get, [c.name for c in cols]), json_idx
+
+
+_COPY_PLANS: dict[type, tuple] = {}
+
+
+def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
+    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY."""
+    import orjson
+
+    plan = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
+    (get, col_names), json_idx = plan[3], plan[4]
     try:
-        records = [get(r) for r in rows]  # C-speed row tuples in column order
+        records = list(map(get, rows))  # C-speed row tuples in column order
     except KeyError:  # rows that leave nullable columns out
-        records = [tuple(r.get(c.name) for c in cols) for r in rows]
+        records = [tuple(r.get(c) for c in col_names) for r in rows]
     if json_idx:
         dumps = orjson.dumps
-        records = [list(rec) for rec in records]
-        for rec in records:
-            for k in json_idx:
-                rec[k] = dumps(rec[k]).decode()
-    dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
-
-    def copy_into(cur, target: str) -> None:
-        with cur.copy(f'COPY "{target}" ({names}) FROM STDIN') as copy:
+        if len(json_idx) == 1:
+            (j,) = json_idx
+            records = [rec[:j] + (dumps(rec[j]),) + rec[j + 1:] for rec in records]
+        else:
+            out = []
             for rec in records:
-                copy.write_row(rec)
+                rec = list(rec)
+                for j in json_idx:
+                    rec[j] = dumps(rec[j])
+                out.append(rec)
+            records = out
+    return records
 
+
+def _json_bytes_dumper():
+    """A dumper that hands COPY the JSON text orjson made (json's binary wire format is its text)."""
+    from psycopg.adapt import Dumper
+    from psycopg.pq import Format
+
+    class RawJsonBinary(Dumper):
+        format = Format.BINARY
+        oid = 114  # json
+
+        def dump(self, obj):
+            return obj
+
+    return RawJsonBinary
+
+
+def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
+    _, names, types, _, _ = _COPY_PLANS[model]
+    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
+        copy.set_types(types)
+        write = copy.write_row
+        for rec in records:
+            write(rec)
+
+
+def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]]) -> None:
+    """Every table of one tick by binary COPY, idempotently, in the session's transaction.
+
+    First COPY straight into the tables inside one savepoint (the usual case: nothing is there
+    yet); if any row exists already (a retried or replayed tick), roll that back and COPY each
+    table into a staging table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING on its natural key."""
+    from psycopg.errors import UniqueViolation
+
+    prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
+    dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
+        cur.adapters.register_dumper(bytes, _json_bytes_dumper())  # this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
-                copy_into(cur, table.name)
+                for model, records, _ in prepared:
+                    _copy_rows(cur, model, model.__table__.name, records)
             return
         except UniqueViolation:
             pass
-        stage = f"_stage_{table.name}"
-        cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
-                    f'SELECT {names} FROM "{table.name}" WITH NO DATA')
-        copy_into(cur, stage)
-        conflict = ", ".join(f'"{k}"' for k in keys)
-        cur.execute(f'INSERT INTO "{table.name}" ({names}) SELECT {names} FROM "{stage}" '
-                    f"ON CONFLICT ({conflict}) DO NOTHING")
+        for model, records, keys in prepared:
+            table, names = model.__table__.name, _COPY_PLANS[model][1]
+            stage = f"_stage_{table}"
+            cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
+                        f'SELECT {names} FROM "{table}" WITH NO DATA')
+            _copy_rows(cur, model, stage, records)
+            conflict = ", ".join(f'"{k}"' for k in keys)
+            cur.execute(f'INSERT INTO "{table}" ({names}) SELECT {names} FROM "{stage}" '
+                        f"ON CONFLICT ({conflict}) DO NOTHING")
+            cur.execute(f'TRUNCATE "{stage}"')  # a second replay in the same transaction starts empty
 
 
 @dataclass
@@ -380,11 +494,11 @@ class Store:
                  (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
                  (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")))
         with self.sessions.begin() as s:
+            if self.engine.dialect.name == "postgresql":
+                _copy_tick(s, parts)  # one savepoint, one binary COPY per table
+                return
             for model, rows, keys in parts:
-                if self.engine.dialect.name == "postgresql" and len(rows) >= COPY_THRESHOLD_ROWS:
-                    _copy_insert_ignore(s, model, rows, keys)
-                else:
-                    _insert_ignore(s, model, rows, keys)
+                _insert_ignore(s, model, rows, keys)
 
     def last_tick(self, site_id: int) -> Tick | None:
         with self.sessions() as s:

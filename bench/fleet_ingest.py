@@ -1,0 +1,250 @@
+"""Fleet ingest: K concurrent writer processes, each one site's tick batches, into one PostgreSQL
+through the store's real write path (``Store.write_tick``: one transaction per tick, INSERT ... ON
+CONFLICT below 200 rows a table, COPY above), on the partitioned schema (migration 0004).
+
+    python bench/fleet_ingest.py [--writers 1 4 16 64] [--ticks 30] [--zones-min 15 --zones-max 500]
+        [--seed 0] [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
+
+Rows are the control loop's own: one tick of a synthetic 500-zone building run through
+``ControlLoop`` (RBC, ISO PMV) gives the observation, decision and transition rows; each writer takes
+a site of its own with a zone count drawn log-uniformly in [zones-min, zones-max] (seeded) and
+writes ``--ticks`` consecutive ticks of it. Batches are built before a start barrier; the clock
+runs from the barrier to the last writer's last commit. Every K runs in a fresh database.
+
+Prints JSON: per K, rows/s (all four tables), ticks/s, p50/p99 tick persist time, and the ratio of
+rows/s to K = 1 run in the same process and to the 150k rows/s goal. Writes a PNG.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import statistics
+import subprocess
+import sys
+import time
+import uuid
+from datetime import datetime, timedelta
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from service.store.db import Store, TickBatch  # noqa: E402
+
+ADMIN_URL = os.environ.get("REGULA_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+GOAL_ROWS_PER_S = 150_000
+TICK = timedelta(minutes=9)
+T0 = datetime(2026, 1, 5, 0, 0)
+
+
+class _Capture:
+    """A persister that keeps the loop's batches (nothing is written anywhere)."""
+
+    def __init__(self):
+        self.batches: list[TickBatch] = []
+
+    def begin(self, batch):
+        self.batches.append(batch)
+
+    def confirm(self, tick_time, written, failed):
+        pass
+
+    def commit(self, batch):
+        pass
+
+
+def template_rows(n_zones: int, seed: int) -> TickBatch:
+    """The rows one tick of the real control loop writes for ``n_zones`` zones."""
+    from bench.synthetic import SyntheticBuilding, synthetic_site
+    from policies.comfort import IsoPmvComfort
+    from service.loop import ControlLoop
+
+    site = synthetic_site(n_zones, name="template")
+    cap = _Capture()
+    loop = ControlLoop(site, SyntheticBuilding(site, seed), None, site_id=0, comfort=IsoPmvComfort(),
+                       controller="auto", persister=cap)
+    loop.tick()
+    loop.tick()  # the second tick carries transitions
+    batch = cap.batches[-1]
+    assert len(batch.observations) == len(batch.decisions) == len(batch.transitions) == n_zones, \
+        "the template tick must carry one row per zone in each table"
+    return batch
+
+
+def site_batches(template: TickBatch, site_id: int, n_zones: int, ticks: int) -> list[TickBatch]:
+    out = []
+    for k in range(ticks):
+        t = T0 + k * TICK
+        tick = {**template.tick, "site_id": site_id, "tick_time": t, "seq": k, "started_at": t}
+        out.append(TickBatch(
+            tick=tick,
+            observations=[{**r, "site_id": site_id, "tick_time": t} for r in template.observations[:n_zones]],
+            decisions=[{**r, "site_id": site_id, "tick_time": t} for r in template.decisions[:n_zones]],
+            transitions=[{**r, "site_id": site_id, "tick_time": t - TICK, "next_tick_time": t}
+                         for r in template.transitions[:n_zones]],
+        ))
+    return out
+
+
+def rows_of(b: TickBatch) -> int:
+    return 1 + len(b.observations) + len(b.decisions) + len(b.transitions)
+
+
+def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) -> None:
+    store = Store(url)
+    store.ensure_partitions(site_id, {b.tick["tick_time"] for b in batches} | {b.transitions[0]["tick_time"]
+                                                                                 for b in batches if b.transitions})
+    store.write_tick(batches[0])  # warm: connection, prepared plans, partition cache
+    barrier.wait()
+    durations = []
+    for b in batches[1:]:
+        t0 = time.perf_counter()
+        store.write_tick(b)
+        durations.append(time.perf_counter() - t0)
+    results.put({"site_id": site_id, "durations": durations, "rows": sum(rows_of(b) for b in batches[1:]),
+                 "end": time.monotonic()})
+    store.close()
+
+
+def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site) -> dict:
+    from sqlalchemy import create_engine, text
+
+    admin = create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
+    name = f"regula_bench_ingest_{uuid.uuid4().hex[:8]}"
+    with admin.connect() as c:
+        c.execute(text(f'CREATE DATABASE "{name}"'))
+    url = ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+    try:
+        store = Store(url)
+        store.upgrade()
+        site_ids = [store.ensure_site(example_site, controller="auto", name=f"site-{i}") for i in range(k)]
+        store.close()
+        ctx = mp.get_context("fork")
+        barrier, results = ctx.Barrier(k + 1), ctx.Queue()
+        procs = []
+        for i, sid in enumerate(site_ids):
+            batches = site_batches(template, sid, zones[i], ticks + 1)
+            p = ctx.Process(target=_writer, args=(url, sid, batches, barrier, results))
+            p.start()
+            procs.append(p)
+        barrier.wait(timeout=600)
+        start = time.monotonic()
+        out = [results.get(timeout=1800) for _ in procs]
+        for p in procs:
+            p.join()
+            if p.exitcode != 0:
+                raise RuntimeError(f"a writer failed (exit {p.exitcode})")
+        wall = max(r["end"] for r in out) - start
+        durations = sorted(d for r in out for d in r["durations"])
+        rows = sum(r["rows"] for r in out)
+        # Everything written is there, once.
+        with create_engine(url).connect() as c:
+            stored = sum(c.execute(text(f"SELECT count(*) FROM {t}")).scalar()
+                         for t in ("ticks", "observations", "decisions", "transitions"))
+        expected = rows + sum(1 + 3 * z for z in zones[:k])  # + each writer's warm-up tick
+        if stored != expected:
+            raise RuntimeError(f"{stored} rows stored, {expected} written")
+        return {
+            "writers": k, "ticks_per_writer": ticks, "zones_total": int(sum(zones[:k])),
+            "rows": rows, "wall_s": round(wall, 3), "rows_per_s": round(rows / wall),
+            "ticks_per_s": round(k * ticks / wall, 1),
+            "tick_persist_p50_s": round(statistics.median(durations), 4),
+            "tick_persist_p99_s": round(durations[min(len(durations) - 1, int(0.99 * len(durations)))], 4),
+            "tick_persist_max_s": round(durations[-1], 4),
+        }
+    finally:
+        with admin.connect() as c:
+            c.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
+            c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
+        admin.dispose()
+
+
+def _commit() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True).stdout.strip()
+        return sha + ("-dirty" if dirty else "")
+    except OSError:
+        return "unknown"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--writers", type=int, nargs="+", default=[1, 4, 16, 64])
+    ap.add_argument("--ticks", type=int, default=30, help="Ticks per writer (after one warm-up tick)")
+    ap.add_argument("--zones-min", type=int, default=15)
+    ap.add_argument("--zones-max", type=int, default=500)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="A fresh clone's smoke run: writers 1 4, 5 ticks")
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--png", type=Path, default=None)
+    args = ap.parse_args()
+    if args.quick:
+        args.writers, args.ticks = [1, 4], 5
+    if not 1 <= args.zones_min <= args.zones_max:
+        ap.error("need 1 <= --zones-min <= --zones-max")
+    if 1 not in args.writers:
+        ap.error("--writers must include 1 (the baseline of the ratios)")
+    from rich.progress import Progress
+
+    from service.site import load_site
+
+    example_site = load_site(Path(__file__).resolve().parent.parent / "sites" / "medium-office-chicago.toml")
+    rng = np.random.default_rng(args.seed)
+    zones = np.exp(rng.uniform(np.log(args.zones_min), np.log(args.zones_max + 1), max(args.writers)))
+    zones = [int(min(args.zones_max, z)) for z in zones]
+    template = template_rows(args.zones_max, args.seed)
+    results = []
+    with Progress(transient=True) as prog:
+        task = prog.add_task("fleet ingest", total=len(args.writers))
+        for k in args.writers:
+            results.append(run_k(k, template, args.ticks, zones, example_site))
+            prog.advance(task)
+    base = next(r for r in results if r["writers"] == 1)["rows_per_s"]
+    for r in results:
+        r["rows_per_s_ratio_to_1_writer"] = round(r["rows_per_s"] / base, 3)
+        r["rows_per_s_ratio_to_goal"] = round(r["rows_per_s"] / GOAL_ROWS_PER_S, 3)
+    summary = {"args": vars(args) | {"json": str(args.json) if args.json else None,
+                                     "png": str(args.png) if args.png else None},
+               "commit": _commit(), "cpu_count": os.cpu_count(), "goal_rows_per_s": GOAL_ROWS_PER_S,
+               "zones_per_writer": zones[:max(args.writers)], "results": results}
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(text + "\n")
+    png = args.png or (args.json.with_suffix(".png") if args.json else None)
+    if png:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        ks = [r["writers"] for r in results]
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.6))
+        a1.plot(ks, [r["rows_per_s"] for r in results], "o-")
+        a1.axhline(GOAL_ROWS_PER_S, color="red", ls="--", lw=1, label="goal")
+        a1.set_xscale("log", base=2)
+        a1.set_xlabel("concurrent writers (sites)")
+        a1.set_ylabel("rows / s")
+        a1.legend(fontsize=7)
+        a2.plot(ks, [r["tick_persist_p99_s"] for r in results], "o-", label="p99")
+        a2.plot(ks, [r["tick_persist_p50_s"] for r in results], "o--", label="p50")
+        a2.set_xscale("log", base=2)
+        a2.set_xlabel("concurrent writers (sites)")
+        a2.set_ylabel("tick persist time (s)")
+        a2.legend(fontsize=7)
+        fig.suptitle(f"Fleet ingest into one PostgreSQL ({os.cpu_count()} CPUs, {args.ticks} ticks/writer)")
+        fig.tight_layout()
+        fig.savefig(png, dpi=110)
+        print(f"wrote {png}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
