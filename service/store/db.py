@@ -275,29 +275,20 @@ _COPY_PLANS: dict[type, tuple] = {}
 
 
 def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
-    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY."""
+    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY.
+    Built column by column with map/zip: C-level loops, no Python code per row."""
     import orjson
 
     plan = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
-    (get, col_names), json_idx = plan[3], plan[4]
+    col_names, json_idx = plan[3][1], set(plan[4])
     try:
-        records = list(map(get, rows))  # C-speed row tuples in column order
+        columns = [list(map(itemgetter(c), rows)) for c in col_names]
     except KeyError:  # rows that leave nullable columns out
-        records = [tuple(r.get(c) for c in col_names) for r in rows]
-    if json_idx:
-        dumps = orjson.dumps
-        if len(json_idx) == 1:
-            (j,) = json_idx
-            records = [rec[:j] + (dumps(rec[j]),) + rec[j + 1:] for rec in records]
-        else:
-            out = []
-            for rec in records:
-                rec = list(rec)
-                for j in json_idx:
-                    rec[j] = dumps(rec[j])
-                out.append(rec)
-            records = out
-    return records
+        columns = [[r.get(c) for r in rows] for c in col_names]
+    dumps = orjson.dumps
+    for j in json_idx:
+        columns[j] = list(map(dumps, columns[j]))
+    return list(zip(*columns))
 
 
 def _json_bytes_dumper():
