@@ -11,8 +11,10 @@ a site of its own with a zone count drawn log-uniformly in [zones-min, zones-max
 writes ``--ticks`` consecutive ticks of it. Batches are built before a start barrier; the clock
 runs from the barrier to the last writer's last commit. Every K runs in a fresh database.
 
-Prints JSON: per K, rows/s (all four tables), ticks/s, p50/p99 tick persist time, and the ratio of
-rows/s to K = 1 run in the same process and to the 150k rows/s goal. Writes a PNG.
+Prints JSON: per K, rows/s (all four tables), ticks/s, p50/p99 tick persist time, the CPU seconds
+of the writers and of their PostgreSQL backends (where the server is local: /proc) and rows per
+CPU-second, the machine's load average, and the ratio of rows/s to K = 1 run in the same process
+and to the 150k rows/s goal. Writes a PNG.
 """
 
 from __future__ import annotations
@@ -94,19 +96,38 @@ def rows_of(b: TickBatch) -> int:
     return 1 + len(b.observations) + len(b.decisions) + len(b.transitions)
 
 
+def _backend_cpu_s(pid: int) -> float | None:
+    """CPU seconds of a PostgreSQL backend, where the server runs on this machine."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
 def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) -> None:
+    from sqlalchemy import text
+
     store = Store(url)
     store.ensure_partitions(site_id, {b.tick["tick_time"] for b in batches} | {b.transitions[0]["tick_time"]
                                                                                  for b in batches if b.transitions})
     store.write_tick(batches[0])  # warm: connection, prepared plans, partition cache
+    with store.engine.connect() as c:  # the pool's one connection: the backend every write uses
+        pid = c.execute(text("SELECT pg_backend_pid()")).scalar()
     barrier.wait()
     durations = []
+    cpu0, srv0 = time.process_time(), _backend_cpu_s(pid)
     for b in batches[1:]:
         t0 = time.perf_counter()
         store.write_tick(b)
         durations.append(time.perf_counter() - t0)
+    end = time.monotonic()
+    srv1 = _backend_cpu_s(pid)
+    with store.engine.connect() as c:
+        same_backend = pid == c.execute(text("SELECT pg_backend_pid()")).scalar()
     results.put({"site_id": site_id, "durations": durations, "rows": sum(rows_of(b) for b in batches[1:]),
-                 "end": time.monotonic()})
+                 "end": end, "client_cpu_s": time.process_time() - cpu0,
+                 "server_cpu_s": srv1 - srv0 if srv0 is not None and srv1 is not None and same_backend else None})
     store.close()
 
 
@@ -141,6 +162,8 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
         wall = max(r["end"] for r in out) - start
         durations = sorted(d for r in out for d in r["durations"])
         rows = sum(r["rows"] for r in out)
+        client_cpu = sum(r["client_cpu_s"] for r in out)
+        server_cpu = None if any(r["server_cpu_s"] is None for r in out) else sum(r["server_cpu_s"] for r in out)
         # Everything written is there, once.
         with create_engine(url).connect() as c:
             stored = sum(c.execute(text(f"SELECT count(*) FROM {t}")).scalar()
@@ -155,6 +178,12 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
             "tick_persist_p50_s": round(statistics.median(durations), 4),
             "tick_persist_p99_s": round(durations[min(len(durations) - 1, int(0.99 * len(durations)))], 4),
             "tick_persist_max_s": round(durations[-1], 4),
+            # CPU seconds spent on the writes, by the writers and by their PostgreSQL backends: what
+            # the rows cost, whatever else the machine runs (wall figures depend on that).
+            "client_cpu_s": round(client_cpu, 3),
+            "server_cpu_s": round(server_cpu, 3) if server_cpu is not None else None,
+            "rows_per_cpu_s": round(rows / (client_cpu + server_cpu)) if server_cpu else None,
+            "load_average_1m_after": round(os.getloadavg()[0], 2),
         }
     finally:
         with admin.connect() as c:
@@ -200,6 +229,7 @@ def main() -> None:
     zones = np.exp(rng.uniform(np.log(args.zones_min), np.log(args.zones_max + 1), max(args.writers)))
     zones = [int(min(args.zones_max, z)) for z in zones]
     template = template_rows(args.zones_max, args.seed)
+    load_before = os.getloadavg()[0]
     results = []
     with Progress(transient=True) as prog:
         task = prog.add_task("fleet ingest", total=len(args.writers))
@@ -213,6 +243,7 @@ def main() -> None:
     summary = {"args": vars(args) | {"json": str(args.json) if args.json else None,
                                      "png": str(args.png) if args.png else None},
                "commit": _commit(), "cpu_count": os.cpu_count(), "goal_rows_per_s": GOAL_ROWS_PER_S,
+               "load_average_1m_before": round(load_before, 2),
                "zones_per_writer": zones[:max(args.writers)], "results": results}
     text = json.dumps(summary, indent=2)
     print(text)
