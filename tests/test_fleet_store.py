@@ -327,3 +327,18 @@ def test_binary_copy_stores_exactly_what_the_loop_made(pg_url, example_site):
                     not isinstance(value[0], (str, dict)) else value
                 assert getattr(got, key) == want, (model.__name__, key, value, getattr(got, key))
     store.close()
+
+
+def test_a_running_writer_follows_the_store_being_partitioned_under_it(pg_url, example_site):
+    cfg = alembic_config(pg_url)
+    command.upgrade(cfg, "0003")
+    store = Store(pg_url)  # a daemon running on the plain schema
+    (sid,) = _sites(store, example_site, ["a"])
+    store.write_tick(tick_batch(sid, datetime(2026, 8, 1, 0, 3), 3))
+    assert not store.partitioned()
+    other = Store(pg_url)
+    other.upgrade()  # `regula db upgrade` from elsewhere while it runs
+    other.close()
+    store.write_tick(tick_batch(sid, datetime(2026, 9, 1, 0, 3), 3))  # a month with no partition yet
+    assert store.partitioned() and store.count(Observation, sid) == 6 and misfiled(store) == []
+    store.close()

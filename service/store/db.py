@@ -465,18 +465,18 @@ class Store:
 
     # -- the tick ---------------------------------------------------------------------------
     def write_tick(self, batch: TickBatch) -> None:
-        if not self.partitioned():
-            return self._write_tick(batch)
-        self._tick_partitions(batch)
-        try:
-            return self._write_tick(batch)
-        except Exception as exc:  # noqa: BLE001 - only a missing partition is retried
-            if "no partition of relation" not in str(exc):
-                raise
-        # A partition this process thought it had was dropped (retention): create it, once more.
-        self._partitions_ready.clear()
-        self._tick_partitions(batch)
-        self._write_tick(batch)
+        for attempt in (0, 1):
+            if self.partitioned():
+                self._tick_partitions(batch)
+            try:
+                return self._write_tick(batch)
+            except Exception as exc:  # noqa: BLE001 - only a missing partition is retried
+                if attempt or "no partition of relation" not in str(exc):
+                    raise
+            # A partition this process thought it had was dropped (retention), or the store was
+            # partitioned (`db upgrade`) while this process ran: look again, create, once more.
+            self._partitioned = None
+            self._partitions_ready.clear()
 
     def _write_tick(self, batch: TickBatch) -> None:
         parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
