@@ -108,7 +108,7 @@ def test_migration_partitions_a_store_with_data_in_place_and_back(pg_url, exampl
     with store.engine.connect() as c:
         assert c.execute(text("SELECT data_type FROM information_schema.columns WHERE table_name = 'observations' "
                               "AND column_name = 'id'")).scalar() == "bigint"
-        new_ids = list(c.execute(text(f"SELECT id FROM observations WHERE tick_time = :t"), {"t": t0 + 6 * TICK}).scalars())
+        new_ids = list(c.execute(text("SELECT id FROM observations WHERE tick_time = :t"), {"t": t0 + 6 * TICK}).scalars())
     assert min(new_ids) > max(json.loads(r)["id"] for r in before["observations"])
     after = snapshot(store)
 
