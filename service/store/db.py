@@ -2,7 +2,7 @@
 
 Every row a tick writes has a natural key (site, zone, tick time), and every insert is
 ``ON CONFLICT DO NOTHING`` on it: a retried or replayed tick never duplicates anything.
-One transaction per tick, one multi-row INSERT per table.
+One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one multi-row INSERT.
 """
 
 from __future__ import annotations
