@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.synthetic import SyntheticBuilding, synthetic_site  # noqa: E402
 from policies.comfort import IsoPmvComfort  # noqa: E402
+from service.gc_pause import collector_paused  # noqa: E402
 from service.loop import ControlLoop  # noqa: E402
 from service.metrics import Metrics  # noqa: E402
 from service.store.persist import SpoolPersister  # noqa: E402
@@ -77,7 +78,8 @@ def run(n_zones: int, ticks: int, url: str, bundle, workdir: Path, label: str) -
     durations, phases = [], {}
     for _ in range(ticks):
         t0 = time.perf_counter()
-        rep = loop.tick()
+        with collector_paused():  # as the daemon ticks
+            rep = loop.tick()
         durations.append(time.perf_counter() - t0)
         for k, v in rep.timings.items():
             phases.setdefault(k, []).append(v)

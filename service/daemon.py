@@ -25,6 +25,7 @@ from apscheduler.schedulers.background import BackgroundScheduler
 
 from adapters.base import AdapterError, SimulationFinished
 from adapters.factory import make_adapter
+from service.gc_pause import collector_paused
 from service.loop import ControlLoop
 from service.control.names import Controller, Mode
 from service.metrics import Metrics
@@ -302,7 +303,8 @@ class Daemon:
             return False
         with self._tick_lock:
             try:
-                report = self.loop.tick()
+                with collector_paused():  # no full GC inside a large tick (service/gc_pause.py)
+                    report = self.loop.tick()
                 self.last_tick_time = report.tick_time
                 self.ticks_done += 1
                 self.last_tick_ok_at = time.time()

@@ -21,6 +21,7 @@ from service.control.names import Controller as ControllerKind
 from service.loop import ControlLoop
 from service.site import SiteConfig
 from service.store.db import Store
+from service.gc_pause import collector_paused
 
 log = logging.getLogger(__name__)
 
@@ -93,7 +94,8 @@ def run_simulation(
             if stop_after_ticks is not None and k >= stop_after_ticks:
                 break
             try:
-                report = loop.tick()
+                with collector_paused():  # as the daemon ticks (service/gc_pause.py)
+                    report = loop.tick()
             except SimulationFinished:
                 break
             kpi.add(report)
