@@ -14,8 +14,8 @@ from sqlalchemy import text
 
 import service.store.db as db
 from service.metrics import Metrics
-from service.persist import SpoolPersister
-from service.spool import Spool
+from service.store.persist import SpoolPersister
+from service.store.spool import Spool
 from service.store.db import Store, TickBatch
 from service.store.models import Decision, Observation, Tick, Transition
 from tests.faults import TcpProxy
