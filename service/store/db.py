@@ -2,13 +2,14 @@
 
 Every row a tick writes has a natural key (site, zone, tick time), and every insert is
 ``ON CONFLICT DO NOTHING`` on it: a retried or replayed tick never duplicates anything.
-One transaction per tick, one multi-row INSERT per table.
+One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one multi-row INSERT.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
+import heapq
 import os
 import socket
 import threading
@@ -21,11 +22,12 @@ from typing import Any, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import JSON, Engine, create_engine, event, func, select, text
+from sqlalchemy import JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, create_engine, event, func, select, text
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.site import SiteConfig
+from service.store import partitions
 from service.store.models import (
     Base,
     Decision,
@@ -61,62 +63,68 @@ def _shutdown_socket(dbapi_conn) -> None:
         pass
 
 
-class _Deadlines:
-    """One thread for every statement deadline of the process. (A ``threading.Timer`` per
-    statement started and ended an OS thread per SQL statement: four per API override, hundreds a
-    second under load, each one a turn at the GIL - part of the POST tail on PostgreSQL.)"""
+class _Watchdog:
+    """One thread for every deadline of the process: arming a deadline is a heap push, not a
+    thread start (a Timer thread per statement cost a large tick's write milliseconds)."""
 
-    class Handle:
-        __slots__ = ("owner", "key")
+    def __init__(self):
+        self._cv = threading.Condition()
+        self._heap: list[list] = []  # [due, seq, conn, live]
+        self._seq = 0
+        self._thread: threading.Thread | None = None
 
-        def __init__(self, owner: "_Deadlines", key: int):
-            self.owner, self.key = owner, key
+    def arm(self, seconds: float, dbapi_conn) -> list:
+        with self._cv:
+            self._seq += 1
+            entry = [time.monotonic() + seconds, self._seq, dbapi_conn, True]
+            heapq.heappush(self._heap, entry)
+            if self._thread is None or not self._thread.is_alive():
+                self._thread = threading.Thread(target=self._run, name="regula-store-deadlines", daemon=True)
+                self._thread.start()
+            elif self._heap[0] is entry:
+                self._cv.notify()
+        return entry
 
-        def cancel(self) -> None:
-            with self.owner.cond:
-                self.owner.items.pop(self.key, None)
-
-    def __init__(self) -> None:
-        self.cond = threading.Condition()
-        self.items: dict[int, tuple[float, Any]] = {}
-        self.next_key = 0
-        self.thread: threading.Thread | None = None
-
-    def arm(self, dbapi_conn, seconds: float = STATEMENT_DEADLINE_S) -> "_Deadlines.Handle":
-        with self.cond:
-            if self.thread is None or not self.thread.is_alive():
-                self.thread = threading.Thread(target=self._run, name="regula-sql-deadlines", daemon=True)
-                self.thread.start()
-            self.next_key += 1
-            self.items[self.next_key] = (time.monotonic() + seconds, dbapi_conn)
-            if len(self.items) == 1:
-                self.cond.notify()
-            return self.Handle(self, self.next_key)
+    @staticmethod
+    def cancel(entry: list) -> None:
+        entry[3] = False  # dropped lazily by the thread
+        entry[2] = None
 
     def _run(self) -> None:
-        while True:
-            with self.cond:
-                now = time.monotonic()
-                due = [k for k, (t, _c) in self.items.items() if t <= now]
-                conns = [self.items.pop(k)[1] for k in due]
-                if not conns:
-                    first = min((t for t, _c in self.items.values()), default=None)
-                    self.cond.wait(None if first is None else max(0.01, first - now))
+        with self._cv:
+            while True:
+                while self._heap and not self._heap[0][3]:
+                    heapq.heappop(self._heap)
+                if not self._heap:
+                    self._cv.wait(timeout=60)
+                    if not self._heap:
+                        self._thread = None
+                        return
                     continue
-            for c in conns:  # outside the lock: a shutdown may block briefly
-                _shutdown_socket(c)
+                due = self._heap[0][0] - time.monotonic()
+                if due > 0:
+                    self._cv.wait(timeout=due)
+                    continue
+                entry = heapq.heappop(self._heap)
+                if entry[3]:
+                    conn = entry[2]
+                    entry[3] = False
+                    _shutdown_socket(conn)
 
 
-_DEADLINES = _Deadlines()
+_WATCHDOG = _Watchdog()
+# A forked child (a bench's writer, a worker) starts with a fresh watchdog: the parent's lock
+# may be held at the fork and its thread does not exist there.
+os.register_at_fork(after_in_child=lambda: _WATCHDOG.__init__())
 
 
 @contextmanager
 def statement_deadline(dbapi_conn, seconds: float = STATEMENT_DEADLINE_S):
-    handle = _DEADLINES.arm(dbapi_conn, seconds)
+    entry = _WATCHDOG.arm(seconds, dbapi_conn)
     try:
         yield
     finally:
-        handle.cancel()
+        _WATCHDOG.cancel(entry)
 
 
 def _guard_postgres(engine: Engine) -> None:
@@ -127,8 +135,8 @@ def _guard_postgres(engine: Engine) -> None:
 
     state = {"down_until": 0.0}
 
-    def _arm(conn) -> "_Deadlines.Handle":
-        return _DEADLINES.arm(conn, STATEMENT_DEADLINE_S)
+    def _arm(conn) -> list:
+        return _WATCHDOG.arm(STATEMENT_DEADLINE_S, conn)
 
     @event.listens_for(engine, "do_connect")
     def _connect(dialect, conn_rec, cargs, cparams):  # pragma: no cover - trivial
@@ -145,8 +153,8 @@ def _guard_postgres(engine: Engine) -> None:
         conn.info.setdefault("regula_deadlines", []).append(_arm(conn.connection.driver_connection))
 
     def _disarm(conn) -> None:
-        for timer in conn.info.pop("regula_deadlines", []):
-            timer.cancel()
+        for entry in conn.info.pop("regula_deadlines", []):
+            _WATCHDOG.cancel(entry)
 
     @event.listens_for(engine, "after_cursor_execute")
     def _after(conn, cursor, statement, parameters, context, executemany):  # pragma: no cover - trivial
@@ -162,11 +170,11 @@ def _guard_postgres(engine: Engine) -> None:
     original_ping = engine.dialect.do_ping
 
     def _ping(dbapi_connection):  # the pool's pre-ping bypasses the cursor events
-        timer = _arm(dbapi_connection)
+        entry = _arm(dbapi_connection)
         try:
             return original_ping(dbapi_connection)
         finally:
-            timer.cancel()
+            _WATCHDOG.cancel(entry)
 
     engine.dialect.do_ping = _ping  # type: ignore[method-assign]
 
@@ -233,55 +241,109 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     session.execute(stmt, list(rows))
 
 
-COPY_THRESHOLD_ROWS = 200  # above this, PostgreSQL takes the rows by COPY into a staging table
+COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
 
 
-def _copy_insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
-    """The same idempotent insert by COPY, an order of magnitude faster for a large site's tick.
+def _pg_type(col) -> str:
+    """The PostgreSQL type name binary COPY needs for a column."""
+    t = col.type
+    if isinstance(t, JSON):
+        return "json"
+    if isinstance(t, Boolean):
+        return "bool"
+    if isinstance(t, DateTime):
+        return "timestamp"
+    if isinstance(t, Float):
+        return "float8"
+    if isinstance(t, Integer):
+        return "int8" if col.name == "id" else "int4"
+    if isinstance(t, (String, Text)):
+        return "text"
+    raise StoreError(f"no COPY type for column {col.name} ({t})")  # pragma: no cover - a new column type
 
-    First COPY straight into the table inside a savepoint (the usual case: nothing is there yet);
-    if any row exists already (a retried or replayed tick), roll that back and COPY into a staging
-    table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING."""
-    import orjson
-    from psycopg.errors import UniqueViolation
 
+def _copy_plan(model: type[Base]) -> tuple[str, str, list[str], Any, list[int]]:
     table = model.__table__
     cols = [c for c in table.columns if c.name != "id"]
     names = ", ".join(f'"{c.name}"' for c in cols)
-    json_cols = {c.name for c in cols if isinstance(c.type, JSON)}
     get = itemgetter(*(c.name for c in cols))
-    json_idx = [k for k, c in enumerate(cols) if c.name in json_cols]
+    json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
+    return table.name, names, [_pg_type(c) for c in cols], (get, [c.name for c in cols]), json_idx
+
+
+_COPY_PLANS: dict[type, tuple] = {}
+
+
+def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
+    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY.
+    Built column by column with map/zip: C-level loops, no Python code per row."""
+    import orjson
+
+    plan = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
+    col_names, json_idx = plan[3][1], set(plan[4])
     try:
-        records = [get(r) for r in rows]  # C-speed row tuples in column order
+        columns = [list(map(itemgetter(c), rows)) for c in col_names]
     except KeyError:  # rows that leave nullable columns out
-        records = [tuple(r.get(c.name) for c in cols) for r in rows]
-    if json_idx:
-        dumps = orjson.dumps
-        records = [list(rec) for rec in records]
+        columns = [[r.get(c) for r in rows] for c in col_names]
+    dumps = orjson.dumps
+    for j in json_idx:
+        columns[j] = list(map(dumps, columns[j]))
+    return list(zip(*columns))
+
+
+def _json_bytes_dumper():
+    """A dumper that hands COPY the JSON text orjson made (json's binary wire format is its text)."""
+    from psycopg.adapt import Dumper
+    from psycopg.pq import Format
+
+    class RawJsonBinary(Dumper):
+        format = Format.BINARY
+        oid = 114  # json
+
+        def dump(self, obj):
+            return obj
+
+    return RawJsonBinary
+
+
+def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
+    _, names, types, _, _ = _COPY_PLANS[model]
+    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
+        copy.set_types(types)
+        write = copy.write_row
         for rec in records:
-            for k in json_idx:
-                rec[k] = dumps(rec[k]).decode()
+            write(rec)
+
+
+def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]]) -> None:
+    """Every table of one tick by binary COPY, idempotently, in the session's transaction.
+
+    First COPY straight into the tables inside one savepoint (the usual case: nothing is there
+    yet); if any row exists already (a retried or replayed tick), roll that back and COPY each
+    table into a staging table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING on its natural key."""
+    from psycopg.errors import UniqueViolation
+
+    prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
-
-    def copy_into(cur, target: str) -> None:
-        with cur.copy(f'COPY "{target}" ({names}) FROM STDIN') as copy:
-            for rec in records:
-                copy.write_row(rec)
-
     with dbapi.cursor() as cur, statement_deadline(dbapi):
+        cur.adapters.register_dumper(bytes, _json_bytes_dumper())  # this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
-                copy_into(cur, table.name)
+                for model, records, _ in prepared:
+                    _copy_rows(cur, model, model.__table__.name, records)
             return
         except UniqueViolation:
             pass
-        stage = f"_stage_{table.name}"
-        cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
-                    f'SELECT {names} FROM "{table.name}" WITH NO DATA')
-        copy_into(cur, stage)
-        conflict = ", ".join(f'"{k}"' for k in keys)
-        cur.execute(f'INSERT INTO "{table.name}" ({names}) SELECT {names} FROM "{stage}" '
-                    f"ON CONFLICT ({conflict}) DO NOTHING")
+        for model, records, keys in prepared:
+            table, names = model.__table__.name, _COPY_PLANS[model][1]
+            stage = f"_stage_{table}"
+            cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
+                        f'SELECT {names} FROM "{table}" WITH NO DATA')
+            _copy_rows(cur, model, stage, records)
+            conflict = ", ".join(f'"{k}"' for k in keys)
+            cur.execute(f'INSERT INTO "{table}" ({names}) SELECT {names} FROM "{stage}" '
+                        f"ON CONFLICT ({conflict}) DO NOTHING")
+            cur.execute(f'TRUNCATE "{stage}"')  # a second replay in the same transaction starts empty
 
 
 @dataclass
@@ -300,6 +362,8 @@ class Store:
         self.url = url
         self.engine = make_engine(url)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
+        self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
+        self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
 
     def close(self) -> None:
         self.engine.dispose()
@@ -310,6 +374,8 @@ class Store:
             cfg = alembic_config(self.url)
             cfg.attributes["connection"] = conn
             command.upgrade(cfg, "head")
+        self._partitioned = None
+        self._partitions_ready.clear()
 
     def check_schema(self) -> None:
         with self.engine.connect() as conn:
@@ -353,21 +419,77 @@ class Store:
                      safe_airflow_floor_cfm=z.safe_airflow_floor_cfm, supply_airflow_max_cfm=z.supply_airflow_max_cfm)
                 for z in site.zones
             ], ("site_id", "zone_id"))
+        if self.partitioned():  # this month and the next, ahead of the first tick
+            this_month = partitions.month_start(now)
+            self.ensure_partitions(site_id, [this_month, partitions.add_months(this_month, 1)])
         return site_id
+
+    # -- partitions (PostgreSQL) ------------------------------------------------------------
+    def partitioned(self) -> bool:
+        if self._partitioned is None:
+            with self.engine.connect() as conn:
+                self._partitioned = partitions.is_partitioned(conn)
+        return self._partitioned
+
+    def ensure_partitions(self, site_id: int, months: Iterable[Any]) -> list[str]:
+        """Create the site's missing month partitions (own transaction); remembered per process."""
+        months = {partitions.month_start(m) for m in months}
+        missing = {m for m in months if (site_id, m) not in self._partitions_ready}
+        if not missing:
+            return []
+        with self.engine.begin() as conn:
+            created = partitions.ensure_partitions(conn, site_id, missing)
+        self._partitions_ready.update((site_id, m) for m in missing)
+        return created
+
+    def maintain(self, now: datetime, ahead_months: int, retention_months: int) -> dict:
+        """Partitions ahead for every site, and retention (see service.store.partitions.maintain)."""
+        if not self.partitioned():
+            raise StoreError("the store is not partitioned (SQLite, or PostgreSQL before `regula db upgrade`): "
+                             "nothing to maintain")
+        with self.engine.begin() as conn:
+            report = partitions.maintain(conn, now, ahead_months, retention_months)
+        self._partitions_ready.clear()  # some may have been dropped
+        return report
+
+    def _tick_partitions(self, batch: TickBatch) -> None:
+        months: dict[int, set] = {}
+        for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions):
+            if rows:
+                site_ids = {r["site_id"] for r in rows}
+                times = {r["tick_time"] for r in rows}
+                for sid in site_ids:
+                    months.setdefault(sid, set()).update(partitions.month_start(t) for t in times)
+        for sid, ms in months.items():
+            self.ensure_partitions(sid, ms)
 
     # -- the tick ---------------------------------------------------------------------------
     def write_tick(self, batch: TickBatch) -> None:
+        for attempt in (0, 1):
+            if self.partitioned():
+                self._tick_partitions(batch)
+            try:
+                return self._write_tick(batch)
+            except Exception as exc:  # noqa: BLE001 - only a missing partition is retried
+                if attempt or "no partition of relation" not in str(exc):
+                    raise
+            # A partition this process thought it had was dropped (retention), or the store was
+            # partitioned (`db upgrade`) while this process ran: look again, create, once more.
+            self._partitioned = None
+            self._partitions_ready.clear()
+
+    def _write_tick(self, batch: TickBatch) -> None:
         parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
                  (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
                  (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
                  (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
                  (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")))
         with self.sessions.begin() as s:
+            if self.engine.dialect.name == "postgresql":
+                _copy_tick(s, parts)  # one savepoint, one binary COPY per table
+                return
             for model, rows, keys in parts:
-                if self.engine.dialect.name == "postgresql" and len(rows) >= COPY_THRESHOLD_ROWS:
-                    _copy_insert_ignore(s, model, rows, keys)
-                else:
-                    _insert_ignore(s, model, rows, keys)
+                _insert_ignore(s, model, rows, keys)
 
     def last_tick(self, site_id: int) -> Tick | None:
         with self.sessions() as s:
