@@ -1,16 +1,60 @@
-"""Shared fixtures: a real PostgreSQL database per test session, the example site, stores."""
+"""Shared fixtures: a real PostgreSQL database per test session, the example site, stores; and the one rule
+for tests that need a tool outside Python's reach (a Debian binary, a test dependency): outside CI its absence
+skips, under ``CI=true`` it fails, so CI never passes green with a part of the suite silently left out."""
 
 from __future__ import annotations
 
+import importlib
 import os
+import shutil
 import uuid
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 EXAMPLE_SITE = REPO / "sites" / "medium-office-chicago.toml"
 PG_ADMIN_URL = os.environ.get("REGULA_TEST_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
+
+
+def in_ci() -> bool:
+    """``CI=true`` (or 1/yes), as CI services and ``.ci/run`` set it."""
+    return os.environ.get("CI", "").strip().lower() in {"1", "true", "yes"}
+
+
+def missing_tool(reason: str, *, allow_module_level: bool = False):
+    """A tool a test needs is absent: skip here, fail under CI (never returns)."""
+    if in_ci():
+        pytest.fail(f"CI=true and a required tool is missing: {reason}", pytrace=False)
+    pytest.skip(reason, allow_module_level=allow_module_level)
+
+
+def require_module(name: str, hint: str | None = None, *, allow_module_level: bool = True) -> ModuleType:
+    """``pytest.importorskip`` with the CI rule: the module, or a skip (a failure under CI)."""
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        missing_tool(f"the Python module {name!r} is not installed ({hint or exc})",
+                     allow_module_level=allow_module_level)
+
+
+def require_executable(*names: str, hint: str, allow_module_level: bool = False) -> str:
+    """The path of the first of ``names`` on PATH, or a skip (a failure under CI)."""
+    for n in names:
+        if path := shutil.which(n):
+            return path
+    missing_tool(f"{' / '.join(names)} not installed ({hint})", allow_module_level=allow_module_level)
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "needs_tool(*names, hint=...): executables the test needs on PATH "
+                                       "(skipped when absent, failed under CI=true)")
+
+
+def pytest_runtest_setup(item):
+    for mark in item.iter_markers("needs_tool"):
+        require_executable(*mark.args, hint=mark.kwargs.get("hint", "see the test module"))
 
 
 @pytest.fixture(scope="session")
@@ -24,9 +68,7 @@ def pg_server_url():
         with admin.connect() as c:
             c.execute(text(f'CREATE DATABASE "{name}"'))
     except Exception as exc:  # noqa: BLE001
-        if os.environ.get("CI"):
-            raise
-        pytest.skip(f"PostgreSQL not reachable: {exc}")
+        missing_tool(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {exc}")
     url = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
     yield url
     with admin.connect() as c:

@@ -11,9 +11,10 @@ import sys
 import httpx
 import pytest
 
+from tests.conftest import require_module
 from tests.test_api_server import harness
 
-pytest.importorskip("schemathesis")
+require_module("schemathesis", "a test dependency: pip install -e '.[test]'")
 
 CHECKS = ",".join([
     "not_a_server_error", "status_code_conformance", "content_type_conformance",

@@ -9,6 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tests.conftest import missing_tool, require_module
+
 from policies.comfort import (
     CFM_TO_M3_S,
     COMFORT_INPUT_NAMES,
@@ -60,7 +62,7 @@ def test_annex_d_file_vectorised():
 
 
 def test_cross_check_pythermalcomfort_random():
-    ptc = pytest.importorskip("pythermalcomfort.models")
+    ptc = require_module("pythermalcomfort.models", allow_module_level=False)
     rng = np.random.default_rng(7)
     n = 2000
     x = dict(
@@ -68,7 +70,7 @@ def test_cross_check_pythermalcomfort_random():
         rh=rng.uniform(0, 100, n), met=rng.uniform(0.8, 4, n), clo=rng.uniform(0, 2, n),
     )
     if not hasattr(ptc, "pmv_ppd_iso"):
-        pytest.skip("this pythermalcomfort has no pmv_ppd_iso")
+        missing_tool("this pythermalcomfort has no pmv_ppd_iso (pythermalcomfort>=2.10 is declared)")
     try:
         ref = ptc.pmv_ppd_iso(**x, model="7730-2005", limit_inputs=False, round_output=False)
     except TypeError:  # releases before the `model` argument

@@ -3,25 +3,14 @@ token, see the zones and a chart, create an override, see it in the tables, canc
 
 from __future__ import annotations
 
-import os
-import shutil
-from pathlib import Path
-
 import httpx
 import pytest
 
+from tests.conftest import require_executable, require_module
 from tests.test_api_server import harness
 
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser") or "/usr/bin/chromium"
-if not Path(CHROMIUM).exists():
-    pytest.skip("chromium is not installed (apt-get install -y chromium)", allow_module_level=True)
-try:
-    from playwright import sync_api
-except ImportError:  # a test dependency: in CI its absence is an error, not a skip
-    if os.environ.get("CI"):
-        raise
-    pytest.skip("the playwright package is not installed (pip install playwright; no browser download needed)",
-                allow_module_level=True)
+CHROMIUM = require_executable("chromium", "chromium-browser", hint="Debian package 'chromium'", allow_module_level=True)
+sync_api = require_module("playwright.sync_api", "pip install playwright; no browser download needed")
 
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--disable-dev-shm-usage",
         "--disable-extensions", "--no-first-run", "--disable-sync", "--metrics-recording-only", "--mute-audio"]

@@ -20,8 +20,7 @@ COMPOSE = DEPLOY / "docker-compose.yml"
 ENV_EXAMPLE = DEPLOY / ".env.example"
 DOCKERFILE = REPO / "Dockerfile"
 DOCKER_COMPOSE = shutil.which("docker-compose")
-needs_compose = pytest.mark.skipif(
-    DOCKER_COMPOSE is None, reason="docker-compose not installed (Debian package 'docker-compose')")
+needs_compose = pytest.mark.needs_tool("docker-compose", hint="Debian package 'docker-compose'")
 
 
 def _compose_config(env_file: Path) -> subprocess.CompletedProcess:

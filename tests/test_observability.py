@@ -26,7 +26,7 @@ from pathlib import Path
 import httpx
 import pytest
 
-from tests.conftest import EXAMPLE_SITE, REPO
+from tests.conftest import EXAMPLE_SITE, REPO, require_executable
 
 DEPLOY = REPO / "deploy"
 ALERTS = DEPLOY / "prometheus" / "alerts.yml"
@@ -38,11 +38,8 @@ WINDOW = "10s"  # stands in for $window / $__rate_interval: 10 scrapes
 
 PROMTOOL = shutil.which("promtool")
 PROMETHEUS = shutil.which("prometheus")
-needs_promtool = pytest.mark.skipif(
-    PROMTOOL is None, reason="promtool not installed (Debian package 'prometheus': apt-get install prometheus)")
-needs_prometheus = pytest.mark.skipif(
-    PROMETHEUS is None or PROMTOOL is None,
-    reason="prometheus/promtool not installed (Debian package 'prometheus': apt-get install prometheus)")
+_HINT = "Debian package 'prometheus': apt-get install prometheus"
+needs_promtool = pytest.mark.needs_tool("promtool", hint=_HINT)
 
 # The metric families the issue asks for (all must be on /metrics from the first scrape).
 EXPECTED_FAMILIES = {
@@ -160,8 +157,8 @@ class Stack:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory):
-    if PROMETHEUS is None or PROMTOOL is None:
-        pytest.skip("prometheus/promtool not installed (Debian package 'prometheus')")
+    require_executable("prometheus", hint=_HINT)
+    require_executable("promtool", hint=_HINT)
     s = Stack(tmp_path_factory.mktemp("observability"))
     try:
         s.start()
