@@ -8,7 +8,9 @@ Layout (every file's SHA-256 is in the manifest)::
     actor.pt        TorchScript: RAW states (N, STATE_DIM) -> actions in [-1, 1] (N, 3);
                     the saved state normalization is applied inside
     ood.pt          TorchScript: (RAW states, actions) -> OOD score (N,); higher = less familiar
-    actor.onnx      the same actor as ONNX, when torch.onnx.export works without extra packages
+    actor.onnx      the same actor as ONNX (named inputs/outputs with units, setpoints in physical units;
+                    policies.rl.onnx_export), checked against actor.pt on parity_states.npy
+    parity_states.npy  up to 4096 recorded RAW states (training data) the exports are checked on
     curves.csv/png  learning curves (written by policies.rl.train)
 
 :func:`load_bundle` needs only torch, numpy, json and :mod:`policies.features` - it never imports
@@ -37,6 +39,7 @@ MANIFEST = "manifest.json"
 ACTOR_FILE = "actor.pt"
 OOD_FILE = "ood.pt"
 ONNX_FILE = "actor.onnx"
+PARITY_FILE = "parity_states.npy"
 REQUIRED_FILES = (ACTOR_FILE, OOD_FILE)
 REQUIRED_KEYS = ("format", "algorithm", "version", "spec", "state_dim", "action_dim", "ood", "files",
                  "created_utc", "torch_version", "hyperparameters", "data")
@@ -124,10 +127,12 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
                 mean: np.ndarray, std: np.ndarray, ood_threshold: float, ood_info: dict,
                 hyperparameters: dict, data: dict, training: dict, extra_files: tuple[str, ...] = (),
                 state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
-                spec: dict | None = None) -> Path:
+                spec: dict | None = None, parity_states: np.ndarray | None = None) -> Path:
     """Write a bundle. ``policy`` maps normalized states -> [-1, 1]; ``scorer`` (normalized s, a) -> (N,).
 
     ``extra_files`` are names of files already in ``out_dir`` to checksum (e.g. learning curves).
+    ``parity_states``: recorded RAW states (e.g. the training data's); a sample is kept in the bundle and the
+    ONNX actor is checked on it (without them: states drawn from N(mean, std), recorded as such).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -135,20 +140,27 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     actor_ts.save(str(out / ACTOR_FILE))
     ood_ts.save(str(out / OOD_FILE))
     onnx_status: dict[str, Any]
-    try:  # optional: needs the `onnx` package (and onnxscript for the dynamo exporter)
-        import importlib.util
+    if state_dim == STATE_DIM and action_dim == ACTION_DIM:
+        from policies.rl import onnx_export  # here, not at the top: load_bundle never needs onnx
 
-        if importlib.util.find_spec("onnx") is None:
-            raise ModuleNotFoundError("the 'onnx' package is not installed; ONNX export skipped")
-        warnings.filterwarnings("ignore", module=r"torch\.onnx")
-        example = torch.zeros(2, state_dim)
-        torch.onnx.export(RawPolicy(copy.deepcopy(policy), mean, std).eval(), (example,), str(out / ONNX_FILE),
-                          input_names=["states_raw"], output_names=["actions"],
-                          dynamic_axes={"states_raw": {0: "n"}, "actions": {0: "n"}}, dynamo=False)
-        onnx_status = {"exported": True, "file": ONNX_FILE}
-    except Exception as e:  # noqa: BLE001 - any exporter failure only skips ONNX, recorded below
-        (out / ONNX_FILE).unlink(missing_ok=True)
-        onnx_status = {"exported": False, "reason": f"{type(e).__name__}: {e}"[:300]}
+        if parity_states is not None:
+            states, source = onnx_export.sample_states(parity_states), "recorded (training data sample)"
+        else:
+            rng = np.random.default_rng(0)
+            draws = rng.standard_normal((onnx_export.PARITY_STATES, state_dim))
+            states = np.asarray(mean) + np.asarray(std) * draws
+            states, source = states.astype(np.float32), "synthetic N(mean, std), seed 0"
+        np.save(out / PARITY_FILE, states, allow_pickle=False)
+        with torch.inference_mode():
+            actions = actor_ts(torch.from_numpy(states)).numpy()
+        report = onnx_export.export_actor(actor_ts, states, actions, out / ONNX_FILE,
+                                          info={"algorithm": algorithm, "actor_sha256": _sha256(out / ACTOR_FILE)})
+        onnx_status = {"exported": True, "file": ONNX_FILE, "states": source,
+                       **{k: v for k, v in report.items() if k not in ("file", "format")}}
+        extra_files = (PARITY_FILE, *extra_files)
+    else:
+        onnx_status = {"exported": False, "reason": f"({state_dim}, {action_dim}) states/actions are not "
+                                                    "Regula's feature spec: no named ONNX export"}
     names = [ACTOR_FILE, OOD_FILE] + ([ONNX_FILE] if onnx_status["exported"] else []) + list(extra_files)
     files = {n: _sha256(out / n) for n in names}
     created = datetime.now(timezone.utc)
@@ -205,6 +217,11 @@ class PolicyBundle:
             a = self._actor(x)
             score = self._ood(x, a)
         return a.to(torch.float64).numpy().copy(), score.to(torch.float64).numpy().reshape(-1).copy()
+
+    @property
+    def actor_module(self) -> torch.jit.ScriptModule:
+        """The RAW-state actor (``actor.pt``): what :meth:`act` runs, and what exports start from."""
+        return self._actor
 
     def is_ood(self, scores: np.ndarray) -> np.ndarray:
         return np.asarray(scores) > self.ood_threshold

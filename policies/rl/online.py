@@ -258,14 +258,16 @@ def save_like(agent: WISMAQ, queue: QueueBuffer, src_bundle: str | Path, mean: n
               out_dir: str | Path, training: dict) -> Path:
     """``agent`` as a servable bundle beside ``src_bundle``: the source's OOD scorer, threshold and
     data record, the agent's actor, and its warm-start checkpoint (optimizers, SMA history, queue)."""
-    from policies.rl.bundle import load_bundle
+    from policies.rl.bundle import PARITY_FILE, load_bundle
 
     b = load_bundle(src_bundle)
     man = b.manifest
+    recorded = b.path / PARITY_FILE if PARITY_FILE in man["files"] else None  # verified by load_bundle
     return save_wismaq_bundle(out_dir, agent, mean, std, scorer=_DenormScorer(b._ood, mean, std),
                               ood_threshold=b.ood_threshold, ood_info=man["ood"], data=man["data"],
                               training={**training, "source_bundle": man["version"]}, queue=queue,
-                              algorithm=man["algorithm"])
+                              algorithm=man["algorithm"],
+                              parity_states=np.load(recorded, allow_pickle=False) if recorded else None)
 
 
 def fine_tune_from_log(bundle: str | Path, data: str | Path, out_dir: str | Path, *, seed: int = 0,

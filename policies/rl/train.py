@@ -225,7 +225,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
         out, algorithm=algo, policy=policy, scorer=scorer, mean=buf.mean, std=buf.std,
         ood_threshold=threshold, ood_info=ood_info, hyperparameters={**cfg.to_dict(), "norm_eps": NORM_EPS},
         data=data_info, training=training, extra_files=("curves.csv", "curves.png", WEIGHTS_FILE),
-        state_dim=ds.obs_dim, action_dim=ds.act_dim)
+        state_dim=ds.obs_dim, action_dim=ds.act_dim, parity_states=ds.observations)
 
 
 def write_curves(rows: list[dict[str, float]], csv_path: Path, png_path: Path, title: str = "") -> None:

@@ -488,7 +488,7 @@ def seed_queue(agent: WISMAQ, buf: ReplayBuffer, capacity: int | None = None, fi
 def save_wismaq_bundle(out_dir: str | Path, agent: WISMAQ, mean: np.ndarray, std: np.ndarray, *,
                        scorer: nn.Module, ood_threshold: float, ood_info: dict, data: dict, training: dict,
                        queue: QueueBuffer | None = None, extra_files: tuple[str, ...] = (),
-                       algorithm: str = "wismaq") -> Path:
+                       algorithm: str = "wismaq", parity_states: np.ndarray | None = None) -> Path:
     """A normal policy bundle plus ``warmstart.pt`` (checksummed in the manifest)."""
     from policies.rl import bundle as bundle_mod
 
@@ -503,7 +503,7 @@ def save_wismaq_bundle(out_dir: str | Path, agent: WISMAQ, mean: np.ndarray, std
         out, algorithm=algorithm, policy=agent.export_policy(), scorer=scorer, mean=mean, std=std,
         ood_threshold=ood_threshold, ood_info=ood_info,
         hyperparameters={**agent.cfg.to_dict(), "norm_eps": NORM_EPS, "phase": "online" if agent.online else "offline"},
-        data=data, training=training, extra_files=(CHECKPOINT_FILE, *extra_files))
+        data=data, training=training, extra_files=(CHECKPOINT_FILE, *extra_files), parity_states=parity_states)
 
 
 def load_checkpoint(path: str | Path, overrides: Mapping[str, Any] | None = None
@@ -580,4 +580,4 @@ def train_wismaq(dataset, steps: int | None, seed: int, out_dir: str | Path, hpa
                 "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
     data_info = {"sha256": ds.sha256, "source": ds.source, "n_transitions": len(ds), "has_spec": ds.spec is not None}
     return save_wismaq_bundle(out_dir, agent, buf.mean, buf.std, scorer=scorer, ood_threshold=thr, ood_info=ood_info,
-                              data=data_info, training=training, queue=queue)
+                              data=data_info, training=training, queue=queue, parity_states=ds.observations)

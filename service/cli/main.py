@@ -146,6 +146,9 @@ def _mount() -> None:
         cli_retrain.finetune)
     app.add_typer(cli_retrain.shadow_app, name="shadow")
     app.add_typer(cli_retrain.model_app, name="model")
+    from service import cli_model_export
+
+    cli_retrain.model_app.command("export")(cli_model_export.export)  # regula model export
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
 
