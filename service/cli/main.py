@@ -149,6 +149,9 @@ def _mount() -> None:
     from service import cli_model_export
 
     cli_retrain.model_app.command("export")(cli_model_export.export)  # regula model export
+    from service.cli_site import site_app
+
+    app.add_typer(site_app, name="site")  # regula site from-brick
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
 
