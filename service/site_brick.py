@@ -27,6 +27,7 @@ it is written.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from dataclasses import dataclass, field
@@ -114,6 +115,14 @@ def _local(uri: Any) -> str:
     return re.split(r"[#/:]", s)[-1] if not s.endswith(("#", "/")) else s
 
 
+@functools.lru_cache(maxsize=1)
+def _ontology():
+    """Brick's class hierarchy (loaded once per process: a few seconds)."""
+    import brickschema
+
+    return brickschema.Graph(load_brick=True, brick_version=BRICK_VERSION)
+
+
 class _Model:
     """The instance graph plus the Brick class hierarchy (subclasses and equivalent classes)."""
 
@@ -130,9 +139,7 @@ class _Model:
             msg = str(exc).strip().splitlines()
             raise BrickMappingError(f"{path}: not a Turtle file ({type(exc).__name__}: "
                                     f"{' '.join(msg)[:400]})") from None
-        import brickschema
-
-        self.onto = brickschema.Graph(load_brick=True, brick_version=BRICK_VERSION)
+        self.onto = _ontology()
         self._closure: dict[str, frozenset] = {}
         self.N = rdflib.Namespace
 
@@ -431,7 +438,9 @@ def draft_from_brick(path: str | Path, *, bacnet: bool = False, site_name: str |
             pts[regula] = (spec, ref[0])
         for req in REQUIRED_ZONE_POINTS:
             if req not in pts:
-                problems.append(f"no usable {req} point (see not_mapped)")
+                whys = [f"{n['why']} [{n['uri']}]" for n in not_mapped
+                        if (n["what"] == req and n["uri"] == str(z)) or n["what"] == f"{zid}.{req}"]
+                problems.append(f"no usable {req} point: {'; '.join(whys)}")
         for p in points:
             if p not in used_points:
                 miss(p, f"{zid} point", "a point of a class Regula does not use: " +
