@@ -389,6 +389,9 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
 
     signal.signal(signal.SIGHUP, lambda *_: daemon.reload_site())
     app = create_app(daemon)
+    from service.console_out import announce_start
+
+    announce_start(daemon)  # the start-up block (text) or the "start" event (json)
     config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning", access_log=False)
     server = _Server(config)
     if exit_when_done:

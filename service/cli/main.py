@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -20,9 +18,15 @@ app.add_typer(db_app, name="db")
 
 
 @app.callback()
-def _main(log_level: str = typer.Option("WARNING", envvar="REGULA_LOG_LEVEL", help="Python log level")) -> None:
-    logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+def _main(log_level: str = typer.Option("WARNING", envvar="REGULA_LOG_LEVEL", help="Python log level"),
+          log_format: str = typer.Option("auto", envvar="REGULA_LOG_FORMAT",
+                                         help="text | json | auto (text on a terminal, JSON lines otherwise)")) -> None:
+    from service.console_out import configure_logging
+
+    try:
+        configure_logging(log_level, log_format)
+    except ValueError as exc:
+        fail(str(exc))
 
 
 @app.command()
