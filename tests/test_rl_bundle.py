@@ -83,7 +83,8 @@ def test_manifest_contents(bundles):
     assert m["hyperparameters"]["alpha"] == 2.5 and m["hyperparameters"]["policy_freq"] == 2
     assert len(m["data"]["sha256"]) == 64 and m["torch_version"] == torch.__version__
     assert set(m["files"]) >= {"actor.pt", "ood.pt", "curves.csv", "curves.png"}
-    assert "exported" in m["onnx"] and (m["onnx"]["exported"] or m["onnx"]["reason"])
+    assert m["onnx"]["exported"] is True and m["onnx"]["ok"] is True  # onnx/onnxruntime are declared dependencies
+    assert {"actor.onnx", "parity_states.npy"} <= set(m["files"]) and m["onnx"]["max_abs_diff_actions_unit"] <= 1e-5
     assert np.isfinite(m["ood"]["threshold"]) and m["ood"]["percentile"] == 99.0
     assert "final_eval" in m["training"] and "critic_loss" in m["training"]["final_metrics"]
     header = (bundles["td3bc"] / "curves.csv").read_text().splitlines()[0].split(",")

@@ -44,7 +44,9 @@ from policies.features import (
 )
 
 PARITY_TOL = 1e-5  # max |exported - bundle| on the actions in [-1, 1]
-PARITY_REL_TOL = 1e-5  # physical outputs: |d| <= tol * max(1, |value|) (float32 cfm values reach thousands)
+# Physical outputs: the action tolerance carried through the de-normalization (d phys = d a * half the range:
+# 7.5 degC, 5.5 degC, half the zone's maximum airflow), plus float32 rounding of the value itself.
+PARITY_ROUNDING = 1e-6
 PARITY_STATES = 4096  # recorded states kept in a bundle and checked on export
 OPSET = 17
 STATES_INPUT = "states_raw"  # the inner graph's matrix input (TorchScript's argument name)
@@ -168,8 +170,22 @@ def reference_outputs(actions_unit: np.ndarray, states_raw: np.ndarray) -> dict[
             **{name: phys[:, i] for i, (name, _) in enumerate(ACTION_OUTPUTS)}}
 
 
-def parity(candidate: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Max abs differences per output and whether they are within tolerance."""
+def tolerances(states_raw: np.ndarray, reference: dict[str, np.ndarray]) -> dict[str, np.ndarray | float]:
+    """Allowed |exported - bundle| per output: PARITY_TOL on the actions, carried through to physical units."""
+    max_cfm = np.asarray(states_raw[:, STATE_INDEX["supply_airflow_max_cfm"]], np.float64)
+    half = {"action_zone_temp_setpoint_c": 0.5 * (TEMP_SETPOINT_RANGE_C[1] - TEMP_SETPOINT_RANGE_C[0]),
+            "action_deadband_c": 0.5 * (DEADBAND_RANGE_C[1] - DEADBAND_RANGE_C[0]),
+            "action_supply_airflow_setpoint_cfm": 0.5 * (AIRFLOW_FRACTION_RANGE[1] - AIRFLOW_FRACTION_RANGE[0])
+            * np.abs(max_cfm)}
+    out: dict[str, np.ndarray | float] = {ACTIONS_OUTPUT: PARITY_TOL}
+    for name, h in half.items():
+        out[name] = PARITY_TOL * h + PARITY_ROUNDING * np.maximum(1.0, np.abs(reference[name]))
+    return out
+
+
+def parity(candidate: dict[str, np.ndarray], reference: dict[str, np.ndarray],
+           tolerance: dict[str, np.ndarray | float]) -> dict[str, Any]:
+    """Max abs differences per output and whether every one is within its tolerance."""
     out: dict[str, Any] = {}
     ok = True
     for name in OUTPUT_NAMES:
@@ -178,14 +194,8 @@ def parity(candidate: dict[str, np.ndarray], reference: dict[str, np.ndarray]) -
         if c.shape != r.shape:
             raise ExportError(f"exported output {name} has shape {c.shape}, the bundle's {r.shape}")
         d = np.abs(c - r)
-        worst = float(d.max()) if d.size else 0.0
-        if not np.all(np.isfinite(c)):
-            ok = False
-        elif name == ACTIONS_OUTPUT:
-            ok &= worst <= PARITY_TOL
-        else:
-            ok &= bool(np.all(d <= PARITY_REL_TOL * np.maximum(1.0, np.abs(r))))
-        out[name] = worst
+        ok &= bool(np.all(np.isfinite(c)) and np.all(d <= tolerance[name]))  # scalar, or one per state
+        out[name] = float(d.max()) if d.size else 0.0
     return {"max_abs_diff": out, "max_abs_diff_actions_unit": out[ACTIONS_OUTPUT], "tolerance": PARITY_TOL,
             "ok": bool(ok)}
 
@@ -213,7 +223,8 @@ def run_torchscript(path: Path, states_raw: np.ndarray) -> dict[str, np.ndarray]
 
 
 def _checked(cand: dict[str, np.ndarray], actions_unit: np.ndarray, states: np.ndarray, fmt: str) -> dict:
-    report = parity(cand, reference_outputs(actions_unit, states))
+    ref = reference_outputs(actions_unit, states)
+    report = parity(cand, ref, tolerances(states, ref))
     if not report["ok"]:
         raise ExportError(f"the {fmt} export disagrees with the bundle's forward pass on {len(states)} states: "
                           f"max abs diff {report['max_abs_diff']} (tolerance {PARITY_TOL:g} on {ACTIONS_OUTPUT})")
