@@ -4,7 +4,7 @@ The building as Brick describes it: 3 floors, one AHU per floor feeding one VAV 
 zone, 15 HVAC zones with their area, volume and design occupancy, and every point ``regula bms-sim`` serves
 with its external BACnet reference (``ref:hasExternalReference`` / ``ref:BACnetReference``: the object
 identifier and the device it lives on). Geometry and numbering come from ``sites/medium-office-chicago.toml``
-and :func:`service.bms_sim.bacnet_site` (one device, 127.0.0.1:47808, instance 1001), so the model and
+and :func:`service.sim.bms_sim.bacnet_site` (one device, 127.0.0.1:47808, instance 1001), so the model and
 ``sites/medium-office-bacnet.toml`` describe the same objects.
 
     python scripts/brick_medium_office.py [--out sites/medium-office-brick.ttl]
@@ -53,7 +53,7 @@ SITE = {
 def build(site_file: Path):
     from rdflib import RDF, RDFS, XSD, BNode, Graph, Literal, Namespace
 
-    from service.bms_sim import bacnet_site
+    from service.sim.bms_sim import bacnet_site
     from service.site import load_site
 
     BRICK = Namespace("https://brickschema.org/schema/Brick#")

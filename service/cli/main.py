@@ -138,7 +138,9 @@ def _mount() -> None:
     from service.cli import bacnet as cli_bacnet
     from service.cli import comfort as cli_comfort
     from service.cli import dataset as cli_dataset
+    from service.cli import model_export as cli_model_export
     from service.cli import retrain as cli_retrain
+    from service.cli import site as cli_site
     from service.cli import token as cli_token
     from service.cli import train as cli_train
 
@@ -150,12 +152,8 @@ def _mount() -> None:
         cli_retrain.finetune)
     app.add_typer(cli_retrain.shadow_app, name="shadow")
     app.add_typer(cli_retrain.model_app, name="model")
-    from service import cli_model_export
-
     cli_retrain.model_app.command("export")(cli_model_export.export)  # regula model export
-    from service.cli_site import site_app
-
-    app.add_typer(site_app, name="site")  # regula site from-brick
+    app.add_typer(cli_site.site_app, name="site")  # regula site from-brick
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
 

@@ -8,10 +8,10 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
+
+from service.cli.common import fail
 
 site_app = typer.Typer(help="Site files: draft one from a Brick model.", no_args_is_help=True)
-console = Console(stderr=True)
 
 
 @site_app.command("from-brick")
@@ -38,8 +38,7 @@ def from_brick(
         draft = draft_from_brick(model, bacnet=bacnet, site_name=name, timezone=timezone,
                                  local_address=local_address, local_port=local_port)
     except BrickMappingError as e:
-        console.print(str(e), style="red", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from e
+        fail(str(e))
     text = render(draft)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".partial")

@@ -9,9 +9,9 @@ from pathlib import Path
 from typing import Optional
 
 import typer
-from rich.console import Console
 
-console = Console(stderr=True)
+from service.cli.common import fail
+
 
 
 class ExportFormat(str, Enum):
@@ -41,6 +41,5 @@ def export(
             states_raw, source = ds.observations, f"observations of {states}"
         report = export_bundle(bundle, fmt.value, out, states_raw=states_raw, states_source=source)
     except (BundleError, ExportError, DatasetError) as e:
-        console.print(f"refused: {e}", style="red", markup=False, highlight=False, soft_wrap=True)
-        raise typer.Exit(2) from e
+        fail(f"refused: {e}")
     print(json.dumps(report, indent=2))
