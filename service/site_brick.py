@@ -256,7 +256,7 @@ class _BACnet:
 
     def reference(self, point) -> tuple[tuple[str, str] | None, str]:
         """((device name, 'object-type,instance'), '') or (None, why)."""
-        from adapters.bacnet_client import parse_object_id
+        from adapters.bacnet import parse_object_id  # re-exported there before and after the adapters split
 
         m = self.m
         refs = [r for r in m.g.objects(point, m.uri(REF, "hasExternalReference"))
