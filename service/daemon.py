@@ -416,6 +416,9 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
 
     config = uvicorn.Config(app, host=settings.api_host, port=settings.api_port, log_level="warning", access_log=False,
                             http=http_protocol())
+    from service.console_out import announce_start
+
+    announce_start(daemon)  # the start-up block (text) or the "start" event (json)
     server = _Server(config)
     if exit_when_done:
         def _watch() -> None:

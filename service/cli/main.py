@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import logging
-import sys
 from pathlib import Path
 from typing import Optional
 
@@ -20,9 +18,15 @@ app.add_typer(db_app, name="db")
 
 
 @app.callback()
-def _main(log_level: str = typer.Option("WARNING", envvar="REGULA_LOG_LEVEL", help="Python log level")) -> None:
-    logging.basicConfig(level=log_level.upper(), stream=sys.stderr,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+def _main(log_level: str = typer.Option("WARNING", envvar="REGULA_LOG_LEVEL", help="Python log level"),
+          log_format: str = typer.Option("auto", envvar="REGULA_LOG_FORMAT",
+                                         help="text | json | auto (text on a terminal, JSON lines otherwise)")) -> None:
+    from service.console_out import configure_logging
+
+    try:
+        configure_logging(log_level, log_format)
+    except ValueError as exc:
+        fail(str(exc))
 
 
 @app.command()
@@ -162,7 +166,9 @@ def _mount() -> None:
     from service.cli import bacnet as cli_bacnet
     from service.cli import comfort as cli_comfort
     from service.cli import dataset as cli_dataset
+    from service.cli import model_export as cli_model_export
     from service.cli import retrain as cli_retrain
+    from service.cli import site as cli_site
     from service.cli import token as cli_token
     from service.cli import train as cli_train
 
@@ -174,6 +180,8 @@ def _mount() -> None:
         cli_retrain.finetune)
     app.add_typer(cli_retrain.shadow_app, name="shadow")
     app.add_typer(cli_retrain.model_app, name="model")
+    cli_retrain.model_app.command("export")(cli_model_export.export)  # regula model export
+    app.add_typer(cli_site.site_app, name="site")  # regula site from-brick
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
 
