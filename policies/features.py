@@ -1,34 +1,80 @@
 """The observation and action spec shared by the tick, the replay store, export and the RL code.
 
-A state is one zone at one tick, as raw physical values (units in the names); the RL code
-normalizes it with statistics saved in the policy bundle. The RBC of algorithm 4 reads the
-raw calendar and temperature features directly, which is why they stay un-normalized here.
+Spec ``regula-state/2`` (:data:`SPEC_NAME`). Bundles and datasets record the spec they were built
+with and are refused when it differs (``regula-state/1`` is the spec before this one: its policy
+input held the setpoints in force, see below).
 
-An action is a zone temperature setpoint with its heating/cooling deadband, and the VAV
-minimum (supply-airflow setpoint). Policies work in [-1, 1]; :func:`normalize_actions` and
-:func:`denormalize_actions` map between that and physical units with fixed, documented ranges
-(airflow is a fraction of the zone's maximum, so one policy serves zones of different sizes).
+State
+-----
+A state is one zone at one tick, as raw physical values (units in the names). It has two parts:
+
+* the **policy input** (:data:`INPUT_NAMES`): what a controller legitimately knows before it
+  decides - the zone's readings, their recent trend, the occupancy the zone reports and how long
+  it has been occupied, the weather and its trend, the calendar, and the zone's fixed airflow
+  limits. The RL code sees these columns only (:func:`policy_inputs`), normalized with
+  statistics saved in the policy bundle.
+* the **context** (:data:`CONTEXT_NAMES`): the setpoints in force and the zone's safe action box.
+  No network ever reads them. The setpoints in force are the command decided one tick earlier:
+  as a policy input they are an echo of the decision (98 % of logged native actions equal them;
+  in closed loop the input is the policy's own last output, so a learner copies its input and its
+  errors compound - causal confusion, de Haan et al. 2019). They stay in the record because the
+  rule of algorithm 4 is defined on them (it nudges the pair in force) and RUBICON needs that
+  rule's action for every stored state. The box columns let any stored state be mapped between
+  physical actions and the policies' [-1, 1] without the site file.
+
+For the same reason the measured supply airflow and discharge temperature are not in the state
+(at low load the box delivers exactly its VAV minimum, the previous command; the discharge
+temperature is the reheat's answer to the previous heating setpoint); they stay in the
+observations table. ``comfort_index`` keeps its small air-speed term (from delivered airflow).
+
+History features come from :class:`StateBuilder`, the one stateful piece (one per control loop):
+
+* ``zone_air_temp_trend_c_per_h``: (T_now - T_then) / dt over the last :data:`ZONE_TREND_MINUTES`
+  (the oldest finite reading of the zone inside that window, at least one tick back);
+* ``outdoor_air_temp_trend_c_per_h``: the same over :data:`OUTDOOR_TREND_MINUTES`;
+* ``occupied_hours``: hours since the zone's reported occupancy last went from 0 to > 0
+  (0 while unoccupied). The next occupied period is not a feature: for a building's weekly
+  schedule the calendar columns carry it.
+
+With no history (the first tick of a run, or after a restart whose stored history is shorter
+than the window) a trend is 0.0 and ``occupied_hours`` counts from the first occupied tick it has
+seen - never NaN into a policy. After a restart the loop feeds the builder the stored
+observations of the last :data:`REBUILD_HOURS` hours (:meth:`StateBuilder.build` in order), so
+the first ticks after a restart have the same state as an uninterrupted run.
+
+Action
+------
+A zone temperature setpoint (centre) with its heating/cooling deadband, and the VAV minimum
+(supply-airflow setpoint). Policies work in [-1, 1] and the box is **exactly what the guard
+accepts** for that zone (policies.guard.SafetyGuard): the deadband between the guard's bounds
+``[deadband_min_c, deadband_max_c]``; the centre between ``setpoint_min_c + deadband / 2`` and
+``setpoint_max_c - deadband / 2`` (so heating >= min and cooling <= max for every output); the VAV
+minimum between the zone's safe airflow floor and its box maximum. A policy output is therefore
+never clamped for being out of range (the guard's rate limits may still act).
+:func:`normalize_actions` / :func:`denormalize_actions` map with the box read from the state.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
+from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-STATE_FEATURES: tuple[tuple[str, str], ...] = (
+SPEC_NAME = "regula-state/2"
+
+INPUT_FEATURES: tuple[tuple[str, str], ...] = (
     ("zone_air_temp_c", "degC"),
+    ("zone_air_temp_trend_c_per_h", "degC/h"),
     ("zone_rh_pct", "%"),
-    ("supply_airflow_cfm", "cfm"),
-    ("supply_air_temp_c", "degC"),
-    ("outdoor_air_temp_c", "degC"),
-    ("outdoor_rh_pct", "%"),
-    ("heating_setpoint_c", "degC"),
-    ("cooling_setpoint_c", "degC"),
-    ("supply_airflow_setpoint_cfm", "cfm"),
-    ("occupancy_people", "people"),
     ("comfort_index", "PMV"),
+    ("occupancy_people", "people"),
+    ("occupied_hours", "h"),  # since the zone's occupancy began; 0 while unoccupied
+    ("outdoor_air_temp_c", "degC"),
+    ("outdoor_air_temp_trend_c_per_h", "degC/h"),
+    ("outdoor_rh_pct", "%"),
     ("hour", "h"),  # 0..24, fractional
     ("weekday", "0=Mon..6=Sun"),
     ("month", "1..12"),
@@ -37,9 +83,23 @@ STATE_FEATURES: tuple[tuple[str, str], ...] = (
     ("safe_airflow_floor_cfm", "cfm"),
     ("supply_airflow_max_cfm", "cfm"),
 )
+CONTEXT_FEATURES: tuple[tuple[str, str], ...] = (
+    ("heating_setpoint_c", "degC"),  # in force (the previous command): the rule's input, never a policy's
+    ("cooling_setpoint_c", "degC"),
+    ("supply_airflow_setpoint_cfm", "cfm"),
+    ("setpoint_min_c", "degC"),  # the zone's bounds (site file)
+    ("setpoint_max_c", "degC"),
+    ("deadband_min_c", "degC"),  # the guard's deadband bounds for this zone
+    ("deadband_max_c", "degC"),
+)
+STATE_FEATURES: tuple[tuple[str, str], ...] = INPUT_FEATURES + CONTEXT_FEATURES
 STATE_NAMES: tuple[str, ...] = tuple(n for n, _ in STATE_FEATURES)
 STATE_INDEX: dict[str, int] = {n: i for i, n in enumerate(STATE_NAMES)}
 STATE_DIM = len(STATE_NAMES)
+INPUT_NAMES: tuple[str, ...] = tuple(n for n, _ in INPUT_FEATURES)
+CONTEXT_NAMES: tuple[str, ...] = tuple(n for n, _ in CONTEXT_FEATURES)
+INPUT_INDEX: np.ndarray = np.array([STATE_INDEX[n] for n in INPUT_NAMES], dtype=np.intp)
+INPUT_DIM = len(INPUT_NAMES)
 
 ACTION_FEATURES: tuple[tuple[str, str], ...] = (
     ("zone_temp_setpoint_c", "degC"),
@@ -49,33 +109,56 @@ ACTION_FEATURES: tuple[tuple[str, str], ...] = (
 ACTION_NAMES: tuple[str, ...] = tuple(n for n, _ in ACTION_FEATURES)
 ACTION_DIM = len(ACTION_NAMES)
 
-# Fixed normalization ranges: [-1, 1] <-> physical. Airflow is relative to the zone maximum.
-TEMP_SETPOINT_RANGE_C = (15.0, 30.0)
-DEADBAND_RANGE_C = (1.0, 12.0)
-AIRFLOW_FRACTION_RANGE = (0.0, 1.0)
+ZONE_TREND_MINUTES = 27.0  # three 9-minute ticks
+OUTDOOR_TREND_MINUTES = 60.0
+REBUILD_HOURS = 24.0  # stored history fed to the builder after a restart (covers a day's occupancy)
+
+ACTION_BOX = {
+    "zone_temp_setpoint_c": "[setpoint_min_c + deadband_c / 2, setpoint_max_c - deadband_c / 2]",
+    "deadband_c": "[deadband_min_c, deadband_max_c]",
+    "supply_airflow_setpoint_cfm": "[safe_airflow_floor_cfm, supply_airflow_max_cfm]",
+}
+
+
+class SpecError(ValueError):
+    """A dataset, bundle or stored row was built with another feature/action spec."""
 
 
 @dataclass(frozen=True, slots=True)
 class FeatureSpec:
     """What a dataset or bundle was built with; compared on load."""
 
+    name: str = SPEC_NAME
     state_names: tuple[str, ...] = STATE_NAMES
+    input_names: tuple[str, ...] = INPUT_NAMES
     action_names: tuple[str, ...] = ACTION_NAMES
-    temp_setpoint_range_c: tuple[float, float] = TEMP_SETPOINT_RANGE_C
-    deadband_range_c: tuple[float, float] = DEADBAND_RANGE_C
-    airflow_fraction_range: tuple[float, float] = AIRFLOW_FRACTION_RANGE
 
     def to_dict(self) -> dict:
         return {
+            "name": self.name,
             "state_features": [{"name": n, "unit": u} for n, u in STATE_FEATURES],
+            "policy_input": list(self.input_names),
             "action_features": [{"name": n, "unit": u} for n, u in ACTION_FEATURES],
-            "action_normalization": {
-                "zone_temp_setpoint_c": list(self.temp_setpoint_range_c),
-                "deadband_c": list(self.deadband_range_c),
-                "supply_airflow_setpoint_cfm": "fraction of supply_airflow_max_cfm in "
-                + str(list(self.airflow_fraction_range)),
-            },
+            "action_normalization": {"method": "[-1, 1] <-> the zone's safe box, read from the state",
+                                     "box": dict(ACTION_BOX)},
         }
+
+
+def spec_name(spec: Mapping | None) -> str:
+    """The name a recorded spec was built with (specs before ``regula-state/2`` carried none)."""
+    if not isinstance(spec, Mapping):
+        return "none recorded"
+    return str(spec.get("name") or "regula-state/1 (unnamed: policy input with the setpoints in force)")
+
+
+def check_spec_dict(spec: Mapping | None, what: str) -> None:
+    """Raise :class:`SpecError` naming both specs unless ``spec`` is this build's."""
+    import json
+
+    current = FeatureSpec().to_dict()
+    if json.dumps(spec, sort_keys=True) != json.dumps(current, sort_keys=True):
+        raise SpecError(f"{what} was built with feature spec {spec_name(spec)!r}; this build uses {SPEC_NAME!r} "
+                        f"(policies.features). Regenerate/re-export the data and retrain.")
 
 
 def calendar_features(ts: datetime) -> tuple[float, float, float, float, float]:
@@ -85,30 +168,198 @@ def calendar_features(ts: datetime) -> tuple[float, float, float, float, float]:
     return hour, float(ts.weekday()), float(ts.month), float(np.sin(ang)), float(np.cos(ang))
 
 
-def _to_unit(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    return 2.0 * (x - lo) / (hi - lo) - 1.0
+def policy_inputs(states_raw: np.ndarray) -> np.ndarray:
+    """(N, STATE_DIM) full states -> (N, INPUT_DIM) policy inputs; (N, INPUT_DIM) passes through."""
+    s = np.asarray(states_raw)
+    if s.ndim == 1:
+        s = s[None, :]
+    if s.shape[1] == STATE_DIM:
+        return s[:, INPUT_INDEX]
+    if s.shape[1] == INPUT_DIM:
+        return s
+    raise SpecError(f"states must have {STATE_DIM} ({SPEC_NAME} state) or {INPUT_DIM} (policy input) columns, "
+                    f"got {s.shape[1]}")
 
 
-def _from_unit(u: np.ndarray, lo: float, hi: float) -> np.ndarray:
+# ----------------------------------------------------------------------------------- actions
+
+
+def action_box(states_raw: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-row bounds of the safe box, from the context and airflow columns of full states."""
+    s = np.atleast_2d(np.asarray(states_raw, dtype=np.float64))
+    if s.shape[1] != STATE_DIM:
+        raise SpecError(f"the action box needs full {SPEC_NAME} states ({STATE_DIM} columns), got {s.shape[1]}")
+    col = lambda n: s[:, STATE_INDEX[n]]  # noqa: E731
+    return {"sp_min": col("setpoint_min_c"), "sp_max": col("setpoint_max_c"), "db_min": col("deadband_min_c"),
+            "db_max": col("deadband_max_c"), "flow_min": col("safe_airflow_floor_cfm"),
+            "flow_max": col("supply_airflow_max_cfm")}
+
+
+def _to_unit(x: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    width = hi - lo
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.where(width > 1e-9, 2.0 * (x - lo) / np.where(width > 1e-9, width, 1.0) - 1.0, 0.0)
+    return u
+
+
+def _from_unit(u: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return lo + (np.clip(u, -1.0, 1.0) + 1.0) * 0.5 * (hi - lo)
 
 
-def normalize_actions(actions_raw: np.ndarray, supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
-    """Physical (N, 3) actions -> [-1, 1]. Values outside the ranges map outside [-1, 1]."""
-    a = np.asarray(actions_raw, dtype=np.float64)
+def normalize_actions(actions_raw: np.ndarray, states_raw: np.ndarray) -> np.ndarray:
+    """Physical (N, 3) actions -> [-1, 1] in each row's safe box. Values outside the box map outside
+    [-1, 1] (the centre relative to the box of the action's own deadband)."""
+    a = np.atleast_2d(np.asarray(actions_raw, dtype=np.float64))
+    b = action_box(states_raw)
     out = np.empty_like(a)
-    out[:, 0] = _to_unit(a[:, 0], *TEMP_SETPOINT_RANGE_C)
-    out[:, 1] = _to_unit(a[:, 1], *DEADBAND_RANGE_C)
-    frac = a[:, 2] / np.maximum(np.asarray(supply_airflow_max_cfm, dtype=np.float64), 1e-9)
-    out[:, 2] = _to_unit(frac, *AIRFLOW_FRACTION_RANGE)
+    out[:, 1] = _to_unit(a[:, 1], b["db_min"], b["db_max"])
+    db = a[:, 1]
+    out[:, 0] = _to_unit(a[:, 0], b["sp_min"] + db / 2.0, b["sp_max"] - db / 2.0)
+    out[:, 2] = _to_unit(a[:, 2], b["flow_min"], b["flow_max"])
     return out
 
 
-def denormalize_actions(actions_unit: np.ndarray, supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
-    """[-1, 1] (N, 3) actions -> physical units (clipped to the ranges; the guard does the rest)."""
-    u = np.asarray(actions_unit, dtype=np.float64)
+def denormalize_actions(actions_unit: np.ndarray, states_raw: np.ndarray) -> np.ndarray:
+    """[-1, 1] (N, 3) actions -> physical units inside each row's safe box (inputs clipped to [-1, 1])."""
+    u = np.atleast_2d(np.asarray(actions_unit, dtype=np.float64))
+    b = action_box(states_raw)
     out = np.empty_like(u)
-    out[:, 0] = _from_unit(u[:, 0], *TEMP_SETPOINT_RANGE_C)
-    out[:, 1] = _from_unit(u[:, 1], *DEADBAND_RANGE_C)
-    out[:, 2] = _from_unit(u[:, 2], *AIRFLOW_FRACTION_RANGE) * np.asarray(supply_airflow_max_cfm, dtype=np.float64)
+    db = _from_unit(u[:, 1], b["db_min"], b["db_max"])
+    out[:, 1] = db
+    out[:, 0] = _from_unit(u[:, 0], b["sp_min"] + db / 2.0, b["sp_max"] - db / 2.0)
+    out[:, 2] = _from_unit(u[:, 2], b["flow_min"], b["flow_max"])
     return out
+
+
+# ----------------------------------------------------------------------------------- the builder
+
+
+@dataclass(frozen=True, slots=True)
+class ZoneStatics:
+    """Per-zone constants of the state (site file and guard), arrays in zone order."""
+
+    safe_airflow_floor_cfm: np.ndarray
+    supply_airflow_max_cfm: np.ndarray
+    setpoint_min_c: np.ndarray
+    setpoint_max_c: np.ndarray
+    deadband_min_c: np.ndarray
+    deadband_max_c: np.ndarray
+
+    @classmethod
+    def from_zones(cls, zones: Sequence, min_deadband_c: float, max_deadband_c: float) -> "ZoneStatics":
+        """``zones``: objects with safe_airflow_floor_cfm, supply_airflow_max_cfm, setpoint_min_c,
+        setpoint_max_c (service.site.ZoneConfig); deadband bounds as the guard computes them."""
+        sp_min = np.array([z.setpoint_min_c for z in zones], dtype=np.float64)
+        sp_max = np.array([z.setpoint_max_c for z in zones], dtype=np.float64)
+        db_max = np.minimum(max_deadband_c, sp_max - sp_min)
+        db_min = np.minimum(min_deadband_c, db_max)
+        return cls(np.array([z.safe_airflow_floor_cfm for z in zones], dtype=np.float64),
+                   np.array([z.supply_airflow_max_cfm for z in zones], dtype=np.float64), sp_min, sp_max, db_min, db_max)
+
+
+READING_FIELDS = ("zone_air_temp_c", "zone_rh_pct", "occupancy_people", "heating_setpoint_c", "cooling_setpoint_c",
+                  "supply_airflow_setpoint_cfm")
+
+
+class StateBuilder:
+    """Builds every zone's state at one tick and keeps the short history the trends need.
+
+    Call :meth:`build` once per tick, in time order (also to rebuild after a restart)."""
+
+    def __init__(self, statics: ZoneStatics):
+        self.statics = statics
+        self.n = len(statics.safe_airflow_floor_cfm)
+        keep = max(ZONE_TREND_MINUTES, OUTDOOR_TREND_MINUTES)
+        self._keep = timedelta(minutes=keep + 1.0)
+        self._hist: deque[tuple[datetime, np.ndarray, float]] = deque()  # (ts, zone temps, outdoor temp)
+        self._occ_since: list[datetime | None] = [None] * self.n
+        self._last_ts: datetime | None = None
+
+    def set_statics(self, statics: ZoneStatics) -> None:
+        """A reloaded site file with the same zones (new bounds); history is kept."""
+        if len(statics.safe_airflow_floor_cfm) != self.n:
+            raise ValueError("StateBuilder.set_statics: the number of zones differs")
+        self.statics = statics
+
+    def _trend(self, ts: datetime, now: np.ndarray, minutes: float, pick) -> np.ndarray:
+        out = np.zeros_like(now, dtype=np.float64)
+        todo = np.isfinite(now)
+        for t, zt, ot in self._hist:  # oldest first: the oldest finite sample inside the window
+            if not todo.any():
+                break
+            dt_h = (ts - t).total_seconds() / 3600.0
+            if dt_h <= 0 or dt_h * 60.0 > minutes + 0.5:
+                continue
+            old = np.broadcast_to(pick(zt, ot), now.shape)
+            ok = todo & np.isfinite(old)
+            out[ok] = (now[ok] - old[ok]) / dt_h
+            todo &= ~ok
+        return out
+
+    def build(self, col: Mapping[str, np.ndarray], outdoor_air_temp_c: float, outdoor_rh_pct: float,
+              comfort_index: np.ndarray, ts: datetime) -> np.ndarray:
+        """Raw state vectors (STATE_NAMES) of every zone at ``ts``; updates the history."""
+        n, st = self.n, self.statics
+        if self._last_ts is not None and ts <= self._last_ts:
+            # The same tick again (or time went back): start over rather than mix histories.
+            self.reset()
+        temp = np.asarray(col["zone_air_temp_c"], dtype=np.float64)
+        occ = np.asarray(col["occupancy_people"], dtype=np.float64)
+        out_t = float(outdoor_air_temp_c) if outdoor_air_temp_c is not None else np.nan
+        states = np.full((n, STATE_DIM), np.nan)
+        for f in ("zone_air_temp_c", "zone_rh_pct", "occupancy_people", "heating_setpoint_c", "cooling_setpoint_c",
+                  "supply_airflow_setpoint_cfm"):
+            states[:, STATE_INDEX[f]] = col[f]
+        states[:, STATE_INDEX["zone_air_temp_trend_c_per_h"]] = self._trend(ts, temp, ZONE_TREND_MINUTES,
+                                                                            lambda zt, ot: zt)
+        o_now = np.full(n, out_t)
+        states[:, STATE_INDEX["outdoor_air_temp_trend_c_per_h"]] = np.where(
+            np.isfinite(o_now), self._trend(ts, o_now, OUTDOOR_TREND_MINUTES, lambda zt, ot: np.float64(ot)), np.nan)
+        occ_hours = np.zeros(n)
+        for i in range(n):
+            if not np.isfinite(occ[i]):
+                occ_hours[i] = np.nan  # an invalid reading: the zone is degraded this tick anyway
+                continue
+            if occ[i] > 0:
+                if self._occ_since[i] is None:
+                    self._occ_since[i] = ts
+                occ_hours[i] = (ts - self._occ_since[i]).total_seconds() / 3600.0
+            else:
+                self._occ_since[i] = None
+        states[:, STATE_INDEX["occupied_hours"]] = occ_hours
+        states[:, STATE_INDEX["outdoor_air_temp_c"]] = out_t
+        states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct if outdoor_rh_pct is not None else np.nan
+        states[:, STATE_INDEX["comfort_index"]] = comfort_index
+        hour, weekday, month, hsin, hcos = calendar_features(ts)
+        states[:, STATE_INDEX["hour"]] = hour
+        states[:, STATE_INDEX["weekday"]] = weekday
+        states[:, STATE_INDEX["month"]] = month
+        states[:, STATE_INDEX["hour_sin"]] = hsin
+        states[:, STATE_INDEX["hour_cos"]] = hcos
+        states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = st.safe_airflow_floor_cfm
+        states[:, STATE_INDEX["supply_airflow_max_cfm"]] = st.supply_airflow_max_cfm
+        states[:, STATE_INDEX["setpoint_min_c"]] = st.setpoint_min_c
+        states[:, STATE_INDEX["setpoint_max_c"]] = st.setpoint_max_c
+        states[:, STATE_INDEX["deadband_min_c"]] = st.deadband_min_c
+        states[:, STATE_INDEX["deadband_max_c"]] = st.deadband_max_c
+
+        self._hist.append((ts, temp.copy(), out_t))
+        while self._hist and ts - self._hist[0][0] > self._keep:
+            self._hist.popleft()
+        self._last_ts = ts
+        return states
+
+    def reset(self) -> None:
+        self._hist.clear()
+        self._occ_since = [None] * self.n
+        self._last_ts = None
+
+    def rebuild(self, history: Iterable[tuple[datetime, Mapping[str, np.ndarray], float, float, np.ndarray]]
+                ) -> np.ndarray | None:
+        """Replay stored ticks ``(ts, col, outdoor_t, outdoor_rh, comfort)`` in time order; return the
+        last tick's states (None when there is none)."""
+        self.reset()
+        last = None
+        for ts, col, out_t, out_rh, comfort in history:
+            last = self.build(col, out_t, out_rh, comfort, ts)
+        return last

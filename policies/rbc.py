@@ -81,4 +81,24 @@ def rbc_actions(states_raw: np.ndarray, config: RBCConfig = RBCConfig()) -> np.n
 def rbc_actions_normalized(states_raw: np.ndarray, config: RBCConfig = RBCConfig()) -> np.ndarray:
     """Algorithm 4 in the policies' [-1, 1] action space (what RUBICON regularizes toward)."""
     s = np.atleast_2d(np.asarray(states_raw, dtype=np.float64))
-    return normalize_actions(rbc_actions(s, config), s[:, STATE_INDEX["supply_airflow_max_cfm"]])
+    return normalize_actions(rbc_actions(s, config), s)
+
+
+# The rules a site can fall back to, by the controller name the service and the bench use. A
+# learned policy that needs a base rule (RUBICON's regularization target) records the name in its
+# bundle; adding a rule (e.g. g36) is one entry here.
+BASE_RULES: dict[str, RBCConfig] = {
+    "rbc": RBCConfig(airflow_mode="hold"),
+    "rbc_min_airflow": RBCConfig(airflow_mode="safe_floor"),
+}
+
+
+def base_rule_config(name: str, *, min_deadband_c: float | None = None,
+                     summer_months: tuple[int, ...] | None = None) -> RBCConfig:
+    """The named base rule's config (site deadband / summer months applied when given)."""
+    if name not in BASE_RULES:
+        raise ValueError(f"unknown base rule {name!r}; one of {sorted(BASE_RULES)}")
+    cfg = BASE_RULES[name]
+    return RBCConfig(min_deadband_c=cfg.min_deadband_c if min_deadband_c is None else min_deadband_c,
+                     airflow_mode=cfg.airflow_mode,
+                     summer_months=cfg.summer_months if summer_months is None else tuple(summer_months))

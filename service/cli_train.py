@@ -62,6 +62,9 @@ def train(
     ood_vae_steps: Optional[int] = typer.Option(None, "--ood-vae-steps", min=1,
                                                 help="TD3+BC/RUBICON: steps of the OOD-scorer VAE."),
     quiet: bool = typer.Option(False, "--quiet", help="No progress bar."),
+    sources: Optional[str] = typer.Option(None, "--sources",
+                                          help="Comma list: train only on transitions these deciders logged "
+                                               "(e.g. native; default all)."),
 ) -> None:
     """Train ALGO on DATA for STEPS updates and write a verified policy bundle to OUT."""
     import torch
@@ -77,7 +80,8 @@ def train(
         overrides["batch_size"] = batch_size
     try:
         path = run_train(algo.value, data, steps=steps, seed=seed, out_dir=out, hparams=overrides,
-                         progress=not quiet, ood_vae_steps=ood_vae_steps)
+                         progress=not quiet, ood_vae_steps=ood_vae_steps,
+                         sources=tuple(x for x in sources.split(",") if x) if sources else None)
     except (DatasetError, ValueError) as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2) from e

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
+from policies.features import ACTION_DIM, SPEC_NAME, STATE_DIM, FeatureSpec, SpecError
 from service.store.db import Store
 
 
@@ -28,6 +28,11 @@ def export_dataset(store: Store, out: Path, *, site_id: int | None = None, since
         if zone_ids is not None and t.zone_id not in zone_ids:
             continue
         key = (t.site_id, t.zone_id)
+        if len(t.state) != STATE_DIM or len(t.next_state) != STATE_DIM:
+            raise SpecError(f"transition {t.zone_id} at {t.tick_time:%Y-%m-%d %H:%M} was logged with a "
+                            f"{len(t.state)}-feature state (feature spec regula-state/1 when 18); this build's "
+                            f"spec {SPEC_NAME!r} has {STATE_DIM}: export a window logged by this version "
+                            "(--since) or regenerate the data")
         # A zone's chain breaks where the next transition does not start at this one's s'.
         if prev_key == key and times and tout:
             tout[-1] = not (last_next_time == t.tick_time)

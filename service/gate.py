@@ -19,7 +19,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from policies.features import STATE_INDEX, denormalize_actions
+from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
 from policies.rbc import RBCConfig, rbc_actions_normalized
 from policies.rl.fqe import FQEConfig, fqe_value
@@ -60,7 +60,7 @@ def safety_check(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, site: S
                  cfg: GateConfig) -> dict:
     states = np.asarray(holdout["observations"], dtype=np.float64)
     a_unit = np.asarray(candidate(states), dtype=np.float64)
-    raw = denormalize_actions(a_unit, states[:, STATE_INDEX["supply_airflow_max_cfm"]])
+    raw = denormalize_actions(a_unit, states)
     guard = SafetyGuard({z.id: z for z in site.zones}, site.guard, site.site.deadband_c)
     known = np.isin(zone_ids, list(guard.zones))
     _, clamps = guard.check_many(list(zone_ids[known]), raw[known], rate_limit=False)

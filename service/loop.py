@@ -20,7 +20,7 @@ import numpy as np
 
 from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand, ZoneReading
 from policies.comfort import ComfortModel, IsoPmvComfort, comfort_inputs
-from policies.features import STATE_DIM, STATE_INDEX, calendar_features, denormalize_actions, normalize_actions
+from policies.features import REBUILD_HOURS, StateBuilder, ZoneStatics, denormalize_actions, normalize_actions
 from policies.guard import SafetyGuard
 from policies.power import PowerModel
 from policies.rbc import RBCConfig, rbc_actions
@@ -180,6 +180,11 @@ class ControlLoop:
         # tick_time -> {zone_id: stored decision} for resuming a simulated run.
         self.replay: dict[datetime, dict[str, object]] = {}
         self._zone_arrays()
+        self.states = StateBuilder(self._statics())  # policies.features: the state and its history
+
+    def _statics(self) -> ZoneStatics:
+        return ZoneStatics.from_zones([self.zones[z] for z in self.zone_ids], self.site.guard.min_deadband_c,
+                                      self.site.guard.max_deadband_c)
 
     def _zone_arrays(self) -> None:
         self._floor = np.array([self.zones[z].safe_airflow_floor_cfm for z in self.zone_ids])
@@ -199,6 +204,7 @@ class ControlLoop:
         self.rbc_config = RBCConfig(min_deadband_c=site.site.deadband_c, airflow_mode=self.rbc_config.airflow_mode,
                                     summer_months=site.site.summer_months)
         self._zone_arrays()
+        self.states.set_statics(self._statics())
 
     # ------------------------------------------------------------------ validation
     def _validate(self, zid: str, r: ZoneReading | None, ts: datetime, error: str | None) -> str | None:
@@ -287,9 +293,8 @@ class ControlLoop:
         power_w = self.power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"], reheat)
         self._lap("comfort")
 
-        states = build_states(col, reading.outdoor_air_temp_c if outdoor_ok else np.nan,
-                              reading.outdoor_rh_pct if outdoor_ok else np.nan, comfort_index, ts,
-                              self._floor, self._maxflow)
+        states = self.states.build(col, reading.outdoor_air_temp_c if outdoor_ok else np.nan,
+                                   reading.outdoor_rh_pct if outdoor_ok else np.nan, comfort_index, ts)
 
         if self.seq == 0:
             # Rate limits start from what the BMS has in force now.
@@ -319,7 +324,7 @@ class ControlLoop:
         if steps:
             idx = np.array([i for i, _, _ in steps])
             a_raw_all = np.array([a for _, _, a in steps])
-            a_unit_all = normalize_actions(a_raw_all, self._maxflow[idx]).tolist()
+            a_unit_all = normalize_actions(a_raw_all, np.array([p.state for _, p, _ in steps])).tolist()
             prev_states = np.array([p.state for _, p, _ in steps]).tolist()
             next_states = states[idx].tolist()
             r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
@@ -494,7 +499,7 @@ class ControlLoop:
                     if self.exploration_noise > 0:
                         noise = self._explore_rng.normal(0.0, self.exploration_noise, np.shape(a_unit))
                         a_unit = np.clip(a_unit + noise, -1.0, 1.0)
-                    a_raw = _denorm(a_unit, self._maxflow[idx])
+                    a_raw = _denorm(a_unit, states[idx])
                 except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
                     log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
                     for i in idx:
@@ -562,7 +567,7 @@ class ControlLoop:
             except Exception:  # noqa: BLE001 - a broken shadow never disturbs control
                 log.exception("shadow model %s failed", model_id)
                 continue
-            raw = _denorm(a_unit, self._maxflow[idx])
+            raw = _denorm(a_unit, states[idx])
             ids = [self.zone_ids[i] for i in idx]
             safe, clamps = self.guard.check_many(ids, raw, rate_limit=False, commit=False)
             for k, i in enumerate(idx):
@@ -709,17 +714,31 @@ class ControlLoop:
         last = self.store.last_tick(self.site_id)
         if last is None:
             return 0
-        obs = {o.zone_id: o for o in self.store.observations_at(self.site_id, last.tick_time)}
+        # The state builder's history (trends, occupied hours) from the stored observations.
+        rows = self.store.observations_between(self.site_id, last.tick_time - timedelta(hours=REBUILD_HOURS),
+                                               last.tick_time)
+        by_time: dict[datetime, dict[str, object]] = {}
+        for o in rows:
+            by_time.setdefault(o.tick_time, {})[o.zone_id] = o
+
+        def tick_rows():
+            for t in sorted(by_time):
+                ob = by_time[t]
+                col = {f: np.array([getattr(ob[z], f) if z in ob and getattr(ob[z], f) is not None else np.nan
+                                    for z in self.zone_ids]) for f in REQUIRED_FIELDS}
+                comfort = np.array([ob[z].comfort_index if z in ob and ob[z].comfort_index is not None else np.nan
+                                    for z in self.zone_ids])
+                any_obs = next(iter(ob.values()))
+                out_t = any_obs.outdoor_air_temp_c if any_obs.outdoor_air_temp_c is not None else np.nan
+                out_rh = any_obs.outdoor_rh_pct if any_obs.outdoor_rh_pct is not None else np.nan
+                yield t, col, out_t, out_rh, comfort
+
+        states = self.states.rebuild(tick_rows())
+        obs = by_time.get(last.tick_time, {})
         decs = {d.zone_id: d for d in self.store.decisions_at(self.site_id, last.tick_time)}
-        n = len(self.zone_ids)
-        col = {f: np.array([getattr(obs[z], f) if z in obs and getattr(obs[z], f) is not None else np.nan
-                            for z in self.zone_ids]) for f in REQUIRED_FIELDS}
-        comfort = np.array([obs[z].comfort_index if z in obs and obs[z].comfort_index is not None else np.nan
-                            for z in self.zone_ids])
-        any_obs = next(iter(obs.values()), None)
-        out_t = any_obs.outdoor_air_temp_c if any_obs and any_obs.outdoor_air_temp_c is not None else np.nan
-        out_rh = any_obs.outdoor_rh_pct if any_obs and any_obs.outdoor_rh_pct is not None else np.nan
-        states = build_states(col, out_t, out_rh, comfort, last.tick_time, self._floor, self._maxflow)
+        if states is None:
+            self.seq = last.seq + 1
+            return 0
         restored = 0
         for i, zid in enumerate(self.zone_ids):
             o, d = obs.get(zid), decs.get(zid)
@@ -748,27 +767,6 @@ class ControlLoop:
         return len(times)
 
 
-def build_states(col: dict[str, np.ndarray], outdoor_air_temp_c: float, outdoor_rh_pct: float,
-                 comfort_index: np.ndarray, ts: datetime, safe_floor_cfm: np.ndarray,
-                 supply_airflow_max_cfm: np.ndarray) -> np.ndarray:
-    """Raw state vectors (policies.features.STATE_NAMES) of every zone at one tick."""
-    n = len(comfort_index)
-    hour, weekday, month, hsin, hcos = calendar_features(ts)
-    states = np.full((n, STATE_DIM), np.nan)
-    for f in REQUIRED_FIELDS:
-        states[:, STATE_INDEX[f]] = col[f]
-    states[:, STATE_INDEX["outdoor_air_temp_c"]] = outdoor_air_temp_c
-    states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct
-    states[:, STATE_INDEX["comfort_index"]] = comfort_index
-    states[:, STATE_INDEX["hour"]] = hour
-    states[:, STATE_INDEX["weekday"]] = weekday
-    states[:, STATE_INDEX["month"]] = month
-    states[:, STATE_INDEX["hour_sin"]] = hsin
-    states[:, STATE_INDEX["hour_cos"]] = hcos
-    states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = safe_floor_cfm
-    states[:, STATE_INDEX["supply_airflow_max_cfm"]] = supply_airflow_max_cfm
-    return states
-
-
-def _denorm(a_unit: np.ndarray, maxflow: np.ndarray) -> np.ndarray:
-    return denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow)
+def _denorm(a_unit: np.ndarray, states: np.ndarray) -> np.ndarray:
+    """[-1, 1] -> physical, inside each zone's safe box (read from its state)."""
+    return denormalize_actions(np.asarray(a_unit, dtype=np.float64), states)

@@ -27,7 +27,7 @@ def test_native_history_has_operator_episodes_and_stays_safe(tmp_path, example_s
     assert n == 79 * 15 and meta["dataset"]["transitions"] == n
     sources = meta["kpis"]["decisions_by_source"]
     assert sources.get("override", 0) > 0 and sources.get("native", 0) > 0
-    raw = denormalize_actions(d["actions"], d["observations"][:, STATE_INDEX["supply_airflow_max_cfm"]])
+    raw = denormalize_actions(d["actions"], d["observations"])
     assert np.allclose(raw, d["actions_raw"], atol=1e-2)
     floors = d["observations"][:, STATE_INDEX["safe_airflow_floor_cfm"]]
     assert np.all(d["actions_raw"][:, 2] >= floors - 1e-3)  # the guard held in the data too

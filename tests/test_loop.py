@@ -11,6 +11,7 @@ import pytest
 from adapters.base import SiteReading, WriteResult
 from adapters.factory import make_adapter
 from policies.comfort import IsoPmvComfort
+from policies.features import STATE_DIM
 from service.loop import ControlLoop
 from service.store.db import Store
 from service.store.models import Decision, Observation, Transition
@@ -104,7 +105,7 @@ def test_transitions_carry_state_action_reward(example_site, sqlite_store):
     rows = list(sqlite_store.transitions(site_id=sid))
     assert len(rows) == 4 * 15
     r = rows[0]
-    assert len(r.state) == len(r.next_state) == 18 and len(r.action) == 3
+    assert len(r.state) == len(r.next_state) == STATE_DIM and len(r.action) == 3
     assert all(-1.0 <= a <= 1.0 for a in r.action)
     assert (r.next_tick_time - r.tick_time).total_seconds() == 9 * 60
     assert np.isfinite(r.reward) and r.reward <= 0

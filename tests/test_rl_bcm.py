@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from policies.features import STATE_DIM
+from policies.features import INPUT_DIM as STATE_DIM  # the networks see the policy input
 from policies.rl.bcm import BCM, BCMConfig
 from policies.rl.bcq import BCQ, BCQConfig
 from policies.rl.common import set_seed

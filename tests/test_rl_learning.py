@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 import torch
 
-from policies.features import STATE_DIM, STATE_INDEX
-from policies.rbc import rbc_actions_normalized
+from policies.features import STATE_DIM, STATE_INDEX, policy_inputs
+from policies.rbc import base_rule_config, rbc_actions_normalized
 from policies.rl.common import load_dataset
 from policies.rl.train import build, train
 
@@ -38,7 +38,7 @@ TEST_S0 = np.array([1.5, 0.8, -0.8, -1.5], np.float32)
 
 def policy_actions(agent, buf, states: np.ndarray) -> np.ndarray:
     pol = agent.export_policy()
-    s = (torch.from_numpy(states) - torch.from_numpy(buf.mean)) / torch.from_numpy(buf.std)
+    s = (torch.from_numpy(policy_inputs(states)) - torch.from_numpy(buf.mean)) / torch.from_numpy(buf.std)
     with torch.no_grad():
         return pol(s).numpy()
 
@@ -62,7 +62,8 @@ def test_rl_policy_reaches_best_in_data_action(algo, steps, overrides):
     assert reward.min() > 0.6 and reward.mean() > 0.75, (a, reward)  # behaviour mean is -0.27
 
 
-def test_bc_recovers_behaviour_mode():
+@pytest.mark.parametrize("policy", ["vae", "mlp"])
+def test_bc_recovers_behaviour_mode(policy):
     rng = np.random.default_rng(1)
     n = 2000
     obs = rng.normal(size=(n, STATE_DIM)).astype(np.float32)
@@ -70,8 +71,9 @@ def test_bc_recovers_behaviour_mode():
     act = np.clip(mode + rng.normal(0, 0.05, size=(n, 3)), -1, 1).astype(np.float32)
     d = dict(observations=obs, actions=act, rewards=np.zeros(n, np.float32), next_observations=obs,
              terminals=np.ones(n, np.float32))
-    agent, buf, _ = build("bc", load_dataset(d), seed=0, overrides={"vae_hidden": (64, 64)})
-    for _ in range(600):
+    agent, buf, _ = build("bc", load_dataset(d), seed=0, overrides={"vae_hidden": (64, 64), "mlp_hidden": (64, 64),
+                                                                      "policy": policy})
+    for _ in range(1500):
         agent.update(buf.sample(agent.cfg.batch_size))
     states = np.zeros((4, STATE_DIM), np.float32)
     states[:, 0] = TEST_S0
@@ -83,16 +85,23 @@ def test_bc_recovers_behaviour_mode():
 def regula_states(n: int, rng: np.random.Generator) -> np.ndarray:
     s = np.zeros((n, STATE_DIM))
     col = STATE_INDEX
-    heat = rng.uniform(19, 22, n)
+    # The pair in force is context (never a policy input): held at the model's 21/24 so the rule's
+    # action is a function of what the policy sees (zone temperature, calendar).
+    heat = np.full(n, 21.0)
     hour = rng.uniform(0, 24, n)
     s[:, col["zone_air_temp_c"]] = rng.uniform(18, 28, n)
+    s[:, col["zone_air_temp_trend_c_per_h"]] = rng.normal(0, 1, n)
     s[:, col["zone_rh_pct"]] = rng.uniform(30, 60, n)
-    s[:, col["supply_airflow_cfm"]] = rng.uniform(100, 500, n)
-    s[:, col["supply_air_temp_c"]] = rng.uniform(12, 18, n)
+    s[:, col["occupied_hours"]] = rng.uniform(0, 10, n)
     s[:, col["outdoor_air_temp_c"]] = rng.uniform(-5, 35, n)
+    s[:, col["outdoor_air_temp_trend_c_per_h"]] = rng.normal(0, 1, n)
     s[:, col["outdoor_rh_pct"]] = rng.uniform(20, 90, n)
     s[:, col["heating_setpoint_c"]] = heat
-    s[:, col["cooling_setpoint_c"]] = heat + rng.uniform(2, 4, n)
+    s[:, col["cooling_setpoint_c"]] = heat + 3.0
+    s[:, col["setpoint_min_c"]] = 15.5
+    s[:, col["setpoint_max_c"]] = 28.0
+    s[:, col["deadband_min_c"]] = 1.0
+    s[:, col["deadband_max_c"]] = 12.0
     s[:, col["supply_airflow_setpoint_cfm"]] = rng.uniform(100, 400, n)
     s[:, col["occupancy_people"]] = rng.integers(0, 10, n)
     s[:, col["comfort_index"]] = rng.uniform(-1, 1, n)
@@ -111,7 +120,7 @@ def test_rubicon_regularizes_toward_better_rbc(tmp_path):
     rng = np.random.default_rng(2)
     n = 2000
     obs = regula_states(n, rng)
-    rbc = np.clip(rbc_actions_normalized(obs), -1, 1)
+    rbc = np.clip(rbc_actions_normalized(obs, base_rule_config("rbc_min_airflow")), -1, 1)  # RUBICON's default rule
     act = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
     rew = (1 - ((act - rbc) ** 2).sum(1)).astype(np.float32)
     d = dict(observations=obs, actions=act, rewards=rew, next_observations=obs, terminals=np.ones(n, np.float32))

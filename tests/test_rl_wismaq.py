@@ -10,7 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from policies.features import STATE_DIM
+from policies.features import STATE_DIM, policy_inputs
 from policies.rl.bundle import load_bundle
 from policies.rl.common import ReplayBuffer, load_dataset, set_seed
 from policies.rl.wismaq import (CHECKPOINT_FILE, QueueBuffer, SMATracker, WISMAQ, WISMAQConfig, load_checkpoint,
@@ -30,7 +30,7 @@ def _agent(cfg: WISMAQConfig, n: int = 2000, seed: int = 0):
 def _actions(agent, buf, s0=TEST_S0):
     states = np.zeros((len(s0), STATE_DIM), np.float32)
     states[:, 0] = s0
-    s = (torch.from_numpy(states) - torch.from_numpy(buf.mean)) / torch.from_numpy(buf.std)
+    s = (torch.from_numpy(policy_inputs(states)) - torch.from_numpy(buf.mean)) / torch.from_numpy(buf.std)
     with torch.no_grad():
         return agent.actor(s).numpy()
 
@@ -255,7 +255,7 @@ def test_bundle_round_trip_and_warm_start_resumes_identical_weights(tmp_path):
     a_bundle, scores = b.act(states)
     agent, mean, std, queue = load_checkpoint(path)
     with torch.no_grad():
-        a_ck = agent.actor((torch.as_tensor(states, dtype=torch.float32) - torch.from_numpy(mean))
+        a_ck = agent.actor((torch.as_tensor(policy_inputs(states), dtype=torch.float32) - torch.from_numpy(mean))
                            / torch.from_numpy(std)).clamp(-1, 1).numpy()
     np.testing.assert_allclose(a_bundle, a_ck, atol=1e-6)
     assert np.isfinite(scores).all() and queue is not None and len(queue) > 0

@@ -5,8 +5,10 @@ Layout (every file's SHA-256 is in the manifest)::
     manifest.json   algorithm, version, hyper-parameters, feature/action spec, normalization,
                     data SHA-256, training metrics, OOD method + threshold, created time, torch
                     version, onnx status, {file: sha256}
-    actor.pt        TorchScript: RAW states (N, STATE_DIM) -> actions in [-1, 1] (N, 3);
-                    the saved state normalization is applied inside
+    actor.pt        TorchScript: RAW policy inputs (N, INPUT_DIM) -> actions in [-1, 1] (N, 3);
+                    the saved state normalization is applied inside. :meth:`PolicyBundle.act`
+                    takes full states (N, STATE_DIM) and selects the inputs
+                    (policies.features.policy_inputs)
     ood.pt          TorchScript: (RAW states, actions) -> OOD score (N,); higher = less familiar
     actor.onnx      the same actor as ONNX, when torch.onnx.export works without extra packages
     curves.csv/png  learning curves (written by policies.rl.train)
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
+from policies.features import ACTION_DIM, INPUT_DIM, SPEC_NAME, STATE_DIM, FeatureSpec, policy_inputs, spec_name
 
 FORMAT = "regula-policy-bundle/1"
 MANIFEST = "manifest.json"
@@ -123,7 +125,7 @@ def script_modules(policy: nn.Module, scorer: nn.Module, mean: np.ndarray, std: 
 def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, scorer: nn.Module,
                 mean: np.ndarray, std: np.ndarray, ood_threshold: float, ood_info: dict,
                 hyperparameters: dict, data: dict, training: dict, extra_files: tuple[str, ...] = (),
-                state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
+                state_dim: int = INPUT_DIM, action_dim: int = ACTION_DIM,
                 spec: dict | None = None) -> Path:
     """Write a bundle. ``policy`` maps normalized states -> [-1, 1]; ``scorer`` (normalized s, a) -> (N,).
 
@@ -197,12 +199,15 @@ class PolicyBundle:
         self._ood = ood
 
     def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """RAW states (N, STATE_DIM) -> (actions in [-1, 1] (N, 3) float64, OOD score (N,) float64)."""
+        """RAW full states (N, STATE_DIM) or policy inputs (N, INPUT_DIM) -> (actions in [-1, 1]
+        (N, 3) float64, OOD score (N,) float64)."""
         s = np.asarray(states_raw, dtype=np.float32)
         if s.ndim == 1:
             s = s[None, :]
+        if s.ndim == 2 and s.shape[1] == STATE_DIM:
+            s = policy_inputs(s)
         if s.ndim != 2 or s.shape[1] != self.state_dim:
-            raise ValueError(f"states must be (N, {self.state_dim}), got {tuple(np.shape(states_raw))}")
+            raise ValueError(f"states must be (N, {STATE_DIM}) or (N, {self.state_dim}), got {tuple(np.shape(states_raw))}")
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(s))
             a = self._actor(x)
@@ -253,11 +258,12 @@ def load_bundle(path: str | Path) -> PolicyBundle:
                               f"expected {digest[:12]}..., got {actual[:12]}...")
     current = FeatureSpec().to_dict()
     if _canon(manifest["spec"]) != _canon(current):
-        raise BundleError("bundle feature/action spec differs from this build's policies.features.FeatureSpec "
-                          "(retrain or use a matching Regula version)")
-    if int(manifest["state_dim"]) != STATE_DIM or int(manifest["action_dim"]) != ACTION_DIM:
+        raise BundleError(f"bundle {p} was built with feature spec {spec_name(manifest['spec'])!r}; this build uses "
+                          f"{SPEC_NAME!r} (policies.features.FeatureSpec): retrain it on data of this spec, "
+                          "or use a matching Regula version")
+    if int(manifest["state_dim"]) != INPUT_DIM or int(manifest["action_dim"]) != ACTION_DIM:
         raise BundleError(f"bundle dims ({manifest['state_dim']}, {manifest['action_dim']}) != "
-                          f"({STATE_DIM}, {ACTION_DIM})")
+                          f"({INPUT_DIM}, {ACTION_DIM})")
     thr = manifest["ood"].get("threshold") if isinstance(manifest["ood"], dict) else None
     if not isinstance(thr, (int, float)) or not math.isfinite(float(thr)):
         raise BundleError("manifest ood.threshold is missing or not finite")
@@ -272,7 +278,7 @@ def load_bundle(path: str | Path) -> PolicyBundle:
     ood.eval()
     bundle = PolicyBundle(p, manifest, actor, ood)
     try:  # smoke test: shapes and finiteness on one state
-        a, sc = bundle.act(np.zeros((1, STATE_DIM)))
+        a, sc = bundle.act(np.zeros((1, INPUT_DIM)))
     except Exception as e:  # noqa: BLE001
         raise BundleError(f"bundle modules fail on a test state: {type(e).__name__}: {e}") from e
     if a.shape != (1, ACTION_DIM) or sc.shape != (1,):

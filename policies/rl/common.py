@@ -26,7 +26,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from policies.features import ACTION_DIM, ACTION_NAMES, STATE_DIM, STATE_NAMES
+from policies.features import (ACTION_DIM, ACTION_NAMES, INPUT_INDEX, SPEC_NAME, STATE_DIM, STATE_NAMES, SpecError,
+                               check_spec_dict, spec_name)
 
 NORM_EPS = 1e-3  # TD3+BC's state-normalization epsilon: s' = (s - mean) / (std + eps)
 
@@ -207,13 +208,13 @@ class VAEScore(nn.Module):
 _KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
 
 
-class DatasetError(ValueError):
+class DatasetError(SpecError):
     """The dataset is malformed or was exported with a different feature spec."""
 
 
 @dataclass
 class Dataset:
-    observations: np.ndarray  # (N, obs_dim) raw
+    observations: np.ndarray  # (N, obs_dim) raw policy inputs (a Regula export: its INPUT_NAMES columns)
     actions: np.ndarray  # (N, act_dim) in [-1, 1]
     rewards: np.ndarray  # (N,)
     next_observations: np.ndarray  # (N, obs_dim) raw
@@ -223,9 +224,26 @@ class Dataset:
     sha256: str = ""
     source: str = "<memory>"
     extra: dict = field(default_factory=dict)
+    # A Regula export's full states (N, STATE_DIM): policy input + context (setpoints in force, safe
+    # box), for the base rule RUBICON regularizes toward. None for D4RL-style data.
+    full_observations: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.observations.shape[0])
+
+    def only_sources(self, sources: "tuple[str, ...] | list[str]") -> "Dataset":
+        """The transitions whose action was decided by one of ``sources`` (the export's ``sources``:
+        native, rbc, policy, override, ...)."""
+        if "sources" not in self.extra:
+            raise DatasetError("this dataset has no 'sources' array: it cannot be filtered by who decided")
+        keep = np.isin(self.extra["sources"], list(sources))
+        if not keep.any():
+            have = sorted(set(self.extra["sources"].tolist()))
+            raise DatasetError(f"no transition decided by {list(sources)} (the dataset has {have})")
+        pick = lambda x: None if x is None else x[keep]  # noqa: E731
+        return Dataset(self.observations[keep], self.actions[keep], self.rewards[keep], self.next_observations[keep],
+                       self.terminals[keep], pick(self.timeouts), self.spec, self.sha256, self.source,
+                       {**self.extra, "sources": self.extra["sources"][keep]}, pick(self.full_observations))
 
     @property
     def obs_dim(self) -> int:
@@ -237,8 +255,8 @@ class Dataset:
 
     @property
     def is_regula(self) -> bool:
-        """True when the states are Regula's STATE_NAMES (an export with spec, or STATE_DIM wide)."""
-        return self.spec is not None or self.obs_dim == STATE_DIM
+        """True for a Regula export (its full states are kept beside the policy inputs)."""
+        return self.full_observations is not None
 
 
 def _hash_arrays(d: Mapping[str, Any]) -> str:
@@ -269,7 +287,10 @@ def _parse_spec(raw: Any) -> dict:
 
 
 def check_spec(spec: dict) -> None:
-    """Refuse a dataset whose state/action feature names differ from this build's spec."""
+    """Refuse a dataset whose spec differs from this build's (the message names both specs)."""
+    if not isinstance(spec, dict) or spec.get("name") != SPEC_NAME:
+        raise DatasetError(f"dataset was built with feature spec {spec_name(spec)!r}; this build uses "
+                           f"{SPEC_NAME!r} (policies.features). Regenerate or re-export it.")
     try:
         names = tuple(f["name"] for f in spec["state_features"])
     except (KeyError, TypeError) as e:
@@ -285,6 +306,10 @@ def check_spec(spec: dict) -> None:
     act = spec.get("action_features")
     if act is not None and tuple(f["name"] for f in act) != ACTION_NAMES:
         raise DatasetError(f"dataset action features {[f['name'] for f in act]} != {list(ACTION_NAMES)}")
+    try:
+        check_spec_dict(spec, "dataset")
+    except SpecError as e:
+        raise DatasetError(str(e)) from None
 
 
 def load_dataset(data: "str | os.PathLike | Mapping[str, Any] | Dataset") -> Dataset:
@@ -329,17 +354,24 @@ def load_dataset(data: "str | os.PathLike | Mapping[str, Any] | Dataset") -> Dat
     if np.abs(act).max(initial=0.0) > 1.0 + 1e-4:
         raise DatasetError("dataset actions must already be in [-1, 1] (policies.features.normalize_actions)")
     to = np.asarray(d["timeouts"]).astype(np.float32).reshape(-1) if "timeouts" in d else None
-    return Dataset(obs, act, rew, nobs, term, to, spec, sha, source)
+    full = None
+    if spec is not None or obs.shape[1] == STATE_DIM:
+        # A Regula export (or a dict of full Regula states): the networks see the policy input only
+        # (policies.features.INPUT_NAMES); the full states stay for the base rule.
+        full, obs, nobs = obs, np.ascontiguousarray(obs[:, INPUT_INDEX]), np.ascontiguousarray(nobs[:, INPUT_INDEX])
+    extra = {"sources": np.asarray(d["sources"]).astype(str)} if "sources" in d else {}
+    return Dataset(obs, act, rew, nobs, term, to, spec, sha, source, extra=extra, full_observations=full)
 
 
 class ReplayBuffer:
     """The whole dataset as torch tensors; states normalized with the data's mean/std (or ``norm``).
 
     ``not_done`` = 1 - terminals (timeouts only end an episode, they keep the bootstrap).
-    ``rbc`` holds pi_rbc(s) in [-1, 1] (precomputed once) when asked for.
+    ``rbc`` holds pi_rbc(s) in [-1, 1] (precomputed once) when asked for: ``with_rbc`` True (the
+    site's rule, ``rbc_min_airflow``) or the name of a base rule in policies.rbc.BASE_RULES.
     """
 
-    def __init__(self, ds: Dataset, generator: torch.Generator, with_rbc: bool = False, eps: float = NORM_EPS,
+    def __init__(self, ds: Dataset, generator: torch.Generator, with_rbc: "bool | str" = False, eps: float = NORM_EPS,
                  norm: tuple[np.ndarray, np.ndarray] | None = None):
         if norm is not None:  # a warm start keeps the incumbent's normalization (its networks' input scale)
             self.mean, self.std = (np.asarray(x, np.float32).reshape(-1) for x in norm)
@@ -358,12 +390,13 @@ class ReplayBuffer:
         self.not_done = 1.0 - torch.from_numpy(ds.terminals).unsqueeze(-1)
         self.rbc: torch.Tensor | None = None
         if with_rbc:
-            if ds.obs_dim != STATE_DIM:
-                raise DatasetError(f"RUBICON needs Regula states ({STATE_DIM} columns, STATE_NAMES) to run the "
-                                   f"RBC of algorithm 4; this dataset has {ds.obs_dim}")
-            from policies.rbc import rbc_actions_normalized
+            if ds.full_observations is None:
+                raise DatasetError(f"RUBICON needs a Regula export (full {SPEC_NAME} states, {STATE_DIM} columns) to "
+                                   f"run its base rule; this dataset has {ds.obs_dim} columns and no spec")
+            from policies.rbc import base_rule_config, rbc_actions_normalized
 
-            rbc = rbc_actions_normalized(ds.observations.astype(np.float64))
+            rule = "rbc_min_airflow" if with_rbc is True else str(with_rbc)
+            rbc = rbc_actions_normalized(ds.full_observations.astype(np.float64), base_rule_config(rule))
             self.rbc = torch.from_numpy(np.clip(rbc, -1.0, 1.0).astype(np.float32))
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:

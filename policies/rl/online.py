@@ -34,6 +34,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from policies.features import policy_inputs
 from policies.rl.wismaq import QueueBuffer, WISMAQ, load_checkpoint, save_wismaq_bundle
 
 SIM_YEAR = 2017
@@ -91,9 +92,10 @@ class LearningPolicy:
         self.scorer = scorer
 
     def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        s = (torch.as_tensor(np.atleast_2d(states_raw), dtype=torch.float32) - self.mean) / self.std
+        x = policy_inputs(states_raw)  # the networks' input columns (policies.features)
+        s = (torch.as_tensor(x, dtype=torch.float32) - self.mean) / self.std
         a = self.learner.act(s, self.explore)
-        score = self.scorer(states_raw, a) if self.scorer is not None else np.zeros(len(a))
+        score = self.scorer(x, a) if self.scorer is not None else np.zeros(len(a))
         return a, score
 
 
@@ -150,8 +152,8 @@ def run_period(site, policy, *, start: date, days: int, seed: int, comfort=None,
 
 def transitions_to_arrays(trs: list[dict], mean: np.ndarray, std: np.ndarray):
     """Loop transitions -> normalized (obs, act, rew, next_obs, not_done) float32 arrays."""
-    s = (np.asarray([t["state"] for t in trs], np.float32) - mean) / std
-    s2 = (np.asarray([t["next_state"] for t in trs], np.float32) - mean) / std
+    s = (policy_inputs(np.asarray([t["state"] for t in trs], np.float32)) - mean) / std
+    s2 = (policy_inputs(np.asarray([t["next_state"] for t in trs], np.float32)) - mean) / std
     a = np.clip(np.asarray([t["action"] for t in trs], np.float32), -1, 1)
     r = np.asarray([t["reward"] for t in trs], np.float32)
     nd = 1.0 - np.asarray([float(t["done"]) for t in trs], np.float32)

@@ -6,8 +6,9 @@ Critic exactly as TD3+BC. Actor (every ``policy_freq`` steps):
     pi_Qmax(s) = argmax over {pi_b, pi_rbc} of the mini-batch means
                  Qbar(s, pi_b(s)), Qbar(s, pi_rbc(s))                                       (4.4)
 
-pi_b(s) is the buffer action, pi_rbc(s) the RBC of algorithm 4 (policies.rbc, precomputed on the
-raw states by the replay buffer, clipped to [-1, 1]); Qbar is Q_theta1 averaged over the batch.
+pi_b(s) is the buffer action, pi_rbc(s) the site's base rule (``base_rule``, a named rule of
+policies.rbc.BASE_RULES: algorithm 4 with the site's airflow rule; precomputed on the raw states by
+the replay buffer, clipped to [-1, 1]); Qbar is Q_theta1 averaged over the batch.
 Offline (table B.9): alpha 2.5, xi = 1. Online (``online=True``): alpha 1, the regularization
 target is pi_rbc and xi = 0 if Qbar(s, pi_b) >= Qbar(s, pi_rbc) else 1 (plain TD3 step or
 RBC-regularized). ``rbc_chosen`` (1 when pi_rbc was the target) is logged per actor step.
@@ -28,6 +29,10 @@ class RUBICONConfig(TD3BCConfig):
     xi: float = 1.0  # table B.9: RUBICON offline xi
     online: bool = False  # table B.9's online variant (alpha forced to online_alpha)
     online_alpha: float = 1.0  # table B.9: RUBICON online alpha
+    # pi_rbc of eq. 4.4: the rule the site falls back to (policies.rbc.BASE_RULES), recorded in the
+    # bundle's hyper-parameters. The dissertation's pi_rbc is algorithm 4; the site's fallback here
+    # keeps the VAV minimum at the safe floor.
+    base_rule: str = "rbc_min_airflow"
 
 
 class RUBICON(TD3BC):

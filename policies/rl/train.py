@@ -18,6 +18,7 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
+from policies.features import policy_inputs
 from policies.rl import bundle as bundle_mod
 from policies.rl.algorithm import Algorithm
 from policies.rl.common import NORM_EPS, Dataset, EvalFn, ReplayBuffer, VAEScore, fit_vae, load_dataset, set_seed
@@ -52,7 +53,9 @@ def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None
     ck = load_weights(warm_start, algo) if warm_start is not None else None
     norm = (ck["mean"].numpy(), ck["std"].numpy()) if ck is not None else None
     cls = algorithm(algo)
-    buf = ReplayBuffer(ds, g, with_rbc=cls.needs_rbc, norm=norm)
+    # RUBICON: pi_rbc is the site's fallback rule, named in its config (base_rule) and bundle
+    base_rule = getattr(cfg, "base_rule", None) if cls.needs_rbc else None
+    buf = ReplayBuffer(ds, g, with_rbc=(base_rule or True) if cls.needs_rbc else False, norm=norm)
     agent = cls(ds.obs_dim, ds.act_dim, cfg, g)
     if ck is not None:
         try:
@@ -86,7 +89,7 @@ def _policy_fn(agent: Algorithm, buf: ReplayBuffer, eval_gen: torch.Generator) -
 
     def act(states_raw: np.ndarray) -> np.ndarray:
         with torch.no_grad():
-            s = (torch.as_tensor(np.atleast_2d(states_raw), dtype=torch.float32) - mean) / std
+            s = (torch.as_tensor(policy_inputs(states_raw), dtype=torch.float32) - mean) / std
             return pol(s).clamp(-1, 1).double().numpy()
 
     return act
@@ -104,17 +107,22 @@ def _progress(enabled: bool):
 def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed: int, out_dir: str | Path,
           hparams: Mapping[str, Any] | None = None, eval_fn: EvalFn | None = None, *,
           eval_every: int = 5_000, log_every: int | None = None, progress: bool = True,
-          ood_vae_steps: int | None = None, warm_start: "str | Path | None" = None) -> Path:
+          ood_vae_steps: int | None = None, warm_start: "str | Path | None" = None,
+          sources: "tuple[str, ...] | list[str] | None" = None) -> Path:
     """Train ``algo`` for ``steps`` updates and save a bundle in ``out_dir``; return its path.
 
     ``eval_fn(act)`` - ``act(states_raw (N, STATE_DIM)) -> actions in [-1, 1]`` - is called every
     ``eval_every`` steps and at the end; its dict goes into the learning curve.
     ``ood_vae_steps`` (TD3+BC / RUBICON only): steps of the (s, a) VAE fitted for the OOD scorer
     (default min(max(steps, 2000), 20000)). ``warm_start``: continue from this bundle's networks
-    (same algorithm and sizes; see :func:`build`).
+    (same algorithm and sizes; see :func:`build`). ``sources``: train only on the transitions these
+    deciders logged (e.g. ``("native",)``: the building's own control, without operator episodes).
     """
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
+    n_all = len(ds)
+    if sources:
+        ds = ds.only_sources(tuple(sources))
     agent, buf, g = build(algo, ds, seed, hparams, warm_start)
     cfg = agent.cfg
     bs = cfg.batch_size
@@ -211,6 +219,8 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
             training["final_eval"] = {k: v for k, v in evals[-1].items() if k != "step"}
     data_info = {"sha256": ds.sha256, "source": ds.source, "n_transitions": len(ds),
                  "has_spec": ds.spec is not None}
+    if sources:
+        data_info.update(sources=list(sources), n_transitions_in_file=n_all)
     return bundle_mod.save_bundle(
         out, algorithm=algo, policy=policy, scorer=scorer, mean=buf.mean, std=buf.std,
         ood_threshold=threshold, ood_info=ood_info, hyperparameters={**cfg.to_dict(), "norm_eps": NORM_EPS},

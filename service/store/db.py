@@ -342,6 +342,13 @@ class Store:
             return list(s.scalars(select(Observation).where(Observation.site_id == site_id,
                                                             Observation.tick_time == tick_time)))
 
+    def observations_between(self, site_id: int, since: datetime, until: datetime) -> list[Observation]:
+        """Observations with since <= tick_time <= until, in time order (the state builder's history)."""
+        with self.sessions() as s:
+            return list(s.scalars(select(Observation).where(
+                Observation.site_id == site_id, Observation.tick_time >= since, Observation.tick_time <= until)
+                .order_by(Observation.tick_time, Observation.zone_id)))
+
     def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
         """The newest active override per zone (a later one supersedes an earlier one)."""
         with self.sessions() as s:
