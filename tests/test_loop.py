@@ -117,3 +117,28 @@ def test_unknown_zone_in_point_map_is_a_clear_error(example_site):
     site = example_site.model_copy(update={"zones": (bad_zone, *example_site.zones[1:])})
     with pytest.raises(ValueError, match="No_Such_Zone"):
         make_adapter(short_site(site, days=1))
+
+
+def test_restart_rebuilds_the_state_history_exactly(example_site, sqlite_store):
+    """After a restart the state builder's trends and occupied hours come back from the stored
+    observations: the restored (s_t, a_t) equals what the uninterrupted loop held."""
+    site = short_site(example_site, days=1, start_month=7, start_day=10)
+    adapter = make_adapter(site)
+    sid = sqlite_store.ensure_site(site, controller="rbc")
+    loop = ControlLoop(site, adapter, sqlite_store, site_id=sid, comfort=IsoPmvComfort(), controller="rbc")
+    try:
+        for _ in range(45):  # to 06:45: the zones are occupied and warming, the trends are not 0
+            loop.tick()
+    finally:
+        adapter.close()
+    fresh = ControlLoop(site, make_adapter(site), sqlite_store, site_id=sid, comfort=IsoPmvComfort(), controller="rbc")
+    try:
+        assert fresh.restore_pending() == 15
+        for zid, p in loop.pending.items():
+            np.testing.assert_array_equal(fresh.pending[zid].state, p.state)
+        from policies.features import STATE_INDEX
+        states = np.array([p.state for p in loop.pending.values()])
+        assert (states[:, STATE_INDEX["occupied_hours"]] > 0).any()
+        assert (states[:, STATE_INDEX["zone_air_temp_trend_c_per_h"]] != 0).all()
+    finally:
+        fresh.adapter.close()

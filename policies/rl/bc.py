@@ -40,6 +40,9 @@ class BCConfig:
 class BC(AgentState):
     name = "bc"
     Config = BCConfig
+    # The OOD threshold is calibrated on the policy's own actions at held-out states
+    # (policies.rl.train): an imitation's actions are in the data's support by construction.
+    ood_calibration = "policy"
 
     def __init__(self, state_dim: int, action_dim: int, cfg: BCConfig, generator: torch.Generator):
         if cfg.policy not in ("vae", "mlp"):

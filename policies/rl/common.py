@@ -30,6 +30,8 @@ from policies.features import (ACTION_DIM, ACTION_NAMES, INPUT_INDEX, SPEC_NAME,
                                check_spec_dict, spec_name)
 
 NORM_EPS = 1e-3  # TD3+BC's state-normalization epsilon: s' = (s - mean) / (std + eps)
+CONSTANT_FEATURE_EPS = 1e-6  # a column with a smaller std in the data is constant there
+CONSTANT_FEATURE_STD = 1e6  # ... and normalized with this std (it then enters the networks as ~0)
 
 EvalFn = Callable[[Callable[[np.ndarray], np.ndarray]], Mapping[str, float]]
 
@@ -379,7 +381,13 @@ class ReplayBuffer:
                 raise DatasetError(f"normalization has {self.mean.shape[0]} features, the dataset {ds.obs_dim}")
         else:
             self.mean = ds.observations.mean(0).astype(np.float32)
-            self.std = (ds.observations.std(0) + eps).astype(np.float32)  # eps folded in: s_n = (s-mean)/std
+            std = ds.observations.std(0)
+            self.std = (std + eps).astype(np.float32)  # eps folded in: s_n = (s-mean)/std
+            # A feature that never varied in the data carries no information; with std = eps a value
+            # the data never had (e.g. month 7 after 28 June days) would enter the networks 1000x
+            # amplified (measured: a June-trained clone then wrote 16 degC / 1 K deadband in July).
+            # Such a column is switched off: s_n = (s - mean) / CONSTANT_FEATURE_STD ~ 0.
+            self.std[std < CONSTANT_FEATURE_EPS] = CONSTANT_FEATURE_STD
         self.g = generator
         self.n = len(ds)
         mean_t, std_t = torch.from_numpy(self.mean), torch.from_numpy(self.std)

@@ -196,9 +196,20 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
         s, a = buf.obs[calib], buf.act[calib]
         data_scores = scorer(s, a).double().numpy()
         pol_scores = scorer(s, policy(s).clamp(-1, 1)).double().numpy()
-    threshold = float(np.percentile(data_scores, OOD_PERCENTILE))
-    ood_info.update({"calibration": f"{OOD_PERCENTILE:g}th percentile of the score on {len(calib)} (s, a) pairs",
-                     "percentile": OOD_PERCENTILE,
+    # "data": the percentile of the logged (s, a) pairs' scores - an RL policy's action outside the
+    # data's support is flagged. "policy" (BC): the percentile of (s, pi(s)) on held-out familiar
+    # states - an imitation's actions are in support by construction, and with a near-deterministic
+    # controller the data pairs' scores are so tight that a faithful clone's small fit error alone
+    # flags ~19 % of familiar states (measured on 28 native June days): the check then no longer
+    # says "unfamiliar state" and the fallback takes over a fifth of the decisions.
+    calibration = getattr(agent, "ood_calibration", "data")
+    calib_scores = pol_scores if calibration == "policy" else data_scores
+    threshold = float(np.percentile(calib_scores, OOD_PERCENTILE))
+    ood_info.update({"calibration": f"{OOD_PERCENTILE:g}th percentile of the score on {len(calib)} "
+                                    + ("(s, pi(s)) pairs of held-out states" if calibration == "policy"
+                                       else "(s, a) pairs"),
+                     "calibrated_on": calibration, "percentile": OOD_PERCENTILE,
+                     "data_pairs_threshold": float(np.percentile(data_scores, OOD_PERCENTILE)),
                      "policy_ood_rate_on_calibration_states": float((pol_scores > threshold).mean())})
 
     # ---- learning curves
