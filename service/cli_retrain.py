@@ -30,7 +30,8 @@ def _learning_cli(json_out: Optional[Path], site_file: Optional[Path], run_name:
 def retrain(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here"),
     group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s), e.g. floor-1 (default: every floor)"),
-    algo: str = typer.Option("bcm", help="bcm | rubicon | bcq | td3bc | bc | wismaq"),
+    algo: str = typer.Option("bcm", help="bcm | rubicon (what the service ships); bcq | td3bc | bc | wismaq "
+                                         "(baselines)"),
     steps: int = typer.Option(20_000, min=1),
     seed: int = typer.Option(0),
     time_budget_s: float = typer.Option(3600.0, min=1.0),

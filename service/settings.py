@@ -30,6 +30,7 @@ class Settings(BaseSettings):
     retrain_enabled: bool = True
     retrain_hour: int = Field(default=2, ge=0, le=23)
     retrain_minute: int = Field(default=0, ge=0, le=59)
+    # BCM and RUBICON are what the service ships; the others are baselines (bench/control.py).
     retrain_algorithm: str = Field(default="bcm", pattern="^(bcm|rubicon|bcq|td3bc|bc|wismaq)$")
     retrain_steps: int = Field(default=20_000, ge=1)
     retrain_time_budget_s: float = Field(default=3600.0, gt=0)
