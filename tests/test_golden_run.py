@@ -37,6 +37,10 @@ def test_golden_run_has_what_it_claims(replayed):
         sources = {d["source"] for d in replayed[run]["decisions"]}
         assert {"override", "hold"} <= sources
         assert [o["degraded_reason"] for o in replayed[run]["observations"] if not o["valid"]] == ["jump:zone_air_temp_c"]
-        assert any(d["clamps"] for d in replayed[run]["decisions"])
         assert any(d["written"] for d in replayed[run]["decisions"])
     assert {"policy", "rbc"} <= {d["source"] for d in replayed["policy"]["decisions"]}
+    assert any(d["clamps"] for d in replayed["rbc"]["decisions"])
+    # The policy's actions live in the guard's safe box (policies.features): never clamped for
+    # being out of range; only the rate limits may act.
+    rate = {"temp_rate_limit", "airflow_rate_limit"}
+    assert all(set(d["clamps"]) <= rate for d in replayed["policy"]["decisions"] if d["source"] == "policy")
