@@ -447,9 +447,11 @@ class G36Controller:
         self._t_s = 0.0
 
     def decide(self, states_raw: np.ndarray, dt_s: float, fan_on: dict[str, bool] | None = None,
-               schedule_shift_h: float = 0.0) -> tuple[np.ndarray, list[AhuDecision]]:
+               schedule_shift_h: float = 0.0, *, supply_airflow_cfm: np.ndarray) -> tuple[np.ndarray, list[AhuDecision]]:
         """Raw states (N, STATE_DIM) in ``zone_ids`` order, ``dt_s`` since the last call ->
-        (actions (N, 3), AHU decisions). ``fan_on``: AHU id -> fan proven on (None: by mode).
+        (actions (N, 3), AHU decisions). ``supply_airflow_cfm``: each box's measured airflow (N,), read
+        from the flow sensor as a box controller would (it is no part of the policy's state).
+        ``fan_on``: AHU id -> fan proven on (None: by mode).
         ``schedule_shift_h``: hours the building's schedule runs ahead of the states' clock
         (1 in daylight-saving time when the states carry standard time, as EnergyPlus' do)."""
         cfg = self.config
@@ -459,9 +461,10 @@ class G36Controller:
         self._t_s += dt_s
         t_h = self._t_s / 3600.0
         col = {k: s[:, STATE_INDEX[k]] for k in ("zone_air_temp_c", "heating_setpoint_c", "cooling_setpoint_c",
-                                                  "supply_airflow_cfm", "supply_airflow_setpoint_cfm",
+                                                  "supply_airflow_setpoint_cfm",
                                                   "supply_airflow_max_cfm", "safe_airflow_floor_cfm",
                                                   "outdoor_air_temp_c", "hour", "weekday")}
+        col["supply_airflow_cfm"] = np.broadcast_to(np.asarray(supply_airflow_cfm, dtype=np.float64), (len(s),))
         hour, weekday = float(col["hour"][0]) + schedule_shift_h, int(col["weekday"][0])
         if hour >= 24.0:
             hour, weekday = hour - 24.0, (weekday + 1) % 7

@@ -16,6 +16,7 @@ from typing import Callable
 
 from adapters.base import AdapterError, AhuAdapter, BMSAdapter, SiteReading
 from policies.comfort import ComfortModel, IsoPmvComfort
+from policies.features import StateBuilder, ZoneStatics
 from policies.guard import SafetyGuard
 from policies.power import PowerModel
 from policies.rbc import RBCConfig
@@ -83,7 +84,12 @@ class ControlLoop:
             overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None))
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
+        self.states = StateBuilder(self._statics())  # policies.features: the state and its history
         self._ahu_outcomes: list[AhuOutcome] = []
+
+    def _statics(self) -> ZoneStatics:
+        return ZoneStatics.from_zones([self.zones[z] for z in self.zone_ids], self.site.guard.min_deadband_c,
+                                      self.site.guard.max_deadband_c)
 
     @staticmethod
     def _rbc_config(site: SiteConfig, airflow_mode: str) -> RBCConfig:
@@ -110,6 +116,7 @@ class ControlLoop:
             self.g36 = _reseated(self.g36, site)
             self.g36.guard.last_safe.update({k: v for k, v in last_sat.items() if k in self.g36.guard.bounds})
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
+        self.states.set_statics(self._statics())
 
     def tick(self) -> TickReport:
         watch = Stopwatch(time.perf_counter())
@@ -121,13 +128,12 @@ class ControlLoop:
     def _process(self, reading: SiteReading, watch: Stopwatch, started_at: datetime) -> TickReport:
         frame = self.validator.frame(reading)
         watch.lap("validate")
-        a = assess(frame, self.arrays, self.comfort, self.iso, self.power, self.site.site.summer_months,
+        a = assess(frame, self.arrays, self.states, self.comfort, self.iso, self.power, self.site.site.summer_months,
                    self.site.reward)
         watch.lap("comfort")
         if self.seq == 0:
             self.actuator.seed_from_readings(self.zone_ids, frame.valid, frame.col)  # rate limits start from the BMS's
-        transitions = self.transitions.complete(frame, a.states, a.rewards, a.dones, self.arrays.maxflow_cfm,
-                                                self.site_id)
+        transitions = self.transitions.complete(frame, a.states, a.rewards, a.dones, self.site_id)
         watch.lap("transitions")
         if self.g36 is not None:
             self._core.rule_actions, self._ahu_outcomes = self.g36.decide(a.states, reading)
@@ -139,8 +145,7 @@ class ControlLoop:
             batch = tick_batch(frame, a, outcomes, decision.versions, transitions, self.zone_ids, self.site_id,
                                self.seq, started_at)
             batch.shadow_decisions = shadow_rows(self.shadow_snapshot, frame.ts, a.states, frame.valid, outcomes,
-                                                 self.zones, self.zone_ids, self.arrays.maxflow_cfm, self.guard,
-                                                 self.site_id)
+                                                 self.zones, self.zone_ids, self.guard, self.site_id)
             self.persister.begin(batch)
         watch.lap("spool")
         w = self.actuator.write([o.command for o in outcomes if o.command is not None and o.source not in NOT_WRITTEN])
@@ -195,7 +200,7 @@ class ControlLoop:
         last = self.resume.last_tick() if self.resume is not None else None
         if last is None:
             return 0
-        restored = restore_pending(last, self.zone_ids, self.arrays, self.transitions, self.validator,
+        restored = restore_pending(last, self.resume, self.zone_ids, self.states, self.transitions, self.validator,
                                    self.guard.last_safe)
         self.seq = last.seq + 1
         return restored

@@ -46,7 +46,7 @@ def site_clock(h) -> datetime:
 
 def make_bundle(out_dir, temp_unit: float = 0.0):
     """A tiny valid policy bundle (constant action, OOD score 0 < threshold 1) - no training needed."""
-    from policies.features import STATE_DIM
+    from policies.features import INPUT_DIM
     from policies.rl.bundle import save_bundle
 
     class Const(nn.Module):
@@ -62,7 +62,7 @@ def make_bundle(out_dir, temp_unit: float = 0.0):
             return (a * 0.0).sum(dim=1)
 
     return save_bundle(out_dir, algorithm="bc", policy=Const(temp_unit), scorer=Zero(),
-                       mean=np.zeros(STATE_DIM), std=np.ones(STATE_DIM), ood_threshold=1.0,
+                       mean=np.zeros(INPUT_DIM), std=np.ones(INPUT_DIM), ood_threshold=1.0,
                        ood_info={"method": "test"}, hyperparameters={}, data={"sha256": "test"},
                        training={"steps": 0, "final_metrics": {"loss": 0.0}})
 

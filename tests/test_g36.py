@@ -205,14 +205,18 @@ def _states(temps, cool_sp, flow, hour, weekday=0, oat=25.0):
     s[:, STATE_INDEX["zone_air_temp_c"]] = temps
     s[:, STATE_INDEX["heating_setpoint_c"]] = 21.0
     s[:, STATE_INDEX["cooling_setpoint_c"]] = cool_sp
-    s[:, STATE_INDEX["supply_airflow_cfm"]] = flow
     s[:, STATE_INDEX["supply_airflow_setpoint_cfm"]] = 100.0
     s[:, STATE_INDEX["supply_airflow_max_cfm"]] = 1100.0
     s[:, STATE_INDEX["safe_airflow_floor_cfm"]] = 60.0
     s[:, STATE_INDEX["outdoor_air_temp_c"]] = oat
     s[:, STATE_INDEX["hour"]] = hour
     s[:, STATE_INDEX["weekday"]] = weekday
-    return s
+    return s, np.broadcast_to(np.asarray(flow, dtype=float), (n,))
+
+
+def _decide(ctl, states_flow, dt_s, **kw):
+    states, flow = states_flow
+    return ctl.decide(states, dt_s, supply_airflow_cfm=flow, **kw)
 
 
 def test_controller_occupied_tick_sequence():
@@ -220,17 +224,17 @@ def test_controller_occupied_tick_sequence():
     # Monday 10:00, OAT 10 degC (SAT = T_max). Zones a, b hot (3 requests each), c at full
     # cooling airflow (1 request): 7 requests - I = 5 beyond -> -0.6 per period.
     hot = _states([27.5, 27.5, 24.5, 22.0], 24.0, [1100.0, 1100.0, 1100.0, 100.0], 10.0, oat=10.0)
-    actions, decisions = ctl.decide(hot, 540.0)
+    actions, decisions = _decide(ctl, hot, 540.0)
     np.testing.assert_allclose(actions[:, 0], 22.5)
     np.testing.assert_allclose(actions[:, 1], 3.0)
     np.testing.assert_allclose(actions[:, 2], 60.0)  # the ventilation floor
     (d,) = decisions
     assert (d.ahu_id, d.mode, d.requests, d.t_max_c, d.sat_setpoint_c) == ("ahu1", Mode.OCCUPIED, 7, 18.0, 18.0)
-    _, (d,) = ctl.decide(hot, 540.0)  # 480 s past Td: 4 periods x -0.6
+    _, (d,) = _decide(ctl, hot, 540.0)  # 480 s past Td: 4 periods x -0.6
     assert d.t_max_c == pytest.approx(15.6)
     assert d.sat_setpoint_c == pytest.approx(15.6)
     # Outdoor air at OAT_max: SAT at Min_ClgSAT whatever T_max.
-    _, (d,) = ctl.decide(_states([24.0] * 4, 24.0, 100.0, 10.5, oat=22.0), 540.0)
+    _, (d,) = _decide(ctl, _states([24.0] * 4, 24.0, 100.0, 10.5, oat=22.0), 540.0)
     assert d.requests == 0
     assert d.t_max_c == pytest.approx(15.6 + 0.4)  # 4 periods of trim
     assert d.sat_setpoint_c == pytest.approx(12.8)
@@ -240,12 +244,12 @@ def test_controller_occupied_tick_sequence():
 
 def test_controller_unoccupied_and_warmup():
     ctl = G36Controller(["a"], {"ahu1": ["a"]})
-    actions, (d,) = ctl.decide(_states([19.0], 26.7, 100.0, 2.0, oat=-5.0), 540.0)  # Monday 02:00
+    actions, (d,) = _decide(ctl, _states([19.0], 26.7, 100.0, 2.0, oat=-5.0), 540.0)  # Monday 02:00
     assert d.mode == Mode.UNOCCUPIED
     assert actions[0, 0] == pytest.approx((15.6 + 26.7) / 2)
     assert actions[0, 1] == pytest.approx(26.7 - 15.6)
     assert d.sat_setpoint_c == pytest.approx(21.15)  # fan off: the avg setpoint (within 21-24)
-    actions, (d,) = ctl.decide(_states([19.0], 26.7, 100.0, 4.6, oat=-5.0), 540.0)  # 1.4 h before 06:00
+    actions, (d,) = _decide(ctl, _states([19.0], 26.7, 100.0, 4.6, oat=-5.0), 540.0)  # 1.4 h before 06:00
     assert d.mode == Mode.WARMUP
     assert actions[0, 0] - actions[0, 1] / 2 == pytest.approx(21.0)  # occupied heating setpoint
     assert d.sat_setpoint_c == 35.0
@@ -256,18 +260,18 @@ def test_controller_refuses_unknown_zones_and_shape():
         G36Controller(["a"], {"ahu1": ["a", "x"]})
     ctl = G36Controller(["a", "b"], {})
     with pytest.raises(ValueError, match="expected 2"):
-        ctl.decide(np.zeros((1, STATE_DIM)), 540.0)
+        ctl.decide(np.zeros((1, STATE_DIM)), 540.0, supply_airflow_cfm=np.zeros(1))
     assert math.isfinite(ctl.config.tr_start_c)
 
 
 def test_controller_schedule_shift_for_daylight_saving():
     # States stamped 05:30 standard time = 06:30 daylight time: occupied by the building's schedule.
     ctl = G36Controller(["a"], {"ahu1": ["a"]})
-    _, (d,) = ctl.decide(_states([22.0], 24.0, 100.0, 5.5), 540.0, schedule_shift_h=1.0)
+    _, (d,) = _decide(ctl, _states([22.0], 24.0, 100.0, 5.5), 540.0, schedule_shift_h=1.0)
     assert d.mode == Mode.OCCUPIED
     # Sunday 23:30 standard = Monday 00:30 daylight: unoccupied, 5.5 h to occupancy.
     ctl = G36Controller(["a"], {"ahu1": ["a"]})
-    _, (d,) = ctl.decide(_states([22.0], 24.0, 100.0, 23.5, weekday=6), 540.0, schedule_shift_h=1.0)
+    _, (d,) = _decide(ctl, _states([22.0], 24.0, 100.0, 23.5, weekday=6), 540.0, schedule_shift_h=1.0)
     assert d.mode == Mode.UNOCCUPIED
 
 
@@ -276,11 +280,11 @@ def test_sat_follows_the_mode_g36_would_run_the_fan_in():
     # (the model's night cycle starts it only 1 K later): the SAT is Min_ClgSAT already, while
     # trim & respond stays reset at SP0 until the fan runs.
     ctl = G36Controller(["a", "b"], {"ahu1": ["a", "b"]})
-    _, (d,) = ctl.decide(_states([27.0, 25.0], 26.7, 100.0, 1.0, oat=22.0), 540.0, fan_on={"ahu1": False})
+    _, (d,) = _decide(ctl, _states([27.0, 25.0], 26.7, 100.0, 1.0, oat=22.0), 540.0, fan_on={"ahu1": False})
     assert d.mode == Mode.SETUP and d.sat_setpoint_c == 12.8 and d.t_max_c == 18.0
     # Unoccupied, fan off: the deadband value; a night-cycle run in unoccupied mode: the occupied law.
     ctl = G36Controller(["a"], {"ahu1": ["a"]})
-    _, (d,) = ctl.decide(_states([22.0], 26.7, 100.0, 1.0, oat=10.0), 540.0, fan_on={"ahu1": False})
+    _, (d,) = _decide(ctl, _states([22.0], 26.7, 100.0, 1.0, oat=10.0), 540.0, fan_on={"ahu1": False})
     assert d.mode == Mode.UNOCCUPIED and d.sat_setpoint_c == pytest.approx(21.15)
-    _, (d,) = ctl.decide(_states([22.0], 26.7, 100.0, 1.2, oat=10.0), 540.0, fan_on={"ahu1": True})
+    _, (d,) = _decide(ctl, _states([22.0], 26.7, 100.0, 1.2, oat=10.0), 540.0, fan_on={"ahu1": True})
     assert d.sat_setpoint_c == 18.0

@@ -5,8 +5,10 @@ Layout (every file's SHA-256 is in the manifest)::
     manifest.json   algorithm, version, hyper-parameters, feature/action spec, normalization,
                     data SHA-256, training metrics, OOD method + threshold, created time, torch
                     version, onnx status, {file: sha256}
-    actor.pt        TorchScript: RAW states (N, STATE_DIM) -> actions in [-1, 1] (N, 3);
-                    the saved state normalization is applied inside
+    actor.pt        TorchScript: RAW policy inputs (N, INPUT_DIM) -> actions in [-1, 1] (N, 3);
+                    the saved state normalization is applied inside. :meth:`PolicyBundle.act`
+                    takes full states (N, STATE_DIM) and selects the inputs
+                    (policies.features.policy_inputs)
     ood.pt          TorchScript: (RAW states, actions) -> OOD score (N,); higher = less familiar
     actor.onnx      the same actor as ONNX (named inputs/outputs with units, setpoints in physical units;
                     policies.rl.onnx_export), checked against actor.pt on parity_states.npy
@@ -32,7 +34,7 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from policies.features import ACTION_DIM, STATE_DIM, FeatureSpec
+from policies.features import ACTION_DIM, INPUT_DIM, SPEC_NAME, STATE_DIM, FeatureSpec, policy_inputs, spec_name
 
 FORMAT = "regula-policy-bundle/1"
 MANIFEST = "manifest.json"
@@ -126,7 +128,7 @@ def script_modules(policy: nn.Module, scorer: nn.Module, mean: np.ndarray, std: 
 def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, scorer: nn.Module,
                 mean: np.ndarray, std: np.ndarray, ood_threshold: float, ood_info: dict,
                 hyperparameters: dict, data: dict, training: dict, extra_files: tuple[str, ...] = (),
-                state_dim: int = STATE_DIM, action_dim: int = ACTION_DIM,
+                state_dim: int = INPUT_DIM, action_dim: int = ACTION_DIM,
                 spec: dict | None = None, parity_states: np.ndarray | None = None) -> Path:
     """Write a bundle. ``policy`` maps normalized states -> [-1, 1]; ``scorer`` (normalized s, a) -> (N,).
 
@@ -140,24 +142,23 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     actor_ts.save(str(out / ACTOR_FILE))
     ood_ts.save(str(out / OOD_FILE))
     onnx_status: dict[str, Any]
-    if state_dim == STATE_DIM and action_dim == ACTION_DIM:
+    full_states = parity_states is not None and np.ndim(parity_states) == 2 and np.shape(parity_states)[1] == STATE_DIM
+    if state_dim == INPUT_DIM and action_dim == ACTION_DIM and full_states:
         from policies.rl import onnx_export  # here, not at the top: load_bundle never needs onnx
 
-        if parity_states is not None:
-            states, source = onnx_export.sample_states(parity_states), "recorded (training data sample)"
-        else:
-            rng = np.random.default_rng(0)
-            draws = rng.standard_normal((onnx_export.PARITY_STATES, state_dim))
-            states = np.asarray(mean) + np.asarray(std) * draws
-            states, source = states.astype(np.float32), "synthetic N(mean, std), seed 0"
+        states, source = onnx_export.sample_states(parity_states), "recorded (training data sample)"
         np.save(out / PARITY_FILE, states, allow_pickle=False)
         with torch.inference_mode():
-            actions = actor_ts(torch.from_numpy(states)).numpy()
+            actions = actor_ts(torch.from_numpy(np.ascontiguousarray(policy_inputs(states)))).numpy()
         report = onnx_export.export_actor(actor_ts, states, actions, out / ONNX_FILE,
                                           info={"algorithm": algorithm, "actor_sha256": _sha256(out / ACTOR_FILE)})
         onnx_status = {"exported": True, "file": ONNX_FILE, "states": source,
                        **{k: v for k, v in report.items() if k not in ("file", "format")}}
         extra_files = (PARITY_FILE, *extra_files)
+    elif state_dim == INPUT_DIM and action_dim == ACTION_DIM:
+        onnx_status = {"exported": False, "reason": "no recorded full states to check the export on (the safe "
+                                                    "box comes from their context): `regula model export "
+                                                    "--states DATASET` exports it later"}
     else:
         onnx_status = {"exported": False, "reason": f"({state_dim}, {action_dim}) states/actions are not "
                                                     "Regula's feature spec: no named ONNX export"}
@@ -206,12 +207,15 @@ class PolicyBundle:
         self._ood = ood
 
     def act(self, states_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """RAW states (N, STATE_DIM) -> (actions in [-1, 1] (N, 3) float64, OOD score (N,) float64)."""
+        """RAW full states (N, STATE_DIM) or policy inputs (N, INPUT_DIM) -> (actions in [-1, 1]
+        (N, 3) float64, OOD score (N,) float64)."""
         s = np.asarray(states_raw, dtype=np.float32)
         if s.ndim == 1:
             s = s[None, :]
+        if s.ndim == 2 and s.shape[1] == STATE_DIM:
+            s = policy_inputs(s)
         if s.ndim != 2 or s.shape[1] != self.state_dim:
-            raise ValueError(f"states must be (N, {self.state_dim}), got {tuple(np.shape(states_raw))}")
+            raise ValueError(f"states must be (N, {STATE_DIM}) or (N, {self.state_dim}), got {tuple(np.shape(states_raw))}")
         with torch.inference_mode():
             x = torch.from_numpy(np.ascontiguousarray(s))
             a = self._actor(x)
@@ -267,11 +271,12 @@ def load_bundle(path: str | Path) -> PolicyBundle:
                               f"expected {digest[:12]}..., got {actual[:12]}...")
     current = FeatureSpec().to_dict()
     if _canon(manifest["spec"]) != _canon(current):
-        raise BundleError("bundle feature/action spec differs from this build's policies.features.FeatureSpec "
-                          "(retrain or use a matching Regula version)")
-    if int(manifest["state_dim"]) != STATE_DIM or int(manifest["action_dim"]) != ACTION_DIM:
+        raise BundleError(f"bundle {p} was built with feature spec {spec_name(manifest['spec'])!r}; this build uses "
+                          f"{SPEC_NAME!r} (policies.features.FeatureSpec): retrain it on data of this spec, "
+                          "or use a matching Regula version")
+    if int(manifest["state_dim"]) != INPUT_DIM or int(manifest["action_dim"]) != ACTION_DIM:
         raise BundleError(f"bundle dims ({manifest['state_dim']}, {manifest['action_dim']}) != "
-                          f"({STATE_DIM}, {ACTION_DIM})")
+                          f"({INPUT_DIM}, {ACTION_DIM})")
     thr = manifest["ood"].get("threshold") if isinstance(manifest["ood"], dict) else None
     if not isinstance(thr, (int, float)) or not math.isfinite(float(thr)):
         raise BundleError("manifest ood.threshold is missing or not finite")
@@ -286,7 +291,7 @@ def load_bundle(path: str | Path) -> PolicyBundle:
     ood.eval()
     bundle = PolicyBundle(p, manifest, actor, ood)
     try:  # smoke test: shapes and finiteness on one state
-        a, sc = bundle.act(np.zeros((1, STATE_DIM)))
+        a, sc = bundle.act(np.zeros((1, INPUT_DIM)))
     except Exception as e:  # noqa: BLE001
         raise BundleError(f"bundle modules fail on a test state: {type(e).__name__}: {e}") from e
     if a.shape != (1, ACTION_DIM) or sc.shape != (1,):

@@ -1,15 +1,17 @@
 """Standard export of a policy's actor: ONNX (any runtime) or TorchScript, checked against the bundle.
 
-The exported model is the bundle's RAW-state actor (its input normalization inside) followed by the fixed
-action de-normalization of :mod:`policies.features`, so a consumer gets setpoints in physical units:
+The exported model is the bundle's actor on the policy inputs it selects from the full state (its input
+normalization inside), followed by the de-normalization of :mod:`policies.features` into each zone's safe
+box (read from the state's context columns), so a consumer gets setpoints in physical units:
 
 * ONNX inputs: one 1-D float32 tensor ``[n]`` per state feature, named as in the feature spec
-  (``zone_air_temp_c``, ..., ``supply_airflow_max_cfm``), its unit in the input's doc string.
+  (``zone_air_temp_c``, ..., ``deadband_max_c``), its unit in the input's doc string; the context columns
+  (setpoints in force, the zone's bounds) only place the output in the safe box, they never reach the network.
 * ONNX outputs: ``actions_unit`` ``[n, 3]`` (the policy's actions in [-1, 1], what the daemon's guard
   receives), and ``action_zone_temp_setpoint_c`` / ``action_deadband_c`` / ``action_supply_airflow_setpoint_cfm``
   ``[n]`` in degC / degC / cfm (``action_`` because ``supply_airflow_setpoint_cfm`` is also a state feature).
   The model's metadata holds the spec, the units, the bundle's algorithm, version and ``actor.pt`` SHA-256.
-* TorchScript: ``forward(states_raw [n, 18]) -> {output name: tensor}`` with the same names; the same
+* TorchScript: ``forward(states_raw [n, STATE_DIM]) -> {output name: tensor}`` with the same names; the same
   metadata as the extra file ``regula_export.json``.
 
 Every export is run again from the written file (onnxruntime / ``torch.jit.load``) on a few thousand recorded
@@ -34,18 +36,18 @@ import torch.nn as nn
 
 from policies.features import (
     ACTION_FEATURES,
-    AIRFLOW_FRACTION_RANGE,
-    DEADBAND_RANGE_C,
+    INPUT_INDEX,
+    INPUT_NAMES,
     STATE_DIM,
     STATE_FEATURES,
     STATE_INDEX,
-    TEMP_SETPOINT_RANGE_C,
+    action_box,
     denormalize_actions,
 )
 
 PARITY_TOL = 1e-5  # max |exported - bundle| on the actions in [-1, 1]
-# Physical outputs: the action tolerance carried through the de-normalization (d phys = d a * half the range:
-# 7.5 degC, 5.5 degC, half the zone's maximum airflow), plus float32 rounding of the value itself.
+# Physical outputs: the action tolerance carried through the de-normalization into each zone's safe box
+# (d phys = d a * half the box's width), plus float32 rounding of the value itself.
 PARITY_ROUNDING = 1e-6
 PARITY_STATES = 4096  # recorded states kept in a bundle and checked on export
 OPSET = 17
@@ -61,26 +63,31 @@ class ExportError(RuntimeError):
 
 
 class ExportedActor(nn.Module):
-    """RAW states (n, 18) -> (actions in [-1, 1] (n, 3), setpoint degC, deadband degC, airflow cfm (n,)).
+    """RAW full states (n, STATE_DIM) -> (actions in [-1, 1] (n, 3), setpoint degC, deadband degC, airflow cfm (n,)).
 
-    The de-normalization is :func:`policies.features.denormalize_actions`, written in torch.
+    The actor sees the policy inputs only; the de-normalization into the safe box is
+    :func:`policies.features.denormalize_actions`, written in torch.
     """
 
     def __init__(self, actor: nn.Module):
         super().__init__()
         self.actor = actor
-        self.t_lo, self.t_hi = float(TEMP_SETPOINT_RANGE_C[0]), float(TEMP_SETPOINT_RANGE_C[1])
-        self.d_lo, self.d_hi = float(DEADBAND_RANGE_C[0]), float(DEADBAND_RANGE_C[1])
-        self.f_lo, self.f_hi = float(AIRFLOW_FRACTION_RANGE[0]), float(AIRFLOW_FRACTION_RANGE[1])
-        self.max_cfm_index = int(STATE_INDEX["supply_airflow_max_cfm"])
+        self.register_buffer("inputs", torch.as_tensor(INPUT_INDEX, dtype=torch.long), persistent=False)
+        self.i_sp_min, self.i_sp_max = int(STATE_INDEX["setpoint_min_c"]), int(STATE_INDEX["setpoint_max_c"])
+        self.i_db_min, self.i_db_max = int(STATE_INDEX["deadband_min_c"]), int(STATE_INDEX["deadband_max_c"])
+        self.i_flow_min = int(STATE_INDEX["safe_airflow_floor_cfm"])
+        self.i_flow_max = int(STATE_INDEX["supply_airflow_max_cfm"])
 
     def forward(self, states_raw: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         x = states_raw.to(torch.float32)
-        a = self.actor(x).clamp(-1.0, 1.0)
+        a = self.actor(x.index_select(1, self.inputs)).clamp(-1.0, 1.0)
         u = (a + 1.0) * 0.5
-        temp_c = self.t_lo + u[:, 0] * (self.t_hi - self.t_lo)
-        deadband_c = self.d_lo + u[:, 1] * (self.d_hi - self.d_lo)
-        airflow_cfm = (self.f_lo + u[:, 2] * (self.f_hi - self.f_lo)) * x[:, self.max_cfm_index]
+        db_lo, db_hi = x[:, self.i_db_min], x[:, self.i_db_max]
+        deadband_c = db_lo + u[:, 1] * (db_hi - db_lo)
+        t_lo, t_hi = x[:, self.i_sp_min] + deadband_c / 2.0, x[:, self.i_sp_max] - deadband_c / 2.0
+        temp_c = t_lo + u[:, 0] * (t_hi - t_lo)
+        f_lo, f_hi = x[:, self.i_flow_min], x[:, self.i_flow_max]
+        airflow_cfm = f_lo + u[:, 2] * (f_hi - f_lo)
         return a, temp_c, deadband_c, airflow_cfm
 
 
@@ -101,7 +108,8 @@ def metadata(info: dict[str, Any]) -> dict[str, str]:
     """What an exported model says about itself (string values: ONNX metadata_props)."""
     return {
         "regula.format": "regula-actor-export/1",
-        "regula.inputs": json.dumps([{"name": n, "unit": u} for n, u in STATE_FEATURES]),
+        "regula.inputs": json.dumps([{"name": n, "unit": u, "role": "policy input" if n in INPUT_NAMES else "context"}
+                                     for n, u in STATE_FEATURES]),
         "regula.outputs": json.dumps([{"name": ACTIONS_OUTPUT, "unit": "1 (policy action in [-1, 1])",
                                        "columns": [n for n, _ in ACTION_FEATURES]}]
                                      + [{"name": n, "unit": u} for n, u in ACTION_OUTPUTS]),
@@ -165,22 +173,24 @@ def _with_metadata(model_bytes: bytes, info: dict[str, Any]) -> bytes:
 
 def reference_outputs(actions_unit: np.ndarray, states_raw: np.ndarray) -> dict[str, np.ndarray]:
     """The outputs an export must reproduce, from the bundle's actions and the daemon's de-normalization."""
-    phys = denormalize_actions(actions_unit, states_raw[:, STATE_INDEX["supply_airflow_max_cfm"]])
+    phys = denormalize_actions(actions_unit, states_raw)
     return {ACTIONS_OUTPUT: np.asarray(actions_unit, np.float64),
             **{name: phys[:, i] for i, (name, _) in enumerate(ACTION_OUTPUTS)}}
 
 
 def tolerances(states_raw: np.ndarray, reference: dict[str, np.ndarray]) -> dict[str, np.ndarray | float]:
-    """Allowed |exported - bundle| per output: PARITY_TOL on the actions, carried through to physical units."""
-    max_cfm = np.asarray(states_raw[:, STATE_INDEX["supply_airflow_max_cfm"]], np.float64)
-    half = {"action_zone_temp_setpoint_c": 0.5 * (TEMP_SETPOINT_RANGE_C[1] - TEMP_SETPOINT_RANGE_C[0]),
-            "action_deadband_c": 0.5 * (DEADBAND_RANGE_C[1] - DEADBAND_RANGE_C[0]),
-            "action_supply_airflow_setpoint_cfm": 0.5 * (AIRFLOW_FRACTION_RANGE[1] - AIRFLOW_FRACTION_RANGE[0])
-            * np.abs(max_cfm)}
-    out: dict[str, np.ndarray | float] = {ACTIONS_OUTPUT: PARITY_TOL}
-    for name, h in half.items():
-        out[name] = PARITY_TOL * h + PARITY_ROUNDING * np.maximum(1.0, np.abs(reference[name]))
-    return out
+    """Allowed |exported - bundle| per output: PARITY_TOL on the actions, carried through to physical units
+    (the setpoint's box moves with the deadband by half its change)."""
+    b = action_box(states_raw)
+    half_db = 0.5 * np.abs(b["db_max"] - b["db_min"])
+    rounding = {n: PARITY_ROUNDING * np.maximum(1.0, np.abs(reference[n])) for n, _ in ACTION_OUTPUTS}
+    tol_db = PARITY_TOL * half_db + rounding["action_deadband_c"]
+    half_sp = 0.5 * np.abs(b["sp_max"] - b["sp_min"] - reference["action_deadband_c"])
+    return {ACTIONS_OUTPUT: PARITY_TOL,
+            "action_deadband_c": tol_db,
+            "action_zone_temp_setpoint_c": PARITY_TOL * half_sp + 0.5 * tol_db + rounding["action_zone_temp_setpoint_c"],
+            "action_supply_airflow_setpoint_cfm": PARITY_TOL * 0.5 * np.abs(b["flow_max"] - b["flow_min"])
+            + rounding["action_supply_airflow_setpoint_cfm"]}
 
 
 def parity(candidate: dict[str, np.ndarray], reference: dict[str, np.ndarray],
@@ -233,7 +243,8 @@ def _checked(cand: dict[str, np.ndarray], actions_unit: np.ndarray, states: np.n
 
 def export_actor(actor: nn.Module, states_raw: np.ndarray, actions_unit: np.ndarray, out: str | Path, *,
                  fmt: str = "onnx", info: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Write ``actor`` (RAW states -> actions in [-1, 1], e.g. a bundle's ``actor.pt``) as ``fmt`` to ``out``.
+    """Write ``actor`` (RAW policy inputs -> actions in [-1, 1], e.g. a bundle's ``actor.pt``) as ``fmt`` to
+    ``out``; the export takes full RAW states (``states_raw``, (N, STATE_DIM)).
 
     ``actions_unit`` are the bundle's own actions on ``states_raw``; the written file is loaded again and must
     reproduce them (and their physical values) or :class:`ExportError` is raised and nothing is left at ``out``.

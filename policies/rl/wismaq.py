@@ -570,4 +570,4 @@ def train_wismaq(dataset, steps: int | None, seed: int, out_dir: str | Path, hpa
                 "wall_s": round(time.perf_counter() - t0, 2), "torch_threads": torch.get_num_threads()}
     data_info = {"sha256": ds.sha256, "source": ds.source, "n_transitions": len(ds), "has_spec": ds.spec is not None}
     return save_wismaq_bundle(out_dir, agent, buf.mean, buf.std, scorer=scorer, ood_threshold=thr, ood_info=ood_info,
-                              data=data_info, training=training, queue=queue, parity_states=ds.observations)
+                              data=data_info, training=training, queue=queue, parity_states=ds.full_observations)

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.comfort import ComfortModel, comfort_inputs
-from policies.features import build_states
+from policies.features import StateBuilder
 from policies.power import PowerModel
 from policies.reward import RewardConfig, episode_done, reward
 from service.control.readings import ReadingFrame
@@ -41,8 +41,8 @@ class Assessment:
     dones: np.ndarray
 
 
-def assess(frame: ReadingFrame, arrays: ZoneArrays, comfort: ComfortModel, iso: ComfortModel, power: PowerModel,
-           summer_months, reward_cfg: RewardConfig) -> Assessment:
+def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfort: ComfortModel, iso: ComfortModel,
+           power: PowerModel, summer_months, reward_cfg: RewardConfig) -> Assessment:
     n = len(frame.valid)
     col, v = frame.col, frame.valid
     month = frame.ts.month
@@ -55,8 +55,7 @@ def assess(frame: ReadingFrame, arrays: ZoneArrays, comfort: ComfortModel, iso: 
         iso_pmv[v] = comfort_index[v] if comfort.name == iso.name else iso.predict(**inputs)
     power_w = power.zone_power_w(col["supply_airflow_cfm"], col["zone_air_temp_c"], col["supply_air_temp_c"],
                                  frame.reheat_w)
-    states = build_states(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts,
-                          arrays.floor_cfm, arrays.maxflow_cfm)
+    states = builder.build(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts)
     # reward eq. 2.1/A.1 on the outcome of the previous step
     occupied = np.nan_to_num(col["occupancy_people"]) > 0
     rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg)

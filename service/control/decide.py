@@ -110,7 +110,7 @@ class Decider:
             to_release.extend(self.zone_ids[i] for i in ended)
         self.actuator.relinquish(to_release)
         if self.controller in (Controller.AUTO, Controller.POLICY) and live:
-            self._policies(w, live, modes, policy_for, states, maxflow_cfm)
+            self._policies(w, live, modes, policy_for, states)
         for reason in w.fallback:
             if reason:
                 self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
@@ -150,7 +150,7 @@ class Decider:
         return live, native_idx, to_release
 
     def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
-                  states: np.ndarray, maxflow_cfm: np.ndarray) -> None:
+                  states: np.ndarray) -> None:
         """Each group's policy where it is sure; the reason where it is not (RBC then)."""
         groups: dict[str, list[int]] = {}
         for i in live:
@@ -163,7 +163,7 @@ class Decider:
                 continue
             try:
                 a_unit, score = policy.act(states[idx])
-                a_raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow_cfm[idx])
+                a_raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), states[idx])
             except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
                 log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
                 for i in idx:

@@ -99,7 +99,9 @@ class G36Rule:
                     self.guard.seed_last_safe(a.id, r.sat_setpoint_c)  # rate limit from what is in force
                 if r.fan_power_w is not None:
                     fan_on[a.id] = r.fan_power_w > 1.0
-        actions, decisions = self.controller.decide(states, self.tick.total_seconds(), fan_on, self._schedule_shift_h(ts))
+        flow = np.array([_flow(reading.zones.get(z)) for z in self.zone_ids])
+        actions, decisions = self.controller.decide(states, self.tick.total_seconds(), fan_on, self._schedule_shift_h(ts),
+                                                    supply_airflow_cfm=flow)
         outcomes: list[AhuOutcome] = []
         for d in decisions:
             reason = reasons[d.ahu_id]
@@ -128,3 +130,9 @@ class G36Rule:
         for o in outcomes:
             if o.written and o.command is not None:
                 self.guard.last_safe[o.ahu_id] = o.command.sat_setpoint_c
+
+
+def _flow(r) -> float:
+    """A zone's measured supply airflow (NaN when unread: its zone is degraded this tick anyway)."""
+    v = getattr(r, "supply_airflow_cfm", None) if r is not None else None
+    return float(v) if v is not None else float("nan")

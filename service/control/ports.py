@@ -73,6 +73,11 @@ class StoredTick:
 class ResumeSource(Protocol):
     def last_tick(self) -> StoredTick | None: ...
 
+    def observations_since(self, since: datetime, until: datetime) -> dict[datetime, dict[str, StoredObservation]]:
+        """Stored observations with since <= tick time <= until, by tick in time order (the state
+        builder's history: trends and occupied hours, policies.features.REBUILD_HOURS)."""
+        ...
+
     def decisions_by_tick(self) -> dict[datetime, dict[str, StoredDecision]]:
         """Every stored decision of the run, by tick (the replay of a simulated run)."""
         ...

@@ -3,13 +3,14 @@ tick after the restart completes its transition (when it comes within one tick p
 
 from __future__ import annotations
 
+from datetime import timedelta
+
 import numpy as np
 
 from adapters.base import ZoneCommand
-from policies.features import READING_FIELDS, build_states
-from service.control.assess import ZoneArrays
+from policies.features import READING_FIELDS, REBUILD_HOURS, StateBuilder
 from service.control.names import BMS_OWN
-from service.control.ports import StoredTick
+from service.control.ports import ResumeSource, StoredObservation, StoredTick
 from service.control.readings import ReadingValidator
 from service.control.report import Pending
 from service.control.transitions import Transitions
@@ -19,17 +20,27 @@ def _nan(v) -> float:
     return np.nan if v is None else v
 
 
-def restore_pending(last: StoredTick, zone_ids: list[str], arrays: ZoneArrays, transitions: Transitions,
-                    validator: ReadingValidator, last_safe: dict) -> int:
-    """Fill ``transitions.pending``, the last safe values and the jump check's last temperatures
-    from ``last``; the number of zones restored."""
-    obs, decs = last.observations, last.decisions
+def _tick_inputs(ts, obs: dict[str, StoredObservation], zone_ids: list[str]):
+    """One stored tick as the state builder's inputs ``(ts, col, outdoor_t, outdoor_rh, comfort)``."""
     col = {f: np.array([_nan(obs[z].values[f]) if z in obs else np.nan for z in zone_ids]) for f in READING_FIELDS}
     comfort = np.array([_nan(obs[z].comfort_index) if z in obs else np.nan for z in zone_ids])
     any_obs = next(iter(obs.values()), None)
     out_t = _nan(any_obs.outdoor_air_temp_c) if any_obs else np.nan
     out_rh = _nan(any_obs.outdoor_rh_pct) if any_obs else np.nan
-    states = build_states(col, out_t, out_rh, comfort, last.tick_time, arrays.floor_cfm, arrays.maxflow_cfm)
+    return ts, col, out_t, out_rh, comfort
+
+
+def restore_pending(last: StoredTick, resume: ResumeSource, zone_ids: list[str], builder: StateBuilder,
+                    transitions: Transitions, validator: ReadingValidator, last_safe: dict) -> int:
+    """Rebuild the state builder's history from the stored observations of the last
+    REBUILD_HOURS, then fill ``transitions.pending``, the last safe values and the jump check's last
+    temperatures from ``last``; the number of zones restored."""
+    history = resume.observations_since(last.tick_time - timedelta(hours=REBUILD_HOURS), last.tick_time)
+    history.setdefault(last.tick_time, last.observations)
+    states = builder.rebuild(_tick_inputs(t, history[t], zone_ids) for t in sorted(history))
+    obs, decs = last.observations, last.decisions
+    if states is None:
+        return 0
     restored = 0
     for i, zid in enumerate(zone_ids):
         o, d = obs.get(zid), decs.get(zid)

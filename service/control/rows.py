@@ -82,8 +82,7 @@ def mark_written(batch: TickBatch, written: set[str], failed: dict[str, str]) ->
 
 
 def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, states: np.ndarray, valid: np.ndarray,
-                outcomes: list[ZoneOutcome], zones, zone_ids: list[str], maxflow_cfm: np.ndarray,
-                guard: SafetyGuard, site_id) -> list[dict]:
+                outcomes: list[ZoneOutcome], zones, zone_ids: list[str], guard: SafetyGuard, site_id) -> list[dict]:
     """What each shadow candidate would decide for the valid zones of its group: through the
     guard's bounds (no state change), logged only - this never reaches the adapter."""
     if snapshot is None:
@@ -98,7 +97,7 @@ def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, state
         except Exception:  # noqa: BLE001 - a broken shadow never disturbs control
             log.exception("shadow model %s failed", model_id)
             continue
-        raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), maxflow_cfm[idx])
+        raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), states[idx])
         ids = [zone_ids[i] for i in idx]
         safe, clamps = guard.check_many(ids, raw, rate_limit=False, commit=False)
         for k, i in enumerate(idx):

@@ -23,7 +23,7 @@ class Transitions:
         self.pending: dict[str, Pending] = {}
 
     def complete(self, frame: ReadingFrame, states: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-                 maxflow_cfm: np.ndarray, site_id: int | None) -> list[dict]:
+                 site_id: int | None) -> list[dict]:
         """The transitions this reading completes (rows of the ``transitions`` table)."""
         ts, col, valid = frame.ts, frame.col, frame.valid
         finite_state = np.isfinite(states).all(axis=1)
@@ -43,8 +43,9 @@ class Transitions:
             return []
         idx = np.array([i for i, _, _ in steps])
         a_raw_all = np.array([a for _, _, a in steps])
-        a_unit_all = normalize_actions(a_raw_all, maxflow_cfm[idx]).tolist()
-        prev_states = np.array([p.state for _, p, _ in steps]).tolist()
+        prev = np.array([p.state for _, p, _ in steps])
+        a_unit_all = normalize_actions(a_raw_all, prev).tolist()  # in the safe box of the state decided in
+        prev_states = prev.tolist()
         next_states = states[idx].tolist()
         r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
         return [dict(site_id=site_id, zone_id=self.zone_ids[i], tick_time=p.tick_time, next_tick_time=ts,

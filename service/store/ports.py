@@ -33,6 +33,11 @@ def stored_decision(d) -> StoredDecision:
                           d.policy_version, d.fallback_reason, tuple(d.clamps or ()))
 
 
+def _stored_observation(o) -> StoredObservation:
+    return StoredObservation(bool(o.valid), o.zone_air_temp_c, o.comfort_index, o.outdoor_air_temp_c,
+                             o.outdoor_rh_pct, {f: getattr(o, f) for f in READING_FIELDS})
+
+
 class StoreResume:
     def __init__(self, store: Store, site_id: int):
         self.store, self.site_id = store, site_id
@@ -41,11 +46,15 @@ class StoreResume:
         last = self.store.last_tick(self.site_id)
         if last is None:
             return None
-        obs = {o.zone_id: StoredObservation(bool(o.valid), o.zone_air_temp_c, o.comfort_index, o.outdoor_air_temp_c,
-                                            o.outdoor_rh_pct, {f: getattr(o, f) for f in READING_FIELDS})
-               for o in self.store.observations_at(self.site_id, last.tick_time)}
+        obs = {o.zone_id: _stored_observation(o) for o in self.store.observations_at(self.site_id, last.tick_time)}
         decs = {d.zone_id: stored_decision(d) for d in self.store.decisions_at(self.site_id, last.tick_time)}
         return StoredTick(last.tick_time, last.seq, obs, decs)
+
+    def observations_since(self, since: datetime, until: datetime) -> dict[datetime, dict[str, StoredObservation]]:
+        by_tick: dict[datetime, dict[str, StoredObservation]] = {}
+        for o in self.store.observations_between(self.site_id, since, until):  # in time order
+            by_tick.setdefault(o.tick_time, {})[o.zone_id] = _stored_observation(o)
+        return by_tick
 
     def decisions_by_tick(self) -> dict[datetime, dict[str, StoredDecision]]:
         """Every stored decision of the site, by tick (the replay of a simulated run)."""
