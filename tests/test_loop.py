@@ -134,10 +134,10 @@ def test_restart_rebuilds_the_state_history_exactly(example_site, sqlite_store):
     fresh = ControlLoop(site, make_adapter(site), sqlite_store, site_id=sid, comfort=IsoPmvComfort(), controller="rbc")
     try:
         assert fresh.restore_pending() == 15
-        for zid, p in loop.pending.items():
-            np.testing.assert_array_equal(fresh.pending[zid].state, p.state)
+        for zid, p in loop.transitions.pending.items():
+            np.testing.assert_array_equal(fresh.transitions.pending[zid].state, p.state)
         from policies.features import STATE_INDEX
-        states = np.array([p.state for p in loop.pending.values()])
+        states = np.array([p.state for p in loop.transitions.pending.values()])
         assert (states[:, STATE_INDEX["occupied_hours"]] > 0).any()
         assert (states[:, STATE_INDEX["zone_air_temp_trend_c_per_h"]] != 0).all()
     finally:

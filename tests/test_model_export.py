@@ -29,19 +29,25 @@ def _states(n: int, seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     obs = (rng.normal(size=(n, STATE_DIM)) * 3 + 20).astype(np.float32)
     obs[:, STATE_INDEX["supply_airflow_max_cfm"]] = rng.uniform(150, 2500, n)
+    # the zone's safe box (context): site-file bounds, the guard's deadband bounds, the ventilation floor
+    obs[:, STATE_INDEX["setpoint_min_c"]] = rng.uniform(14.0, 17.0, n)
+    obs[:, STATE_INDEX["setpoint_max_c"]] = rng.uniform(27.0, 30.0, n)
+    obs[:, STATE_INDEX["deadband_min_c"]] = 1.0
+    obs[:, STATE_INDEX["deadband_max_c"]] = rng.uniform(8.0, 12.0, n)
+    obs[:, STATE_INDEX["safe_airflow_floor_cfm"]] = obs[:, STATE_INDEX["supply_airflow_max_cfm"]] * rng.uniform(0.1, 0.4, n)
     return obs
 
 
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    """A BCM bundle written by ``regula train`` from a Regula export (with its feature spec)."""
+    """A RUBICON bundle (deterministic actor) written by ``regula train`` from a Regula export (with its feature spec)."""
     base = tmp_path_factory.mktemp("export")
     obs = _states(N, 0)
     act = np.random.default_rng(1).uniform(-1, 1, (N, 3)).astype(np.float32)
     np.savez(base / "export.npz", observations=obs, actions=act, rewards=-(act ** 2).sum(1), next_observations=obs,
              terminals=np.zeros(N, bool), spec=np.array(json.dumps(FeatureSpec().to_dict())))
-    r = CliRunner().invoke(app, ["train", "--algo", "bcm", "--data", str(base / "export.npz"), "--steps", "40",
-                                 "--seed", "0", "--out", str(base / "bcm"), "--hp", "hidden=(32,32)",
+    r = CliRunner().invoke(app, ["train", "--algo", "rubicon", "--data", str(base / "export.npz"), "--steps", "40",
+                                 "--seed", "0", "--out", str(base / "rubicon"), "--hp", "hidden=(32,32)",
                                  "--ood-vae-steps", "20", "--quiet"])
     assert r.exit_code == 0, r.output
     return base
@@ -57,30 +63,30 @@ def _copy(src, dst):
 
 
 def test_train_bundle_includes_checked_onnx(trained):
-    b = load_bundle(trained / "bcm")
+    b = load_bundle(trained / "rubicon")
     m = b.manifest
     assert m["onnx"]["exported"] is True and m["onnx"]["ok"] is True
     assert {ONNX_FILE, PARITY_FILE} <= set(m["files"]) and len(m["files"][ONNX_FILE]) == 64
     assert m["onnx"]["n_states"] == N and m["onnx"]["states"].startswith("recorded")
     assert m["onnx"]["max_abs_diff_actions_unit"] <= PARITY_TOL
     # the recorded states are the training data's
-    kept = np.load(trained / "bcm" / PARITY_FILE)
+    kept = np.load(trained / "rubicon" / PARITY_FILE)
     assert kept.shape == (N, STATE_DIM) and np.array_equal(kept, _states(N, 0))
 
 
 @pytest.mark.parametrize("fmt", ["onnx", "torchscript"])
 def test_export_matches_bundle_forward_pass(trained, tmp_path, fmt):
     out = tmp_path / f"actor.{fmt}"
-    r = _export("--format", fmt, str(trained / "bcm"), "--out", str(out))
+    r = _export("--format", fmt, str(trained / "rubicon"), "--out", str(out))
     assert r.exit_code == 0, r.output
     report = json.loads(r.stdout)
     assert report["ok"] is True and report["n_states"] == N and report["max_abs_diff_actions_unit"] <= PARITY_TOL
 
     # independently of the exporter's own check: fresh states, run the written file, compare with the bundle
-    b = load_bundle(trained / "bcm")
+    b = load_bundle(trained / "rubicon")
     s = _states(2000, 7)
     ref, _ = b.act(s)
-    ref_phys = denormalize_actions(ref, s[:, STATE_INDEX["supply_airflow_max_cfm"]])
+    ref_phys = denormalize_actions(ref, s)
     if fmt == "onnx":
         model = onnx.load(str(out))
         assert [i.name for i in model.graph.input] == [n for n, _ in STATE_FEATURES]
@@ -89,8 +95,8 @@ def test_export_matches_bundle_forward_pass(trained, tmp_path, fmt):
         assert units["action_zone_temp_setpoint_c"] == "unit: degC"
         assert units["action_supply_airflow_setpoint_cfm"] == "unit: cfm"
         meta = {p.key: p.value for p in model.metadata_props}
-        assert meta["regula.bundle_version"] == b.version and meta["regula.algorithm"] == "bcm"
-        assert json.loads(meta["regula.inputs"])[0] == {"name": "zone_air_temp_c", "unit": "degC"}
+        assert meta["regula.bundle_version"] == b.version and meta["regula.algorithm"] == "rubicon"
+        assert json.loads(meta["regula.inputs"])[0] == {"name": "zone_air_temp_c", "unit": "degC", "role": "policy input"}
         sess = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
         got = dict(zip([o.name for o in sess.get_outputs()],
                        sess.run(None, {n: s[:, i] for i, (n, _) in enumerate(STATE_FEATURES)})))
@@ -110,7 +116,7 @@ def test_export_matches_bundle_forward_pass(trained, tmp_path, fmt):
 
 def test_tampered_bundle_is_refused_and_nothing_written(trained, tmp_path):
     for victim in ("actor.pt", ONNX_FILE, PARITY_FILE):
-        p = _copy(trained / "bcm", tmp_path / f"t-{victim}")
+        p = _copy(trained / "rubicon", tmp_path / f"t-{victim}")
         raw = bytearray((p / victim).read_bytes())
         raw[len(raw) // 2] ^= 0xFF
         (p / victim).write_bytes(bytes(raw))
@@ -121,13 +127,13 @@ def test_tampered_bundle_is_refused_and_nothing_written(trained, tmp_path):
 
 
 def test_foreign_bundle_is_refused(trained, tmp_path):
-    p = _copy(trained / "bcm", tmp_path / "foreign")
+    p = _copy(trained / "rubicon", tmp_path / "foreign")
     man = json.loads((p / "manifest.json").read_text())
     man["format"] = "someone-elses-bundle/3"
     (p / "manifest.json").write_text(json.dumps(man))
     r = _export(str(p), "--out", str(tmp_path / "x.onnx"))
     assert r.exit_code == 2 and "bundle format" in r.output and not (tmp_path / "x.onnx").exists()
-    q = _copy(trained / "bcm", tmp_path / "spec")
+    q = _copy(trained / "rubicon", tmp_path / "spec")
     man = json.loads((q / "manifest.json").read_text())
     man["spec"]["state_features"][0]["unit"] = "degF"
     (q / "manifest.json").write_text(json.dumps(man))
@@ -136,7 +142,7 @@ def test_foreign_bundle_is_refused(trained, tmp_path):
 
 
 def test_bundle_without_recorded_states_needs_a_dataset(trained, tmp_path):
-    p = _copy(trained / "bcm", tmp_path / "old")  # as bundles before the standard export were
+    p = _copy(trained / "rubicon", tmp_path / "old")  # as bundles before the standard export were
     man = json.loads((p / "manifest.json").read_text())
     for name in (PARITY_FILE, ONNX_FILE):
         del man["files"][name]
@@ -150,7 +156,7 @@ def test_bundle_without_recorded_states_needs_a_dataset(trained, tmp_path):
 
 
 def test_disagreeing_export_is_refused(trained, tmp_path):
-    b = load_bundle(trained / "bcm")
+    b = load_bundle(trained / "rubicon")
     s = _states(500, 3)
     a, _ = b.act(s)
     a[17, 1] += 3 * PARITY_TOL  # what a wrong export would give on one state

@@ -150,10 +150,15 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
         np.save(out / PARITY_FILE, states, allow_pickle=False)
         with torch.inference_mode():
             actions = actor_ts(torch.from_numpy(np.ascontiguousarray(policy_inputs(states)))).numpy()
-        report = onnx_export.export_actor(actor_ts, states, actions, out / ONNX_FILE,
-                                          info={"algorithm": algorithm, "actor_sha256": _sha256(out / ACTOR_FILE)})
-        onnx_status = {"exported": True, "file": ONNX_FILE, "states": source,
-                       **{k: v for k, v in report.items() if k not in ("file", "format")}}
+        try:
+            report = onnx_export.export_actor(actor_ts, states, actions, out / ONNX_FILE,
+                                              info={"algorithm": algorithm, "actor_sha256": _sha256(out / ACTOR_FILE)})
+            onnx_status = {"exported": True, "file": ONNX_FILE, "states": source,
+                           **{k: v for k, v in report.items() if k not in ("file", "format")}}
+        except onnx_export.ExportError as e:
+            # A policy that picks the best of sampled candidates (BCQ, BCM) can pick another on a near-tie
+            # of its critic in another runtime: the bundle stands, without an ONNX file that disagrees.
+            onnx_status = {"exported": False, "states": source, "reason": str(e)}
         extra_files = (PARITY_FILE, *extra_files)
     elif state_dim == INPUT_DIM and action_dim == ACTION_DIM:
         onnx_status = {"exported": False, "reason": "no recorded full states to check the export on (the safe "

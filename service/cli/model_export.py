@@ -38,7 +38,7 @@ def export(
             ds = load_dataset(states)
             if not ds.is_regula:
                 raise DatasetError(f"{states} does not hold Regula's state features")
-            states_raw, source = ds.observations, f"observations of {states}"
+            states_raw, source = ds.full_observations, f"observations of {states}"  # full states: the box is context
         report = export_bundle(bundle, fmt.value, out, states_raw=states_raw, states_source=source)
     except (BundleError, ExportError, DatasetError) as e:
         fail(f"refused: {e}")
