@@ -14,15 +14,15 @@ import time
 from datetime import datetime, timedelta
 from typing import Callable
 
-from adapters.base import AdapterError, AhuAdapter, BMSAdapter, SiteReading
+from adapters.base import BMSAdapter, SiteReading
 from policies.comfort import ComfortModel, IsoPmvComfort
-from policies.features import StateBuilder, ZoneStatics
+from policies.features import StateBuilder
 from policies.guard import SafetyGuard
 from policies.power import PowerModel
 from policies.rbc import RBCConfig
 from service.control.actuator import Actuator
-from service.control.assess import ZoneArrays, assess
-from service.control.decide import Decider
+from service.control.assess import ZoneArrays, assess, zone_statics
+from service.control.decide import Decider, rbc_config_for
 from service.control.names import NOT_WRITTEN, Controller
 from service.control.ports import Clock, OverrideSource, Policy, ResumeSource, SystemClock
 from service.control.readings import ReadingValidator
@@ -30,7 +30,7 @@ from service.control.report import Stopwatch, TickReport, build_report, observe_
 from service.control.resume import restore_pending
 from service.control.rows import mark_written, shadow_rows, tick_batch
 from service.control.transitions import Transitions
-from service.control.g36 import AhuOutcome, G36Rule
+from service.control.g36 import AhuOutcome, fallback_rule
 from service.learning.exploration import Exploration
 from service.metrics import Metrics
 from service.site import SiteConfig
@@ -54,12 +54,7 @@ class ControlLoop:
         if controller not in {c.value for c in Controller}:
             raise ValueError(f"unknown controller {controller!r}")
         self.controller = Controller(controller)
-        # The rule that decides where no policy does: the controller itself, or the site's
-        # fallback for a daemon / policy run. Its decisions carry the source "rbc".
-        rules = (Controller.RBC, Controller.RBC_MIN_AIRFLOW, Controller.G36)
-        self.rule = self.controller if self.controller in rules else Controller(site.site.fallback_controller)
-        # Guideline 36 (zones and AHU supply air); None for algorithm 4 and for ``native``.
-        self.g36 = G36Rule(site) if self.rule == Controller.G36 and self.controller != Controller.NATIVE else None
+        self.rule, self.g36 = fallback_rule(self.controller, site)  # the rule where no policy decides; G36's AHUs
         self.site, self.adapter, self.site_id = site, adapter, site_id
         self.comfort, self.iso = comfort or IsoPmvComfort(), iso_comfort or IsoPmvComfort()
         self.power, self.metrics, self.clock = power_model or PowerModel(), metrics or Metrics(), clock or SystemClock()
@@ -67,8 +62,7 @@ class ControlLoop:
         self.persister = persister or (DirectPersister(store, self.metrics) if store is not None else None)
         self.zones = {z.id: z for z in site.zones}
         self.zone_ids = list(self.zones)
-        self.tick_period = timedelta(minutes=site.site.tick_minutes)
-        self.seq = 0
+        self.tick_period, self.seq = timedelta(minutes=site.site.tick_minutes), 0
         on_store = store is not None and site_id is not None  # the store behind the protocols by default
         self.resume = resume or (StoreResume(store, site_id) if on_store else None)
         self.actuator = Actuator(adapter, SafetyGuard(self.zones, site.guard, site.site.deadband_c), self.metrics, lock)
@@ -79,22 +73,13 @@ class ControlLoop:
             policy_source = Exploration(exploration_noise, exploration_seed).around(policy_source)
         self._core = Decider(
             self.zones, self.zone_ids, self.controller, self.actuator, self.metrics,
-            rbc_config or self._rbc_config(site, "safe_floor" if self.rule == Controller.RBC_MIN_AIRFLOW else "hold"),
+            rbc_config or rbc_config_for(site, "safe_floor" if self.rule == Controller.RBC_MIN_AIRFLOW else "hold"),
             policy_source=policy_source, modes=modes or (lambda: {}), comfort=self.comfort,
             overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None))
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
-        self.states = StateBuilder(self._statics())  # policies.features: the state and its history
+        self.states = StateBuilder(zone_statics(site))  # policies.features: the state and its history
         self._ahu_outcomes: list[AhuOutcome] = []
-
-    def _statics(self) -> ZoneStatics:
-        return ZoneStatics.from_zones([self.zones[z] for z in self.zone_ids], self.site.guard.min_deadband_c,
-                                      self.site.guard.max_deadband_c)
-
-    @staticmethod
-    def _rbc_config(site: SiteConfig, airflow_mode: str) -> RBCConfig:
-        return RBCConfig(min_deadband_c=site.site.deadband_c, airflow_mode=airflow_mode,
-                         summer_months=site.site.summer_months)
 
     @property
     def guard(self) -> SafetyGuard:
@@ -110,13 +95,11 @@ class ControlLoop:
         guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
         guard.last_safe = self.guard.last_safe
         self.actuator.guard = guard
-        self._core.rbc_config = self._rbc_config(site, self._core.rbc_config.airflow_mode)
+        self._core.rbc_config = rbc_config_for(site, self._core.rbc_config.airflow_mode)
         if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
-            last_sat = self.g36.guard.last_safe
-            self.g36 = _reseated(self.g36, site)
-            self.g36.guard.last_safe.update({k: v for k, v in last_sat.items() if k in self.g36.guard.bounds})
+            self.g36 = self.g36.reseated(site)
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
-        self.states.set_statics(self._statics())
+        self.states.set_statics(zone_statics(site))
 
     def tick(self) -> TickReport:
         watch = Stopwatch(time.perf_counter())
@@ -155,7 +138,7 @@ class ControlLoop:
             mark_written(batch, w.written, w.failed)
             self.persister.confirm(frame.ts, sorted(w.written), w.failed)
         if self.g36 is not None and decision.persist:  # not on a replayed (resumed) tick
-            self._write_ahus()
+            self.g36.write(self.actuator, self._ahu_outcomes)
         watch.lap("write")
         self.transitions.remember(frame.ts, outcomes, frame.valid, a.states, decision.versions)
         if batch is not None:  # drained into the store in order (one transaction per tick)
@@ -168,33 +151,6 @@ class ControlLoop:
         observe_tick(self.metrics, report, frame.col, self.arrays.floor_cfm)
         return report
 
-    def _write_ahus(self) -> None:
-        """Write the guarded SAT setpoints of the valid AHUs (post-checked once more here)."""
-        cmds = [o.command for o in self._ahu_outcomes if o.valid and o.command is not None]
-        if not cmds:
-            return
-        unsafe = [c.ahu_id for c in cmds if not self.g36.guard.is_safe(c.ahu_id, c.sat_setpoint_c)]
-        failed: dict[str, str] = {}
-        if unsafe:  # cannot happen unless the guard is broken
-            log.critical("SAT guard post-check failed for %s; no SAT written", unsafe)
-            failed = {c.ahu_id: "guard_post_check" for c in cmds}
-        elif not isinstance(self.adapter, AhuAdapter):
-            failed = {c.ahu_id: "adapter_has_no_ahu_points" for c in cmds}
-        else:
-            try:
-                with self.metrics.bms_latency.labels("write").time():
-                    result = self.adapter.write_ahus(cmds)
-                failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
-            except AdapterError as exc:
-                failed = {c.ahu_id: f"write_error:{exc}" for c in cmds}
-            if failed:
-                self.metrics.bms_errors.labels("write").inc(len(failed))
-        for o in self._ahu_outcomes:
-            if o.valid and o.command is not None:
-                o.written = o.ahu_id not in failed
-                o.write_error = failed.get(o.ahu_id)
-        self.g36.confirm(self._ahu_outcomes)
-
     def restore_pending(self) -> int:
         """After a restart on a live BMS: the pending step of the last stored tick."""
         last = self.resume.last_tick() if self.resume is not None else None
@@ -205,11 +161,3 @@ class ControlLoop:
         self.seq = last.seq + 1
         return restored
 
-
-def _reseated(rule: G36Rule, site: SiteConfig) -> G36Rule:
-    """The same G36 controller state under a reloaded site file (same zones)."""
-    new = G36Rule(site, rule.config)
-    if [a.id for a in site.ahus] == rule.controller.ahu_ids and all(
-            list(a.zones) == [rule.zone_ids[i] for i in rule.controller.groups[a.id]] for a in site.ahus):
-        new.controller = rule.controller
-    return new

@@ -17,7 +17,8 @@ from typing import Sequence
 
 import numpy as np
 
-from adapters.base import AdapterError, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand
+from adapters.base import AdapterError, AhuAdapter, AhuCommand, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand
+from policies.ahu_guard import SatGuard
 from policies.guard import SafetyGuard, SetpointsLike
 from service.metrics import Metrics
 from service.control.write_log import OutrankLog
@@ -92,6 +93,28 @@ class Actuator:
                 if c.zone_id in out.written:
                     self.guard.last_safe[c.zone_id] = c
             return out
+
+    def write_ahus(self, commands: Sequence[AhuCommand], sat_guard: SatGuard) -> dict[str, str]:
+        """Post-check and write guarded SAT setpoints; the failed ones with their reason (none: all written)."""
+        with self.lock:
+            commands = list(commands)
+            if not commands:
+                return {}
+            unsafe = [c.ahu_id for c in commands if not sat_guard.is_safe(c.ahu_id, c.sat_setpoint_c)]
+            if unsafe:  # cannot happen unless the guard is broken
+                log.critical("SAT guard post-check failed for %s; no SAT written", unsafe)
+                return {c.ahu_id: "guard_post_check" for c in commands}
+            if not isinstance(self.adapter, AhuAdapter):
+                return {c.ahu_id: "adapter_has_no_ahu_points" for c in commands}
+            try:
+                with self.metrics.bms_latency.labels("write").time():
+                    result = self.adapter.write_ahus(commands)
+                failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+            except AdapterError as exc:
+                failed = {c.ahu_id: f"write_error:{exc}" for c in commands}
+            if failed:
+                self.metrics.bms_errors.labels("write").inc(len(failed))
+            return failed
 
     def relinquish(self, zone_ids: list[str], *, failing: bool = False) -> None:
         """Hand zones back to the BMS's own control (once); a failure is counted and logged."""

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from policies.comfort import ComfortModel, comfort_inputs
-from policies.features import StateBuilder
+from policies.features import StateBuilder, ZoneStatics
 from policies.power import PowerModel
 from policies.reward import RewardConfig, episode_done, reward
 from service.control.readings import ReadingFrame
@@ -29,6 +29,11 @@ class ZoneArrays:
                    np.array([zones[z].supply_airflow_max_cfm for z in zone_ids]),
                    np.array([zones[z].area_m2 for z in zone_ids]),
                    np.array([zones[z].height_m for z in zone_ids]))
+
+
+def zone_statics(site) -> ZoneStatics:
+    """The per-zone constants of the state (bounds, floor, box maximum; the guard's deadband bounds)."""
+    return ZoneStatics.from_zones(list(site.zones), site.guard.min_deadband_c, site.guard.max_deadband_c)
 
 
 @dataclass

@@ -205,3 +205,9 @@ class Decider:
                                         clamps[k], proposed=tuple(w.proposed[i]), ood_score=float(w.ood[i]))
         for c, k in counts.items():
             self.metrics.guard_clamps.labels(c).inc(k)
+
+
+def rbc_config_for(site, airflow_mode: str) -> RBCConfig:
+    """Algorithm 4's settings from the site file (deadband, summer months) and the airflow mode."""
+    return RBCConfig(min_deadband_c=site.site.deadband_c, airflow_mode=airflow_mode,
+                     summer_months=site.site.summer_months)

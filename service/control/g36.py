@@ -23,6 +23,7 @@ import numpy as np
 from adapters.base import AhuCommand, AhuReading, SiteReading
 from policies.ahu_guard import SatBounds, SatGuard
 from policies.g36 import G36Config, G36Controller, Mode
+from service.control.names import Controller
 from service.site import SiteConfig
 
 # Physically possible AHU readings; outside them the sensor is broken, not the air.
@@ -125,6 +126,25 @@ class G36Rule:
         dst = ZoneInfo(self.site.site.timezone).dst(ts)
         return dst.total_seconds() / 3600.0 if dst else 0.0
 
+    def write(self, actuator, outcomes: list[AhuOutcome]) -> None:
+        """The valid AHUs' guarded SAT setpoints through the actuator (service.control.actuator); the
+        written ones become the rate limit's base."""
+        failed = actuator.write_ahus([o.command for o in outcomes if o.valid and o.command is not None], self.guard)
+        for o in outcomes:
+            if o.valid and o.command is not None:
+                o.written, o.write_error = o.ahu_id not in failed, failed.get(o.ahu_id)
+        self.confirm(outcomes)
+
+    def reseated(self, site: SiteConfig) -> "G36Rule":
+        """The same controller state and last safe SATs under a reloaded site file (same zones): new
+        SAT bounds and rate limit."""
+        new = G36Rule(site, self.config)
+        if [a.id for a in site.ahus] == self.controller.ahu_ids and all(
+                list(a.zones) == [self.zone_ids[i] for i in self.controller.groups[a.id]] for a in site.ahus):
+            new.controller = self.controller
+        new.guard.last_safe.update({k: v for k, v in self.guard.last_safe.items() if k in new.guard.bounds})
+        return new
+
     def confirm(self, outcomes: list[AhuOutcome]) -> None:
         """Only what was written moves the guard's rate limit on."""
         for o in outcomes:
@@ -136,3 +156,12 @@ def _flow(r) -> float:
     """A zone's measured supply airflow (NaN when unread: its zone is degraded this tick anyway)."""
     v = getattr(r, "supply_airflow_cfm", None) if r is not None else None
     return float(v) if v is not None else float("nan")
+
+
+def fallback_rule(controller, site: SiteConfig) -> tuple:
+    """(the rule that decides where no policy does, its G36 state or None): the controller itself when it is
+    a rule, else the site's fallback (a daemon or policy run). Its decisions carry the source "rbc"; G36 also
+    drives the AHUs' supply air (never under ``native``)."""
+    rules = (Controller.RBC, Controller.RBC_MIN_AIRFLOW, Controller.G36)
+    rule = controller if controller in rules else Controller(site.site.fallback_controller)
+    return rule, (G36Rule(site) if rule == Controller.G36 and controller != Controller.NATIVE else None)
