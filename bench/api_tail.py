@@ -49,7 +49,7 @@ def main() -> None:
     from service import api as api_pkg  # noqa: F401 - mounted by create_app
     from service.api import ops
     from service.api.app import create_app
-    from service.auth import create_token
+    from service.api.auth import create_token
     from service.daemon import Daemon, freeze_startup_heap
     from service.settings import Settings
     from service.site import load_site

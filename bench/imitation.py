@@ -6,10 +6,10 @@ algorithm 4 with the VAV minimum at the safe floor):
 
 1. its history over the period, logged through the service's own path (closed loop -> replay
    store -> export, as ``regula dataset generate``) with operator behaviour variability
-   (service.behaviour, ``--noise``);
+   (service.sim.behaviour, ``--noise``);
 2. the controller itself, closed loop on the same period without behaviour noise: the reference;
 3. ``bc`` trained on that history (policies.rl.train, ``--steps``) for each of ``--seeds``, and
-   run closed loop on the same period (``policy:BUNDLE``, service.simulate).
+   run closed loop on the same period (``policy:BUNDLE``, service.sim.simulate).
 
 The invariant holds for a controller when the clones' mean HVAC energy is within
 ``ENERGY_TOL`` (5 %) of the reference and their mean tdis within max(10 %, 1 K.h/zone). The result
@@ -92,8 +92,8 @@ def run(args) -> dict:
 
     from policies.rl import train as train_mod
     from policies.rl.bundle import load_bundle
-    from service.behaviour import BehaviourNoise
-    from service.simulate import Controller, run_simulation, ticks_per_day
+    from service.sim.behaviour import BehaviourNoise
+    from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.site import load_site
 
     torch.set_num_threads(args.threads)

@@ -212,7 +212,7 @@ def _scanned_relations(plan: dict) -> set[str]:
 
 def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partitions(pg_url, example_site, tmp_path):
     from service.api import ops
-    from service.export import export_dataset
+    from service.learning.export import export_dataset
 
     store = Store(pg_url)
     store.upgrade()

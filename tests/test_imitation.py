@@ -24,9 +24,9 @@ STEPS = 3000  # two days of history (bench/imitation.py: 20k steps on a week)
 
 
 def _history(site, controller, tmp_path, comfort):
-    from service.behaviour import BehaviourNoise
-    from service.export import export_dataset
-    from service.simulate import Controller, run_simulation
+    from service.sim.behaviour import BehaviourNoise
+    from service.learning.export import export_dataset
+    from service.sim.simulate import Controller, run_simulation
     from service.store.db import Store
 
     store = Store(f"sqlite:///{tmp_path / f'{controller}.db'}")
@@ -54,7 +54,7 @@ def test_bc_of_a_controllers_history_reproduces_it_closed_loop(controller, examp
 
     from policies.comfort import IsoPmvComfort
     from policies.rl.train import train
-    from service.simulate import Controller, run_simulation
+    from service.sim.simulate import Controller, run_simulation
 
     torch.set_num_threads(1)
     site = short_site(example_site, days=DAYS)
