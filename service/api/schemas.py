@@ -159,7 +159,7 @@ class DecisionOut(_Out):
     id: int
     zone_id: str
     tick_time: Time
-    source: str = Field(description="policy / rbc / override / hold / native / relinquish")
+    source: str = Field(description="policy / rbc / override / hold / native / relinquish / explore")
     policy_version: str | None = None
     proposed_temp_setpoint_c: float | None = None
     proposed_deadband_c: float | None = None

@@ -15,6 +15,7 @@ class Source(StrEnum):
     HOLD = "hold"  # nothing written: degraded reading or mode "hold"
     NATIVE = "native"  # the BMS's own control (controller "native": observe only)
     RELINQUISH = "relinquish"  # handed back to the BMS (mode "relinquish")
+    EXPLORE = "explore"  # the rule with bounded commissioning excitation (service.sim.explore)
 
 
 # Sources whose decision writes nothing to the BMS.

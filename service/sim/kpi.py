@@ -93,7 +93,7 @@ class KpiAccumulator:
 
     def result(self) -> dict:
         occ = max(self.occupied_zone_ticks, 1)
-        decided = sum(self.sources[s] for s in (Source.POLICY, Source.RBC, Source.OVERRIDE))
+        decided = sum(self.sources[s] for s in (Source.POLICY, Source.RBC, Source.OVERRIDE, Source.EXPLORE))
         policy_fallbacks = sum(self.fallbacks.values())
         return {
             "energy_kwh": round(self.electricity_kwh + self.gas_kwh, 3),

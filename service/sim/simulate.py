@@ -34,6 +34,13 @@ class Controller:
     bundle_path: Path | None = None
 
     @classmethod
+    @classmethod
+    def explore(cls) -> "Controller":
+        """The site's rule deciding every zone in mode auto, as the daemon without a policy (for
+        :class:`service.sim.explore.Excitation`, passed as ``behaviour``)."""
+        return cls(ControllerKind.AUTO)
+
+    @classmethod
     def parse(cls, spec: str) -> "Controller":
         if spec in (ControllerKind.NATIVE, ControllerKind.RBC, ControllerKind.RBC_MIN_AIRFLOW,
                     ControllerKind.G36):
