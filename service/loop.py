@@ -95,7 +95,8 @@ class ControlLoop:
         guard = SafetyGuard(self.zones, site.guard, site.site.deadband_c)
         guard.last_safe = self.guard.last_safe
         self.actuator.guard = guard
-        self._core.rbc_config = rbc_config_for(site, self._core.rbc_config.airflow_mode)
+        # The deciding part in use (a simulation wrapper holds its own copy of the core's attributes).
+        self._core.rbc_config = self.decider.rbc_config = rbc_config_for(site, self._core.rbc_config.airflow_mode)
         if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
             self.g36 = self.g36.reseated(site)
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
@@ -119,7 +120,7 @@ class ControlLoop:
         transitions = self.transitions.complete(frame, a.states, a.rewards, a.dones, self.site_id)
         watch.lap("transitions")
         if self.g36 is not None:
-            self._core.rule_actions, self._ahu_outcomes = self.g36.decide(a.states, reading)
+            self.decider.rule_actions, self._ahu_outcomes = self.g36.decide(a.states, reading)  # a wrapper's too
         decision = self.decider.decide(frame.ts, a.states, frame.valid, frame.reasons, self.arrays.maxflow_cfm)
         outcomes = decision.outcomes
         watch.lap("decide_guard")

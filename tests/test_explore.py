@@ -34,7 +34,7 @@ class _Overrides:
 
 
 def _run(site, *, seed=0, hold_ticks=3, ticks=TICKS, modes=None, overrides=None):
-    """Ticks of the rule with exploration: per tick, (outcomes, the rule's own actions by zone)."""
+    """Ticks of the rule with exploration: per tick, (outcomes, the rule's own actions of the excited zones, G36's actions of every zone or None)."""
     adapter = make_adapter(site)
     try:
         loop = ControlLoop(site, adapter, None, comfort=IsoPmvComfort(), controller="auto",
@@ -44,7 +44,8 @@ def _run(site, *, seed=0, hold_ticks=3, ticks=TICKS, modes=None, overrides=None)
         for _ in range(ticks):
             report = loop.tick()
             base = {loop.zone_ids[i]: a.copy() for i, a in loop.decider.rule_base.items()}
-            out.append((report.outcomes, base))
+            rule = None if loop.decider.rule_actions is None else loop.decider.rule_actions.copy()
+            out.append((report.outcomes, base, rule))
         return out, loop
     finally:
         adapter.close()
@@ -64,7 +65,7 @@ def test_excitation_stays_inside_the_box_and_the_guard(july, explored):
     ticks, loop = explored
     zones, cfg = loop.zones, loop.guard.config
     offsets = []
-    for outcomes, base in ticks:
+    for outcomes, base, _ in ticks:
         for o in outcomes:
             assert o.source == Source.EXPLORE
             z, b, p, c = loop.zones[o.zone_id], base[o.zone_id], np.array(o.proposed), o.command
@@ -93,7 +94,7 @@ def test_excitation_stays_inside_the_box_and_the_guard(july, explored):
 def test_the_rule_decides_alone_where_an_operator_stops_exploration(july, example_site):
     ticks, _ = _run(july, ticks=3, modes={"floor-1": "rbc", "floor-2": "hold"})
     floor = {z.id: z.group for z in example_site.zones}
-    for outcomes, base in ticks:
+    for outcomes, base, _ in ticks:
         for o in outcomes:
             if floor[o.zone_id] == "floor-1":
                 assert o.source == Source.RBC and o.zone_id not in base  # the rule's own action, unexcited
@@ -106,7 +107,7 @@ def test_the_rule_decides_alone_where_an_operator_stops_exploration(july, exampl
 def test_an_override_wins_over_exploration(july):
     zid = july.zones[0].id
     ticks, _ = _run(july, ticks=3, overrides=_Overrides({zid: _Override(zone_temp_setpoint_c=23.0)}))
-    for outcomes, base in ticks:
+    for outcomes, base, _ in ticks:
         o = next(o for o in outcomes if o.zone_id == zid)
         assert o.source == Source.OVERRIDE
         # The override's setpoint; the other columns are the rule's own, without excitation.
@@ -120,7 +121,7 @@ def test_same_seed_same_decisions(july, explored):
     other, _ = _run(july, seed=8, ticks=2)
 
     def proposals(ticks):
-        return [[o.proposed for o in outcomes] for outcomes, _ in ticks]
+        return [[o.proposed for o in outcomes] for outcomes, _, _ in ticks]
 
     assert proposals(again) == proposals(explored[0])
     assert proposals(other) != proposals(explored[0])[:2]
@@ -149,3 +150,14 @@ def test_cli_explore_prints_each_sources_share_and_logs_explore(tmp_path, monkey
     res = runner.invoke(app, ["export", "--out", str(tmp_path / "d.npz"), "--run-name", "commissioning"])
     assert res.exit_code == 0, res.output
     assert set(np.load(tmp_path / "d.npz")["sources"]) == {"explore"}
+
+
+def test_explores_around_the_g36_rule_where_it_is_the_sites(july):
+    site = july.model_copy(update={"site": july.site.model_copy(update={"fallback_controller": "g36"})})
+    ticks, loop = _run(site, ticks=3)
+    assert loop.g36 is not None  # G36 decides the zones' base actions and the AHUs' supply air
+    for outcomes, base, rule in ticks:
+        assert {o.source for o in outcomes} == {Source.EXPLORE}
+        for i, o in enumerate(outcomes):
+            assert base[o.zone_id] == pytest.approx(rule[i])  # excited around G36's own action
+            assert abs(o.proposed[0] - base[o.zone_id][0]) <= SETPOINT_SPAN_C + 1e-9
