@@ -6,10 +6,14 @@ A candidate passes only if every check holds:
 * ``fqe``: fitted-Q evaluation on the held-out week estimates its value above the incumbent's
   (the promoted bundle, or the RBC where none is) by ``fqe_margin``; both spreads reported;
 * ``simulation`` (simulated buildings only): a closed-loop replay of the held-out period scores it
-  no worse than the incumbent and the RBC on metered energy and on thermal discomfort;
-* ``safety``: on held-out states the guard would change no more than ``max_clamp_share`` of its
-  actions, and its actions stay within ``max_action_divergence`` of the data's (mean absolute
-  difference in the policies' [-1, 1] space).
+  no worse than the incumbent and the RBC on metered energy and on thermal discomfort, and only
+  on a replay it controlled: the share of zone-ticks its policy decided (not the RBC fallback)
+  must reach ``min_decision_share``, or KPIs equal to the RBC's would pass a policy that never acted;
+* ``safety``: on held-out states the guard would pull no more than ``max_clamp_share`` of its
+  actions back from an unsafe value (non-finite, outside the setpoint or deadband bounds, below the
+  safe airflow floor, above the box maximum); rate-limit clamps are not unsafe and are reported
+  apart (``rate_limit_share``, for information). Its actions stay within ``max_action_divergence``
+  of the data's (mean absolute difference in the policies' [-1, 1] space).
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
 from policies.rbc import RBCConfig, rbc_actions_normalized
 from policies.rl.fqe import FQEConfig, fqe_value
+from service.control.names import Source
 from service.site import SiteConfig
 
 PolicyFn = Callable[[np.ndarray], np.ndarray]
@@ -34,8 +39,16 @@ class GateConfig:
     fqe: FQEConfig = field(default_factory=FQEConfig)
     energy_tolerance_pct: float = 0.0  # candidate energy <= reference * (1 + tol)
     tdis_tolerance_kh_per_zone: float = 0.25  # candidate discomfort <= reference + tol
+    # Most share of held-out actions the guard may pull back from an unsafe value (rate-limit
+    # clamps excluded); actions in the regula-state/2 safe box make this 0 for a sound policy.
     max_clamp_share: float = 0.2
     max_action_divergence: float = 0.5
+    # Least share of the replay's zone-ticks the candidate's policy must decide itself (the rest
+    # fell back to the RBC); below it the simulation check fails: the replay did not judge it.
+    min_decision_share: float = 0.5
+
+# A pull smaller than this (degC, cfm) is float rounding at the safe box's edge, not an unsafe value.
+_PULL_TOL = 1e-6
 
 
 def policy_fn(policy) -> PolicyFn:
@@ -63,12 +76,46 @@ def safety_check(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, site: S
     raw = denormalize_actions(a_unit, states)
     guard = SafetyGuard({z.id: z for z in site.zones}, site.guard, site.site.deadband_c)
     known = np.isin(zone_ids, list(guard.zones))
-    _, clamps = guard.check_many(list(zone_ids[known]), raw[known], rate_limit=False)
+    proposed = raw[known]
+    safe, clamps = guard.check_many(list(zone_ids[known]), proposed, rate_limit=False)
+    with np.errstate(invalid="ignore"):
+        pulled = ~np.isfinite(proposed).all(axis=1) | (np.abs(safe - proposed) > _PULL_TOL).any(axis=1)
+    unsafe_share = float(np.mean(pulled)) if len(pulled) else 0.0
     clamp_share = float(np.mean([bool(c) for c in clamps])) if clamps else 0.0
     divergence = float(np.mean(np.abs(a_unit - np.asarray(holdout["actions"], dtype=np.float64))))
-    return {"passed": clamp_share <= cfg.max_clamp_share and divergence <= cfg.max_action_divergence,
-            "clamp_share": clamp_share, "max_clamp_share": cfg.max_clamp_share,
+    return {"passed": unsafe_share <= cfg.max_clamp_share and divergence <= cfg.max_action_divergence,
+            "unsafe_share": unsafe_share, "max_clamp_share": cfg.max_clamp_share,
+            "rate_limit_share": _rate_limit_share(holdout, states, proposed, zone_ids[known], known, guard),
+            "clamp_share": clamp_share,
             "action_divergence": divergence, "max_action_divergence": cfg.max_action_divergence}
+
+
+def _rate_limit_share(holdout: Mapping[str, np.ndarray], states: np.ndarray, proposed: np.ndarray,
+                      zone_ids: np.ndarray, known: np.ndarray, guard: SafetyGuard) -> float | None:
+    """Share of held-out actions the guard's per-tick rate limit would clamp, against the data's
+    action one tick earlier in the same zone (for information: a rate limit is not unsafe)."""
+    if "tick_times" not in holdout or len(proposed) < 2:
+        return None
+    prev_data = denormalize_actions(np.asarray(holdout["actions"], dtype=np.float64)[known], states[known])
+    times = np.asarray(holdout["tick_times"], dtype=str)[known]
+    order = np.lexsort((times, zone_ids))
+    same_zone = zone_ids[order][1:] == zone_ids[order][:-1]
+    cur, prev = proposed[order][1:][same_zone], prev_data[order][:-1][same_zone]
+    if not len(cur):
+        return None
+    step = guard.config
+    with np.errstate(invalid="ignore"):
+        limited = ((np.abs(cur[:, 0] - prev[:, 0]) > step.max_temp_step_c_per_tick + _PULL_TOL)
+                   | (np.abs(cur[:, 2] - prev[:, 2]) > step.max_airflow_step_cfm_per_tick + _PULL_TOL))
+    return float(np.mean(limited))
+
+
+def decision_share(kpis: Mapping[str, float]) -> float:
+    """Share of a replay's decided zone-ticks the policy decided, not its RBC fallback."""
+    by_source = kpis.get("decisions_by_source") or {}
+    policy = by_source.get(Source.POLICY, 0)
+    decided = policy + by_source.get(Source.RBC, 0)
+    return policy / decided if decided else 0.0
 
 
 def simulation_check(kpis: Mapping[str, Mapping[str, float]], cfg: GateConfig) -> dict:
@@ -82,10 +129,17 @@ def simulation_check(kpis: Mapping[str, Mapping[str, float]], cfg: GateConfig) -
         energy_ok = cand["energy_kwh"] <= r["energy_kwh"] * (1 + cfg.energy_tolerance_pct / 100.0)
         tdis_ok = cand["tdis_kh_per_zone"] <= r["tdis_kh_per_zone"] + cfg.tdis_tolerance_kh_per_zone
         verdicts[ref] = {"energy_ok": energy_ok, "tdis_ok": tdis_ok}
+    share = decision_share(cand)
+    controlled = share >= cfg.min_decision_share
     summary = {k: {m: v[m] for m in ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct")} for k, v in kpis.items()}
-    return {"passed": all(v["energy_ok"] and v["tdis_ok"] for v in verdicts.values()), "versus": verdicts,
-            "kpis": summary, "energy_tolerance_pct": cfg.energy_tolerance_pct,
-            "tdis_tolerance_kh_per_zone": cfg.tdis_tolerance_kh_per_zone}
+    out = {"passed": controlled and all(v["energy_ok"] and v["tdis_ok"] for v in verdicts.values()),
+           "versus": verdicts, "kpis": summary, "decision_share": round(share, 5),
+           "min_decision_share": cfg.min_decision_share, "energy_tolerance_pct": cfg.energy_tolerance_pct,
+           "tdis_tolerance_kh_per_zone": cfg.tdis_tolerance_kh_per_zone}
+    if not controlled:
+        out["reason"] = (f"candidate decided {share:.1%} of the replay's zone-ticks (< {cfg.min_decision_share:.0%}): "
+                         "it fell back to the RBC, so the replay did not judge it")
+    return out
 
 
 def evaluate(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, incumbent: PolicyFn, site: SiteConfig,
