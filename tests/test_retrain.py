@@ -85,6 +85,9 @@ def test_better_candidate_is_promoted_at_a_tick_boundary_and_rolled_back(history
     checks = report["gate"]["checks"]
     assert checks["fqe"]["candidate"]["mean"] > checks["fqe"]["incumbent"]["mean"]
     assert checks["simulation"]["passed"] and checks["safety"]["passed"]
+    # It passed on a replay it controlled, with no action the guard had to pull back as unsafe.
+    assert checks["simulation"]["decision_share"] >= GateConfig().min_decision_share
+    assert checks["safety"]["unsafe_share"] == 0.0
     # The tick in progress keeps the policy it started with; the next tick has the new one.
     assert before_tick("floor-1").path == history["bad"]
     assert reg.snapshot()("floor-1").path == history["good"]
