@@ -239,9 +239,11 @@ def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partiti
     store.observations_at(sid, t0)
     list(store.transitions(site_id=sid, since=t0, until=t0 + timedelta(days=2)))
     store.count(Transition, sid)
-    ops.history(daemon, "z0001", since=t0, until=t0 + timedelta(days=3), after=None, limit=100)
-    ops.decisions(daemon, zone_id=None, source=None, since=t0, until=None, cursor=None, limit=50)
-    ops.decisions(daemon, zone_id="z0001", source="rbc", since=None, until=None, cursor=10_000, limit=50)
+    ops.history(store, daemon.site, ops.SiteClock(daemon), "z0001", since=t0, until=t0 + timedelta(days=3),
+                after=None, limit=100)
+    ops.decisions(store, daemon.site, sid, zone_id=None, source=None, since=t0, until=None, cursor=None, limit=50)
+    ops.decisions(store, daemon.site, sid, zone_id="z0001", source="rbc", since=None, until=None, cursor=10_000,
+                  limit=50)
     export_dataset(store, tmp_path / "site.npz", site_id=sid)
     event.remove(store.engine, "before_cursor_execute", _capture)
 

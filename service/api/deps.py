@@ -1,6 +1,8 @@
 """FastAPI dependencies, typed (``Annotated[T, Depends(...)]``, the full-stack FastAPI template's
-style): the daemon and its parts a route needs (store, site, model registry, actuator) and the
-caller's role. Routers declare what they use (``store: StoreDep``, ``_: Viewer``) and stay thin."""
+style): the daemon's parts a route needs (store, site, site id, settings, control modes, model
+registry, actuator, and the site clock with the read caches) and the caller's role. Routers
+declare what they use (``store: StoreDep``, ``_: Viewer``) and stay thin; ``DaemonDep`` only where
+nothing smaller serves. None of them adds a parameter to the OpenAPI document."""
 
 from __future__ import annotations
 
@@ -12,8 +14,11 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from service.api.auth import ROLE_RANK, Principal
 from service.api.errors import ApiError
+from service.api.ops import SiteClock
 from service.control.actuator import Actuator
+from service.control.modes import ModeStore
 from service.learning.registry import PolicyRegistry
+from service.settings import Settings
 from service.site import SiteConfig
 from service.store.db import Store
 
@@ -47,8 +52,31 @@ async def get_actuator(daemon: DaemonDep) -> Actuator | None:
     return daemon.loop.actuator if daemon.loop is not None else None
 
 
+async def get_site_id(daemon: DaemonDep) -> int:
+    """The site's row id in the store."""
+    return daemon.site_id
+
+
+async def get_settings(daemon: DaemonDep) -> Settings:
+    return daemon.settings
+
+
+async def get_modes(daemon: DaemonDep) -> ModeStore | None:
+    """The persisted control modes (None before the daemon has its site row)."""
+    return daemon.modes
+
+
+async def get_clock(daemon: DaemonDep) -> SiteClock:
+    """The site clock and the read caches, keyed by the daemon (its ticks, the API's mutations)."""
+    return SiteClock(daemon)
+
+
 StoreDep = Annotated[Store, Depends(get_store)]
 SiteDep = Annotated[SiteConfig, Depends(get_site)]
+SiteIdDep = Annotated[int, Depends(get_site_id)]
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+ModesDep = Annotated[ModeStore | None, Depends(get_modes)]
+ClockDep = Annotated[SiteClock, Depends(get_clock)]
 RegistryDep = Annotated[PolicyRegistry | None, Depends(get_registry)]
 ActuatorDep = Annotated[Actuator | None, Depends(get_actuator)]
 

@@ -20,7 +20,12 @@ from policies.guard import default_command
 from service.api.errors import ApiError, conflict, not_found
 from service.control.names import Mode
 from service.control.modes import MODES
-from service.learning.registry import ALL_GROUPS, RegistryError
+from service.control.actuator import Actuator
+from service.control.modes import ModeStore
+from service.learning.registry import ALL_GROUPS, PolicyRegistry, RegistryError
+from service.settings import Settings
+from service.site import SiteConfig
+from service.store.db import Store
 from service.store import queries
 from service.store.models import ModelRecord, Override, Tick
 from service.api.schemas import MIN_OVERRIDE_MINUTES
@@ -45,8 +50,8 @@ def _safe_add(t: datetime, d: timedelta) -> datetime:
         return datetime.max if d > timedelta(0) else datetime.min
 
 
-def simulated(daemon) -> bool:
-    return daemon.site.adapter.kind == "energyplus"
+def simulated(site: SiteConfig) -> bool:
+    return site.adapter.kind == "energyplus"
 
 
 # ------------------------------------------------------------------------------------ caches
@@ -108,29 +113,30 @@ def _refresh_last_tick(daemon, key: int) -> None:
     threading.Thread(target=run, name="regula-api-clock", daemon=True).start()
 
 
-def zones_json(daemon) -> bytes:
+def zones_json(store: Store, site: SiteConfig, clk: "SiteClock", modes: ModeStore | None) -> bytes:
     """GET /zones, serialized; recomputed after a tick, a mutation, or CACHE_TTL_S."""
     from service.api.schemas import ZONES_ADAPTER
 
+    daemon = clk.daemon
     key, now = _key(daemon), time.monotonic()
     hit = _zones_cache.get(daemon)
     if hit is not None and hit[0] == key and hit[1] > now:
         return hit[2]
-    body = ZONES_ADAPTER.dump_json(ZONES_ADAPTER.validate_python(zones_status(daemon)))
+    body = ZONES_ADAPTER.dump_json(ZONES_ADAPTER.validate_python(zones_status(store, site, clk, modes)))
     _zones_cache[daemon] = (key, now + CACHE_TTL_S, body)
     return body
 
 
-def zones_json_cached(daemon) -> bytes | None:
-    hit = _zones_cache.get(daemon)
-    if hit is not None and hit[0] == _key(daemon) and hit[1] > time.monotonic():
+def zones_json_cached(clk: "SiteClock") -> bytes | None:
+    hit = _zones_cache.get(clk.daemon)
+    if hit is not None and hit[0] == _key(clk.daemon) and hit[1] > time.monotonic():
         return hit[2]
     return None
 
 
 def clock(daemon, tick: Tick | None = None) -> datetime | None:
     tick = tick if tick is not None else last_tick(daemon)
-    if simulated(daemon):
+    if simulated(daemon.site):
         return tick.tick_time if tick is not None else None
     if tick is None:
         return datetime.utcnow()
@@ -144,36 +150,66 @@ def require_clock(daemon) -> datetime:
     return now
 
 
-def zone_cfg(daemon, zone_id: str):
+class SiteClock:
+    """The site clock and the read caches of one daemon (keyed by it: its tick count and the
+    API's mutations); the one typed dependency that still holds the daemon, for those caches."""
+
+    __slots__ = ("daemon",)
+
+    def __init__(self, daemon):
+        self.daemon = daemon
+
+    @property
+    def site_id(self) -> int:
+        return self.daemon.site_id
+
+    @property
+    def ticks_done(self) -> int:
+        return self.daemon.ticks_done
+
+    def last_tick(self) -> Tick | None:
+        return last_tick(self.daemon)
+
+    def now(self, tick: Tick | None = None) -> datetime | None:
+        return clock(self.daemon, tick)
+
+    def require(self) -> datetime:
+        return require_clock(self.daemon)
+
+    def bump(self) -> None:
+        bump(self.daemon)
+
+
+def zone_cfg(site: SiteConfig, zone_id: str):
     try:
-        return daemon.site.zone(zone_id)
+        return site.zone(zone_id)
     except KeyError:
         raise not_found(f"zone {zone_id!r}") from None
 
 
-def groups(daemon) -> list[str]:
-    return sorted({z.group for z in daemon.site.zones})
+def groups(site: SiteConfig) -> list[str]:
+    return sorted({z.group for z in site.zones})
 
 
-def modes_in_force(daemon) -> dict[str, str]:
-    return daemon.modes.current() if daemon.modes is not None else {}
+def modes_in_force(modes: ModeStore | None) -> dict[str, str]:
+    return modes.current() if modes is not None else {}
 
 
 def mode_for(zone, modes: dict[str, str]) -> str:
     return modes.get(zone.group) or modes.get("site") or Mode.AUTO
 
 
-def deadband_limits(daemon, zone) -> tuple[float, float]:
-    cfg = daemon.site.guard
+def deadband_limits(site: SiteConfig, zone) -> tuple[float, float]:
+    cfg = site.guard
     max_db = min(cfg.max_deadband_c, zone.setpoint_max_c - zone.setpoint_min_c)
     return min(cfg.min_deadband_c, max_db), max_db
 
 
-def bounds(daemon, zone) -> dict:
-    lo, hi = deadband_limits(daemon, zone)
+def bounds(site: SiteConfig, zone) -> dict:
+    lo, hi = deadband_limits(site, zone)
     return dict(setpoint_min_c=zone.setpoint_min_c, setpoint_max_c=zone.setpoint_max_c,
                 supply_airflow_max_cfm=zone.supply_airflow_max_cfm, safe_airflow_floor_cfm=zone.safe_airflow_floor_cfm,
-                min_deadband_c=lo, max_deadband_c=hi, default_deadband_c=daemon.site.site.deadband_c)
+                min_deadband_c=lo, max_deadband_c=hi, default_deadband_c=site.site.deadband_c)
 
 
 def override_status(o: Override, now: datetime | None) -> str:
@@ -201,40 +237,41 @@ def _audit_view(o: Override, now: datetime | None) -> dict:
 
 
 # ------------------------------------------------------------------------------------ reads
-def site_summary(daemon) -> dict:
-    tick = last_tick(daemon)
-    modes = modes_in_force(daemon)
-    return dict(id=daemon.site_id, name=daemon.site.site.name, timezone=daemon.site.site.timezone,
-                tick_minutes=daemon.site.site.tick_minutes, clock=clock(daemon, tick),
-                clock_kind="simulated" if simulated(daemon) else "wall", zones=len(daemon.site.zones),
-                groups=groups(daemon), last_tick=tick, ticks_done=daemon.ticks_done,
-                control_mode=modes.get("site") or Mode.AUTO, comfort_model=daemon.site.site.comfort_model)
+def site_summary(site: SiteConfig, clk: SiteClock, modes: ModeStore | None) -> dict:
+    tick = clk.last_tick()
+    in_force = modes_in_force(modes)
+    return dict(id=clk.site_id, name=site.site.name, timezone=site.site.timezone,
+                tick_minutes=site.site.tick_minutes, clock=clk.now(tick),
+                clock_kind="simulated" if simulated(site) else "wall", zones=len(site.zones),
+                groups=groups(site), last_tick=tick, ticks_done=clk.ticks_done,
+                control_mode=in_force.get("site") or Mode.AUTO, comfort_model=site.site.comfort_model)
 
 
-def zones_status(daemon, zone_id: str | None = None) -> list[dict]:
-    sid = daemon.site_id
-    tick = last_tick(daemon)
-    now = clock(daemon, tick)
-    zones = [zone_cfg(daemon, zone_id)] if zone_id is not None else list(daemon.site.zones)
-    obs, dec = queries.rows_at_tick(daemon.store, sid, tick.tick_time, zone_id) if tick is not None else ({}, {})
-    active = daemon.store.active_overrides(sid, now) if now is not None else {}
-    modes = modes_in_force(daemon)
+def zones_status(store: Store, site: SiteConfig, clk: SiteClock, modes_store: ModeStore | None,
+                 zone_id: str | None = None) -> list[dict]:
+    sid = clk.site_id
+    tick = clk.last_tick()
+    now = clk.now(tick)
+    zones = [zone_cfg(site, zone_id)] if zone_id is not None else list(site.zones)
+    obs, dec = queries.rows_at_tick(store, sid, tick.tick_time, zone_id) if tick is not None else ({}, {})
+    active = store.active_overrides(sid, now) if now is not None else {}
+    modes = modes_in_force(modes_store)
     out = []
     for z in zones:
         ov = active.get(z.id)
         out.append(dict(zone_id=z.id, floor=z.floor, group=z.group, area_m2=z.area_m2,
-                        design_occupancy_people=z.design_occupancy_people, bounds=bounds(daemon, z),
+                        design_occupancy_people=z.design_occupancy_people, bounds=bounds(site, z),
                         control_mode=mode_for(z, modes), observation=obs.get(z.id), decision=dec.get(z.id),
                         override=override_dict(ov, now) if ov is not None else None))
     return out
 
 
-def history(daemon, zone_id: str, since: datetime | None, until: datetime | None, after: datetime | None,
-            limit: int) -> dict:
-    zone_cfg(daemon, zone_id)
+def history(store: Store, site: SiteConfig, clk: SiteClock, zone_id: str, since: datetime | None,
+            until: datetime | None, after: datetime | None, limit: int) -> dict:
+    zone_cfg(site, zone_id)
     since, until, after = naive_utc(since), naive_utc(until), naive_utc(after)
     if until is None:
-        tick = last_tick(daemon)
+        tick = clk.last_tick()
         until = _safe_add(tick.tick_time, timedelta(seconds=1)) if tick is not None else datetime.utcnow()
     if since is None:
         since = _safe_add(until, -timedelta(hours=24))
@@ -244,9 +281,9 @@ def history(daemon, zone_id: str, since: datetime | None, until: datetime | None
     if until - since > MAX_RANGE:
         raise ApiError(422, "validation_error", f"the range may span at most {MAX_RANGE.days} days",
                        [{"field": "query.since", "message": "range too long", "type": "range"}])
-    sid = daemon.site_id
+    sid = clk.site_id
     lo = max(since, after) if after is not None else since
-    rows = queries.zone_history(daemon.store, sid, zone_id, lo, until, after=after is not None, limit=limit + 1)
+    rows = queries.zone_history(store, sid, zone_id, lo, until, after=after is not None, limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     items = []
@@ -262,33 +299,34 @@ def history(daemon, zone_id: str, since: datetime | None, until: datetime | None
                 next_cursor=items[-1]["tick_time"] if more and items else None)
 
 
-def decisions(daemon, zone_id: str | None, source: str | None, since: datetime | None, until: datetime | None,
-              cursor: int | None, limit: int) -> dict:
+def decisions(store: Store, site: SiteConfig, site_id: int, zone_id: str | None, source: str | None,
+              since: datetime | None, until: datetime | None, cursor: int | None, limit: int) -> dict:
     if zone_id is not None:
-        zone_cfg(daemon, zone_id)
-    rows = queries.decision_page(daemon.store, daemon.site_id, zone_id=zone_id, source=source, since=naive_utc(since),
+        zone_cfg(site, zone_id)
+    rows = queries.decision_page(store, site_id, zone_id=zone_id, source=source, since=naive_utc(since),
                                  until=naive_utc(until), cursor=cursor, limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     return dict(items=rows, next_cursor=rows[-1].id if more and rows else None)
 
 
-def list_overrides(daemon, zone_id: str | None, status: str | None, cursor: int | None, limit: int) -> dict:
+def list_overrides(store: Store, site: SiteConfig, clk: SiteClock, zone_id: str | None, status: str | None,
+                   cursor: int | None, limit: int) -> dict:
     if zone_id is not None:
-        zone_cfg(daemon, zone_id)
-    now = clock(daemon)
-    rows = queries.override_page(daemon.store, daemon.site_id, zone_id=zone_id, status=status, now=now, cursor=cursor,
+        zone_cfg(site, zone_id)
+    now = clk.now()
+    rows = queries.override_page(store, clk.site_id, zone_id=zone_id, status=status, now=now, cursor=cursor,
                                  limit=limit + 1)
     more = len(rows) > limit
     rows = rows[:limit]
     return dict(items=[override_dict(o, now) for o in rows], next_cursor=rows[-1].id if more and rows else None)
 
 
-def get_override(daemon, override_id: int) -> dict:
-    o = queries.get_override(daemon.store, override_id)
-    if o is None or o.site_id != daemon.site_id:
+def get_override(store: Store, clk: SiteClock, override_id: int) -> dict:
+    o = queries.get_override(store, override_id)
+    if o is None or o.site_id != clk.site_id:
         raise not_found(f"override {override_id}")
-    return override_dict(o, clock(daemon))
+    return override_dict(o, clk.now())
 
 
 def audit_log(store, action: str | None, actor: str | None, target: str | None, cursor: int | None,
@@ -300,16 +338,16 @@ def audit_log(store, action: str | None, actor: str | None, target: str | None, 
 
 
 # ------------------------------------------------------------------------------------ overrides
-def check_override(daemon, zone, temp: float | None, db: float | None, flow: float | None) -> list[dict]:
+def check_override(site: SiteConfig, actuator: Actuator | None, zone, temp: float | None, db: float | None, flow: float | None) -> list[dict]:
     """Every reason the guard would change these values (bounds, deadband, airflow floor and
     maximum; not the per-tick rate limit, which only paces the approach). Empty = acceptable."""
     problems: list[dict] = []
-    min_db, max_db = deadband_limits(daemon, zone)
+    min_db, max_db = deadband_limits(site, zone)
     if db is not None and not (min_db <= db <= max_db):
         problems.append(dict(field="deadband_c", reason="deadband_bounds", value=db, allowed={"min": min_db, "max": max_db},
                              message=f"deadband {db:g} degC is outside [{min_db:g}, {max_db:g}] degC"))
     if temp is not None:
-        db_eff = db if db is not None and min_db <= db <= max_db else min(max(daemon.site.site.deadband_c, min_db), max_db)
+        db_eff = db if db is not None and min_db <= db <= max_db else min(max(site.site.deadband_c, min_db), max_db)
         lo, hi = zone.setpoint_min_c + db_eff / 2, zone.setpoint_max_c - db_eff / 2
         if not (lo <= temp <= hi):
             problems.append(dict(
@@ -327,30 +365,31 @@ def check_override(daemon, zone, temp: float | None, db: float | None, flow: flo
                                  allowed={"min": floor, "max": top},
                                  message=(f"airflow {flow:g} cfm is below the safe airflow floor {floor:.1f} cfm "
                                           f"(10 L/s per design occupant, box minimum)")))
-    if not problems and daemon.loop is not None:
+    if not problems and actuator is not None:  # the daemon runs
         # Cross-check with the guard itself (no rate limit): it must leave the given values alone.
-        base = default_command(zone, min(max(daemon.site.site.deadband_c, min_db), max_db))
+        base = default_command(zone, min(max(site.site.deadband_c, min_db), max_db))
         cmd = ZoneCommand(zone.id, temp if temp is not None else base.zone_temp_setpoint_c,
                           db if db is not None else base.deadband_c,
                           flow if flow is not None else base.supply_airflow_setpoint_cfm)
-        res = daemon.loop.guard.check(cmd, rate_limit=False)
+        res = actuator.guard.check(cmd, rate_limit=False)
         for c in res.clamps:
             problems.append(dict(field=None, reason=c, value=None, allowed=None, message=f"the safety guard would apply {c}"))
     return problems
 
 
-def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
+def prepare_override(site: SiteConfig, clk: SiteClock, modes: ModeStore | None, actuator: Actuator | None, body,
+                     actor: str, max_hours: float) -> dict:
     """Validate a new override (bounds, guard, expiry, mode); the row to insert. Raises ApiError."""
-    zone = zone_cfg(daemon, body.zone_id)
-    problems = check_override(daemon, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
+    zone = zone_cfg(site, body.zone_id)
+    problems = check_override(site, actuator, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
     if problems:
         raise ApiError(422, "override_rejected", "; ".join(p["message"] for p in problems), problems)
     if body.apply_now:
-        mode = mode_for(zone, modes_in_force(daemon))
+        mode = mode_for(zone, modes_in_force(modes))
         if mode in (Mode.HOLD, Mode.RELINQUISH):
             raise conflict(f"zone {zone.id} is in mode {mode!r}: nothing is written to it, so apply_now is refused",
                            {"control_mode": mode})
-    now = require_clock(daemon)
+    now = clk.require()
     longest = timedelta(hours=max_hours)
     if body.duration_minutes is not None:
         d = timedelta(minutes=body.duration_minutes)
@@ -373,7 +412,7 @@ def prepare_override(daemon, body, actor: str, max_hours: float) -> dict:
             raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
                            [{"field": "body.expires_at", "message": f"at most {max_hours:g} h after the site clock",
                              "type": "too_long"}])
-    return dict(site_id=daemon.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
+    return dict(site_id=clk.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
                 deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
                 reason=body.reason, created_by=actor, created_at=datetime.utcnow(), starts_at=now, expires_at=expires,
                 cancelled_at=None)
@@ -433,7 +472,8 @@ _writers: "weakref.WeakKeyDictionary[Any, OverrideWriter]" = weakref.WeakKeyDict
 _writers_lock = threading.Lock()
 
 
-def override_writer(daemon) -> OverrideWriter:
+def override_writer(clk: SiteClock) -> OverrideWriter:
+    daemon = clk.daemon
     with _writers_lock:
         w = _writers.get(daemon)
         if w is None:
@@ -443,13 +483,14 @@ def override_writer(daemon) -> OverrideWriter:
 
 def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, list[int], SimpleNamespace]:
     """Synchronous form (tests, scripts): validate, then commit through the writer."""
-    values = prepare_override(daemon, body, actor, max_hours)
-    row, older = override_writer(daemon).submit(values).result(timeout=60)
+    actuator = daemon.loop.actuator if daemon.loop is not None else None
+    values = prepare_override(daemon.site, SiteClock(daemon), daemon.modes, actuator, body, actor, max_hours)
+    row, older = override_writer(SiteClock(daemon)).submit(values).result(timeout=60)
     return override_dict(row, row.starts_at), [o.id for o in older], row
 
 
-def cancel_override(daemon, override_id: int, actor: str) -> dict:
-    now = require_clock(daemon)
+def cancel_override(store: Store, clk: SiteClock, override_id: int, actor: str) -> dict:
+    now = clk.require()
     wall = datetime.utcnow()
 
     def check(o) -> None:
@@ -460,17 +501,17 @@ def cancel_override(daemon, override_id: int, actor: str) -> dict:
             raise conflict(f"override {override_id} is already {status}", {"status": status})
 
     with _override_lock:
-        o = queries.cancel_override(daemon.store, daemon.site_id, override_id, now, actor, wall, check, _audit_view)
-    bump(daemon)
+        o = queries.cancel_override(store, clk.site_id, override_id, now, actor, wall, check, _audit_view)
+    clk.bump()
     return override_dict(o, now)
 
 
 # ------------------------------------------------------------------------------------ modes
-def modes_view(daemon) -> dict:
-    rows = queries.control_modes(daemon.store, daemon.site_id)
+def modes_view(store: Store, site: SiteConfig, site_id: int) -> dict:
+    rows = queries.control_modes(store, site_id)
     site_mode = rows["site"].mode if "site" in rows else Mode.AUTO
     scopes = []
-    for scope in ["site", *groups(daemon)]:
+    for scope in ["site", *groups(site)]:
         r = rows.get(scope)
         in_force = (r.mode if r else None) or site_mode
         scopes.append(dict(scope=scope, mode=r.mode if r else None, in_force=in_force,
@@ -478,34 +519,35 @@ def modes_view(daemon) -> dict:
     return dict(site=site_mode, scopes=scopes)
 
 
-def check_scope(daemon, scope: str) -> None:
-    if scope != "site" and scope not in groups(daemon):
-        raise not_found(f"scope {scope!r} (one of site, {', '.join(groups(daemon))})")
+def check_scope(site: SiteConfig, scope: str) -> None:
+    if scope != "site" and scope not in groups(site):
+        raise not_found(f"scope {scope!r} (one of site, {', '.join(groups(site))})")
 
 
-def set_mode(daemon, scope: str, mode: str, actor: str) -> dict:
-    check_scope(daemon, scope)
+def set_mode(store: Store, site: SiteConfig, clk: SiteClock, modes: ModeStore, scope: str, mode: str,
+             actor: str) -> dict:
+    check_scope(site, scope)
     if mode not in MODES:  # pragma: no cover - the schema already refuses it
         raise ApiError(422, "validation_error", f"unknown mode {mode!r}")
-    daemon.modes.set(scope, mode, actor=actor)
-    bump(daemon)
-    return next(s for s in modes_view(daemon)["scopes"] if s["scope"] == scope)
+    modes.set(scope, mode, actor=actor)
+    clk.bump()
+    return next(s for s in modes_view(store, site, clk.site_id)["scopes"] if s["scope"] == scope)
 
 
 # ------------------------------------------------------------------------------------ registry
-def models_view(daemon) -> dict:
-    reg = daemon.registry
+def models_view(reg: PolicyRegistry) -> dict:
     return dict(items=reg.list(), promoted={g: m.id for g, m in reg.promoted().items()})
 
 
-def _check_group(daemon, group: str | None) -> None:
-    if group is not None and group != ALL_GROUPS and group not in groups(daemon):
-        raise not_found(f"zone group {group!r} (one of *, {', '.join(groups(daemon))})")
+def _check_group(site: SiteConfig, group: str | None) -> None:
+    if group is not None and group != ALL_GROUPS and group not in groups(site):
+        raise not_found(f"zone group {group!r} (one of *, {', '.join(groups(site))})")
 
 
-def register_model(daemon, path: str, zone_group: str | None, actor: str) -> ModelRecord:
-    _check_group(daemon, zone_group)
-    root = Path(daemon.settings.model_dir).resolve()
+def register_model(site: SiteConfig, settings: Settings, registry: PolicyRegistry, clk: SiteClock, path: str,
+                   zone_group: str | None, actor: str) -> ModelRecord:
+    _check_group(site, zone_group)
+    root = Path(settings.model_dir).resolve()
     try:
         p = Path(path)
         p = (p if p.is_absolute() else root / p).resolve()
@@ -516,45 +558,47 @@ def register_model(daemon, path: str, zone_group: str | None, actor: str) -> Mod
         raise ApiError(422, "validation_error", f"bundles are registered from under the model directory {root}",
                        [{"field": "body.path", "message": f"must be under {root}", "type": "path"}])
     try:
-        return daemon.registry.register(p, actor=actor, zone_group=None if zone_group == ALL_GROUPS else zone_group)
+        return registry.register(p, actor=actor, zone_group=None if zone_group == ALL_GROUPS else zone_group)
     except RegistryError as exc:
         raise ApiError(422, "verification_failed", str(exc)) from None
     finally:
-        bump(daemon)
+        clk.bump()
 
 
-def _model(daemon, model_id: int) -> ModelRecord:
-    m = queries.get_model(daemon.store, model_id)
-    if m is None or m.site_id != daemon.site_id or m.kind != "policy":
+def _model(store: Store, site_id: int, model_id: int) -> ModelRecord:
+    m = queries.get_model(store, model_id)
+    if m is None or m.site_id != site_id or m.kind != "policy":
         raise not_found(f"model {model_id}")
     return m
 
 
-def get_model(daemon, model_id: int) -> ModelRecord:
-    return _model(daemon, model_id)
+def get_model(store: Store, site_id: int, model_id: int) -> ModelRecord:
+    return _model(store, site_id, model_id)
 
 
-def promote_model(daemon, model_id: int, zone_group: str | None, actor: str) -> ModelRecord:
-    _model(daemon, model_id)
-    _check_group(daemon, zone_group)
+def promote_model(store: Store, site: SiteConfig, registry: PolicyRegistry, clk: SiteClock, model_id: int,
+                  zone_group: str | None, actor: str) -> ModelRecord:
+    _model(store, clk.site_id, model_id)
+    _check_group(site, zone_group)
     try:
-        return daemon.registry.promote(model_id, actor=actor, zone_group=zone_group)
+        return registry.promote(model_id, actor=actor, zone_group=zone_group)
     except RegistryError as exc:
         raise ApiError(422, "verification_failed", str(exc)) from None
     finally:
-        bump(daemon)
+        clk.bump()
 
 
-def rollback_model(daemon, zone_group: str | None, actor: str) -> dict:
-    _check_group(daemon, zone_group)
+def rollback_model(site: SiteConfig, registry: PolicyRegistry, clk: SiteClock, zone_group: str | None,
+                   actor: str) -> dict:
+    _check_group(site, zone_group)
     group = zone_group or ALL_GROUPS
-    current = daemon.registry.promoted().get(group)
+    current = registry.promoted().get(group)
     if current is None:
         raise conflict(f"nothing promoted for {group}: nothing to roll back")
     try:
-        previous = daemon.registry.rollback(zone_group if zone_group != ALL_GROUPS else None, actor=actor)
+        previous = registry.rollback(zone_group if zone_group != ALL_GROUPS else None, actor=actor)
     except RegistryError as exc:
         raise conflict(str(exc)) from None
     finally:
-        bump(daemon)
+        clk.bump()
     return dict(zone_group=group, rolled_back=current.id, now_promoted=previous)

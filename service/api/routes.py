@@ -10,7 +10,8 @@ from fastapi.concurrency import run_in_threadpool
 
 from service.api import ops
 from service.api.apply import apply_override_now
-from service.api.deps import Admin, DaemonDep, Operator, StoreDep, Viewer
+from service.api.deps import (ActuatorDep, Admin, ClockDep, DaemonDep, ModesDep, Operator, RegistryDep, SettingsDep,
+                              SiteDep, SiteIdDep, StoreDep, Viewer)
 from service.api.errors import AUTH, ERR_404, ERR_409, READ, WRITE, ApiError
 from service.api.schemas import (
     AppliedOut,
@@ -66,32 +67,32 @@ def me(*, who: Viewer):
 
 @router.get("/sites", tags=["read"], summary="The site this daemon controls", response_model=list[SiteOut],
             responses=AUTH)
-def sites(*, _: Viewer, daemon: DaemonDep):
-    return [ops.site_summary(daemon)]
+def sites(*, _: Viewer, site: SiteDep, clk: ClockDep, modes: ModesDep):
+    return [ops.site_summary(site, clk, modes)]
 
 
 @router.get("/sites/{site_id}", tags=["read"], summary="One site", response_model=SiteOut,
             responses={**READ, **ERR_404})
-def site(*, site_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
-    if site_id != daemon.site_id:
+def site(*, site_id: int = IdPath(), _: Viewer, site: SiteDep, clk: ClockDep, modes: ModesDep):
+    if site_id != clk.site_id:
         raise ops.not_found(f"site {site_id}")
-    return ops.site_summary(daemon)
+    return ops.site_summary(site, clk, modes)
 
 
 @router.get("/zones", tags=["read"], response_model=list[ZoneOut], responses=AUTH,
             summary="Every zone: latest observation, comfort, power, last decision, active override")
-async def zones(*, _: Viewer, daemon: DaemonDep):
+async def zones(*, _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep, modes: ModesDep):
     # Served pre-serialized from a cache invalidated by ticks and mutations (see ops.zones_json).
-    body = ops.zones_json_cached(daemon)
+    body = ops.zones_json_cached(clk)
     if body is None:
-        body = await run_in_threadpool(ops.zones_json, daemon)
+        body = await run_in_threadpool(ops.zones_json, store, site, clk, modes)
     return Response(body, media_type="application/json")
 
 
 @router.get("/zones/{zone_id}", tags=["read"], summary="One zone", response_model=ZoneOut,
             responses={**READ, **ERR_404})
-def zone(*, zone_id: str = ZonePath(), _: Viewer, daemon: DaemonDep):
-    return ops.zones_status(daemon, zone_id)[0]
+def zone(*, zone_id: str = ZonePath(), _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep, modes: ModesDep):
+    return ops.zones_status(store, site, clk, modes, zone_id)[0]
 
 
 _RANGE = (f"until - since is at most {ops.MAX_RANGE.days} days and since < until "
@@ -108,9 +109,9 @@ def zone_history(*,
     until: TimeIn | None = Query(None, description=f"End (exclusive); default just after the last tick; {_RANGE}"),
     after: TimeIn | None = Query(None, description="next_cursor of the previous page"),
     limit: int = Query(500, ge=1, le=ops.MAX_PAGE),
-    _: Viewer, daemon: DaemonDep,
+    _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep,
 ):
-    return ops.history(daemon, zone_id, since, until, after, limit)
+    return ops.history(store, site, clk, zone_id, since, until, after, limit)
 
 
 @router.get("/decisions", tags=["read"], response_model=DecisionPage, responses={**READ, **ERR_404},
@@ -121,9 +122,9 @@ def decision_log(*,
     since: TimeIn | None = Query(None, description="Tick time from (inclusive)"),
     until: TimeIn | None = Query(None, description="Tick time to (exclusive)"),
     cursor: int | None = Cursor(), limit: int = Limit(),
-    _: Viewer, daemon: DaemonDep,
+    _: Viewer, store: StoreDep, site: SiteDep, site_id: SiteIdDep,
 ):
-    return ops.decisions(daemon, zone_id, source, since, until, cursor, limit)
+    return ops.decisions(store, site, site_id, zone_id, source, since, until, cursor, limit)
 
 
 # ------------------------------------------------------------------------------------ overrides
@@ -133,15 +134,15 @@ def overrides(*,
     zone_id: str | None = Query(None, min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$"),
     status: Literal["active", "scheduled", "expired", "cancelled"] | None = Query(None),
     cursor: int | None = Cursor(), limit: int = Limit(),
-    _: Viewer, daemon: DaemonDep,
+    _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep,
 ):
-    return ops.list_overrides(daemon, zone_id, status, cursor, limit)
+    return ops.list_overrides(store, site, clk, zone_id, status, cursor, limit)
 
 
 @router.get("/overrides/{override_id}", tags=["overrides"], response_model=OverrideOut,
             responses={**READ, **ERR_404}, summary="One override")
-def override(*, override_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
-    return ops.get_override(daemon, override_id)
+def override(*, override_id: int = IdPath(), _: Viewer, store: StoreDep, clk: ClockDep):
+    return ops.get_override(store, clk, override_id)
 
 
 @router.post(
@@ -156,13 +157,15 @@ def override(*, override_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
         "(decision source `override`) until it expires on the site clock; `apply_now` also writes it at once "
         "through the guard (its per-tick rate limit may pace the first step; refused with 409 in hold/relinquish)."),
 )
-async def create_override(*, body: OverrideCreate, who: Operator, daemon: DaemonDep):
+async def create_override(*, body: OverrideCreate, who: Operator, site: SiteDep, clk: ClockDep, modes: ModesDep,
+                          actuator: ActuatorDep, settings: SettingsDep, daemon: DaemonDep):
+    max_hours = settings.api_max_override_hours
     if body.apply_now:  # reads the modes from the store
-        values = await run_in_threadpool(ops.prepare_override, daemon, body, who.actor,
-                                         daemon.settings.api_max_override_hours)
+        values = await run_in_threadpool(ops.prepare_override, site, clk, modes, actuator, body, who.actor, max_hours)
     else:  # cheap: bounds, guard, cached clock
-        values = ops.prepare_override(daemon, body, who.actor, daemon.settings.api_max_override_hours)
-    row, older = await asyncio.wrap_future(ops.override_writer(daemon).submit(values))
+        values = ops.prepare_override(site, clk, modes, actuator, body, who.actor, max_hours)
+    row, older = await asyncio.wrap_future(ops.override_writer(clk).submit(values))
+    # apply_now takes the daemon: it re-checks under the tick lock that the daemon still runs.
     applied = await run_in_threadpool(apply_override_now, daemon, row, who.actor) if body.apply_now else None
     return {**ops.override_dict(row, row.starts_at), "superseded": [o.id for o in older],
             "applied": AppliedOut(**applied) if applied else None}
@@ -171,15 +174,15 @@ async def create_override(*, body: OverrideCreate, who: Operator, daemon: Daemon
 @router.post("/overrides/{override_id}/cancel", tags=["overrides"], response_model=OverrideOut,
              responses={**READ, **ERR_404, **ERR_409},
              summary="Cancel an override early (the next tick goes back to the policy / RBC)")
-def cancel_override(*, override_id: int = IdPath(), who: Operator, daemon: DaemonDep):
-    return ops.cancel_override(daemon, override_id, who.actor)
+def cancel_override(*, override_id: int = IdPath(), who: Operator, store: StoreDep, clk: ClockDep):
+    return ops.cancel_override(store, clk, override_id, who.actor)
 
 
 # ------------------------------------------------------------------------------------ modes
 @router.get("/modes", tags=["modes"], response_model=ModesOut, responses=AUTH,
             summary="Control modes: the site's and each zone group's")
-def modes(*, _: Viewer, daemon: DaemonDep):
-    return ops.modes_view(daemon)
+def modes(*, _: Viewer, store: StoreDep, site: SiteDep, site_id: SiteIdDep):
+    return ops.modes_view(store, site, site_id)
 
 
 @router.put("/modes/{scope}", tags=["modes"], response_model=ModeOut, responses={**WRITE, **ERR_404},
@@ -187,35 +190,37 @@ def modes(*, _: Viewer, daemon: DaemonDep):
             description="auto (policy, RBC fallback) / rbc (rules only) / hold (keep the last safe setpoints) / "
                         "relinquish (hand control back to the BMS). Takes effect at the next tick.")
 def set_mode(*, body: ModeSet, scope: str = Path(min_length=1, max_length=64, pattern=r"^(site|floor--?[0-9]{1,3})$"),
-             who: Admin, daemon: DaemonDep):
-    return ops.set_mode(daemon, scope, body.mode, who.actor)
+             who: Admin, store: StoreDep, site: SiteDep, clk: ClockDep, modes: ModesDep):
+    return ops.set_mode(store, site, clk, modes, scope, body.mode, who.actor)
 
 
 # ------------------------------------------------------------------------------------ registry
 @router.get("/models", tags=["registry"], response_model=ModelsOut, responses=AUTH,
             summary="Policy bundles with their metrics, and which is promoted per zone group")
-def models(*, _: Viewer, daemon: DaemonDep):
-    return ops.models_view(daemon)
+def models(*, _: Viewer, registry: RegistryDep):
+    return ops.models_view(registry)
 
 
 @router.post("/models", tags=["registry"], status_code=201, response_model=ModelOut, responses={**WRITE, **ERR_404},
              summary="Register a bundle (verified: checksums, feature spec)")
-async def register_model(*, body: ModelRegister, who: Admin, daemon: DaemonDep):
-    return await run_in_threadpool(ops.register_model, daemon, body.path, body.zone_group, who.actor)
+async def register_model(*, body: ModelRegister, who: Admin, site: SiteDep, settings: SettingsDep,
+                         registry: RegistryDep, clk: ClockDep):
+    return await run_in_threadpool(ops.register_model, site, settings, registry, clk, body.path, body.zone_group,
+                                   who.actor)
 
 
 @router.post("/models/rollback", tags=["registry"], response_model=RollbackOut, responses={**WRITE, **ERR_404, **ERR_409},
              summary="Back to the group's previously promoted bundle (or the RBC), at the next tick")
-def rollback(*, body: RollbackIn | None = None, who: Admin, daemon: DaemonDep):
-    return ops.rollback_model(daemon, (body or RollbackIn()).zone_group, who.actor)
+def rollback(*, body: RollbackIn | None = None, who: Admin, site: SiteDep, registry: RegistryDep, clk: ClockDep):
+    return ops.rollback_model(site, registry, clk, (body or RollbackIn()).zone_group, who.actor)
 
 
 # {model_id:int}: /models/rollback is not a model id, so the router (and the Allow header) knows
 # that only POST exists there.
 @router.get("/models/{model_id:int}", tags=["registry"], response_model=ModelOut, responses={**READ, **ERR_404},
             summary="One registered bundle")
-def model(*, model_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
-    return ops.get_model(daemon, model_id)
+def model(*, model_id: int = IdPath(), _: Viewer, store: StoreDep, site_id: SiteIdDep):
+    return ops.get_model(store, site_id, model_id)
 
 
 @router.post("/models/{model_id:int}/promote", tags=["registry"], response_model=ModelOut,
@@ -224,9 +229,9 @@ def model(*, model_id: int = IdPath(), _: Viewer, daemon: DaemonDep):
              description="Re-verified first: a bundle that fails verification is refused with 422 "
                          "`verification_failed`.")
 async def promote(*, body: PromoteIn | None = None, model_id: int = IdPath(), who: Admin,
-                  daemon: DaemonDep):
+                  store: StoreDep, site: SiteDep, registry: RegistryDep, clk: ClockDep):
     group = (body or PromoteIn()).zone_group
-    return await run_in_threadpool(ops.promote_model, daemon, model_id, group, who.actor)
+    return await run_in_threadpool(ops.promote_model, store, site, registry, clk, model_id, group, who.actor)
 
 
 # ------------------------------------------------------------------------------------ audit
