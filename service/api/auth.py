@@ -21,9 +21,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime
 
-from sqlalchemy import select
-
-from service.store.queries import audit
+from service.store import queries
 from service.store.auth_models import ApiToken
 
 ROLES = ("viewer", "operator", "admin")
@@ -80,32 +78,22 @@ def create_token(store, name: str, role: str, *, created_by: str = "cli") -> tup
     secret = secrets.token_urlsafe(32)
     salt = secrets.token_bytes(16)
     now = datetime.utcnow()
-    with store.sessions.begin() as s:
-        if s.scalar(select(ApiToken.id).where(ApiToken.name == name)) is not None:
-            raise TokenError(f"a token named {name!r} exists already (revoke it or choose another name)")
-        row = ApiToken(key_id=key_id, name=name, role=role, hash_scheme=SCHEME, salt_hex=salt.hex(),
-                       hash_hex=_kdf(secret, salt, SCHEME).hex(), created_at=now, created_by=created_by)
-        s.add(row)
-        s.flush()
-        audit(s, created_by, "token.create", f"token:{name}", None, {"name": name, "role": role, "key_id": key_id}, now)
+    row = ApiToken(key_id=key_id, name=name, role=role, hash_scheme=SCHEME, salt_hex=salt.hex(),
+                   hash_hex=_kdf(secret, salt, SCHEME).hex(), created_at=now, created_by=created_by)
+    if queries.insert_token(store, row, created_by, now) is None:
+        raise TokenError(f"a token named {name!r} exists already (revoke it or choose another name)")
     return f"{PREFIX}_{key_id}_{secret}", row
 
 
 def revoke_token(store, name: str, *, actor: str = "cli") -> ApiToken:
-    now = datetime.utcnow()
-    with store.sessions.begin() as s:
-        row = s.scalar(select(ApiToken).where(ApiToken.name == name))
-        if row is None:
-            raise TokenError(f"no token named {name!r}")
-        if row.revoked_at is None:
-            row.revoked_at = now
-            audit(s, actor, "token.revoke", f"token:{name}", {"revoked": False}, {"revoked": True}, now)
+    row = queries.revoke_token(store, name, actor, datetime.utcnow())
+    if row is None:
+        raise TokenError(f"no token named {name!r}")
     return row
 
 
 def list_tokens(store) -> list[ApiToken]:
-    with store.sessions() as s:
-        return list(s.scalars(select(ApiToken).order_by(ApiToken.id)))
+    return queries.list_tokens(store)
 
 
 class TokenVerifier:
@@ -150,26 +138,22 @@ class TokenVerifier:
         if bad is not None and bad > now:  # a wrong secret does not buy another KDF run for a while
             return None
         key_id, secret = parsed
-        with self.store.sessions() as s:
-            row = s.scalar(select(ApiToken).where(ApiToken.key_id == key_id))
-            if row is None or row.revoked_at is not None:
-                return None
-            try:
-                ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(), row.hash_hex)
-            except (TokenError, ValueError):
-                ok = False
-            if not ok or row.role not in ROLES:
-                with self._lock:
-                    if len(self._rejected) > 10_000:
-                        self._rejected.clear()
-                    self._rejected[d] = now + self.ttl_s
-                return None
-            principal = Principal(row.name, row.role, row.id)
+        row = queries.token_by_key_id(self.store, key_id)
+        if row is None or row.revoked_at is not None:
+            return None
+        try:
+            ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(), row.hash_hex)
+        except (TokenError, ValueError):
+            ok = False
+        if not ok or row.role not in ROLES:
+            with self._lock:
+                if len(self._rejected) > 10_000:
+                    self._rejected.clear()
+                self._rejected[d] = now + self.ttl_s
+            return None
+        principal = Principal(row.name, row.role, row.id)
         try:  # best effort: when the token was last verified (at most once per cache TTL)
-            with self.store.sessions.begin() as s:
-                r = s.get(ApiToken, principal.token_id)
-                if r is not None:
-                    r.last_used_at = datetime.utcnow()
+            queries.touch_token(self.store, principal.token_id, datetime.utcnow())
         except Exception:  # noqa: BLE001 - bookkeeping only
             pass
         with self._lock:

@@ -9,6 +9,7 @@ from typing import Callable
 
 from sqlalchemy import bindparam, insert, select, update
 
+from service.store.auth_models import ApiToken
 from service.store.db import Store
 from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override
 
@@ -185,3 +186,48 @@ def cancel_override(store: Store, site_id: int, override_id: int, now: datetime,
         o.cancelled_at = now
         audit(s, actor, "override.cancel", f"override:{o.id}", before, view(o, now), wall)
     return o
+
+
+# ------------------------------------------------------------------------------------ API tokens
+def insert_token(store: Store, row: ApiToken, actor: str, now: datetime) -> ApiToken | None:
+    """Add a token row, audited (``token.create``); None, and nothing written, when a token of
+    that name exists already."""
+    with store.sessions.begin() as s:
+        if s.scalar(select(ApiToken.id).where(ApiToken.name == row.name)) is not None:
+            return None
+        s.add(row)
+        s.flush()
+        audit(s, actor, "token.create", f"token:{row.name}", None,
+              {"name": row.name, "role": row.role, "key_id": row.key_id}, now)
+    return row
+
+
+def revoke_token(store: Store, name: str, actor: str, now: datetime) -> ApiToken | None:
+    """Mark the named token revoked, audited (``token.revoke``; a revoked one stays as it is);
+    None when there is no token of that name."""
+    with store.sessions.begin() as s:
+        row = s.scalar(select(ApiToken).where(ApiToken.name == name))
+        if row is None:
+            return None
+        if row.revoked_at is None:
+            row.revoked_at = now
+            audit(s, actor, "token.revoke", f"token:{name}", {"revoked": False}, {"revoked": True}, now)
+    return row
+
+
+def list_tokens(store: Store) -> list[ApiToken]:
+    with store.sessions() as s:
+        return list(s.scalars(select(ApiToken).order_by(ApiToken.id)))
+
+
+def token_by_key_id(store: Store, key_id: str) -> ApiToken | None:
+    with store.sessions() as s:
+        return s.scalar(select(ApiToken).where(ApiToken.key_id == key_id))
+
+
+def touch_token(store: Store, token_id: int, now: datetime) -> None:
+    """When the token was last verified."""
+    with store.sessions.begin() as s:
+        r = s.get(ApiToken, token_id)
+        if r is not None:
+            r.last_used_at = now
