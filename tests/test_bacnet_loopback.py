@@ -191,6 +191,9 @@ def test_daemon_controls_bms_sim_for_a_day(tmp_path):
         sim.send_signal(signal.SIGUSR1)
         op.wait_silent(dev1, next(o for _z, a, o in points if a == dev1))
         t_mute = op.clock()
+        # The daemon's tick in flight when the mute landed may carry a time past the operator's clock
+        # read (its reading came from the device before it went silent): judge from the next tick on.
+        t_mute_tick = t_mute + timedelta(minutes=9)
         op.wait_clock(t_mute + timedelta(minutes=36), daemon)
         sim.send_signal(signal.SIGUSR2)
         t_unmute = op.clock()
@@ -231,7 +234,7 @@ def test_daemon_controls_bms_sim_for_a_day(tmp_path):
     dev1_zones = {z for z, a, _o in points if a == dev1}
     dev0_zones = {z for z, _a, _o in points} - dev1_zones
     rows = q("select zone_id, tick_time, valid, degraded_reason from observations where tick_time>? and tick_time<=?",
-             str(t_mute).replace("T", " "), str(t_unmute).replace("T", " "))
+             str(t_mute_tick).replace("T", " "), str(t_unmute).replace("T", " "))
     first_tick = min(t for _z, t, _v, _r in rows)
     for z, t, valid, reason in rows:
         if z in dev1_zones:
