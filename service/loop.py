@@ -23,19 +23,21 @@ from policies.rbc import RBCConfig
 from service.control.actuator import Actuator
 from service.control.assess import ZoneArrays, assess, zone_statics
 from service.control.decide import Decider, rbc_config_for
-from service.control.names import NOT_WRITTEN, Controller
-from service.control.ports import Clock, OverrideSource, Policy, ResumeSource, SystemClock
+from service.control.names import NOT_WRITTEN, Controller, Source
+from service.control.ports import AhuOverrideSource, Clock, OverrideSource, Policy, ResumeSource, SystemClock
 from service.control.readings import ReadingValidator
 from service.control.report import Stopwatch, TickReport, build_report, observe_tick
 from service.control.resume import restore_pending
 from service.control.rows import mark_written, shadow_rows, tick_batch
 from service.control.transitions import Transitions
+from service.control.ahus import AhuSupervisor
 from service.control.g36 import AhuOutcome, fallback_rule
 from service.learning.exploration import Exploration
 from service.metrics import Metrics
 from service.site import SiteConfig
+from service.store.db import mark_ahus_written
 from service.store.persist import DirectPersister, Persister
-from service.store.ports import StoreOverrides, StoreResume
+from service.store.ports import StoreAhuOverrides, StoreOverrides, StoreResume
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +52,8 @@ class ControlLoop:
                  iso_comfort: ComfortModel | None = None, behaviour=None,
                  shadow_snapshot: Callable[[datetime], list] | None = None, exploration_noise: float = 0.0,
                  exploration_seed: int = 0, clock: Clock | None = None, lock=None,
-                 overrides: OverrideSource | None = None, resume: ResumeSource | None = None):
+                 overrides: OverrideSource | None = None, resume: ResumeSource | None = None,
+                 ahu_overrides: AhuOverrideSource | None = None):
         if controller not in {c.value for c in Controller}:
             raise ValueError(f"unknown controller {controller!r}")
         self.controller = Controller(controller)
@@ -80,6 +83,9 @@ class ControlLoop:
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
         self.states = StateBuilder(zone_statics(site))  # policies.features: the state and its history
         self._ahu_outcomes: list[AhuOutcome] = []
+        # Every AHU of the site, whatever decides the zones: rows, operator overrides, the SAT guard.
+        self.ahus = AhuSupervisor(site, self.controller, self.rule, self.g36, ahu_overrides or (
+            StoreAhuOverrides(store, site_id, self.metrics) if on_store and site.ahus else None), self.metrics)
 
     @property
     def guard(self) -> SafetyGuard:
@@ -99,6 +105,7 @@ class ControlLoop:
         self._core.rbc_config = self.decider.rbc_config = rbc_config_for(site, self._core.rbc_config.airflow_mode)
         if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
             self.g36 = self.g36.reseated(site)
+        self.ahus.reseat(site, self.g36)
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
         self.states.set_statics(zone_statics(site))
 
@@ -123,6 +130,7 @@ class ControlLoop:
             self.decider.rule_actions, self._ahu_outcomes = self.g36.decide(a.states, reading)  # a wrapper's too
         decision = self.decider.decide(frame.ts, a.states, frame.valid, frame.reasons, self.arrays.maxflow_cfm)
         outcomes = decision.outcomes
+        ahus = self.ahus.decide(frame.ts, reading, self._ahu_outcomes if self.g36 is not None else None)
         watch.lap("decide_guard")
         batch = None
         if self.persister is not None and decision.persist:  # spooled (fsync'd) before the BMS write
@@ -130,24 +138,31 @@ class ControlLoop:
                                self.seq, started_at)
             batch.shadow_decisions = shadow_rows(self.shadow_snapshot, frame.ts, a.states, frame.valid, outcomes,
                                                  self.zones, self.zone_ids, self.guard, self.site_id)
+            batch.ahu_observations = self.ahus.observation_rows(reading, ahus, self.site_id)
+            batch.ahu_decisions = self.ahus.decision_rows(frame.ts, ahus, self.site_id)
             self.persister.begin(batch)
         watch.lap("spool")
         w = self.actuator.write([o.command for o in outcomes if o.command is not None and o.source not in NOT_WRITTEN])
         for o in outcomes:
             o.written = o.zone_id in w.written
+        ahu_written = self.ahus.write(self.actuator, ahus) if decision.persist else None  # not on a replayed tick
         if batch is not None:
             mark_written(batch, w.written, w.failed)
-            self.persister.confirm(frame.ts, sorted(w.written), w.failed)
-        if self.g36 is not None and decision.persist:  # not on a replayed (resumed) tick
-            self.g36.write(self.actuator, self._ahu_outcomes)
+            ahu_kw = {}
+            if batch.ahu_decisions:
+                mark_ahus_written(batch.ahu_decisions, *ahu_written)
+                ahu_kw = dict(ahu_written=ahu_written[0], ahu_failed=ahu_written[1])
+            self.persister.confirm(frame.ts, sorted(w.written), w.failed, **ahu_kw)
         watch.lap("write")
-        self.transitions.remember(frame.ts, outcomes, frame.valid, a.states, decision.versions)
+        self.transitions.remember(frame.ts, outcomes, frame.valid, a.states, decision.versions,
+                                  self.ahus.context(reading, ahus))
         if batch is not None:  # drained into the store in order (one transaction per tick)
             batch.tick["duration_s"] = watch.elapsed()
             self.persister.commit(batch)
         watch.lap("persist")
         report = build_report(frame, a, outcomes, transitions, len(w.unsafe), watch, self.tick_period)
-        report.ahus, self._ahu_outcomes = self._ahu_outcomes, []
+        report.ahus = ahus if self.g36 is not None else [o for o in ahus if o.source == Source.OVERRIDE]
+        self._ahu_outcomes = []
         self.seq += 1
         observe_tick(self.metrics, report, frame.col, self.arrays.floor_cfm)
         return report

@@ -159,6 +159,17 @@ class Metrics:
         self.hvac_energy = _Scaled(Counter("regula_hvac_energy_joules_total", "Metered HVAC energy", ["carrier"],
                                            registry=r), KWH_TO_JOULES)
 
+        # ---- per air handler (ahu label; service.control.ahus)
+        al = ["ahu"]
+        self.ahu_sat_sp = Gauge("regula_ahu_supply_air_temperature_setpoint_celsius",
+                                "AHU supply-air temperature setpoint in force (as read)", al, registry=r)
+        self.ahu_sat = Gauge("regula_ahu_supply_air_temperature_celsius", "AHU measured supply-air temperature", al,
+                             registry=r)
+        self.ahu_degraded = Gauge("regula_ahu_degraded", "1 when the AHU's reading was unusable last tick (SAT not "
+                                  "written)", al, registry=r)
+        self.ahu_decisions = Counter("regula_ahu_decisions_total", "AHU SAT decisions by source", ["source"],
+                                     registry=r)
+
         # ---- operator state
         self.active_overrides = Gauge("regula_active_overrides", "Active operator overrides", registry=r)
         self.control_mode = Gauge("regula_control_mode", "1 for the mode in force per scope", ["scope", "mode"], registry=r)
@@ -173,6 +184,7 @@ class Metrics:
                                           "Zones handed back to the BMS after consecutive failed ticks", registry=r)
 
         for labels, metric in ((TICK_OUTCOMES, self.ticks), (DECISION_SOURCES, self.decisions),
+                               (DECISION_SOURCES, self.ahu_decisions),
                                (BMS_OPERATIONS, self.bms_errors), (FALLBACK_REASONS, self.fallbacks),
                                (ENERGY_CARRIERS, self.hvac_energy.metric)):
             for v in labels:
@@ -210,6 +222,26 @@ class Metrics:
                     self.zone_decisions.labels(o.zone_id, o.source).inc()
         except Exception:  # noqa: BLE001
             log.exception("metrics: observe_report failed")
+
+    def observe_ahus(self, outcomes, reading) -> None:
+        """Per tick, the AHU outcomes (service.control.g36.AhuOutcome) and the reading they came from.
+        A measured value that is missing or non-finite drops its series (no stale value shown)."""
+        try:
+            for o in outcomes:
+                self.ahu_decisions.labels(str(o.source)).inc()
+                self.ahu_degraded.labels(o.ahu_id).set(0 if o.valid else 1)
+                r = reading.ahus.get(o.ahu_id) if reading is not None else None
+                for gauge, v in ((self.ahu_sat_sp, getattr(r, "sat_setpoint_c", None)),
+                                 (self.ahu_sat, getattr(r, "supply_air_temp_c", None))):
+                    if o.valid and v is not None and np.isfinite(v):
+                        gauge.labels(o.ahu_id).set(float(v))
+                    else:
+                        try:
+                            gauge.remove(o.ahu_id)
+                        except KeyError:
+                            pass
+        except Exception:  # noqa: BLE001
+            log.exception("metrics: observe_ahus failed")
 
     def observe_models(self, comfort: Any, policy_for: Callable[[str], Any], groups: Iterable[str]) -> None:
         """The models in use this tick as ``regula_model_info`` rows (stale rows removed)."""

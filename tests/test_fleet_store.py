@@ -24,6 +24,10 @@ from service.store.models import Decision, Observation, Tick, Transition
 
 pytestmark = pytest.mark.postgres
 TABLES = partitions.TIME_SERIES_TABLES
+# The tables 0004 partitioned (the AHU tables came with 0005); at revision 0003 only these exist.
+ZONE_TABLES = ("ticks", "observations", "decisions", "transitions")
+# Columns 0005 added (NULL for rows stored before it): left out where rows from before and after are compared.
+AHU_COLUMNS = ("ahu_id", "ahu_sat_setpoint_c", "ahu_supply_air_temp_c")
 TICK = timedelta(minutes=9)
 
 
@@ -43,24 +47,25 @@ def tick_batch(site_id: int, t: datetime, n_zones: int) -> TickBatch:
     )
 
 
-def snapshot(store: Store) -> dict[str, list[str]]:
-    """Every row of every time-series table, as JSON text, in id order."""
+def snapshot(store: Store, tables=ZONE_TABLES) -> dict[str, list[str]]:
+    """Every row of the zone time-series tables, as JSON text, in id order (less 0005's columns)."""
+    drop = "".join(f" - '{c}'" for c in AHU_COLUMNS)
     with store.engine.connect() as c:
-        return {t: list(c.execute(text(f"SELECT row_to_json(r)::text FROM {t} r ORDER BY id")).scalars())
-                for t in TABLES}
+        return {t: list(c.execute(text(f"SELECT (row_to_json(r)::jsonb{drop})::text FROM {t} r ORDER BY id")).scalars())
+                for t in tables}
 
 
-def relkinds(store: Store) -> dict[str, str]:
+def relkinds(store: Store, tables=ZONE_TABLES) -> dict[str, str]:
     with store.engine.connect() as c:
         return {t: c.execute(text("SELECT relkind FROM pg_class WHERE relname = :t"), {"t": t}).scalar()
-                for t in TABLES}
+                for t in tables}
 
 
-def misfiled(store: Store) -> list:
+def misfiled(store: Store, tables=ZONE_TABLES) -> list:
     """Rows whose partition is not the one of their own site and month."""
     bad = []
     with store.engine.connect() as c:
-        for t in TABLES:
+        for t in tables:
             for part, sid, tt in c.execute(text(f"SELECT tableoid::regclass::text, site_id, tick_time FROM {t}")):
                 if part != partitions.month_partition(t, sid, partitions.month_start(tt)):
                     bad.append((t, part, sid, tt))
@@ -88,14 +93,14 @@ def test_migration_partitions_a_store_with_data_in_place_and_back(pg_url, exampl
     assert set(relkinds(store).values()) == {"r"}
 
     store.upgrade()
-    assert set(relkinds(store).values()) == {"p"}
+    assert set(relkinds(store, TABLES).values()) == {"p"}
     assert snapshot(store) == before  # every row, every value, every id
     assert misfiled(store) == []
     with store.engine.connect() as c:
         names = set(c.execute(text("SELECT relname FROM pg_class WHERE relkind IN ('r', 'p')")).scalars())
         # No default partition at any level: a row without its partition is refused, never misfiled.
         assert c.execute(text("SELECT count(*) FROM pg_partitioned_table WHERE partdefid <> 0")).scalar() == 0
-    for t in TABLES:
+    for t in TABLES:  # 0005 gave the AHU tables the months the sites' ticks have
         assert {f"{t}_s{sids[0]}_m202601", f"{t}_s{sids[0]}_m202602", f"{t}_s{sids[2]}_m202512"} <= names
         assert f"{t}__plain" not in names
 
@@ -187,7 +192,7 @@ def test_db_maintain_creates_ahead_and_retention_drops_old_months(pg_url, exampl
     assert {d["month"] for d in report["dropped"]} == old
     assert {d["table"] for d in report["dropped"]} == set(TABLES)
     for d in report["dropped"]:
-        assert d["rows"] == (1 if d["table"] == "ticks" else 3)
+        assert d["rows"] == (1 if d["table"] == "ticks" else 0 if d["table"].startswith("ahu_") else 3)
         assert f"dropped {d['partition']}" in r.stderr
     assert store.count(Tick, sid) == 2 and store.count(Observation, sid) == 6
     r = runner.invoke(app, ["db", "maintain", "--retention-months", "2"])

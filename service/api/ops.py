@@ -377,19 +377,9 @@ def check_override(site: SiteConfig, actuator: Actuator | None, zone, temp: floa
     return problems
 
 
-def prepare_override(site: SiteConfig, clk: SiteClock, modes: ModeStore | None, actuator: Actuator | None, body,
-                     actor: str, max_hours: float) -> dict:
-    """Validate a new override (bounds, guard, expiry, mode); the row to insert. Raises ApiError."""
-    zone = zone_cfg(site, body.zone_id)
-    problems = check_override(site, actuator, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
-    if problems:
-        raise ApiError(422, "override_rejected", "; ".join(p["message"] for p in problems), problems)
-    if body.apply_now:
-        mode = mode_for(zone, modes_in_force(modes))
-        if mode in (Mode.HOLD, Mode.RELINQUISH):
-            raise conflict(f"zone {zone.id} is in mode {mode!r}: nothing is written to it, so apply_now is refused",
-                           {"control_mode": mode})
-    now = clk.require()
+def override_expiry(now: datetime, body, max_hours: float) -> datetime:
+    """When an override (a zone's or an AHU's) given ``duration_minutes`` or ``expires_at`` ends on
+    the site clock ``now``; at least MIN_OVERRIDE_MINUTES, at most ``max_hours``. Raises ApiError."""
     longest = timedelta(hours=max_hours)
     if body.duration_minutes is not None:
         d = timedelta(minutes=body.duration_minutes)
@@ -412,6 +402,23 @@ def prepare_override(site: SiteConfig, clk: SiteClock, modes: ModeStore | None, 
             raise ApiError(422, "validation_error", f"an override may last at most {max_hours:g} h",
                            [{"field": "body.expires_at", "message": f"at most {max_hours:g} h after the site clock",
                              "type": "too_long"}])
+    return expires
+
+
+def prepare_override(site: SiteConfig, clk: SiteClock, modes: ModeStore | None, actuator: Actuator | None, body,
+                     actor: str, max_hours: float) -> dict:
+    """Validate a new override (bounds, guard, expiry, mode); the row to insert. Raises ApiError."""
+    zone = zone_cfg(site, body.zone_id)
+    problems = check_override(site, actuator, zone, body.zone_temp_setpoint_c, body.deadband_c, body.supply_airflow_setpoint_cfm)
+    if problems:
+        raise ApiError(422, "override_rejected", "; ".join(p["message"] for p in problems), problems)
+    if body.apply_now:
+        mode = mode_for(zone, modes_in_force(modes))
+        if mode in (Mode.HOLD, Mode.RELINQUISH):
+            raise conflict(f"zone {zone.id} is in mode {mode!r}: nothing is written to it, so apply_now is refused",
+                           {"control_mode": mode})
+    now = clk.require()
+    expires = override_expiry(now, body, max_hours)
     return dict(site_id=clk.site_id, zone_id=zone.id, zone_temp_setpoint_c=body.zone_temp_setpoint_c,
                 deadband_c=body.deadband_c, supply_airflow_setpoint_cfm=body.supply_airflow_setpoint_cfm,
                 reason=body.reason, created_by=actor, created_at=datetime.utcnow(), starts_at=now, expires_at=expires,

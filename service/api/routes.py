@@ -8,12 +8,18 @@ from typing import Literal
 from fastapi import APIRouter, Path, Query, Response
 from fastapi.concurrency import run_in_threadpool
 
-from service.api import ops
+from service.api import ahu_ops, ops
 from service.api.apply import apply_override_now
 from service.api.deps import (ActuatorDep, Admin, ClockDep, DaemonDep, ModesDep, Operator, RegistryDep, SettingsDep,
                               SiteDep, SiteIdDep, StoreDep, Viewer)
 from service.api.errors import AUTH, ERR_404, ERR_409, READ, WRITE, ApiError
 from service.api.schemas import (
+    AhuOut,
+    AhuOverrideCreate,
+    AhuOverrideCreated,
+    AhuOverrideOut,
+    AhuOverridePage,
+    AhuOverrideStatus,
     AppliedOut,
     AuditPage,
     DecisionPage,
@@ -42,6 +48,10 @@ MAX_ID = 2**31 - 1
 # Fresh parameter objects per use: FastAPI binds a FieldInfo to the first parameter it serves.
 def ZonePath():
     return Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="Zone id from the site file")
+
+
+def AhuPath():
+    return Path(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$", description="AHU id from the site file")
 
 
 def IdPath():
@@ -176,6 +186,55 @@ async def create_override(*, body: OverrideCreate, who: Operator, site: SiteDep,
              summary="Cancel an override early (the next tick goes back to the policy / RBC)")
 def cancel_override(*, override_id: int = IdPath(), who: Operator, store: StoreDep, clk: ClockDep):
     return ops.cancel_override(store, clk, override_id, who.actor)
+
+
+# ------------------------------------------------------------------------------------ air handlers
+@router.get("/ahus", tags=["ahus"], response_model=list[AhuOut], responses=AUTH,
+            summary="Every air handler: SAT bounds, latest points, last SAT decision, active override")
+def ahus(*, _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep):
+    return ahu_ops.ahus_status(store, site, clk)
+
+
+@router.get("/ahus/{ahu_id}", tags=["ahus"], response_model=AhuOut, responses={**READ, **ERR_404},
+            summary="One air handler")
+def ahu(*, ahu_id: str = AhuPath(), _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep):
+    return ahu_ops.ahus_status(store, site, clk, ahu_id)[0]
+
+
+@router.get("/ahus/{ahu_id}/overrides", tags=["ahus"], response_model=AhuOverridePage,
+            responses={**READ, **ERR_404}, summary="An air handler's SAT overrides, newest first")
+def ahu_overrides(*,
+    ahu_id: str = AhuPath(), status: AhuOverrideStatus | None = Query(None),
+    cursor: int | None = Cursor(), limit: int = Limit(),
+    _: Viewer, store: StoreDep, site: SiteDep, clk: ClockDep,
+):
+    return ahu_ops.list_overrides(store, site, clk, ahu_id, status, cursor, limit)
+
+
+@router.post(
+    "/ahus/{ahu_id}/overrides", tags=["ahus"], status_code=201, response_model=AhuOverrideCreated,
+    responses={**WRITE, **ERR_404, **ERR_409},
+    summary="Hold an air handler's supply-air temperature setpoint for a while",
+    description=(
+        "The SAT setpoint is checked against the AHU's bounds (GET /ahus: the site file's sat_min_c / sat_max_c, "
+        "never below the dew-point-safe minimum) before acceptance: a value the SAT guard would change is refused "
+        "with 422 `override_rejected` naming `sat_setpoint_c`, never clamped, and nothing is stored. A newer "
+        "override of the same AHU supersedes the older one (audit `ahu_override.supersede`). The tick applies it "
+        "(AHU decision source `override`, outranking the rule) through the SAT guard, whose per-tick rate limit "
+        "paces the approach, until it expires on the site clock; then the rule (g36) or the AHU's own logic "
+        "takes the SAT back."),
+)
+def create_ahu_override(*, body: AhuOverrideCreate, ahu_id: str = AhuPath(), who: Operator, store: StoreDep,
+                        site: SiteDep, clk: ClockDep, settings: SettingsDep):
+    return ahu_ops.create_override(store, site, clk, ahu_id, body, who.actor, settings.api_max_override_hours)
+
+
+@router.post("/ahus/{ahu_id}/overrides/{override_id}/cancel", tags=["ahus"], response_model=AhuOverrideOut,
+             responses={**READ, **ERR_404, **ERR_409},
+             summary="Cancel an AHU override early (the next tick gives the SAT back)")
+def cancel_ahu_override(*, ahu_id: str = AhuPath(), override_id: int = IdPath(), who: Operator, store: StoreDep,
+                        site: SiteDep, clk: ClockDep):
+    return ahu_ops.cancel_override(store, site, clk, ahu_id, override_id, who.actor)
 
 
 # ------------------------------------------------------------------------------------ modes

@@ -384,3 +384,97 @@ class AuditOut(_Out):
 class AuditPage(_Out):
     items: list[AuditOut]
     next_cursor: int | None
+
+
+# ------------------------------------------------------------------------------------ air handlers
+class AhuBounds(_Out):
+    sat_min_c: float = Field(description="The lowest SAT setpoint written: the site's sat_min_c, never below "
+                                         "the dew-point-safe minimum")
+    sat_max_c: float
+    dew_point_safe_min_c: float
+    max_sat_step_c_per_tick: float = Field(description="The SAT guard's rate limit per tick")
+
+
+class AhuObservationOut(_Out):
+    tick_time: Time
+    sat_setpoint_c: float | None = Field(default=None, description="SAT setpoint in force, as read")
+    supply_air_temp_c: float | None = Field(default=None, description="Measured supply-air temperature")
+    mixed_air_temp_c: float | None = None
+    outdoor_air_temp_c: float | None = None
+    fan_power_w: float | None = None
+    supply_airflow_cfm: float | None = None
+    valid: bool
+    degraded_reason: str | None = Field(default=None, description="Why the reading was unusable (SAT not written)")
+
+
+class AhuDecisionOut(_Out):
+    tick_time: Time
+    controller: str = Field(description="The loop's rule (g36 drives the SAT; others leave it to the AHU)")
+    source: str = Field(description="rbc (the rule) / override / hold (degraded) / native (the AHU's own logic)")
+    proposed_sat_setpoint_c: float | None = None
+    sat_setpoint_c: float | None = Field(default=None, description="What the SAT guard let through")
+    clamps: list[str] = Field(description="What the SAT guard changed")
+    reason: str | None = None
+    override_id: int | None = None
+    written: bool
+    write_error: str | None = None
+    outranked: bool
+
+
+AhuOverrideStatus = Literal["active", "scheduled", "expired", "cancelled"]
+
+
+class AhuOverrideOut(_Out):
+    id: int
+    ahu_id: str
+    sat_setpoint_c: float
+    reason: str
+    created_by: str
+    created_at: Time = Field(description="Wall-clock time (UTC) of the request")
+    starts_at: Time = Field(description="Site clock")
+    expires_at: Time = Field(description="Site clock")
+    cancelled_at: Time | None = Field(default=None, description="Site clock")
+    status: AhuOverrideStatus
+
+
+class AhuOut(_Out):
+    ahu_id: str
+    zones: list[str]
+    bounds: AhuBounds
+    observation: AhuObservationOut | None = Field(description="The last tick's reading")
+    decision: AhuDecisionOut | None = Field(description="The last tick's SAT decision")
+    override: AhuOverrideOut | None = Field(description="The override in force, if any")
+
+
+class AhuOverridePage(_Out):
+    items: list[AhuOverrideOut]
+    next_cursor: int | None
+
+
+_AHU_OVERRIDE_RULES = {"oneOf": _OVERRIDE_RULES["allOf"][0]["oneOf"]}
+
+
+class AhuOverrideCreate(_In):
+    model_config = ConfigDict(json_schema_extra=_AHU_OVERRIDE_RULES)
+
+    sat_setpoint_c: Finite = Field(ge=-50, le=100, description=(
+        "Supply-air temperature setpoint, degC; within the AHU's bounds (GET /ahus), else 422 "
+        "override_rejected naming sat_setpoint_c"))
+    reason: Text = Field(min_length=1, max_length=500, json_schema_extra={"pattern": TEXT_PATTERN},
+                         description="Why (audited): visible text, no control or bidirectional control characters")
+    duration_minutes: Finite | None = Field(default=None, ge=MIN_OVERRIDE_MINUTES, le=1_000_000,
+                                            description=f"How long to hold, at least {MIN_OVERRIDE_MINUTES:g} min "
+                                                        "(exactly one of duration_minutes / expires_at)")
+    expires_at: TimeIn | None = Field(default=None, description=(
+        f"End time on the site clock, at least {MIN_OVERRIDE_MINUTES:g} min after it "
+        "(exactly one of duration_minutes / expires_at)"))
+
+    @model_validator(mode="after")
+    def _one_of(self) -> "AhuOverrideCreate":
+        if (self.duration_minutes is None) == (self.expires_at is None):
+            raise ValueError("give exactly one of duration_minutes or expires_at")
+        return self
+
+
+class AhuOverrideCreated(AhuOverrideOut):
+    superseded: list[int] = Field(description="Older overrides of the AHU this one cancelled")

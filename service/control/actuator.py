@@ -116,6 +116,17 @@ class Actuator:
                 self.metrics.bms_errors.labels("write").inc(len(failed))
             return failed
 
+    def relinquish_ahus(self, ahu_ids: list[str]) -> None:
+        """Hand AHUs back to their own logic (their SAT schedule); a failure is counted and logged."""
+        if not ahu_ids or not isinstance(self.adapter, AhuAdapter):
+            return
+        with self.lock:
+            try:
+                self.adapter.relinquish_ahus(list(ahu_ids))
+            except AdapterError as exc:
+                self.metrics.bms_errors.labels("relinquish").inc()
+                log.error("relinquish of AHUs %s failed: %s", ahu_ids, exc)
+
     def relinquish(self, zone_ids: list[str], *, failing: bool = False) -> None:
         """Hand zones back to the BMS's own control (once); a failure is counted and logged."""
         if not zone_ids:

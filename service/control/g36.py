@@ -23,7 +23,7 @@ import numpy as np
 from adapters.base import AhuCommand, AhuReading, SiteReading
 from policies.ahu_guard import SatBounds, SatGuard
 from policies.g36 import G36Config, G36Controller, Mode
-from service.control.names import Controller
+from service.control.names import Controller, Source
 from service.site import SiteConfig
 
 # Physically possible AHU readings; outside them the sensor is broken, not the air.
@@ -49,6 +49,10 @@ class AhuOutcome:
     t_max_c: float | None = None
     written: bool = False
     write_error: str | None = None
+    # Who decided the SAT: the rule (g36), an operator override, hold (degraded), or the AHU's own
+    # logic (native); set by service.control.ahus, which also applies the overrides.
+    source: str = Source.RBC
+    override_id: int | None = None
 
 
 def validate_ahu(r: AhuReading | None, ts: datetime, tick: timedelta, error: str | None = None) -> str | None:

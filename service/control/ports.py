@@ -38,6 +38,17 @@ class NoOverrides:
         return {}
 
 
+class AhuOverrideLike(Protocol):
+    id: int
+    sat_setpoint_c: float
+
+
+class AhuOverrideSource(Protocol):
+    def active(self, ts: datetime) -> dict[str, AhuOverrideLike]:
+        """The newest active AHU override per AHU id at ``ts`` (site clock); {} when unknown."""
+        ...
+
+
 @dataclass(frozen=True)
 class StoredObservation:
     valid: bool

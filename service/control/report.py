@@ -21,6 +21,10 @@ class Pending:
     action_raw: np.ndarray | None  # None for native: taken from the next reading
     source: str
     policy_version: str | None
+    ahu: tuple = (None, None, None)  # (serving AHU, SAT setpoint, measured SAT) at tick_time
+
+
+NO_AHU = (None, None, None)
 
 
 @dataclass
@@ -57,7 +61,9 @@ class TickReport:
     rewards: list[float] = field(default_factory=list)
     unsafe_writes: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
-    ahus: list = field(default_factory=list)  # the g36 rule's AHU outcomes (service.control.g36.AhuOutcome)
+    # AHU outcomes (service.control.g36.AhuOutcome): every AHU's under g36; else only those an
+    # operator override drove (the KPI counts AHU-ticks a rule or an operator decided).
+    ahus: list = field(default_factory=list)
 
 
 def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict], unsafe_writes: int,

@@ -11,7 +11,7 @@ import numpy as np
 from policies.features import normalize_actions
 from service.control.names import BMS_OWN
 from service.control.readings import ReadingFrame
-from service.control.report import Pending, ZoneOutcome
+from service.control.report import NO_AHU, Pending, ZoneOutcome
 
 
 class Transitions:
@@ -50,12 +50,15 @@ class Transitions:
         r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
         return [dict(site_id=site_id, zone_id=self.zone_ids[i], tick_time=p.tick_time, next_tick_time=ts,
                      state=prev_states[k], action=a_unit_all[k], action_raw=a_raw_list[k], reward=r_list[k],
-                     next_state=next_states[k], done=d_list[k], source=p.source, policy_version=p.policy_version)
+                     next_state=next_states[k], done=d_list[k], source=p.source, policy_version=p.policy_version,
+                     ahu_id=p.ahu[0], ahu_sat_setpoint_c=p.ahu[1], ahu_supply_air_temp_c=p.ahu[2])
                 for k, (i, p, _) in enumerate(steps)]
 
     def remember(self, ts: datetime, outcomes: list[ZoneOutcome], valid: np.ndarray, states: np.ndarray,
-                 versions: dict[str, str | None]) -> None:
-        """(s_t, a_t) of this tick, for the next tick to complete."""
+                 versions: dict[str, str | None], ahu_context: dict[str, tuple] | None = None) -> None:
+        """(s_t, a_t) of this tick, for the next tick to complete; ``ahu_context``: zone -> (serving
+        AHU, its SAT setpoint, its measured SAT) as read at t (service.control.ahus)."""
+        ahu_context = ahu_context or {}
         finite_state = np.isfinite(states).all(axis=1)
         for i, o in enumerate(outcomes):
             if not valid[i]:
@@ -68,4 +71,5 @@ class Transitions:
             else:
                 continue  # nothing known to be in force: no transition for this step
             if finite_state[i]:
-                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, str(o.source), versions.get(o.zone_id))
+                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, str(o.source), versions.get(o.zone_id),
+                                                  ahu_context.get(o.zone_id, NO_AHU))

@@ -29,6 +29,8 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.site import SiteConfig
 from service.store import partitions
 from service.store.models import (
+    AhuDecision,
+    AhuObservation,
     Base,
     Decision,
     Observation,
@@ -262,16 +264,33 @@ def _pg_type(col) -> str:
     raise StoreError(f"no COPY type for column {col.name} ({t})")  # pragma: no cover - a new column type
 
 
-def _copy_plan(model: type[Base]) -> tuple[str, str, list[str], Any, list[int]]:
+def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[str, str, list[str], Any, list[int]]:
     table = model.__table__
-    cols = [c for c in table.columns if c.name != "id"]
+    cols = [c for c in table.columns if c.name != "id" and (only is None or c.name in only)]
     names = ", ".join(f'"{c.name}"' for c in cols)
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
     return table.name, names, [_pg_type(c) for c in cols], (get, [c.name for c in cols]), json_idx
 
 
-_COPY_PLANS: dict[type, tuple] = {}
+_COPY_PLANS: dict[Any, tuple] = {}
+
+
+class _Records(list):
+    """COPY row tuples with the plan (columns, types) they were built for."""
+
+    plan: tuple
+
+
+def _plan_for(model: type[Base], first: dict) -> tuple:
+    """Every column of the model (the loop's rows carry them all); rows that leave columns out
+    entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL."""
+    full = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
+    names = full[3][1]
+    if all(c in first for c in names):
+        return full
+    only = tuple(c for c in names if c in first)
+    return _COPY_PLANS.get((model, only)) or _COPY_PLANS.setdefault((model, only), _copy_plan(model, only))
 
 
 def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
@@ -279,7 +298,7 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     Built column by column with map/zip: C-level loops, no Python code per row."""
     import orjson
 
-    plan = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
+    plan = _plan_for(model, rows[0])
     col_names, json_idx = plan[3][1], set(plan[4])
     try:
         columns = [list(map(itemgetter(c), rows)) for c in col_names]
@@ -288,7 +307,9 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     dumps = orjson.dumps
     for j in json_idx:
         columns[j] = list(map(dumps, columns[j]))
-    return list(zip(*columns))
+    out = _Records(zip(*columns))
+    out.plan = plan
+    return out
 
 
 def _json_bytes_dumper():
@@ -307,7 +328,7 @@ def _json_bytes_dumper():
 
 
 def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
-    _, names, types, _, _ = _COPY_PLANS[model]
+    _, names, types, _, _ = getattr(records, "plan", None) or _COPY_PLANS[model]
     with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
         copy.set_types(types)
         write = copy.write_row
@@ -335,7 +356,7 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
         except UniqueViolation:
             pass
         for model, records, keys in prepared:
-            table, names = model.__table__.name, _COPY_PLANS[model][1]
+            table, names = model.__table__.name, records.plan[1]
             stage = f"_stage_{table}"
             cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
                         f'SELECT {names} FROM "{table}" WITH NO DATA')
@@ -355,6 +376,25 @@ class TickBatch:
     decisions: list[dict[str, Any]] = field(default_factory=list)
     transitions: list[dict[str, Any]] = field(default_factory=list)
     shadow_decisions: list[dict[str, Any]] = field(default_factory=list)
+    # The site's air handlers ([[ahus]]), one row each per tick (none for a site without AHUs).
+    ahu_observations: list[dict[str, Any]] = field(default_factory=list)
+    ahu_decisions: list[dict[str, Any]] = field(default_factory=list)
+
+    def rows(self) -> tuple[list[dict[str, Any]], ...]:
+        """Every row list but the tick's, the site id of each to be set alike."""
+        return (self.observations, self.decisions, self.transitions, self.shadow_decisions, self.ahu_observations,
+                self.ahu_decisions)
+
+
+def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str], failed: dict[str, str]) -> None:
+    """The SAT write's outcome on a tick's AHU decision rows (the loop's, or a spooled confirm's)."""
+    written = set(written)
+    for d in ahu_decisions:
+        d["written"] = d["ahu_id"] in written
+        reason = failed.get(d["ahu_id"])
+        if reason is not None:
+            d["write_error"] = reason[:300]
+            d["outranked"] = reason.startswith("outranked:")
 
 
 class Store:
@@ -454,7 +494,8 @@ class Store:
 
     def _tick_partitions(self, batch: TickBatch) -> None:
         months: dict[int, set] = {}
-        for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions):
+        for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions, batch.ahu_observations,
+                     batch.ahu_decisions):
             if rows:
                 site_ids = {r["site_id"] for r in rows}
                 times = {r["tick_time"] for r in rows}
@@ -483,7 +524,9 @@ class Store:
                  (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
                  (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
                  (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
-                 (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")))
+                 (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")),
+                 (AhuObservation, batch.ahu_observations, ("site_id", "ahu_id", "tick_time")),
+                 (AhuDecision, batch.ahu_decisions, ("site_id", "ahu_id", "tick_time")))
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":
                 _copy_tick(s, parts)  # one savepoint, one binary COPY per table

@@ -121,6 +121,68 @@ class Transition(Base):
     done: Mapped[bool] = mapped_column(Boolean)
     source: Mapped[str] = mapped_column(String(16))
     policy_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    # The air handler serving the zone as the policy saw it at tick_time (migration 0005); None
+    # for a zone no [[ahus]] entry serves, or an AHU that was not read.
+    ahu_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    ahu_sat_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    ahu_supply_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+
+
+class AhuObservation(Base):
+    """One air handler's points at one tick (migration 0005); a degraded AHU says why."""
+
+    __tablename__ = "ahu_observations"
+    __table_args__ = (UniqueConstraint("site_id", "ahu_id", "tick_time", name="uq_ahu_obs_site_ahu_time"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    ahu_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    sat_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    mixed_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    outdoor_air_temp_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    fan_power_w: Mapped[float | None] = mapped_column(Float, nullable=True)
+    supply_airflow_cfm: Mapped[float | None] = mapped_column(Float, nullable=True)
+    valid: Mapped[bool] = mapped_column(Boolean)
+    degraded_reason: Mapped[str | None] = mapped_column(String(200), nullable=True)
+
+
+class AhuDecision(Base):
+    """What decided one AHU's SAT setpoint at one tick, before and after the SAT guard (0005)."""
+
+    __tablename__ = "ahu_decisions"
+    __table_args__ = (UniqueConstraint("site_id", "ahu_id", "tick_time", name="uq_ahu_dec_site_ahu_time"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    ahu_id: Mapped[str] = mapped_column(String(64))
+    tick_time: Mapped[datetime] = mapped_column(DateTime)
+    controller: Mapped[str] = mapped_column(String(32))  # the loop's rule: g36 / rbc / ... (service.control.names)
+    # rbc (the rule, g36) / override / hold (degraded: nothing written) / native (the AHU's own logic)
+    source: Mapped[str] = mapped_column(String(16))
+    proposed_sat_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)
+    sat_setpoint_c: Mapped[float | None] = mapped_column(Float, nullable=True)  # what the guard let through
+    clamps: Mapped[list[Any]] = mapped_column(JSON)
+    reason: Mapped[str | None] = mapped_column(String(200), nullable=True)  # degraded / why not written
+    override_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    written: Mapped[bool] = mapped_column(Boolean)
+    write_error: Mapped[str | None] = mapped_column(String(300), nullable=True)
+    outranked: Mapped[bool] = mapped_column(Boolean)
+
+
+class AhuOverride(Base):
+    """An operator's SAT setpoint for one AHU until it expires (0005); audited like zone overrides."""
+
+    __tablename__ = "ahu_overrides"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
+    ahu_id: Mapped[str] = mapped_column(String(64))
+    sat_setpoint_c: Mapped[float] = mapped_column(Float)
+    reason: Mapped[str] = mapped_column(Text)
+    created_by: Mapped[str] = mapped_column(String(200))
+    created_at: Mapped[datetime] = mapped_column(DateTime)
+    starts_at: Mapped[datetime] = mapped_column(DateTime)
+    expires_at: Mapped[datetime] = mapped_column(DateTime)
+    cancelled_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
 
 
 class Override(Base):

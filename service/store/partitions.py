@@ -1,4 +1,4 @@
-"""PostgreSQL partitions of the time-series tables (migration 0004): by site, then by month.
+"""PostgreSQL partitions of the time-series tables (migrations 0004, 0005): by site, then by month.
 
 Each table ``T`` of ``TIME_SERIES_TABLES`` is ``PARTITION BY LIST (site_id)``; each site's partition
 ``T_s<site>`` is ``PARTITION BY RANGE (tick_time)`` into months ``T_s<site>_m<YYYYMM>``. There is no
@@ -21,7 +21,7 @@ from typing import Iterable
 
 from sqlalchemy import Connection, text
 
-TIME_SERIES_TABLES = ("ticks", "observations", "decisions", "transitions")
+TIME_SERIES_TABLES = ("ticks", "observations", "decisions", "transitions", "ahu_observations", "ahu_decisions")
 # Serializes partition DDL across processes (two daemons, a daemon and `db maintain`).
 _DDL_LOCK_KEY = 0x7265_6775_6C61  # "regula"
 _MONTH_RE = re.compile(r"^(?P<table>[a-z_]+)_s(?P<site>\d+)_m(?P<year>\d{4})(?P<month>\d{2})$")
@@ -70,11 +70,14 @@ def ensure_partitions(conn: Connection, site_id: int, months: Iterable[date]) ->
     wanted += [month_partition(t, site_id, m) for t in TIME_SERIES_TABLES for m in months]
     if all(_exists(conn, n) for n in wanted):
         return []
+    # A table of a later migration than the store's (0005's AHU tables at revision 0004) has no
+    # partitions to make; the zone tables' are made all the same.
+    tables = [t for t in TIME_SERIES_TABLES if _exists(conn, t)]
     if not conn.execute(text("SELECT EXISTS (SELECT 1 FROM sites WHERE id = :s)"), {"s": site_id}).scalar():
         raise PartitionError(f"no site with id {site_id} in the store: no partition is created for it")
     conn.execute(text("SELECT pg_advisory_xact_lock(:k)"), {"k": _DDL_LOCK_KEY})
     created = []
-    for table in TIME_SERIES_TABLES:
+    for table in tables:
         parent = site_partition(table, site_id)
         if not _exists(conn, parent):
             conn.execute(text(f'CREATE TABLE "{parent}" PARTITION OF "{table}" FOR VALUES IN ({site_id}) '

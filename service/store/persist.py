@@ -25,7 +25,11 @@ log = logging.getLogger(__name__)
 
 class Persister(Protocol):
     def begin(self, batch: TickBatch) -> None: ...
-    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str]) -> None: ...
+    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str], **ahus) -> None:
+        """The BMS write's outcome: zones written / failed; ``ahus`` (only for a site with AHU rows):
+        ``ahu_written`` (ids) and ``ahu_failed`` (id -> reason) of the SAT writes."""
+        ...
+
     def commit(self, batch: TickBatch) -> None: ...
 
 
@@ -37,7 +41,7 @@ class DirectPersister:
     def begin(self, batch: TickBatch) -> None:
         pass
 
-    def confirm(self, tick_time, written, failed) -> None:
+    def confirm(self, tick_time, written, failed, **ahus) -> None:
         pass
 
     def commit(self, batch: TickBatch) -> None:
@@ -75,13 +79,13 @@ class SpoolPersister:
             log.critical("%s: tick %s not kept", exc, batch.tick["tick_time"])
         self._gauges()
 
-    def confirm(self, tick_time, written, failed) -> None:
+    def confirm(self, tick_time, written, failed, **ahus) -> None:
         if tick_time in self._spooled:
-            self.spool.confirm(tick_time, written, failed)
+            self.spool.confirm(tick_time, written, failed, **ahus)
 
     def _write(self, batch: TickBatch) -> None:
         sid = self.site_id()
-        for rows in (batch.observations, batch.decisions, batch.transitions, batch.shadow_decisions):
+        for rows in batch.rows():
             for r in rows:
                 r["site_id"] = sid
         batch.tick["site_id"] = sid

@@ -9,6 +9,7 @@ from datetime import datetime
 from policies.features import READING_FIELDS
 from service.control.ports import StoredDecision, StoredObservation, StoredTick
 from service.metrics import Metrics
+from service.store import queries
 from service.store.db import Store
 
 log = logging.getLogger(__name__)
@@ -26,6 +27,20 @@ class StoreOverrides:
             return {}
         self.metrics.active_overrides.set(len(ov))
         return ov
+
+
+class StoreAhuOverrides:
+    """The AHU overrides in force (service.store.queries.active_ahu_overrides) for the tick."""
+
+    def __init__(self, store: Store, site_id: int, metrics: Metrics):
+        self.store, self.site_id, self.metrics = store, site_id, metrics
+
+    def active(self, ts: datetime) -> dict:
+        try:
+            return queries.active_ahu_overrides(self.store, self.site_id, ts)
+        except Exception:  # noqa: BLE001 - the store being down must not stop control
+            log.warning("AHU overrides unavailable this tick (store error)")
+            return {}
 
 
 def stored_decision(d) -> StoredDecision:

@@ -11,7 +11,8 @@ from sqlalchemy import bindparam, insert, select, update
 
 from service.store.auth_models import ApiToken
 from service.store.db import Store
-from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override
+from service.store.models import (AhuDecision, AhuObservation, AhuOverride, AuditRecord, ControlMode, Decision,
+                                  ModelRecord, Observation, Override)
 
 
 def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
@@ -185,6 +186,90 @@ def cancel_override(store: Store, site_id: int, override_id: int, now: datetime,
         before = view(o, now)
         o.cancelled_at = now
         audit(s, actor, "override.cancel", f"override:{o.id}", before, view(o, now), wall)
+    return o
+
+
+# ------------------------------------------------------------------------------------ air handlers
+def active_ahu_overrides(store: Store, site_id: int, now: datetime) -> dict[str, AhuOverride]:
+    """The newest active AHU override per AHU at ``now`` (a later one supersedes an earlier one)."""
+    with store.sessions() as s:
+        rows = s.scalars(select(AhuOverride).where(
+            AhuOverride.site_id == site_id, AhuOverride.cancelled_at.is_(None), AhuOverride.starts_at <= now,
+            AhuOverride.expires_at > now).order_by(AhuOverride.created_at, AhuOverride.id))
+        return {o.ahu_id: o for o in rows}
+
+
+def ahu_rows_at(store: Store, site_id: int, tick_time: datetime) -> tuple[dict[str, AhuObservation],
+                                                                          dict[str, AhuDecision]]:
+    """Each AHU's observation and decision of one tick, by AHU id."""
+    with store.sessions() as s:
+        obs = {o.ahu_id: o for o in s.scalars(select(AhuObservation).where(
+            AhuObservation.site_id == site_id, AhuObservation.tick_time == tick_time))}
+        dec = {d.ahu_id: d for d in s.scalars(select(AhuDecision).where(
+            AhuDecision.site_id == site_id, AhuDecision.tick_time == tick_time))}
+    return obs, dec
+
+
+def ahu_override_page(store: Store, site_id: int, *, ahu_id: str | None, status: str | None, now: datetime | None,
+                      cursor: int | None, limit: int) -> list[AhuOverride]:
+    """AHU overrides, newest first, by status at ``now`` (active / scheduled / expired / cancelled)."""
+    q = select(AhuOverride).where(AhuOverride.site_id == site_id)
+    if ahu_id is not None:
+        q = q.where(AhuOverride.ahu_id == ahu_id)
+    if status == "cancelled":
+        q = q.where(AhuOverride.cancelled_at.is_not(None))
+    elif status in ("active", "expired", "scheduled"):
+        q = q.where(AhuOverride.cancelled_at.is_(None))
+        if now is None:  # no site clock yet: nothing has expired or is waiting
+            q = q.where(status == "active")
+        elif status == "active":
+            q = q.where(AhuOverride.starts_at <= now, AhuOverride.expires_at > now)
+        elif status == "expired":
+            q = q.where(AhuOverride.expires_at <= now)
+        else:
+            q = q.where(AhuOverride.starts_at > now, AhuOverride.expires_at > now)
+    if cursor is not None:
+        q = q.where(AhuOverride.id < cursor)
+    with store.sessions() as s:
+        return list(s.scalars(q.order_by(AhuOverride.id.desc()).limit(limit)))
+
+
+def insert_ahu_override(store: Store, values: dict, view: Callable) -> tuple[AhuOverride, list[AhuOverride]]:
+    """Insert an AHU override, superseding the AHU's older ones still in force at its start; all
+    audited (``ahu_override.create`` / ``ahu_override.supersede``) in one transaction."""
+    with store.sessions.begin() as s:
+        now, actor, wall = values["starts_at"], values["created_by"], values["created_at"]
+        older = list(s.scalars(select(AhuOverride).where(
+            AhuOverride.site_id == values["site_id"], AhuOverride.ahu_id == values["ahu_id"],
+            AhuOverride.cancelled_at.is_(None), AhuOverride.expires_at > now).order_by(AhuOverride.id)))
+        row = AhuOverride(**values)
+        s.add(row)
+        s.flush()
+        for o in older:
+            before = view(o, now)
+            o.cancelled_at = now
+            audit(s, actor, "ahu_override.supersede", f"ahu_override:{o.id}", before,
+                  {**view(o, now), "superseded_by": row.id}, wall)
+        audit(s, actor, "ahu_override.create", f"ahu_override:{row.id}", None, view(row, now), wall)
+    return row, older
+
+
+def get_ahu_override(store: Store, override_id: int) -> AhuOverride | None:
+    with store.sessions() as s:
+        return s.get(AhuOverride, override_id)
+
+
+def cancel_ahu_override(store: Store, site_id: int, ahu_id: str, override_id: int, now: datetime, actor: str,
+                        wall: datetime, check: Callable[[AhuOverride | None], None], view: Callable) -> AhuOverride:
+    """Cancel one override of the AHU at ``now``, audited; ``check(row or None)`` raises to refuse
+    (inside the transaction: nothing changes then)."""
+    with store.sessions.begin() as s:
+        o = s.get(AhuOverride, override_id)
+        o = o if o is not None and o.site_id == site_id and o.ahu_id == ahu_id else None
+        check(o)
+        before = view(o, now)
+        o.cancelled_at = now
+        audit(s, actor, "ahu_override.cancel", f"ahu_override:{o.id}", before, view(o, now), wall)
     return o
 
 

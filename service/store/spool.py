@@ -21,7 +21,7 @@ from typing import Callable
 import orjson
 
 from service.control.names import NOT_WRITTEN
-from service.store.db import TickBatch
+from service.store.db import TickBatch, mark_ahus_written
 
 log = logging.getLogger(__name__)
 
@@ -77,8 +77,12 @@ class Spool:
     def append_batch(self, batch: TickBatch) -> None:
         self._append({"k": "batch", "t": batch.tick["tick_time"], "b": batch.__dict__})
 
-    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str]) -> None:
-        self._append({"k": "confirm", "t": tick_time, "written": written, "failed": failed})
+    def confirm(self, tick_time: datetime, written: list[str], failed: dict[str, str], *,
+                ahu_written: list[str] | None = None, ahu_failed: dict[str, str] | None = None) -> None:
+        record = {"k": "confirm", "t": tick_time, "written": written, "failed": failed}
+        if ahu_written is not None or ahu_failed is not None:  # a site with air handlers: their SAT writes
+            record.update(ahu_written=list(ahu_written or ()), ahu_failed=dict(ahu_failed or {}))
+        self._append(record)
 
     # ---------------------------------------------------------------- drain
     def entries(self) -> list[TickBatch]:
@@ -101,7 +105,9 @@ class Spool:
                     raw = rec["b"]
                     b = TickBatch(tick=_revive_rows([raw["tick"]])[0], observations=_revive_rows(raw["observations"]),
                                   decisions=_revive_rows(raw["decisions"]), transitions=_revive_rows(raw["transitions"]),
-                                  shadow_decisions=_revive_rows(raw.get("shadow_decisions", [])))
+                                  shadow_decisions=_revive_rows(raw.get("shadow_decisions", [])),
+                                  ahu_observations=_revive_rows(raw.get("ahu_observations", [])),
+                                  ahu_decisions=_revive_rows(raw.get("ahu_decisions", [])))
                     batches.append(b)
                     by_tick[t] = b
                 elif rec["k"] == "confirm" and t in by_tick:
@@ -111,9 +117,11 @@ class Spool:
                         d["written"] = d["zone_id"] in written
                         if d["zone_id"] in rec["failed"]:
                             d["write_error"] = rec["failed"][d["zone_id"]][:300]
+                    if "ahu_written" in rec:
+                        mark_ahus_written(by_tick[t].ahu_decisions, rec["ahu_written"], rec["ahu_failed"])
         for b in batches:
             if b.tick["tick_time"] not in confirmed:
-                for d in b.decisions:
+                for d in (*b.decisions, *b.ahu_decisions):
                     if d.get("write_error") is None and d["source"] not in NOT_WRITTEN:
                         d["written"] = False
                         d["write_error"] = UNCONFIRMED
