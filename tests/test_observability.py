@@ -57,6 +57,9 @@ EXPECTED_FAMILIES = {
     "regula_retrain_duration_seconds", "regula_hvac_energy_joules_total", "regula_spool_bytes",
     "regula_spool_max_bytes", "regula_spool_pending_ticks", "regula_occupied_zone_ticks_total",
     "regula_comfort_violation_zone_ticks_total", "process_start_time_seconds",
+    # The air handlers (issue 14): SAT setpoint and measured SAT per AHU, degraded, decisions by source.
+    "regula_ahu_supply_air_temperature_setpoint_celsius", "regula_ahu_supply_air_temperature_celsius",
+    "regula_ahu_degraded", "regula_ahu_decisions_total",
 }
 
 
