@@ -52,7 +52,7 @@ class _Capture:
     def begin(self, batch):
         self.batches.append(batch)
 
-    def confirm(self, tick_time, written, failed):
+    def confirm(self, tick_time, written, failed, **ahus):
         pass
 
     def commit(self, batch):

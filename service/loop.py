@@ -173,7 +173,7 @@ class ControlLoop:
         if last is None:
             return 0
         restored = restore_pending(last, self.resume, self.zone_ids, self.states, self.transitions, self.validator,
-                                   self.guard.last_safe)
+                                   self.guard.last_safe, self.ahus.serving)
         self.seq = last.seq + 1
         return restored
 

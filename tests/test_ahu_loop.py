@@ -59,6 +59,7 @@ def _run(tmp_path, controller: str):
         dec = {(d.tick_time, d.ahu_id): d for d in s.query(AhuDecision).filter_by(site_id=sid)}
         trs = s.query(Transition).filter_by(site_id=sid).all()
     store.close()
+    loop.store_url = store.url  # for the restart test
     return site, loop, adapter, obs, dec, trs
 
 
@@ -159,3 +160,19 @@ def test_ahu_metrics(rbc):
     assert m.ahu_degraded.labels("vav_2")._value.get() == 0  # well again at the last tick
     assert m.ahu_sat_sp.labels("vav_1")._value.get() == pytest.approx(12.8)
     assert math.isfinite(m.ahu_sat.labels("vav_3")._value.get())
+
+
+def test_a_restart_restores_the_ahu_context_of_the_pending_step(rbc):
+    site, loop, adapter, obs, dec, trs = rbc
+    store = Store(loop.store_url)
+    try:
+        fresh = ControlLoop(site, None, store, site_id=loop.site_id, comfort=IsoPmvComfort(), controller="rbc")
+        assert fresh.restore_pending() == len(site.zones)
+    finally:
+        store.close()
+    last = at(TICKS - 1)
+    for zid, p in fresh.transitions.pending.items():
+        aid = p.ahu[0]
+        assert p.tick_time == last and aid == loop.ahus.serving[zid]
+        assert p.ahu[1:] == (obs[last, aid].sat_setpoint_c, obs[last, aid].supply_air_temp_c)
+        assert p.ahu == loop.transitions.pending[zid].ahu  # what the running loop held

@@ -184,3 +184,44 @@ def test_spool_keeps_ahu_rows_and_their_write_outcome(tmp_path):
     assert d2["vav_2"]["write_error"] is None
     assert got[1].transitions[0]["ahu_id"] == "vav_1"
     spool.close()
+
+
+@pytest.mark.postgres
+def test_a_store_outage_loses_no_ahu_row(pg_url, tmp_path, example_site, monkeypatch):
+    """The daemon on the simulated office (three AHUs) with the store cut off mid-run: its AHU rows
+    wait in the spool with the zones' and land exactly once when it returns."""
+    import time
+
+    from sqlalchemy import create_engine, func, select
+
+    from service.store.models import Site
+    from tests.test_fault_tolerance import iso_site, proxied, start_daemon
+
+    proxy, url = proxied(pg_url)
+    proxy.start()
+    site = iso_site(example_site)
+    d, _ = start_daemon(tmp_path, site, url, monkeypatch)
+    try:
+        assert all(d.tick_once() for _ in range(4))
+        proxy.cut()
+        for _ in range(5):  # control goes on; everything is spooled
+            assert d.tick_once()
+        assert d.metrics.spool_pending_ticks._value.get() == 5
+        proxy.restore()
+        time.sleep(0.4)  # past the store's fail-fast back-off
+        assert d.tick_once() and d.spool.size_bytes() == 0
+    finally:
+        d.stop()
+        proxy.close()
+    eng = create_engine(pg_url)
+    with eng.connect() as c:
+        sid = c.scalar(select(Site.id).where(Site.name == site.site.name))
+        n_ticks = c.scalar(select(func.count()).select_from(Tick).where(Tick.site_id == sid))
+        obs = c.execute(select(AhuObservation.tick_time, AhuObservation.ahu_id).where(AhuObservation.site_id == sid)).all()
+        dec = c.execute(select(AhuDecision.source, AhuDecision.write_error).where(AhuDecision.site_id == sid)).all()
+        ctx = c.scalar(select(func.count()).select_from(Transition).where(Transition.site_id == sid,
+                                                                          Transition.ahu_id.is_not(None)))
+    eng.dispose()
+    assert n_ticks == 10 and len(obs) == len(set(obs)) == 30 and len(dec) == 30
+    assert {s for s, _ in dec} == {"native"} and {e for _, e in dec} == {None}
+    assert ctx == 9 * 15  # every zone's transition carries its AHU

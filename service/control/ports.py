@@ -79,6 +79,9 @@ class StoredTick:
     seq: int
     observations: dict[str, StoredObservation] = field(default_factory=dict)
     decisions: dict[str, StoredDecision] = field(default_factory=dict)
+    # Each AHU's (SAT setpoint, measured SAT) as stored (None where its reading was degraded): the
+    # AHU context of the pending transitions.
+    ahus: dict[str, tuple] = field(default_factory=dict)
 
 
 class ResumeSource(Protocol):

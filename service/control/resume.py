@@ -31,10 +31,12 @@ def _tick_inputs(ts, obs: dict[str, StoredObservation], zone_ids: list[str]):
 
 
 def restore_pending(last: StoredTick, resume: ResumeSource, zone_ids: list[str], builder: StateBuilder,
-                    transitions: Transitions, validator: ReadingValidator, last_safe: dict) -> int:
+                    transitions: Transitions, validator: ReadingValidator, last_safe: dict,
+                    serving: dict[str, str] | None = None) -> int:
     """Rebuild the state builder's history from the stored observations of the last
     REBUILD_HOURS, then fill ``transitions.pending``, the last safe values and the jump check's last
-    temperatures from ``last``; the number of zones restored."""
+    temperatures from ``last`` (with the AHU context of each zone's serving AHU, ``serving``: zone ->
+    AHU); the number of zones restored."""
     history = resume.observations_since(last.tick_time - timedelta(hours=REBUILD_HOURS), last.tick_time)
     history.setdefault(last.tick_time, last.observations)
     states = builder.rebuild(_tick_inputs(t, history[t], zone_ids) for t in sorted(history))
@@ -53,7 +55,9 @@ def restore_pending(last: StoredTick, resume: ResumeSource, zone_ids: list[str],
             last_safe[zid] = ZoneCommand(zid, d.temp_setpoint_c, d.deadband_c, d.airflow_setpoint_cfm)
         else:
             continue
-        transitions.pending[zid] = Pending(last.tick_time, states[i], a_raw, d.source, d.policy_version)
+        aid = (serving or {}).get(zid)
+        ahu = (aid, *last.ahus.get(aid, (None, None))) if aid is not None else (None, None, None)
+        transitions.pending[zid] = Pending(last.tick_time, states[i], a_raw, d.source, d.policy_version, ahu)
         validator.last_temp[zid] = o.zone_air_temp_c
         restored += 1
     return restored

@@ -34,7 +34,7 @@ class _Capture:
     def begin(self, batch) -> None:
         self.new.extend(batch.transitions)
 
-    def confirm(self, tick_time, written, failed) -> None:
+    def confirm(self, tick_time, written, failed, **ahus) -> None:
         pass
 
     def commit(self, batch) -> None:

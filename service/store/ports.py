@@ -63,7 +63,10 @@ class StoreResume:
             return None
         obs = {o.zone_id: _stored_observation(o) for o in self.store.observations_at(self.site_id, last.tick_time)}
         decs = {d.zone_id: stored_decision(d) for d in self.store.decisions_at(self.site_id, last.tick_time)}
-        return StoredTick(last.tick_time, last.seq, obs, decs)
+        ahus, _ = queries.ahu_rows_at(self.store, self.site_id, last.tick_time)
+        return StoredTick(last.tick_time, last.seq, obs, decs,
+                          {a: (o.sat_setpoint_c, o.supply_air_temp_c) if o.valid else (None, None)
+                           for a, o in ahus.items()})
 
     def observations_since(self, since: datetime, until: datetime) -> dict[datetime, dict[str, StoredObservation]]:
         by_tick: dict[datetime, dict[str, StoredObservation]] = {}
