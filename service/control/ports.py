@@ -38,6 +38,17 @@ class NoOverrides:
         return {}
 
 
+class AhuOverrideLike(Protocol):
+    id: int
+    sat_setpoint_c: float
+
+
+class AhuOverrideSource(Protocol):
+    def active(self, ts: datetime) -> dict[str, AhuOverrideLike]:
+        """The newest active AHU override per AHU id at ``ts`` (site clock); {} when unknown."""
+        ...
+
+
 @dataclass(frozen=True)
 class StoredObservation:
     valid: bool
@@ -68,6 +79,9 @@ class StoredTick:
     seq: int
     observations: dict[str, StoredObservation] = field(default_factory=dict)
     decisions: dict[str, StoredDecision] = field(default_factory=dict)
+    # Each AHU's (SAT setpoint, measured SAT) as stored (None where its reading was degraded): the
+    # AHU context of the pending transitions.
+    ahus: dict[str, tuple] = field(default_factory=dict)
 
 
 class ResumeSource(Protocol):
