@@ -1,8 +1,9 @@
 """Write the Brick model (Turtle) of the example medium office: ``sites/medium-office-brick.ttl``.
 
-The building as Brick describes it: 3 floors, one AHU per floor feeding one VAV box (with a reheat coil) per
-zone, 15 HVAC zones with their area, volume and design occupancy, and every point ``regula bms-sim`` serves
-with its external BACnet reference (``ref:hasExternalReference`` / ``ref:BACnetReference``: the object
+The building as Brick describes it: 3 floors, one AHU per floor (named after its air loop, ``vav_1``..``vav_3``
+as in the site files, with a supply fan, its SAT setpoint limits and points) feeding one VAV box (with a reheat
+coil) per zone, 15 HVAC zones with their area, volume and design occupancy, and every point ``regula bms-sim``
+serves with its external BACnet reference (``ref:hasExternalReference`` / ``ref:BACnetReference``: the object
 identifier and the device it lives on). Geometry and numbering come from ``sites/medium-office-chicago.toml``
 and :func:`service.sim.bms_sim.bacnet_site` (one device, 127.0.0.1:47808, instance 1001), so the model and
 ``sites/medium-office-bacnet.toml`` describe the same objects.
@@ -41,6 +42,16 @@ POINTS = {
     "heating_setpoint": ("Zone_Air_Heating_Temperature_Setpoint", "DEG_C", False),
     "cooling_setpoint": ("Zone_Air_Cooling_Temperature_Setpoint", "DEG_C", False),
     "supply_airflow_setpoint": ("Supply_Air_Flow_Setpoint", "FT3-PER-MIN", True),
+}
+# bms-sim AHU object name -> (Brick class, QUDT unit, on the supply fan (else the AHU))
+AHU_POINTS = {
+    "sat_setpoint_c": ("Supply_Air_Temperature_Setpoint", "DEG_C", False),
+    "supply_air_temp_c": ("Supply_Air_Temperature_Sensor", "DEG_C", False),
+    "mixed_air_temp_c": ("Mixed_Air_Temperature_Sensor", "DEG_C", False),
+    "outdoor_air_temp_c": ("Outside_Air_Temperature_Sensor", "DEG_C", False),
+    "fan_power_w": ("Electric_Power_Sensor", "W", True),
+    "supply_airflow_cfm": ("Supply_Air_Flow_Sensor", "FT3-PER-MIN", False),
+    "sat_setpoint": ("Supply_Air_Temperature_Setpoint", "DEG_C", False),
 }
 SITE = {
     "outdoor_air_temp_c": ("Outside_Air_Temperature_Sensor", "DEG_C", "weather"),
@@ -96,17 +107,40 @@ def build(site_file: Path):
         g.add((dev, RDFS.label, Literal(f"BMS controller {name}")))
     site_dev = devices[data["adapter"]["options"]["site_device"]]
 
-    ahus = {}
     for floor in sorted({z.floor for z in base.zones}):
         f = B[f"floor_{floor}"]
         g.add((f, RDF.type, BRICK.Floor))
         g.add((f, REC.levelNumber, Literal(floor)))
         g.add((f, RDFS.label, Literal(f"Floor {floor}")))
         g.add((f, BRICK.isPartOf, bldg))
-        ahu = B[f"ahu_{FLOOR_NAMES.get(floor, floor)}"]
-        ahus[floor] = ahu
+    ahu_of_zone = {}
+    for a, ad in zip(base.ahus, data.get("ahus", [])):
+        ahu, fan = B[a.id], B[f"{a.id}_supply_fan"]
+        floor = base.zone(a.zones[0]).floor
+        for zid in a.zones:
+            ahu_of_zone[zid] = ahu
         g.add((ahu, RDF.type, BRICK.AHU))
-        g.add((ahu, RDFS.label, Literal(f"PACU VAV {FLOOR_NAMES.get(floor, floor)} (floor {floor})")))
+        g.add((ahu, RDFS.label, Literal(f"PACU {a.points.get('air_loop', a.id)} "
+                                        f"{FLOOR_NAMES.get(floor, floor)} (floor {floor})")))
+        g.add((fan, RDF.type, BRICK.Supply_Fan))
+        g.add((fan, BRICK.isPartOf, ahu))
+        for cls, value in (("Min_Supply_Air_Temperature_Setpoint_Limit", a.sat_min_c),
+                           ("Max_Supply_Air_Temperature_Setpoint_Limit", a.sat_max_c)):
+            limit = B[f"{a.id}_{cls.split('_')[0].lower()}_sat"]
+            g.add((limit, RDF.type, BRICK[cls]))
+            g.add((ahu, BRICK.hasPoint, limit))
+            g.add((limit, BRICK.hasUnit, UNIT.DEG_C))
+            quantity(limit, "lastKnownValue", value, "DEG_C")
+        dev = devices[ad["points"]["device"]]
+        for name, obj in ad["points"].items():
+            if name == "device":
+                continue
+            cls, unit, on_fan = AHU_POINTS[name]
+            p = B[f"{a.id}_{name}"]
+            g.add((p, RDF.type, BRICK[cls]))
+            g.add((p, BRICK.hasUnit, UNIT[unit]))
+            g.add((fan if on_fan else ahu, BRICK.hasPoint, p))
+            bacnet_ref(p, dev, obj, f"{a.id}/{name}")
 
     for z, zd in zip(base.zones, data["zones"]):
         zone, vav, coil = B[z.id], B[f"vav_{z.id}"], B[f"rhc_{z.id}"]
@@ -119,7 +153,7 @@ def build(site_file: Path):
         g.add((zone, REC.personCapacity, Literal(z.design_occupancy_people, datatype=XSD.double)))
         g.add((vav, RDF.type, BRICK.VAV))
         g.add((vav, BRICK.feeds, zone))
-        g.add((ahus[z.floor], BRICK.feeds, vav))
+        g.add((ahu_of_zone[z.id], BRICK.feeds, vav))
         g.add((coil, RDF.type, BRICK.Heating_Coil))
         g.add((coil, BRICK.isPartOf, vav))
         limit = B[f"{z.id}_max_air_flow"]
@@ -144,7 +178,7 @@ def build(site_file: Path):
     g.add((gas, RDF.type, BRICK.Gas_Meter))
     for m in (elec, gas):
         g.add((m, BRICK.isPartOf, bldg))
-        for ahu in ahus.values():
+        for ahu in sorted(set(ahu_of_zone.values())):
             g.add((m, BRICK.meters, ahu))
     owners = {"weather": weather, "elec_meter": elec, "gas_meter": gas}
     for name, obj in data["adapter"]["options"]["site_points"].items():

@@ -23,7 +23,7 @@ from datetime import time as time_of_day
 import uvicorn
 from apscheduler.schedulers.background import BackgroundScheduler
 
-from adapters.base import AdapterError, SimulationFinished
+from adapters.base import AdapterError, AhuAdapter, SimulationFinished
 from adapters.factory import make_adapter
 from service.gc_pause import collector_paused
 from service.loop import ControlLoop
@@ -293,6 +293,10 @@ class Daemon:
                     held = self.loop.actuator.outrank_log.held if self.loop is not None else {}
                     log_relinquish([z.id for z in self.site.zones], getattr(self.adapter, "priority", None),
                                    "shutdown", held)
+                    if self.site.ahus and isinstance(self.adapter, AhuAdapter):  # relinquish(None) took them too
+                        held_ahus = self.loop.actuator.ahu_outrank_log.held if self.loop is not None else {}
+                        log_relinquish([a.id for a in self.site.ahus], getattr(self.adapter, "priority", None),
+                                       "shutdown", held_ahus, "AHUs")
                 except AdapterError as exc:
                     log.error("relinquish on shutdown failed: %s", exc)
                 self.adapter.close()

@@ -15,8 +15,13 @@ What is read (Brick 1.4 with brickschema; subclasses and the Brick inverse relat
   with ``bacnet:device-instance`` and ``bacnet:hasAddress``, or a ``ref:BACnetURI``). A temperature or airflow
   setpoint served by an input object is the setpoint in force (read); one served by a value or output object
   is the commandable one (written) - BACnet input objects cannot be commanded.
-* Site points: the outdoor air temperature and humidity sensors, the energy sensors of the electricity and gas
-  meters.
+* Air handlers (``brick:AHU`` feeding the zones' boxes) -> ``[[ahus]]``: the id is the URI's local name, the
+  zones its boxes feed, the SAT bounds from its ``brick:Min_/Max_Supply_Air_Temperature_Setpoint_Limit`` values
+  and, with ``--bacnet``, the points of the AHU and its parts (table :data:`AHU_POINTS`: the SAT setpoint
+  commanded (value object) and in force (input object), supply / mixed / outdoor air temperature sensors,
+  supply fan power, supply airflow). An AHU without a usable measured SAT and SAT setpoint is left out (listed).
+* Site points: the outdoor air temperature and humidity sensors (not an AHU's own), the energy sensors of the
+  electricity and gas meters.
 
 Nothing is guessed: a zone without a zone air temperature sensor, a value without a unit Regula knows, or an
 ambiguous match is not mapped, and is listed with its URI. A zone that lacks what the site file requires
@@ -57,6 +62,20 @@ ZONE_POINTS: dict[str, tuple[tuple[str, ...], str | None]] = {
     "supply_airflow_setpoint": (("Supply_Air_Flow_Setpoint", "Discharge_Air_Flow_Setpoint"), "write"),
 }
 REQUIRED_ZONE_POINTS = ("zone_air_temp_c",)
+# Regula AHU point -> Brick classes, BACnet object kind ("read"/"write"), as for the zones.
+AHU_POINTS: dict[str, tuple[tuple[str, ...], str | None]] = {
+    "sat_setpoint_c": (("Supply_Air_Temperature_Setpoint",), "read"),
+    "supply_air_temp_c": (("Supply_Air_Temperature_Sensor",), None),
+    "mixed_air_temp_c": (("Mixed_Air_Temperature_Sensor",), None),
+    "outdoor_air_temp_c": (("Outside_Air_Temperature_Sensor",), None),
+    "fan_power_w": (("Electric_Power_Sensor",), None),
+    "supply_airflow_cfm": (("Supply_Air_Flow_Sensor",), None),
+    "sat_setpoint": (("Supply_Air_Temperature_Setpoint",), "write"),
+}
+# Limit class -> the [[ahus]] field it sets.
+AHU_LIMITS = {"Min_Supply_Air_Temperature_Setpoint_Limit": "sat_min_c",
+              "Max_Supply_Air_Temperature_Setpoint_Limit": "sat_max_c"}
+TEMPERATURE_C = {"DEG_C": (1.0, 0.0), "DEG_F": (5.0 / 9.0, -32.0 * 5.0 / 9.0)}
 SITE_POINTS: dict[str, tuple[tuple[str, ...], tuple[str, ...] | None]] = {
     # Regula site point -> (point classes, classes of the meter that must own it, or None: anywhere)
     "outdoor_air_temp_c": (("Outside_Air_Temperature_Sensor",), None),
@@ -83,6 +102,8 @@ POINT_QUANTITY = {
     "outdoor_air_temp_c": "temperature", "zone_rh_pct": "humidity", "outdoor_rh_pct": "humidity",
     "supply_airflow_cfm": "airflow", "supply_airflow_setpoint_cfm": "airflow", "supply_airflow_setpoint": "airflow",
     "occupancy_people": "count", "reheat_power_w": "power", "hvac_electricity_kwh": "energy", "hvac_gas_kwh": "energy",
+    "sat_setpoint_c": "temperature", "sat_setpoint": "temperature", "mixed_air_temp_c": "temperature",
+    "fan_power_w": "power",
 }
 AREA_M2 = {"M2": 1.0, "FT2": 0.09290304}
 VOLUME_M3 = {"M3": 1.0, "FT3": 0.028316846592}
@@ -102,12 +123,13 @@ class BrickDraft:
     data: dict[str, Any]
     not_mapped: list[dict[str, str]] = field(default_factory=list)
     equipment: list[dict[str, Any]] = field(default_factory=list)
+    air_handlers: list[dict[str, Any]] = field(default_factory=list)
     coverage: dict[str, Any] = field(default_factory=dict)
     source: str = ""
 
     def report(self) -> dict[str, Any]:
         return {"source": self.source, "coverage": self.coverage, "not_mapped": self.not_mapped,
-                "zones": self.equipment}
+                "zones": self.equipment, "ahus": self.air_handlers}
 
 
 def _local(uri: Any) -> str:
@@ -329,6 +351,92 @@ def _on_device(spec: Any, device: str, default: str | None) -> Any:
     return {"object": spec, "device": device} if isinstance(spec, str) else {**spec, "device": device}
 
 
+def _ahu_owned(m: _Model) -> set:
+    """Every point of an AHU or of its parts (an AHU's outdoor air sensor is not the site's)."""
+    out: set = set()
+    for ahu in m.instances("AHU"):
+        for o in [ahu, *m.related(ahu, "hasPart", "isPartOf")]:
+            out.update(m.related(o, "hasPoint", "isPointOf"))
+    return out
+
+
+def _map_ahus(m: _Model, bac: _BACnet | None, zone_data: list[dict[str, Any]], equipment: list[dict[str, Any]],
+              miss) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """``[[ahus]]`` entries (in AHU id order) and the report's AHU list."""
+    mapped_zones = [zd["id"] for zd in zone_data]
+    ahus_out, report = [], []
+    for ahu in sorted(m.instances("AHU"), key=lambda a: _local(a)):
+        aid = _local(ahu)
+        served = [zid for zid in mapped_zones
+                  if any(str(ahu) in e["ahu"] for e in equipment if e["id"] == zid)]
+        entry: dict[str, Any] = {"ahu": str(ahu), "id": aid, "zones": served, "points_mapped": []}
+        report.append(entry)
+        if not _ID.match(aid):
+            miss(ahu, "air handler", f"local name {aid!r} is not an AHU id (letters, digits, _ . -)")
+            continue
+        if not served:
+            miss(ahu, "air handler", "feeds none of the mapped zones")
+            continue
+        owners = [ahu, *m.related(ahu, "hasPart", "isPartOf")]
+        points = sorted({p for o in owners for p in m.related(o, "hasPoint", "isPointOf")}, key=str)
+        used: set = set()
+        ad: dict[str, Any] = {"id": aid, "zones": served}
+        for cls, fld in AHU_LIMITS.items():
+            limits = [p for p in points if m.is_a(p, cls)]
+            if len(limits) != 1:
+                miss(ahu, f"{aid}.{fld}", f"{len(limits)} brick:{cls} (need one, with a value); the site default applies")
+                continue
+            used.add(limits[0])
+            q = _limit_value(m, limits[0])
+            if isinstance(q, tuple) and q[1] in TEMPERATURE_C:
+                k, off = TEMPERATURE_C[q[1]]
+                ad[fld] = round(q[0] * k + off, 4)
+            else:
+                miss(limits[0], f"{aid}.{fld}", q if isinstance(q, str) else
+                     f"unit {q[1]!r} is not a temperature unit Regula converts" if q else "no value")
+        pts: dict[str, tuple[Any, str]] = {}
+        for regula, (classes, kind) in AHU_POINTS.items():
+            cands = [p for p in points if m.is_a(p, *classes)]
+            if bac is not None and kind is not None:
+                cands = [p for p in cands if (ref := bac.reference(p)[0]) is not None
+                         and (("input" in ref[1]) == (kind == "read"))]
+            if not cands:
+                miss(ahu, f"{aid}.{regula}", f"no point of class {' / '.join('brick:' + c for c in classes)}"
+                     + (f" served by a BACnet {'input' if kind == 'read' else 'value or output'} object"
+                        if bac is not None and kind else ""))
+                continue
+            if len(cands) > 1:
+                miss(ahu, f"{aid}.{regula}", f"{len(cands)} candidate points (ambiguous): {', '.join(map(str, cands))}")
+                continue
+            p = cands[0]
+            used.add(p)
+            entry["points_mapped"].append(regula)
+            if bac is None:
+                continue
+            ref, why = bac.reference(p)
+            spec, why = _point_spec(m, p, regula, ref[1]) if ref is not None else (None, why)
+            if spec is None:
+                entry["points_mapped"].remove(regula)
+                miss(p, f"{aid}.{regula}", why)
+                continue
+            pts[regula] = (spec, ref[0])
+        for p in points:
+            if p not in used:
+                miss(p, f"{aid} point", "a point of a class Regula does not use: " +
+                     ", ".join(sorted(_local(t) for t in m.types(p))))
+        if bac is not None:
+            lacking = [" or ".join(need) for need in (("supply_air_temp_c",), ("sat_setpoint_c", "sat_setpoint"))
+                       if not any(n in pts for n in need)]
+            if lacking:
+                miss(ahu, "air handler", f"no usable {', '.join(lacking)} point: not declared ([[ahus]] over "
+                                         "BACnet needs its measured SAT and SAT setpoint)")
+                continue
+            dev = pts["supply_air_temp_c"][1]
+            ad["points"] = {"device": dev, **{k: _on_device(spec, d, dev) for k, (spec, d) in pts.items()}}
+        ahus_out.append(ad)
+    return ahus_out, report
+
+
 def draft_from_brick(path: str | Path, *, bacnet: bool = False, site_name: str | None = None,
                      timezone: str | None = None, local_address: str = "0.0.0.0",
                      local_port: int = 47808) -> BrickDraft:
@@ -481,8 +589,9 @@ def draft_from_brick(path: str | Path, *, bacnet: bool = False, site_name: str |
     if bac is not None:
         site_points: dict[str, Any] = {}
         site_devices: set[str] = set()
+        ahu_owned = _ahu_owned(m)
         for regula, (classes, meters) in SITE_POINTS.items():
-            cands = m.instances(*classes)
+            cands = [p for p in m.instances(*classes) if p not in ahu_owned]
             if meters is not None:
                 cands = [p for p in cands
                          if any(m.is_a(o, *meters) for o in m.related(p, "isPointOf", "hasPoint"))]
@@ -513,6 +622,9 @@ def draft_from_brick(path: str | Path, *, bacnet: bool = False, site_name: str |
     else:
         miss(path, "adapter", "without --bacnet no adapter is drafted: add [adapter] and each zone's points")
     data["zones"] = zone_data
+    ahu_data, ahu_report = _map_ahus(m, bac, zone_data, equipment, miss)
+    if ahu_data:
+        data["ahus"] = ahu_data
 
     from service.site import SiteFileError, parse_site
 
@@ -533,11 +645,14 @@ def draft_from_brick(path: str | Path, *, bacnet: bool = False, site_name: str |
         "zone_points_mapped": n_zone_pts, "zone_points_possible": len(zone_data) * len(ZONE_POINTS),
         "zone_points_share": round(n_zone_pts / max(1, len(zone_data) * len(ZONE_POINTS)), 4),
         "site_points_mapped": n_site if bac is not None else None, "site_points_possible": len(SITE_POINTS),
+        "ahus": len(ahu_data),
+        "ahu_points_mapped": sum(len(a["points_mapped"]) for a in ahu_report),
+        "ahu_points_possible": len(ahu_data) * len(AHU_POINTS),
         "bacnet_devices": len(bac.devices) if bac is not None else None,
         "not_mapped": len(not_mapped),
     }
     digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    return BrickDraft(data=data, not_mapped=not_mapped, equipment=equipment, coverage=coverage,
+    return BrickDraft(data=data, not_mapped=not_mapped, equipment=equipment, air_handlers=ahu_report, coverage=coverage,
                       source=f"{path} (sha256 {digest[:16]}, {len(m.g)} triples)")
 
 

@@ -9,6 +9,7 @@ import signal
 import time
 from datetime import datetime, timedelta
 
+from service.site import load_site
 from tests.test_bacnet_loopback import Operator, _stop, free_udp_ports, start_daemon, start_sim, write_site, writable_points
 
 INTERVALS, INTERVAL_S = 3, 1.0  # the site's heartbeat_interval_s is 1 s (write_site)
@@ -63,7 +64,10 @@ def test_watchdog_clears_priority_13_after_sigkill(tmp_path):
         _stop(daemon)
         out = _stop(sim)
     assert "watchdog: heartbeat unchanged" in out, out[-3000:]
-    assert f"cleared priority 13 on {len(points)} of {len(points)} supervised points" in out, out[-3000:]
+    # every zone's commandable points, plus each AHU's SAT setpoint (not written by this daemon's rule)
+    n_ahus = len(load_site(site).ahus)
+    assert n_ahus == 3
+    assert f"cleared priority 13 on {len(points)} of {len(points) + n_ahus} supervised points" in out, out[-3000:]
     # the daemon logged the outranked zone once, with the priority holding it, and its release once
     assert daemon_out.count(f"zone {ozid} outranked: held at priority 8 (Regula writes at 13)") == 1, daemon_out[-3000:]
     assert daemon_out.count(f"zone {ozid} no longer outranked (was held at priority 8)") == 1, daemon_out[-3000:]

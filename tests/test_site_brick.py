@@ -76,16 +76,18 @@ def test_shipped_model_gives_the_hand_written_site(generated):
     out, report = generated
     a, b = load_site(out), load_site(BACNET_SITE)
     assert {z.id: z for z in a.zones} == {z.id: z for z in b.zones}  # geometry, floors, occupancy, every object
+    assert a.ahus == b.ahus and len(a.ahus) == 3  # zones served, SAT bounds, every AHU object
     for key in ("devices", "site_points", "site_device", "local_address", "local_port", "priority"):
         assert a.adapter.options[key] == b.adapter.options[key], key
     assert a.site.timezone == b.site.timezone and a.adapter.kind == "bacnet"
     cov = report["coverage"]
     assert (cov["zones"], cov["vav_boxes"], cov["air_handlers"], cov["floors"]) == (15, 15, 3, 3)
     assert cov["zone_points_mapped"] == cov["zone_points_possible"] == 180 and cov["site_points_mapped"] == 4
+    assert cov["ahus"] == 3 and cov["ahu_points_mapped"] == cov["ahu_points_possible"] == 21
     # what a Brick model cannot say is listed, and nothing else
     assert {n.split(":")[0] for n in report["not_mapped"]} == INTEGRATION_POINTS
     header = out.read_text().split("\n\n")[0]
-    assert "core_bot <- vav_core_bot <- ahu_bot" in header and "heartbeat_point" in header
+    assert "core_bot <- vav_core_bot <- vav_1" in header and "heartbeat_point" in header
 
 
 def test_shipped_model_is_what_the_generator_writes(tmp_path):

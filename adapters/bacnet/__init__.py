@@ -12,6 +12,8 @@ re-exported here (``from adapters.bacnet import BACnetAdapter, BACnetClient``).
 from adapters.bacnet.adapter import BACnetAdapter
 from adapters.bacnet.client import BACnetClient, ObjRef, Result, decode_value, parse_object_id, priority_slots
 from adapters.bacnet.options import (
+    AHU_READ_POINTS,
+    AHU_WRITE_POINTS,
     READ_POINTS,
     SITE_POINTS,
     UNITS,
@@ -24,4 +26,5 @@ from adapters.bacnet.points import Device, PointMap, load_point_map, read_point_
 
 __all__ = ["BACnetAdapter", "BACnetOptions", "PointSpec", "DeviceOptions", "load_point_map", "PointMap",
            "Device", "read_point_csv", "READ_POINTS", "WRITE_POINTS", "SITE_POINTS", "UNITS",
+           "AHU_READ_POINTS", "AHU_WRITE_POINTS",
            "BACnetClient", "ObjRef", "Result", "parse_object_id", "decode_value", "priority_slots"]

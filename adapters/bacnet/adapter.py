@@ -37,9 +37,32 @@ Site points go in ``[adapter.options.site_points]``: ``outdoor_air_temp_c``, ``o
 ``hvac_electricity_kwh``, ``hvac_gas_kwh`` (energy points are cumulative meters by default:
 ``cumulative = false`` for an interval value; the reading is the difference since the last read).
 
+Air handlers (``[[ahus]]``, :class:`adapters.base.AhuAdapter`), points like a zone's::
+
+    [[ahus]]
+    id = "vav_1"
+    zones = ["core_bot", ...]
+    [ahus.points]
+    device = "bms0"
+    sat_setpoint = "analog-value,10101"       # writable (commandable): the SAT setpoint
+    sat_setpoint_c = "analog-input,10101"     # read-back in force (default: sat_setpoint's present value)
+    supply_air_temp_c = "analog-input,10102"  # measured supply air (required, like the setpoint)
+    mixed_air_temp_c = "analog-input,10103"
+    outdoor_air_temp_c = "analog-input,10104"
+    fan_power_w = { object = "analog-input,10105", units = "kW" }
+    supply_airflow_cfm = "analog-input,10106"
+
+Each read also fetches the AHU points' status-flags: a point the device flags fault or
+out-of-service is missing (``ahu_errors``). An AHU without a usable measured SAT or SAT setpoint is
+left out of ``SiteReading.ahus`` (the loop degrades it, "missing:<point>: <why>"; its zones keep their
+own control, its SAT is not written); range checks are the loop's (``service.control.g36``).
+``write_ahus`` writes the SAT at ``priority`` with the zones' discipline (outranked when a higher
+slot is active; ``write_deadband_c``); ``relinquish_ahus`` writes Null at ``priority``, and so do
+``relinquish(None)`` and ``close()`` (the AHU's relinquishDefault, its own schedule, takes over).
+
 CSV point list (``point_list = "points.csv"``), one row per point, header
 ``zone_id,point,device_address,device_instance,object_type,object_instance,units,scale,offset``
-(only the first five are required; ``zone_id = "site"`` for site points). CSV rows and TOML points
+(only the first five are required; ``zone_id = "site"`` for site points, an AHU id for its points). CSV rows and TOML points
 are merged; the same point defined twice is an error.
 
 Reads: every present value of every device in ReadPropertyMultiple requests (at most
@@ -107,10 +130,29 @@ from typing import Any, Sequence
 from zoneinfo import ZoneInfo
 
 from adapters.bacnet.client import BACnetClient, ObjRef, Result, priority_slots
-from adapters.bacnet.options import READ_POINTS, SITE_POINTS, WRITE_POINTS, BACnetOptions, PointSpec
+from adapters.bacnet.options import (
+    AHU_READ_POINTS,
+    AHU_WRITE_POINTS,
+    READ_POINTS,
+    SITE_POINTS,
+    WRITE_POINTS,
+    BACnetOptions,
+    PointSpec,
+)
 from adapters.bacnet.points import load_point_map
-from adapters.base import (AdapterError, AdapterSite, SimulationFinished, SiteReading, SupportsAdapterSite,
-                           WriteResult, ZoneCommand, ZoneReading, as_adapter_site)
+from adapters.base import (
+    AdapterError,
+    AdapterSite,
+    AhuCommand,
+    AhuReading,
+    SimulationFinished,
+    SiteReading,
+    SupportsAdapterSite,
+    WriteResult,
+    ZoneCommand,
+    ZoneReading,
+    as_adapter_site,
+)
 
 # The package's logger name, as before the split into modules (log configuration refers to it).
 log = logging.getLogger("adapters.bacnet")
@@ -140,6 +182,7 @@ class BACnetAdapter:
         self.options = opts = BACnetOptions.parse(site.adapter.options)
         self.points = load_point_map(site, opts)
         self.zone_ids = site.zone_ids
+        self.ahu_ids: tuple[str, ...] = tuple(a.ahu_id for a in site.ahus)
         self._tz = ZoneInfo(site.timezone)
         self.priority = opts.priority
         self.stats = _Stats()
@@ -298,6 +341,12 @@ class BACnetAdapter:
                 wanted.setdefault(dkey, []).append((spec.ref, "present-value"))
                 if name in WRITE_POINTS and (dkey, spec.ref) not in self._no_ccp:
                     wanted[dkey].append((spec.ref, "current-command-priority"))
+        for pts in self.points.ahus.values():
+            for name, (dkey, spec) in pts.items():
+                # An AHU point the device flags as faulty or out of service is not a current value.
+                wanted.setdefault(dkey, []).extend([(spec.ref, "present-value"), (spec.ref, "status-flags")])
+                if name in AHU_WRITE_POINTS and (dkey, spec.ref) not in self._no_ccp:
+                    wanted[dkey].append((spec.ref, "current-command-priority"))
         for dkey, spec in self.points.site.values():
             wanted.setdefault(dkey, []).append((spec.ref, "present-value"))
         return wanted
@@ -331,6 +380,14 @@ class BACnetAdapter:
                     return None, f"{spec.object}@{self._dev(dkey).address}: non-finite value"
                 return spec.to_regula(v), None
 
+            def flagged(dkey: str, spec: PointSpec) -> str | None:
+                """The device's own word that the value is not current (status-flags fault / out-of-service)."""
+                r = res[dkey].get((spec.ref, "status-flags"))
+                if r is None or not r.ok or not isinstance(r.value, list) or len(r.value) < 4:
+                    return None  # no flags: nothing known against the value
+                bad = [n for n, i in (("fault", 1), ("out-of-service", 3)) if r.value[i]]
+                return f"{spec.object}@{self._dev(dkey).address}: status-flags {'+'.join(bad)}" if bad else None
+
             zones: dict[str, ZoneReading] = {}
             zone_errors: dict[str, str] = {}
             for zid in self.zone_ids:
@@ -358,6 +415,38 @@ class BACnetAdapter:
                     continue  # nothing could be read: the loop marks the zone missing
                 zones[zid] = ZoneReading(zone_id=zid, **vals)  # type: ignore[arg-type]
 
+            ahus: dict[str, AhuReading] = {}
+            ahu_errors: dict[str, str] = {}
+            for aid in self.ahu_ids:
+                pts = self.points.ahus.get(aid, {})
+                avals: dict[str, float | None] = {}
+                aerrs: list[str] = []
+                for name in AHU_READ_POINTS:
+                    src = pts.get(name)
+                    if src is None:
+                        for wname, (_cmd, back) in AHU_WRITE_POINTS.items():
+                            if back == name and wname in pts:
+                                src = pts[wname]
+                    if src is None:
+                        avals[name] = None
+                        continue
+                    v, err = value(*src)
+                    if err is None:
+                        err = flagged(*src)
+                        if err is not None:
+                            v = None
+                    avals[name] = v
+                    if err:
+                        aerrs.append(f"{name}: {err}")
+                if aerrs:
+                    ahu_errors[aid] = "; ".join(aerrs)
+                # Without its measured SAT or the setpoint in force the AHU is degraded; leaving it out
+                # makes the loop's reason "missing:<which point and why>".
+                if all(avals.get(n) is not None for n in ("supply_air_temp_c", "sat_setpoint_c")):
+                    ahus[aid] = AhuReading(ahu_id=aid, **avals)  # type: ignore[arg-type]
+                elif aid not in ahu_errors:
+                    ahu_errors[aid] = "no SAT setpoint / supply-air temperature point mapped"
+
             site_vals: dict[str, float | None] = {}
             for name in SITE_POINTS:
                 src = self.points.site.get(name)
@@ -374,7 +463,8 @@ class BACnetAdapter:
                     v = None if (v is None or prev is None or v < prev) else v - prev
                 site_vals[name] = v
             self._last_ts = ts
-            return SiteReading(timestamp=ts, zones=zones, zone_errors=zone_errors, **site_vals)  # type: ignore[arg-type]
+            return SiteReading(timestamp=ts, zones=zones, zone_errors=zone_errors, ahus=ahus, ahu_errors=ahu_errors,
+                               **site_vals)  # type: ignore[arg-type]
 
     # ------------------------------------------------------------------ write
     def _priority_arrays(self, points: list[tuple[str, ObjRef]]) -> dict[tuple[str, ObjRef], Result]:
@@ -388,7 +478,6 @@ class BACnetAdapter:
         with self._lock:
             self._check_open()
             failed: dict[str, str] = {}
-            outranked: dict[str, str] = {}
             plan: dict[str, list[tuple[str, str, PointSpec, float]]] = {}
             for cmd in commands:
                 zid = cmd.zone_id
@@ -409,95 +498,123 @@ class BACnetAdapter:
                     failed[zid] = f"heating setpoint {htg} above cooling setpoint {clg}"
                     continue
                 plan[zid] = [(w, pts[w][0], pts[w][1], getattr(cmd, WRITE_POINTS[w][0])) for w in WRITE_POINTS]
-            if not plan:
-                return WriteResult((), failed, outranked)
-
-            # Pre-check with the current-command-priority read with the zones a moment ago: a point
-            # commanded above us is outranked; a point we hold within the deadband of its new value
-            # needs nothing. Every other point gets its priority array read now, just before the write.
             db_of = {w: (self.options.write_deadband_cfm if w == "supply_airflow_setpoint" else self.options.write_deadband_c)
                      for w in WRITE_POINTS}
-            need_pa: list[tuple[str, ObjRef]] = []
-            pre: dict[tuple[str, ObjRef], str] = {}
-            for zid, items in plan.items():
-                for w, dkey, spec, value in items:
-                    key = (dkey, spec.ref)
-                    ccp = self._ccp.get(key, "unknown")
-                    raw = spec.from_regula(value)
-                    db_raw = abs(spec.from_regula(value + db_of[w]) - raw)
-                    last = self._last_written.get(key)
-                    if isinstance(ccp, int) and ccp < self.priority:
-                        pre[key] = f"{w} held at priority {ccp}"
-                    elif ccp == self.priority and last is not None and abs(last - raw) <= db_raw + 1e-6:
-                        pre[key] = "deadband"
-                    else:
-                        need_pa.append(key)
-            arrays = self._priority_arrays(need_pa) if need_pa else {}
-            to_write: list[tuple[str, str, str, PointSpec, float]] = []
-            for zid, items in plan.items():
-                above: list[str] = []
-                errs: list[str] = []
-                zone_writes = []
-                for w, dkey, spec, value in items:
-                    key = (dkey, spec.ref)
-                    if key in pre:
-                        if pre[key] == "deadband":
-                            self.stats.skipped_deadband += 1
-                        else:
-                            above.append(pre[key])
-                        continue
-                    r = arrays[key]
-                    if not r.ok:
-                        errs.append(f"{w} ({spec.object}) priority-array: {r.describe()}")
-                        continue
-                    try:
-                        slots = priority_slots(r.value)
-                    except TypeError:
-                        errs.append(f"{w} ({spec.object}): no priority array (not commandable)")
-                        continue
-                    higher = [(i + 1, v) for i, v in enumerate(slots[: self.priority - 1]) if v is not None]
-                    if higher:
-                        p, v = higher[0]
-                        above.append(f"{w} held at priority {p} ({v:g})" if isinstance(v, float) else
-                                     f"{w} held at priority {p}")
-                        continue
-                    raw = spec.from_regula(value)
-                    mine = slots[self.priority - 1]
-                    db_raw = abs(spec.from_regula(value + db_of[w]) - raw)
-                    if isinstance(mine, float) and abs(mine - raw) <= db_raw + 1e-6:
-                        self._last_written[key] = mine
-                        self.stats.skipped_deadband += 1
-                        continue
-                    zone_writes.append((zid, w, dkey, spec, raw))
-                if above:
-                    outranked[zid] = "; ".join(above)
-                    self.stats.outranked += 1
-                    continue
-                if errs:
-                    failed[zid] = "; ".join(errs)
-                    continue
-                to_write += zone_writes
+            return self._write_plan(plan, db_of, failed)
 
-            async def _write_all():
-                return await asyncio.gather(*(
-                    self.client.write(self._dev(d).address, s.ref, raw, priority=self.priority,
-                                      timeout_s=self._dev(d).timeout_s, retries=self._dev(d).retries)
-                    for _z, _w, d, s, raw in to_write))
+    def write_ahus(self, commands: Sequence[AhuCommand]) -> WriteResult:
+        """Each AHU's SAT setpoint at our priority, with the zones' discipline (outranked, deadband)."""
+        with self._lock:
+            self._check_open()
+            failed: dict[str, str] = {}
+            plan: dict[str, list[tuple[str, str, PointSpec, float]]] = {}
+            for cmd in commands:
+                pts = self.points.ahus.get(cmd.ahu_id)
+                if pts is None:
+                    failed[cmd.ahu_id] = "unknown ahu id"
+                    continue
+                missing = [w for w in AHU_WRITE_POINTS if w not in pts]
+                if missing:
+                    failed[cmd.ahu_id] = f"no writable point(s) {missing} in the point map"
+                    continue
+                if not math.isfinite(cmd.sat_setpoint_c):
+                    failed[cmd.ahu_id] = f"non-finite SAT setpoint {cmd.sat_setpoint_c}"
+                    continue
+                plan[cmd.ahu_id] = [(w, pts[w][0], pts[w][1], getattr(cmd, AHU_WRITE_POINTS[w][0]))
+                                    for w in AHU_WRITE_POINTS]
+            return self._write_plan(plan, {w: self.options.write_deadband_c for w in AHU_WRITE_POINTS}, failed)
 
-            results = self._run(_write_all, list({d for _z, _w, d, _s, _r in to_write}) or list(self.points.devices),
-                                2) if to_write else []
-            for (zid, w, dkey, spec, _raw), r in zip(to_write, results):  # noqa: B007
-                if r.ok:
-                    self._held.add((dkey, spec.ref))
-                    self._last_written[(dkey, spec.ref)] = _raw
-                    self.stats.writes += 1
+    def _write_plan(self, plan: dict[str, list[tuple[str, str, PointSpec, float]]], db_of: dict[str, float],
+                    failed: dict[str, str]) -> WriteResult:
+        """Write each target's points (a zone's three, an AHU's SAT) at our priority, all or none per target:
+        outranked when any is held above us, deadband per point. ``failed`` holds the targets refused already."""
+        outranked: dict[str, str] = {}
+        if not plan:
+            return WriteResult((), failed, outranked)
+        # Pre-check with the current-command-priority read with the zones a moment ago: a point
+        # commanded above us is outranked; a point we hold within the deadband of its new value
+        # needs nothing. Every other point gets its priority array read now, just before the write.
+        need_pa: list[tuple[str, ObjRef]] = []
+        pre: dict[tuple[str, ObjRef], str] = {}
+        for zid, items in plan.items():
+            for w, dkey, spec, value in items:
+                key = (dkey, spec.ref)
+                ccp = self._ccp.get(key, "unknown")
+                raw = spec.from_regula(value)
+                db_raw = abs(spec.from_regula(value + db_of[w]) - raw)
+                last = self._last_written.get(key)
+                if isinstance(ccp, (int, float)) and ccp < self.priority:  # decoded as a number (8.0)
+                    pre[key] = f"{w} held at priority {int(ccp)}"
+                elif ccp == self.priority and last is not None and abs(last - raw) <= db_raw + 1e-6:
+                    pre[key] = "deadband"
                 else:
-                    self.stats.error(r.kind)
-                    prev = failed.get(zid)
-                    msg = f"{w} ({spec.object}): {r.describe()}"
-                    failed[zid] = f"{prev}; {msg}" if prev else msg
-            written = tuple(z for z in plan if z not in failed and z not in outranked)
-            return WriteResult(written, failed, outranked)
+                    need_pa.append(key)
+        arrays = self._priority_arrays(need_pa) if need_pa else {}
+        to_write: list[tuple[str, str, str, PointSpec, float]] = []
+        for zid, items in plan.items():
+            above: list[str] = []
+            errs: list[str] = []
+            zone_writes = []
+            for w, dkey, spec, value in items:
+                key = (dkey, spec.ref)
+                if key in pre:
+                    if pre[key] == "deadband":
+                        self.stats.skipped_deadband += 1
+                    else:
+                        above.append(pre[key])
+                    continue
+                r = arrays[key]
+                if not r.ok:
+                    errs.append(f"{w} ({spec.object}) priority-array: {r.describe()}")
+                    continue
+                try:
+                    slots = priority_slots(r.value)
+                except TypeError:
+                    errs.append(f"{w} ({spec.object}): no priority array (not commandable)")
+                    continue
+                higher = [(i + 1, v) for i, v in enumerate(slots[: self.priority - 1]) if v is not None]
+                if higher:
+                    p, v = higher[0]
+                    above.append(f"{w} held at priority {p} ({v:g})" if isinstance(v, float) else
+                                 f"{w} held at priority {p}")
+                    continue
+                raw = spec.from_regula(value)
+                mine = slots[self.priority - 1]
+                db_raw = abs(spec.from_regula(value + db_of[w]) - raw)
+                if isinstance(mine, float) and abs(mine - raw) <= db_raw + 1e-6:
+                    self._last_written[key] = mine
+                    self.stats.skipped_deadband += 1
+                    continue
+                zone_writes.append((zid, w, dkey, spec, raw))
+            if above:
+                outranked[zid] = "; ".join(above)
+                self.stats.outranked += 1
+                continue
+            if errs:
+                failed[zid] = "; ".join(errs)
+                continue
+            to_write += zone_writes
+
+        async def _write_all():
+            return await asyncio.gather(*(
+                self.client.write(self._dev(d).address, s.ref, raw, priority=self.priority,
+                                  timeout_s=self._dev(d).timeout_s, retries=self._dev(d).retries)
+                for _z, _w, d, s, raw in to_write))
+
+        results = self._run(_write_all, list({d for _z, _w, d, _s, _r in to_write}) or list(self.points.devices),
+                            2) if to_write else []
+        for (zid, w, dkey, spec, _raw), r in zip(to_write, results):  # noqa: B007
+            if r.ok:
+                self._held.add((dkey, spec.ref))
+                self._last_written[(dkey, spec.ref)] = _raw
+                self.stats.writes += 1
+            else:
+                self.stats.error(r.kind)
+                prev = failed.get(zid)
+                msg = f"{w} ({spec.object}): {r.describe()}"
+                failed[zid] = f"{prev}; {msg}" if prev else msg
+        written = tuple(z for z in plan if z not in failed and z not in outranked)
+        return WriteResult(written, failed, outranked)
 
     # ------------------------------------------------------------------ relinquish
     def _relinquish_points(self, points: list[tuple[str, ObjRef]]) -> list[str]:
@@ -547,11 +664,29 @@ class BACnetAdapter:
                 raise AdapterError(f"relinquish: unknown zone id(s) {unknown}")
             points = [(self.points.zones[z][w][0], self.points.zones[z][w][1].ref)
                       for z in ids for w in WRITE_POINTS if w in self.points.zones[z]]
-            if zone_ids is None:  # everything we ever wrote, too (a point map edited since)
+            if zone_ids is None:  # everything back to the BMS: the AHUs too, and all we ever wrote
+                points += [p for p in self._ahu_points(self.ahu_ids) if p not in points]
                 points += [p for p in self._held if p not in points]
             failures = self._relinquish_points(points)
             if failures:
                 raise AdapterError(f"relinquish failed for {len(failures)} point(s): {'; '.join(failures[:5])}")
+
+    def _ahu_points(self, ahu_ids: Sequence[str]) -> list[tuple[str, ObjRef]]:
+        return [(self.points.ahus[a][w][0], self.points.ahus[a][w][1].ref)
+                for a in ahu_ids for w in AHU_WRITE_POINTS if w in self.points.ahus[a]]
+
+    def relinquish_ahus(self, ahu_ids: Sequence[str] | None = None) -> None:
+        """Null at our priority on the AHUs' SAT setpoints: back to the AHU's own logic (its relinquish
+        default: in bms-sim the model's SAT schedule, 12.8 degC)."""
+        with self._lock:
+            self._check_open()
+            ids = self.ahu_ids if ahu_ids is None else tuple(ahu_ids)
+            unknown = [a for a in ids if a not in self.points.ahus]
+            if unknown:
+                raise AdapterError(f"relinquish_ahus: unknown ahu id(s) {unknown}")
+            failures = self._relinquish_points(self._ahu_points(ids))
+            if failures:
+                raise AdapterError(f"relinquish failed for {len(failures)} AHU point(s): {'; '.join(failures[:5])}")
 
     # ------------------------------------------------------------------ heartbeat
     def heartbeat_once(self) -> Result:

@@ -22,6 +22,15 @@ WRITE_POINTS = {
     "cooling_setpoint": ("cooling_setpoint_c", "cooling_setpoint_c"),
     "supply_airflow_setpoint": ("supply_airflow_setpoint_cfm", "supply_airflow_setpoint_cfm"),
 }
+# Air handlers ([[ahus]] points): reading point name -> AhuReading field (same names), and the
+# writable supply-air temperature setpoint -> (AhuCommand attribute, read-back field).
+AHU_READ_POINTS = (
+    "sat_setpoint_c", "supply_air_temp_c", "mixed_air_temp_c", "outdoor_air_temp_c", "fan_power_w",
+    "supply_airflow_cfm",
+)
+AHU_WRITE_POINTS = {"sat_setpoint": ("sat_setpoint_c", "sat_setpoint_c")}
+# Every AHU needs its measured supply air and the SAT setpoint in force (read-back or the writable point).
+AHU_REQUIRED_POINTS = (("supply_air_temp_c",), ("sat_setpoint_c", "sat_setpoint"))
 SITE_POINTS = ("outdoor_air_temp_c", "outdoor_rh_pct", "hvac_electricity_kwh", "hvac_gas_kwh")
 _DEVICE_KEYS = ("device", "device_address", "device_instance")
 
@@ -51,6 +60,8 @@ _QUANTITY = {
     "supply_airflow_cfm": "airflow", "supply_airflow_setpoint_cfm": "airflow", "supply_airflow_setpoint": "airflow",
     "occupancy_people": "count", "reheat_power_w": "power", "hvac_electricity_kwh": "energy",
     "hvac_gas_kwh": "energy",
+    "sat_setpoint_c": "temperature", "sat_setpoint": "temperature", "mixed_air_temp_c": "temperature",
+    "fan_power_w": "power",
 }
 
 

@@ -1,10 +1,11 @@
-"""The point map: every zone's ``points`` table plus the CSV point list, validated into a
-:class:`PointMap` (devices, zone points, site points, heartbeat / clock / finished / tick-ack)."""
+"""The point map: every zone's and air handler's ``points`` table plus the CSV point list, validated
+into a :class:`PointMap` (devices, zone points, AHU points, site points, heartbeat / clock /
+finished / tick-ack)."""
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Sequence
 
@@ -13,6 +14,9 @@ from pydantic import ValidationError
 from adapters.bacnet.options import (
     _DEVICE_KEYS,
     _QUANTITY,
+    AHU_READ_POINTS,
+    AHU_REQUIRED_POINTS,
+    AHU_WRITE_POINTS,
     READ_POINTS,
     SITE_POINTS,
     UNITS,
@@ -22,7 +26,7 @@ from adapters.bacnet.options import (
     PointSpec,
     _check_address,
 )
-from adapters.base import AdapterSite, AdapterZone, SupportsAdapterSite, as_adapter_site
+from adapters.base import AdapterAhu, AdapterSite, AdapterZone, SupportsAdapterSite, as_adapter_site
 
 # The repository's sites/ folder (a relative point_list is also looked up there).
 _SITES_DIR = Path(__file__).resolve().parents[2] / "sites"
@@ -48,6 +52,8 @@ class PointMap:
     clock: tuple[str, PointSpec] | None = None
     finished: tuple[str, PointSpec] | None = None
     tick_ack: tuple[str, PointSpec] | None = None
+    # AHU id -> point name -> (device key, PointSpec)
+    ahus: dict[str, dict[str, tuple[str, PointSpec]]] = field(default_factory=dict)
 
 
 def _resolve_csv(path: str) -> Path:
@@ -79,6 +85,7 @@ def load_point_map(site: AdapterSite | SupportsAdapterSite, opts: BACnetOptions)
 
     ``site``: an :class:`adapters.base.AdapterSite` (or a site that provides one)."""
     zones_in: Sequence[AdapterZone] = as_adapter_site(site).zones
+    ahus_in: Sequence[AdapterAhu] = as_adapter_site(site).ahus
     errors: list[str] = []
     devices: dict[str, Device] = {}
 
@@ -116,6 +123,8 @@ def load_point_map(site: AdapterSite | SupportsAdapterSite, opts: BACnetOptions)
     zones: dict[str, dict[str, tuple[str, PointSpec]]] = {z: {} for z in zone_ids}
     site_pts: dict[str, tuple[str, PointSpec]] = {}
     allowed = set(READ_POINTS) | set(WRITE_POINTS)
+    ahus: dict[str, dict[str, tuple[str, PointSpec]]] = {a.ahu_id: {} for a in ahus_in}
+    ahu_allowed = set(AHU_READ_POINTS) | set(AHU_WRITE_POINTS)
 
     def add(target: dict, zid: str, name: str, dkey: str | None, raw: Any, where: str) -> None:
         if name in target:
@@ -148,6 +157,18 @@ def load_point_map(site: AdapterSite | SupportsAdapterSite, opts: BACnetOptions)
                 continue
             add(zones[z.zone_id], z.zone_id, name, zdev, raw, where)
 
+    for a in ahus_in:
+        pts = dict(a.points)
+        where = f"ahus.{a.ahu_id}.points"
+        adev = device_key(pts.get("device") or pts.get("device_address"), pts.get("device_instance"), where)
+        for name, raw in pts.items():
+            if name in _DEVICE_KEYS:
+                continue
+            if name not in ahu_allowed:
+                errors.append(f"{where}: unknown AHU point {name!r}; allowed: {', '.join(sorted(ahu_allowed))}")
+                continue
+            add(ahus[a.ahu_id], a.ahu_id, name, adev, raw, where)
+
     if opts.point_list:
         try:
             rows = read_point_csv(opts.point_list)
@@ -173,8 +194,15 @@ def load_point_map(site: AdapterSite | SupportsAdapterSite, opts: BACnetOptions)
                     errors.append(f"{where}: unknown site point {name!r}; allowed: {', '.join(SITE_POINTS)}")
                     continue
                 add(site_pts, "site", name, dkey, raw, where)
+            elif zid in ahus and zid in zones:
+                errors.append(f"{where}: {zid!r} is both a zone and an AHU id (ambiguous in a point list)")
+            elif zid in ahus:
+                if name not in ahu_allowed:
+                    errors.append(f"{where}: unknown AHU point {name!r}; allowed: {', '.join(sorted(ahu_allowed))}")
+                else:
+                    add(ahus[zid], zid, name, dkey, raw, where)
             elif zid not in zones:
-                errors.append(f"{where}: zone {zid!r} is not in the site file")
+                errors.append(f"{where}: zone {zid!r} is not in the site file (nor an AHU)")
             elif name not in allowed:
                 errors.append(f"{where}: unknown point {name!r}; allowed: {', '.join(sorted(allowed))}")
             else:
@@ -206,7 +234,12 @@ def load_point_map(site: AdapterSite | SupportsAdapterSite, opts: BACnetOptions)
     for zid, pts in zones.items():
         if "zone_air_temp_c" not in pts:
             errors.append(f"zones.{zid}.points: no zone_air_temp_c point (every zone needs at least its temperature)")
+    for aid, pts in ahus.items():
+        for need in AHU_REQUIRED_POINTS:
+            if not any(n in pts for n in need):
+                errors.append(f"ahus.{aid}.points: no {' or '.join(need)} point (every AHU needs its measured "
+                              "supply-air temperature and the SAT setpoint in force)")
     if errors:
         head = f"BACnet point map: {len(errors)} error(s)"
         raise ValueError("\n".join([head, *("  " + e for e in errors[:50])]))
-    return PointMap(devices, zones, site_pts, hb, clock, fin, ack)
+    return PointMap(devices, zones, site_pts, hb, clock, fin, ack, ahus)

@@ -48,6 +48,7 @@ class Actuator:
         self.relinquished: set[str] = set()  # zones handed back to the BMS's own control
         self.fail_streak: dict[str, int] = {}
         self.outrank_log = OutrankLog()  # outranked / released zones, once per change, in the process log
+        self.ahu_outrank_log = OutrankLog("ahu")  # the same for the AHUs' SAT setpoints
 
     def read(self) -> SiteReading:
         """One read of every zone; a failed read is counted and raised (nothing is written then)."""
@@ -110,6 +111,7 @@ class Actuator:
                 with self.metrics.bms_latency.labels("write").time():
                     result = self.adapter.write_ahus(commands)
                 failed = {**result.failed, **{k: f"outranked:{v}" for k, v in result.outranked.items()}}
+                self.ahu_outrank_log.update(result.written, result.outranked, getattr(self.adapter, "priority", None))
             except AdapterError as exc:
                 failed = {c.ahu_id: f"write_error:{exc}" for c in commands}
             if failed:

@@ -9,7 +9,9 @@ building reports.
 
 Objects (device 0 holds the site points; zones are spread over ``devices`` devices by floor, on
 ports ``port``, ``port + 1``, ...; device instance ``instance + k``). Zone ``i`` (0-based, site file
-order) uses instances ``100 * (i + 1) + n``:
+order) uses instances ``100 * (i + 1) + n``; air handler ``k`` (the site's ``[[ahus]]``, 0-based) uses
+``A = 10000 + 100 * (k + 1)`` (``analog-value,10101`` is the first AHU's SAT setpoint), on the device of
+its zones' floor:
 
 ====================  ================================  ==========================================
 object                name                              value
@@ -23,6 +25,11 @@ analog-input  +6      <zone>/reheat_power_w             electric reheat, W
 analog-input  +7..+9  <zone>/heating_setpoint_c, ...    setpoints in force in the simulation
 analog-value  +1..+3  <zone>/heating_setpoint, cooling_setpoint, supply_airflow_setpoint
                                                         commandable (16-slot priority array)
+analog-input  A+1     <ahu>/sat_setpoint_c              the AHU's SAT setpoint in force in the simulation
+analog-input  A+2..4  <ahu>/supply_air_temp_c, mixed_air_temp_c, outdoor_air_temp_c   measured, degC
+analog-input  A+5, 6  <ahu>/fan_power_w, supply_airflow_cfm   supply fan electric power W, airflow cfm
+analog-value  A+1     <ahu>/sat_setpoint                commandable SAT setpoint; relinquish default:
+                                                        the AHU's own schedule (12.8 degC here)
 analog-input  1..4    site/outdoor_air_temp_c, site/outdoor_rh_pct, site/hvac_electricity_kwh,
                       site/hvac_gas_kwh (cumulative meters, kWh)                      (device 0)
 analog-value  1       site/heartbeat                    commandable, relinquish default 0
@@ -40,7 +47,11 @@ brings them back; ``--no-rpm-device K`` makes device K reject ReadPropertyMultip
 
 ``--watchdog-intervals N --watchdog-interval-s S [--watchdog-priority P]``: the BMS-side heartbeat
 watchdog (:mod:`service.sim.bms_watchdog`): heartbeat unchanged for N scans S seconds apart -> Null at
-priority P on every zone's commandable point, logged.
+priority P on every zone's and AHU's commandable point, logged.
+
+Each tick an AHU whose SAT setpoint has a slot commanded gets it written into the simulation
+(``EnergyPlusBuilding.write_ahus``); with every slot empty it is handed back to its own schedule
+(``relinquish_ahus``), whose value the relinquishDefault follows.
 """
 
 from __future__ import annotations
@@ -57,12 +68,15 @@ from typing import Any, Sequence
 
 log = logging.getLogger(__name__)
 
-__all__ = ["BMSSim", "bacnet_site", "ZONE_AI", "ZONE_AV", "SITE_AI"]
+__all__ = ["BMSSim", "bacnet_site", "ZONE_AI", "ZONE_AV", "SITE_AI", "AHU_AI", "AHU_AV", "ahu_instance"]
 
 ZONE_AI = ("zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
            "reheat_power_w", "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm")
 ZONE_AV = ("heating_setpoint", "cooling_setpoint", "supply_airflow_setpoint")
 SITE_AI = ("outdoor_air_temp_c", "outdoor_rh_pct", "hvac_electricity_kwh", "hvac_gas_kwh")
+AHU_AI = ("sat_setpoint_c", "supply_air_temp_c", "mixed_air_temp_c", "outdoor_air_temp_c", "fan_power_w",
+          "supply_airflow_cfm")
+AHU_AV = ("sat_setpoint",)
 _UNITS = {"zone_air_temp_c": "degreesCelsius", "supply_air_temp_c": "degreesCelsius",
           "heating_setpoint_c": "degreesCelsius", "cooling_setpoint_c": "degreesCelsius",
           "heating_setpoint": "degreesCelsius", "cooling_setpoint": "degreesCelsius",
@@ -70,7 +84,8 @@ _UNITS = {"zone_air_temp_c": "degreesCelsius", "supply_air_temp_c": "degreesCels
           "outdoor_rh_pct": "percentRelativeHumidity", "supply_airflow_cfm": "cubicFeetPerMinute",
           "supply_airflow_setpoint_cfm": "cubicFeetPerMinute", "supply_airflow_setpoint": "cubicFeetPerMinute",
           "reheat_power_w": "watts", "hvac_electricity_kwh": "kilowattHours", "hvac_gas_kwh": "kilowattHours",
-          "occupancy_people": "noUnits"}
+          "occupancy_people": "noUnits", "sat_setpoint_c": "degreesCelsius", "sat_setpoint": "degreesCelsius",
+          "mixed_air_temp_c": "degreesCelsius", "fan_power_w": "watts"}
 
 
 # A thermostat keeps heating below cooling (EnergyPlus stops on an inverted dual setpoint).
@@ -80,6 +95,16 @@ _THERMOSTAT_DEADBAND_C = 1.0
 
 def zone_instance(index: int, n: int) -> int:
     return 100 * (index + 1) + n
+
+
+def ahu_instance(index: int, n: int) -> int:
+    return 10000 + 100 * (index + 1) + n
+
+
+def ahu_device(base: Any, ahu: Any, devices: int) -> int:
+    """An AHU lives on the device of its (first) zone's floor."""
+    floors = [z.floor for z in base.zones]
+    return device_of_floor(floors, base.zone(ahu.zones[0]).floor, devices)
 
 
 def device_of_floor(floors: Sequence[int], floor: int, devices: int) -> int:
@@ -120,6 +145,15 @@ def bacnet_site(base: Any, *, host: str = "127.0.0.1", port: int = 47808, device
         "finished_point": "binary-value,1",
         **options,
     }
+    ahus = []
+    for k, a in enumerate(base.ahus):
+        pts = {"device": f"bms{ahu_device(base, a, devices)}"}
+        for n, name in enumerate(AHU_AI, start=1):
+            pts[name] = f"analog-input,{ahu_instance(k, n)}"
+        for n, name in enumerate(AHU_AV, start=1):
+            pts[name] = f"analog-value,{ahu_instance(k, n)}"
+        ahus.append({"id": a.id, "zones": list(a.zones), "sat_min_c": a.sat_min_c, "sat_max_c": a.sat_max_c,
+                     "points": pts})
     site = base.site.model_dump(mode="json", exclude_defaults=True)
     site["name"] = f"{base.site.name} over BACnet"
     out: dict[str, Any] = {"site": site, "adapter": {"kind": "bacnet", "options": opts}}
@@ -128,6 +162,8 @@ def bacnet_site(base: Any, *, host: str = "127.0.0.1", port: int = 47808, device
         if d:
             out[section] = d
     out["zones"] = zones
+    if ahus:
+        out["ahus"] = ahus
     return out
 
 
@@ -137,6 +173,14 @@ class _ZoneObjects:
     device: int
     ai: dict[str, Any]
     av: dict[str, Any]
+
+
+@dataclass
+class _AhuObjects:
+    ahu_id: str
+    device: int
+    ai: dict[str, Any]
+    av: Any  # the commandable SAT setpoint
 
 
 def _make_app_class():
@@ -197,9 +241,11 @@ class BMSSim:
         self.finished = False
         self.apps: list[Any] = []
         self.zones: list[_ZoneObjects] = []
+        self.ahus: list[_AhuObjects] = []
         self.site_ai: dict[str, Any] = {}
         self._meters = {"hvac_electricity_kwh": 0.0, "hvac_gas_kwh": 0.0}
         self.last_commands: dict[str, dict[str, float | None]] = {}
+        self.last_ahu_commands: dict[str, float | None] = {}
         # Scheduled points moved away by the thermostat's deadband (their reading is not the schedule).
         self._pushed: set[tuple[str, str]] = set()
 
@@ -251,6 +297,17 @@ class BMSSim:
                 default = getattr(zr, name + ("_cfm" if name.endswith("airflow_setpoint") else "_c"))
                 avs[name] = av(app, zone_instance(i, n), f"{z.id}/{name}", default)
             self.zones.append(_ZoneObjects(z.id, d, ais, avs))
+        for k, a in enumerate(self.site.ahus):
+            d = ahu_device(self.site, a, self.n_devices)
+            app = self.apps[d]
+            ar = r.ahus.get(a.id)
+            ais = {name: ai(app, ahu_instance(k, n), f"{a.id}/{name}", getattr(ar, name, None))
+                   for n, name in enumerate(AHU_AI, start=1)}
+            own = getattr(ar, "sat_setpoint_c", None)
+            if own is None or not math.isfinite(own):
+                raise ValueError(f"ahu {a.id!r}: the simulation reports no SAT setpoint to serve as its relinquish default")
+            sat = av(app, ahu_instance(k, 1), f"{a.id}/{AHU_AV[0]}", own)
+            self.ahus.append(_AhuObjects(a.id, d, ais, sat))
         app0 = self.apps[0]
         site_vals = {"outdoor_air_temp_c": r.outdoor_air_temp_c, "outdoor_rh_pct": r.outdoor_rh_pct,
                      "hvac_electricity_kwh": 0.0, "hvac_gas_kwh": 0.0}
@@ -276,9 +333,18 @@ class BMSSim:
         return out
 
     def _apply_commands(self) -> None:
-        from adapters.base import ZoneCommand
+        from adapters.base import AhuCommand, ZoneCommand
 
         b = self.building
+        for ao in self.ahus:
+            sat = _commanded(ao.av)
+            self.last_ahu_commands[ao.ahu_id] = sat
+            if sat is None:
+                b.relinquish_ahus([ao.ahu_id])  # every slot empty: the AHU's own SAT schedule
+            else:
+                res = b.write_ahus([AhuCommand(ao.ahu_id, sat)])
+                if res.failed:
+                    log.warning("ahu %s: %s", ao.ahu_id, res.failed)
         self._pushed: set[tuple[str, str]] = set()
         for zo in self.zones:
             c = self.commanded(zo)
@@ -325,6 +391,14 @@ class BMSSim:
                     if sched is not None and math.isfinite(sched):
                         obj.relinquishDefault = float(sched)
                         obj.recalculating()
+        for ao in self.ahus:
+            ar = r.ahus.get(ao.ahu_id)
+            for name, obj in ao.ai.items():
+                _set_ai(obj, None if ar is None else getattr(ar, name))
+            own = None if ar is None else ar.sat_setpoint_c
+            if self.last_ahu_commands.get(ao.ahu_id) is None and own is not None and math.isfinite(own):
+                ao.av.relinquishDefault = float(own)  # uncommanded: the schedule's value is the default
+                ao.av.recalculating()
         for name in ("hvac_electricity_kwh", "hvac_gas_kwh"):
             v = getattr(r, name)
             if v is not None:
@@ -393,6 +467,7 @@ class BMSSim:
             from service.sim.bms_watchdog import HeartbeatWatchdog
 
             supervised = [(f"{zo.zone_id}/{name}", obj) for zo in self.zones for name, obj in zo.av.items()]
+            supervised += [(f"{ao.ahu_id}/{AHU_AV[0]}", ao.av) for ao in self.ahus]
             self.watchdog = HeartbeatWatchdog(self.heartbeat, supervised, intervals=n, interval_s=every, priority=prio)
             watchdog_task = loop.create_task(self._watchdog_loop())
         step = asyncio.Event()
@@ -404,7 +479,7 @@ class BMSSim:
             except (NotImplementedError, RuntimeError):  # pragma: no cover - not the main thread
                 pass
         ports = f"{self.port}" if self.n_devices == 1 else f"{self.port}..{self.port + self.n_devices - 1}"
-        line = (f"bms-sim: serving {len(self.zones)} zones on {self.n_devices} device(s) at {self.address}:{ports}, "
+        line = (f"bms-sim: serving {len(self.zones)} zones and {len(self.ahus)} AHUs on {self.n_devices} device(s) at {self.address}:{ports}, "
                 f"instance {self.instance}, clock {self.reading.timestamp.isoformat()}, x{self.accelerate:g}")
         if self.watchdog is not None:
             line += (f", watchdog: priority {prio} cleared after {n} x {every:g} s without a heartbeat change")
@@ -450,6 +525,12 @@ async def _wait_any(a: asyncio.Event, b: asyncio.Event, timeout: float | None) -
     finally:
         ta.cancel()
         tb.cancel()
+
+
+def _commanded(obj: Any) -> float | None:
+    """A commandable object's value while any slot is commanded (None: every slot empty)."""
+    active = any(getattr(pv, "_choice", "null") != "null" for pv in obj.priorityArray)
+    return float(obj.presentValue) if active else None
 
 
 def _num(v: float | None) -> float:
