@@ -77,10 +77,14 @@ def test_csv_point_list(base, tmp_path):
         rows.append(f"{z.id},zone_air_temp_c,127.0.0.1:47001,7,analog-input,{n + 1},degF,,")
         rows.append(f"{z.id},heating_setpoint,127.0.0.1:47001,7,analog-value,{n + 1},,,")
     rows.append("site,outdoor_air_temp_c,127.0.0.1:47001,7,analog-input,1,,1.0,0.5")
+    for k, a in enumerate(base.ahus):  # an AHU's rows carry its id in zone_id
+        n = 10000 + 100 * (k + 1)
+        rows.append(f"{a.id},supply_air_temp_c,127.0.0.1:47001,7,analog-input,{n + 2},,,")
+        rows.append(f"{a.id},sat_setpoint,127.0.0.1:47001,7,analog-value,{n + 1},degF,,")
     csv_path = tmp_path / "points.csv"
     csv_path.write_text("\n".join(rows) + "\n")
     data = bacnet_site(base, port=47000)
-    for z in data["zones"]:
+    for z in data["zones"] + data["ahus"]:
         z["points"] = {}
     data["adapter"]["options"] = {"point_list": str(csv_path), "local_port": 47002}
     pm = _map(parse_site(data))
@@ -88,6 +92,9 @@ def test_csv_point_list(base, tmp_path):
     spec = pm.zones["core_bot"]["zone_air_temp_c"][1]
     assert spec.units == "degF" and spec.object == "analog-input,101"
     assert pm.site["outdoor_air_temp_c"][1].offset == 0.5
+    sat = pm.ahus["vav_2"]["sat_setpoint"][1]
+    assert sat.object == "analog-value,10201" and sat.units == "degF"
+    assert pm.ahus["vav_3"]["supply_air_temp_c"][1].object == "analog-input,10302"
     # the same point twice is an error, naming the line
     csv_path.write_text("\n".join(rows + [rows[1]]) + "\n")
     with pytest.raises(ValueError, match="defined twice"):

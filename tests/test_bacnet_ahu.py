@@ -85,6 +85,16 @@ def wait_for(cond, what: str, timeout: float, proc=None, every: float = 0.1, log
         time.sleep(every)
 
 
+class _Operator(Operator):
+    """The loopback tests' operator workstation, patient with a loaded machine at its start."""
+
+    def __init__(self, port: int, sim_port: int):
+        from adapters.bacnet.client import BACnetClient
+
+        self.c = BACnetClient("127.0.0.1", port, 4194000, "operator", start_timeout_s=120)
+        self.dev0 = f"127.0.0.1:{sim_port}"
+
+
 class LogTail:
     """The daemon's combined output, read on a thread so it can be searched while the process runs."""
 
@@ -140,7 +150,7 @@ def test_adapter_reads_writes_and_relinquishes_ahu_points(bms):
 
     port, _sim_out = bms
     base = load_site(EXAMPLE_SITE)
-    data = bacnet_site(base, port=port, devices=1, local_port=port + 1, timeout_s=2.0, retries=1,
+    data = bacnet_site(base, port=port, devices=1, local_port=port + 1, timeout_s=5.0, retries=1,
                        clock_point=None, finished_point=None, heartbeat_interval_s=0.5)
     # vav_2's measured SAT is not on the device; vav_3's is mis-scaled (a raw count taken for degC)
     data["ahus"][1]["points"]["supply_air_temp_c"] = "analog-input,9999"
@@ -208,7 +218,7 @@ def test_adapter_reads_writes_and_relinquishes_ahu_points(bms):
         assert active(slots()) == [13]
     finally:
         adapter.close()
-    reader = Operator(port + 2, port)
+    reader = _Operator(port + 2, port)
     try:
         assert active(priority_slots(read(reader, addr, sat_obj, "priority-array"))) == []
     finally:
@@ -237,15 +247,18 @@ def test_point_map_refuses_an_ahu_without_its_sat_points():
 # --------------------------------------------------------------------------- the daemon with g36
 
 
+@pytest.mark.timeout(900)  # a minute or two on an idle machine; the limit is for a loaded one
 def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, bms):
     port, sim_out = bms
     site = write_site(tmp_path, port, 1)
     data = tomllib.loads(site.read_text())
     data["site"]["fallback_controller"] = "g36"  # the daemon's rule: zones and AHU supply air
+    # A loaded machine: the simulator answers nothing while it steps EnergyPlus (seconds, then)
+    data["adapter"]["options"].update(timeout_s=5.0, retries=1, clock_wait_s=60.0)
     site.write_text(tomli_w.dumps(data))
     ahus = ahu_points(site)
     assert sorted(ahus) == list(AHU_IDS)
-    op = Operator(port + 2, port)
+    op = _Operator(port + 2, port)
     d1 = d2 = None
 
     def slots(aid):
@@ -259,7 +272,7 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         d1 = start_daemon(tmp_path / "d1", site)
         log1 = LogTail(d1)
         # 1. g36 writes each AHU's SAT at priority 13 and nowhere else, within the AHU's bounds
-        wait_for(all_held, "every AHU's SAT commanded at 13", 240, d1, log=log1)
+        wait_for(all_held, "every AHU's SAT commanded at 13", 400, d1, log=log1)
         for a in AHU_IDS:
             assert 12.8 - 1e-6 <= slots(a)[12] <= 35.0 + 1e-6, (a, slots(a))
 
@@ -268,9 +281,9 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         write(op, addr, obj, 20.0, 8)
         ours = slots("vav_1")[12]
         line = "ahu vav_1 outranked: held at priority 8 (Regula writes at 13)"
-        wait_for(lambda: log1.count(line), "the outranked line", 90, d1, log=log1)
+        wait_for(lambda: log1.count(line), "the outranked line", 180, d1, log=log1)
         t = sim_clock(op)
-        wait_for(lambda: sim_clock(op) >= t + timedelta(minutes=27), "three more ticks outranked", 120, d1)
+        wait_for(lambda: sim_clock(op) >= t + timedelta(minutes=27), "three more ticks outranked", 240, d1)
         s = slots("vav_1")
         assert s[7] == pytest.approx(20.0) and s[12] == ours, s  # our slot untouched while outranked
         assert read(op, addr, obj) == pytest.approx(20.0)
@@ -281,7 +294,7 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         # 3. released: the daemon writes again, and says so once
         write(op, addr, obj, None, 8)
         back = "ahu vav_1 no longer outranked (was held at priority 8)"
-        wait_for(lambda: log1.count(back), "the released line", 90, d1, log=log1)
+        wait_for(lambda: log1.count(back), "the released line", 180, d1, log=log1)
         assert active(slots("vav_1")) == [13]
 
         # 4. SIGTERM: every AHU slot relinquished; the AV falls back to the AHU's own schedule
@@ -301,7 +314,7 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         (tmp_path / "d2").mkdir()
         d2 = start_daemon(tmp_path / "d2", site)
         log2 = LogTail(d2)
-        wait_for(all_held, "the second daemon's SAT commands at 13", 240, d2, log=log2)
+        wait_for(all_held, "the second daemon's SAT commands at 13", 400, d2, log=log2)
         d2.send_signal(signal.SIGKILL)
         d2.wait(10)
         t_kill = time.monotonic()
@@ -322,3 +335,24 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         for d in (d1, d2):
             if d is not None:
                 _stop(d)
+
+
+def test_ahu_outrank_log_once_per_change(caplog):
+    """The actuator's AHU log: one line when an AHU becomes outranked (with the holding priority), none
+    while it stays so, one when it is written again; the shutdown line names the AHUs."""
+    import logging
+
+    from service.control.write_log import OutrankLog, log_relinquish
+
+    lg = OutrankLog("ahu")
+    with caplog.at_level(logging.WARNING, logger="service.loop"):
+        for _ in range(3):
+            lg.update((), {"vav_1": "sat_setpoint held at priority 8 (20)"}, 13)
+        lg.update(("vav_2",), {"vav_1": "sat_setpoint held at priority 8 (20.5)"}, 13)
+        lg.update(("vav_1",), {}, 13)
+        log_relinquish(["vav_2", "vav_1"], 13, "shutdown", {}, "AHUs")
+    msgs = [r.getMessage() for r in caplog.records]
+    assert msgs[0].startswith("ahu vav_1 outranked: held at priority 8 (Regula writes at 13)")
+    assert msgs[1] == "ahu vav_1 no longer outranked (was held at priority 8): written again (Regula writes at 13)"
+    assert msgs[2] == "shutdown: relinquished priority 13 on 2 AHUs (vav_1, vav_2)"
+    assert len(msgs) == 3

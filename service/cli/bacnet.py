@@ -12,11 +12,12 @@ from typing import Any, Optional
 
 import typer
 
-from adapters.bacnet import READ_POINTS, SITE_POINTS, WRITE_POINTS
+from adapters.bacnet import AHU_READ_POINTS, AHU_WRITE_POINTS, READ_POINTS, SITE_POINTS, WRITE_POINTS
 
 bacnet_app = typer.Typer(help="BACnet/IP helpers.", no_args_is_help=True)
 
-_KNOWN = set(READ_POINTS) | set(WRITE_POINTS)
+_AHU_KNOWN = set(AHU_READ_POINTS) | set(AHU_WRITE_POINTS)
+_KNOWN = set(READ_POINTS) | set(WRITE_POINTS) | _AHU_KNOWN
 
 
 def bms_sim(
@@ -191,8 +192,11 @@ def _as_toml(rows: list[dict[str, Any]]) -> str:
             lines.append(f'{pre}{r["point"]} = "{r["object_type"]},{r["object_instance"]}"')
         lines.append("")
     for zid, rs in zones.items():
-        lines.append(f"# zone {zid}")
-        lines.append("[zones.points]")
+        # an id whose recognised points are all AHU points (sat_setpoint, ...) is an air handler
+        known = [r["point"] for r in rs if r["known"] == "yes"]
+        ahu = bool(known) and all(p in _AHU_KNOWN for p in known) and not any(p in WRITE_POINTS for p in known)
+        lines.append(f"# {'AHU' if ahu else 'zone'} {zid}")
+        lines.append("[ahus.points]" if ahu else "[zones.points]")
         lines.append(f'device_address = "{rs[0]["device_address"]}"')
         lines.append(f'device_instance = {rs[0]["device_instance"]}')
         for r in rs:
