@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from adapters.bacnet import BACnetOptions, load_point_map
-from adapters.base import AdapterConfig, AdapterSite, AdapterZone, as_adapter_site
+from adapters.base import AdapterAhu, AdapterConfig, AdapterSite, AdapterZone, as_adapter_site
 from adapters.factory import with_adapter_options
 from service.site import SiteConfig, load_site
 from tests.conftest import EXAMPLE_SITE
@@ -29,8 +29,10 @@ def test_an_adapter_site_alone_builds_the_same_point_map():
     opts = BACnetOptions.parse(site.adapter.options)
     bare = AdapterSite(adapter=AdapterConfig(kind="bacnet", options=dict(site.adapter.options)),
                        zones=tuple(AdapterZone(z.id, dict(z.points)) for z in site.zones),
-                       tick_minutes=site.site.tick_minutes, timezone=site.site.timezone)
+                       tick_minutes=site.site.tick_minutes, timezone=site.site.timezone,
+                       ahus=tuple(AdapterAhu(a.id, tuple(a.zones), dict(a.points)) for a in site.ahus))
     assert load_point_map(bare, opts) == load_point_map(site, opts)
+    assert len(load_point_map(bare, opts).ahus) == 3
     broken = bare.with_options({}).zones[:1] + (AdapterZone("extra", {"zone_air_temp_c": "analog-input,1"}),)
     with pytest.raises(ValueError, match=r"zones\.extra\.points\.zone_air_temp_c: no device"):
         load_point_map(AdapterSite(bare.adapter, broken, 9.0), opts)

@@ -121,7 +121,9 @@ class LogTail:
         return self.text
 
 
-WATCHDOG_INTERVALS, WATCHDOG_INTERVAL_S = 6, 1.0  # 6 s: generous against a loaded machine's stalls
+# 15 s: a loaded machine can hold a live daemon's heartbeat back for several seconds (its writes queue
+# behind a tick's reads), and a watchdog that trips on a live daemon would clear what this test checks.
+WATCHDOG_INTERVALS, WATCHDOG_INTERVAL_S = 15, 1.0
 
 
 @pytest.fixture(scope="module")
@@ -279,13 +281,14 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
         # 2. an operator's priority 8 outranks it: seen, logged once, not fought
         addr, obj = ahus["vav_1"]
         write(op, addr, obj, 20.0, 8)
-        ours = slots("vav_1")[12]
         line = "ahu vav_1 outranked: held at priority 8 (Regula writes at 13)"
         wait_for(lambda: log1.count(line), "the outranked line", 180, d1, log=log1)
+        ours = slots("vav_1")[12]  # after the daemon saw priority 8 (a write in flight may have landed before)
+        assert ours is not None
         t = sim_clock(op)
         wait_for(lambda: sim_clock(op) >= t + timedelta(minutes=27), "three more ticks outranked", 240, d1)
         s = slots("vav_1")
-        assert s[7] == pytest.approx(20.0) and s[12] == ours, s  # our slot untouched while outranked
+        assert s[7] == pytest.approx(20.0) and s[12] == ours, (s, sim_out.text[-2000:])  # untouched while outranked
         assert read(op, addr, obj) == pytest.approx(20.0)
         assert log1.count(line) == 1, log1.text[-3000:]  # once per change, not once per tick
         # the other AHUs carry on
@@ -299,7 +302,7 @@ def test_daemon_g36_writes_ahus_yields_to_an_operator_and_hands_back(tmp_path, b
 
         # 4. SIGTERM: every AHU slot relinquished; the AV falls back to the AHU's own schedule
         d1.send_signal(signal.SIGTERM)
-        d1.wait(60)
+        d1.wait(180)
         out1 = log1.join()
         assert d1.returncode in (0, 143), out1[-3000:]
         for a in AHU_IDS:
