@@ -39,6 +39,7 @@ from service.store.spool import Spool
 from service.store.db import Store, StoreError
 
 from service.control.write_log import log_relinquish
+from service.run_status import EventWatcher, RunStats
 
 log = logging.getLogger(__name__)
 
@@ -99,6 +100,8 @@ class Daemon:
         self.last_tick_ok_at: float | None = None
         self.last_error: str | None = None
         self.comfort_fallback_reason: str | None = None
+        self.run_stats = RunStats()  # what the status line and GET /api/v1/status show
+        self.events = EventWatcher(self.run_stats)
 
     # ---------------------------------------------------------------- lifecycle
     def start(self, *, upgrade: bool = True, schedule: bool = True) -> None:
@@ -176,6 +179,7 @@ class Daemon:
         t0 = time.perf_counter()
         if not self._retrain_lock.acquire(blocking=False):
             return {"outcome": "skipped", "reason": "a retrain or fine-tune is already running"}
+        self._learning_started(kind)
         try:
             report = run(self.resolve_site_id())
         except Exception as exc:  # noqa: BLE001
@@ -189,7 +193,27 @@ class Daemon:
             self.last_retrain = report
         else:
             self.last_finetune = report
+        self._learning_finished(kind, report, time.perf_counter() - t0)
         return report
+
+    # ---------------------------------------------------------------- what the operator sees
+    def _learning_started(self, kind: str) -> None:
+        s = self.settings
+        self.run_stats.learning_started(kind, s.retrain_time_budget_s if kind == "retrain" else s.finetune_time_budget_s)
+
+    def _learning_finished(self, kind: str, report: dict, duration_s: float) -> None:
+        try:
+            self.events.learning_done(kind, report, duration_s)
+        except Exception:  # noqa: BLE001 - telling never breaks the job's bookkeeping
+            log.exception("learning job event failed")
+
+    def _after_tick(self, report) -> None:
+        """The status counters and the events of a tick (degraded zones, spooling, expired overrides)."""
+        try:
+            self.events.after_tick(report, persister=getattr(self, "persister", None), store=self.store,
+                                   site_id=self.site_id)
+        except Exception:  # noqa: BLE001 - telling never fails a tick
+            log.exception("status update failed")
 
     def _start_due_jobs(self) -> None:
         """Accelerated mode: start the learning jobs the site's clock made due, off the tick thread."""
@@ -311,6 +335,7 @@ class Daemon:
                 with collector_paused():  # no full GC inside a large tick (service/gc_pause.py)
                     report = self.loop.tick()
                 self.last_tick_time = report.tick_time
+                self._after_tick(report)
                 self.ticks_done += 1
                 self.last_tick_ok_at = time.time()
                 self.last_error = None
@@ -419,6 +444,9 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
     from service.console_out import announce_start
 
     announce_start(daemon)  # the start-up block (text) or the "start" event (json)
+    from service.run_status import LiveStatus
+
+    status_line = LiveStatus(daemon) if LiveStatus.wanted() else None  # on a terminal, text format
     server = _Server(config)
     if exit_when_done:
         def _watch() -> None:
@@ -427,6 +455,10 @@ def serve(settings: Settings, *, max_ticks: int | None = None, upgrade: bool = T
 
         threading.Thread(target=_watch, daemon=True).start()
     try:
+        if status_line is not None:
+            status_line.start()
         server.run()  # handles SIGINT/SIGTERM: sets should_exit, then returns
     finally:
+        if status_line is not None:
+            status_line.stop()
         daemon.stop()

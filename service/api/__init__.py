@@ -33,6 +33,13 @@ POST     /api/v1/models                              admin      register (path u
 POST     /api/v1/models/{id}/promote                 admin      422 verification_failed; next tick
 POST     /api/v1/models/rollback                     admin      409 if nothing promoted
 GET      /api/v1/audit                               admin      action/actor/target filters, cursor
+GET      /api/v1/status                              viewer     start-up facts, ticks, degraded zones,
+                                                                decisions by source, energy, learning
+GET      /api/v1/site/daily                          viewer     per day: energy, comfort, tdis,
+                                                                sources; since/until <= 366 days
+GET      /api/v1/learning/timeline                   viewer     candidates, gate checks, promotions,
+                                                                rollbacks; cursor
+GET      /api/v1/shadow-runs                         viewer     shadow vs live, per run
 =======  ==========================================  =========  =====================================
 """
 
@@ -55,11 +62,15 @@ def mount(app: FastAPI, daemon) -> None:
     from fastapi.middleware.cors import CORSMiddleware
 
     from service.api.routes import router
+    from service.api.insights import router as insights_router
+    from service.api.status import router as status_router
 
     settings = daemon.settings
     app.state.tokens = TokenVerifier(daemon.store)
     errors.install(app)
     app.include_router(router)
+    app.include_router(status_router)
+    app.include_router(insights_router)
     if STATIC_DIR.is_dir():
         app.mount("/console", StaticFiles(directory=STATIC_DIR, html=True), name="console")
 

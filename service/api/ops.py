@@ -29,6 +29,7 @@ from service.store.db import Store
 from service.store import queries
 from service.store.models import ModelRecord, Override, Tick
 from service.api.schemas import MIN_OVERRIDE_MINUTES
+from service.console_out import event
 
 MAX_PAGE = 2000
 MAX_RANGE = timedelta(days=366)
@@ -481,11 +482,22 @@ def override_writer(clk: SiteClock) -> OverrideWriter:
         return w
 
 
+def announce_override(row, older: list, actor: str) -> None:
+    """The ``override_created`` event (a JSON line in a container)."""
+    sup = [o.id for o in older]
+    event("override_created", f"override #{row.id} on {row.zone_id} by {actor} until {row.expires_at.isoformat()}"
+          + (f" (supersedes #{', #'.join(map(str, sup))})" if sup else ""), override_id=row.id, zone=row.zone_id,
+          zone_temp_setpoint_c=row.zone_temp_setpoint_c, deadband_c=row.deadband_c,
+          supply_airflow_setpoint_cfm=row.supply_airflow_setpoint_cfm, starts_at=row.starts_at.isoformat(),
+          expires_at=row.expires_at.isoformat(), actor=actor, superseded=sup)
+
+
 def create_override(daemon, body, actor: str, max_hours: float) -> tuple[dict, list[int], SimpleNamespace]:
     """Synchronous form (tests, scripts): validate, then commit through the writer."""
     actuator = daemon.loop.actuator if daemon.loop is not None else None
     values = prepare_override(daemon.site, SiteClock(daemon), daemon.modes, actuator, body, actor, max_hours)
     row, older = override_writer(SiteClock(daemon)).submit(values).result(timeout=60)
+    announce_override(row, older, actor)
     return override_dict(row, row.starts_at), [o.id for o in older], row
 
 
@@ -503,6 +515,8 @@ def cancel_override(store: Store, clk: SiteClock, override_id: int, actor: str) 
     with _override_lock:
         o = queries.cancel_override(store, clk.site_id, override_id, now, actor, wall, check, _audit_view)
     clk.bump()
+    event("override_cancelled", f"override #{override_id} on {o.zone_id} cancelled by {actor}",
+          override_id=override_id, zone=o.zone_id, actor=actor, at=now.isoformat())
     return override_dict(o, now)
 
 
@@ -529,8 +543,11 @@ def set_mode(store: Store, site: SiteConfig, clk: SiteClock, modes: ModeStore, s
     check_scope(site, scope)
     if mode not in MODES:  # pragma: no cover - the schema already refuses it
         raise ApiError(422, "validation_error", f"unknown mode {mode!r}")
-    modes.set(scope, mode, actor=actor)
+    before, after = modes.set(scope, mode, actor=actor)
     clk.bump()
+    if before != after:
+        event("mode_change", f"control mode of {scope}: {before or 'auto (default)'} -> {after} by {actor}",
+              scope=scope, before=before, after=str(after), actor=actor)
     return next(s for s in modes_view(store, site, clk.site_id)["scopes"] if s["scope"] == scope)
 
 

@@ -165,6 +165,7 @@ async def create_override(*, body: OverrideCreate, who: Operator, site: SiteDep,
     else:  # cheap: bounds, guard, cached clock
         values = ops.prepare_override(site, clk, modes, actuator, body, who.actor, max_hours)
     row, older = await asyncio.wrap_future(ops.override_writer(clk).submit(values))
+    ops.announce_override(row, older, who.actor)
     # apply_now takes the daemon: it re-checks under the tick lock that the daemon still runs.
     applied = await run_in_threadpool(apply_override_now, daemon, row, who.actor) if body.apply_now else None
     return {**ops.override_dict(row, row.starts_at), "superseded": [o.id for o in older],

@@ -170,12 +170,14 @@ def _mount() -> None:
     from service.cli import model_export as cli_model_export
     from service.cli import retrain as cli_retrain
     from service.cli import site as cli_site
+    from service.cli import status as cli_status
     from service.cli import token as cli_token
     from service.cli import train as cli_train
 
     app.add_typer(cli_comfort.app, name="comfort", help="Comfort model: train and evaluate.")
     app.add_typer(cli_dataset.app, name="dataset", help="Offline datasets from the simulated building.")
     app.command("train", help="Train an offline-RL policy bundle.")(cli_train.train)
+    app.command("status", help="A running daemon's summary, from its API.")(cli_status.status)
     app.command("retrain", help="The nightly retrain, now: export, train, gate, promote or reject.")(cli_retrain.retrain)
     app.command("finetune", help="WISMAQ online fine-tuning on live transitions, now: gated like a retrain.")(
         cli_retrain.finetune)
