@@ -238,9 +238,10 @@ class LiveStatus:
     """The status line at the bottom of the terminal while the daemon runs (text format on a
     terminal only). Log lines are routed through Rich's console so they print above it."""
 
-    def __init__(self, daemon, stream: IO[str] | None = None, refresh_per_second: float = 2.0):
+    def __init__(self, daemon, stream: IO[str] | None = None, refresh_per_second: float = 2.0, console=None):
         self.daemon = daemon
-        self.stream = stream or sys.stderr
+        self.stream = stream or (console.file if console is not None else sys.stderr)
+        self.console = console  # a rich Console (tests: one on a file, force_terminal)
         self.refresh_per_second = refresh_per_second
         self.live = None
         self._handlers: list[tuple[logging.StreamHandler, IO[str]]] = []
@@ -262,7 +263,7 @@ class LiveStatus:
         from rich.console import Console
         from rich.live import Live
 
-        console = Console(file=self.stream, stderr=self.stream is sys.stderr)
+        console = self.console or Console(file=self.stream, stderr=self.stream is sys.stderr)
         self.live = Live(console=console, refresh_per_second=self.refresh_per_second, transient=False,
                          get_renderable=self._renderable, redirect_stdout=True, redirect_stderr=True)
         self.live.start()

@@ -34,13 +34,13 @@ def iso_site(days: int = 2):
 class Harness:
     """A stepped daemon (no scheduler job: tests call ``tick()``), an HTTP server and tokens."""
 
-    def __init__(self, tmp: Path, *, ticks: int = 2, settings: dict | None = None, days: int = 2):
+    def __init__(self, tmp: Path, *, ticks: int = 2, settings: dict | None = None, days: int = 2, site=None):
         from service.api.auth import create_token
         from service.daemon import Daemon
 
         self.tmp = tmp
         self.settings = Settings(data_dir=tmp, accelerated=False, **(settings or {}))
-        self.daemon = Daemon(self.settings, site=iso_site(days))
+        self.daemon = Daemon(self.settings, site=site or iso_site(days))
         self.daemon.start()
         try:  # stepped: the tests drive the ticks
             self.daemon.scheduler.remove_job("tick")
