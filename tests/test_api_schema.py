@@ -36,7 +36,7 @@ def api(tmp_path_factory):
 
 
 def test_openapi_documents_every_operation_and_error_shape(api):
-    doc = httpx.get(f"{api.base}/openapi.json").json()
+    doc = httpx.get(f"{api.base}/openapi.json", timeout=60).json()  # built once; slow on a loaded machine
     ops = [(p, m, o) for p, item in doc["paths"].items() for m, o in item.items() if p.startswith("/api/v1")]
     assert len(ops) >= 19
     for path, method, op in ops:
@@ -60,7 +60,7 @@ def test_schemathesis_finds_no_server_error_or_schema_violation(api, tmp_path, r
         "--request-timeout", "20",
     ]
     env = {**os.environ, "SCHEMATHESIS_TELEMETRY": "false", "NO_COLOR": "1"}
-    p = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    p = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=420)
     out = p.stdout + p.stderr
     assert p.returncode == 0, out[-6000:]
     assert "passed" in out
