@@ -108,8 +108,10 @@ def _adapter(site) -> str:
     return kind
 
 
-def _policies(daemon) -> dict[str, str]:
-    """Per zone group: the promoted policy serving it, or ``rules only`` and why."""
+def _policies(daemon, load: bool = True) -> dict[str, str]:
+    """Per zone group: the promoted policy serving it, or ``rules only`` and why. ``load=False``
+    (a running daemon, asked through the API): what the last tick's snapshot served, without
+    loading a bundle off the tick thread."""
     groups = sorted({z.group for z in daemon.site.zones})
     if daemon.registry is None:
         return {g: "rules only (RBC): the store is not reachable yet, no registry" for g in groups}
@@ -117,13 +119,19 @@ def _policies(daemon) -> dict[str, str]:
         promoted = daemon.registry.promoted()
     except Exception as exc:  # noqa: BLE001
         return {g: f"rules only (RBC): registry unreadable ({type(exc).__name__})" for g in groups}
-    policy_for = daemon.registry.snapshot()
+    if load:
+        policy_for = daemon.registry.snapshot()
+    else:
+        served = dict(getattr(daemon.registry, "_last", {}) or {})
+        policy_for = lambda g: served.get(g) or served.get("*")  # noqa: E731 - as snapshot() does
     out = {}
     for g in groups:
         p = policy_for(g)
         rec = promoted.get(g) or promoted.get("*")
         if p is not None:
             out[g] = f"{p.algorithm} {p.version}" + (" (site-wide)" if g not in promoted else "")
+        elif rec is not None and not load and (rec.id, rec.sha256) not in getattr(daemon.registry, "_failed", {}):
+            out[g] = f"rules only (RBC) until the next tick: {rec.version} was promoted since"
         elif rec is not None:
             out[g] = f"rules only (RBC): promoted {rec.version} was refused (see the log)"
         else:
@@ -131,7 +139,7 @@ def _policies(daemon) -> dict[str, str]:
     return out
 
 
-def startup_summary(daemon) -> dict[str, Any]:
+def startup_summary(daemon, *, load_policies: bool = True) -> dict[str, Any]:
     """The facts of the start-up block (also the JSON ``start`` event's fields)."""
     s, site = daemon.settings, daemon.site
     base = f"http://{s.api_host}:{s.api_port}"
@@ -143,7 +151,8 @@ def startup_summary(daemon) -> dict[str, Any]:
     return {"version": _version(), "site": site.site.name, "zones": len(site.zones),
             "adapter": _adapter(site), "store": mask_url(s.database_url),
             "store_ready": daemon.site_id is not None, "api": f"{base}/api/v1", "console": f"{base}/console",
-            "metrics": f"{base}/metrics", "comfort_model": comfort, "policies": _policies(daemon), "mode": mode}
+            "metrics": f"{base}/metrics", "comfort_model": comfort, "policies": _policies(daemon, load_policies),
+            "mode": mode}
 
 
 def render_block(summary: dict[str, Any]) -> str:

@@ -183,7 +183,7 @@ def status_summary(daemon) -> dict[str, Any]:
     live["spooled_bytes"] = spool.size_bytes() if spool is not None else 0
     live["last_error"] = daemon.last_error
     live["zones"] = live["zones"] or len(daemon.site.zones)
-    return {"start": startup_summary(daemon), "status": live}
+    return {"start": startup_summary(daemon, load_policies=False), "status": live}
 
 
 def _duration(s: float) -> str:

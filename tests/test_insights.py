@@ -166,6 +166,10 @@ def test_learning_timeline_shows_gate_numbers_promotion_and_rollback(paying):
     assert fqe["numbers"]["margin"] == 1e9 and fqe["numbers"]["transitions"] == gate["transitions"]
     assert rj["gate"]["checks"]["safety"]["numbers"]["unsafe_share"] == gate_safety(paying, 0)["unsafe_share"]
     assert [e["action"] for e in rj["events"]] == ["rejected"]
+    # GET /status names the policy the last tick served (floor-1: the promoted candidate).
+    with paying.client("viewer") as c:
+        pol = c.get("/api/v1/status").json()["start"]["policies"]
+    assert pol["floor-1"] == f"bc {p['version']}" and pol["floor-2"].startswith("rules only (RBC): no policy")
     # Paged: one per page, the cursor leads to the older one.
     with paying.client("viewer") as c:
         page = c.get("/api/v1/learning/timeline", params={"limit": 1}).json()
