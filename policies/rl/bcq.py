@@ -18,6 +18,10 @@ import torch.nn.functional as F
 from policies.rl.algorithm import AgentState, with_target
 from policies.rl.common import MLP, VAE, EnsembleMLP, VAEScore, make_adam, optimize, soft_update
 
+# The no-grad target of eq. 2.2 runs B x n_samples rows through four networks; above this many rows
+# it is evaluated in chunks of states (same values: every row is computed on its own).
+TARGET_CHUNK_ROWS = 2048
+
 
 @dataclass(frozen=True)
 class BCQConfig:
@@ -111,6 +115,12 @@ class BCQ(AgentState):
     def next_value(self, next_obs: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:
         """max_{a_i} [lambda min_j Q'_j(s', a~_i) + (1-lambda) max_j Q'_j(s', a~_i)], a~_i = xi'(s', G(s'))."""
         n = self.cfg.n_samples
+        per = max(1, TARGET_CHUNK_ROWS // n)  # states per chunk
+        if next_obs.shape[0] > per:
+            # B n rows in chunks whose activations stay in cache (d3rlpy's BCQ defaults: 10,000 rows
+            # of 2 x 256 floats per layer otherwise); row-wise, so the values are the same bits
+            return torch.cat([self.next_value(next_obs[i:i + per], z_next[i * n:(i + per) * n])
+                              for i in range(0, next_obs.shape[0], per)])
         with self._target_precision():
             s_rep = next_obs.repeat_interleave(n, 0)  # (B n, S)
             a = self.actor_target(s_rep, self.vae.decode(s_rep, z_next))  # perturbed VAE samples

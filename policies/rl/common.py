@@ -108,17 +108,24 @@ class EnsembleMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         last = len(self.weights) - 1
-        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
-            if i == 0 and x.dim() == 2:
-                # shared input: one GEMM against the members' weights side by side, (B, n*h) viewed
-                # as (n, B, h) without a copy of the input
+        start = 0
+        if x.dim() == 2:
+            w, b = self.weights[0], self.biases[0]
+            if torch.is_grad_enabled():
+                # training: the shared input broadcast to the members (a stride-0 view, no copy), so
+                # every activation is a contiguous (n, B, h) tensor and backward copies nothing
+                x = x.expand(self.n, *x.shape)
+            else:
+                # no-grad (targets): one wide GEMM against the members' weights side by side,
+                # (B, n*h) viewed as (n, B, h); the ReLU runs on the GEMM's own output
                 n, d_in, h = w.shape
                 x = torch.addmm(b.reshape(1, n * h), x, w.transpose(0, 1).reshape(d_in, n * h))
-                x = x.view(-1, n, h).transpose(0, 1)
-            else:
-                x = torch.baddbmm(b, x, w)
+                x = (F.relu_(x) if last > 0 else x).view(-1, n, h).transpose(0, 1)
+                start = 1
+        for i in range(start, last + 1):
+            x = torch.baddbmm(self.biases[i], x, self.weights[i])
             if i < last:
-                x = F.relu_(x)
+                x = F.relu_(x)  # in place on the GEMM's output (never on a view): no copy in backward
         return x
 
     def member(self, x: torch.Tensor, k: int = 0, detach: bool = False) -> torch.Tensor:
@@ -391,12 +398,11 @@ class ReplayBuffer:
         self.g = generator
         self.n = len(ds)
         mean_t, std_t = torch.from_numpy(self.mean), torch.from_numpy(self.std)
-        self.obs = (torch.from_numpy(ds.observations) - mean_t) / std_t
-        self.next_obs = (torch.from_numpy(ds.next_observations) - mean_t) / std_t
-        self.act = torch.from_numpy(ds.actions).clamp(-1.0, 1.0)
-        self.rew = torch.from_numpy(ds.rewards).unsqueeze(-1)
-        self.not_done = 1.0 - torch.from_numpy(ds.terminals).unsqueeze(-1)
-        self.rbc: torch.Tensor | None = None
+        cols = {"obs": (torch.from_numpy(ds.observations) - mean_t) / std_t,
+                "act": torch.from_numpy(ds.actions).clamp(-1.0, 1.0),
+                "rew": torch.from_numpy(ds.rewards).unsqueeze(-1),
+                "next_obs": (torch.from_numpy(ds.next_observations) - mean_t) / std_t,
+                "not_done": 1.0 - torch.from_numpy(ds.terminals).unsqueeze(-1)}
         if with_rbc:
             if ds.full_observations is None:
                 raise DatasetError(f"RUBICON needs a Regula export (full {SPEC_NAME} states, {STATE_DIM} columns) to "
@@ -405,15 +411,23 @@ class ReplayBuffer:
 
             rule = "rbc_min_airflow" if with_rbc is True else str(with_rbc)
             rbc = rbc_actions_normalized(ds.full_observations.astype(np.float64), base_rule_config(rule))
-            self.rbc = torch.from_numpy(np.clip(rbc, -1.0, 1.0).astype(np.float32))
+            cols["rbc"] = torch.from_numpy(np.clip(rbc, -1.0, 1.0).astype(np.float32))
+        # One (N, sum of widths) table, each array a column block of it: a mini-batch is one row
+        # gather (not one per array) and its arrays are views of the gathered rows.
+        self._table = torch.cat(list(cols.values()), 1)
+        self._slices: dict[str, slice] = {}
+        at = 0
+        for k, v in cols.items():
+            self._slices[k] = slice(at, at + v.shape[1])
+            at += v.shape[1]
+        self.obs, self.act, self.rew, self.next_obs, self.not_done = (self._table[:, self._slices[k]] for k in
+                                                                      ("obs", "act", "rew", "next_obs", "not_done"))
+        self.rbc: torch.Tensor | None = self._table[:, self._slices["rbc"]] if "rbc" in cols else None
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = torch.randint(self.n, (batch_size,), generator=self.g)
-        b = {"obs": self.obs[idx], "act": self.act[idx], "rew": self.rew[idx],
-             "next_obs": self.next_obs[idx], "not_done": self.not_done[idx]}
-        if self.rbc is not None:
-            b["rbc"] = self.rbc[idx]
-        return b
+        rows = self._table.index_select(0, idx)
+        return {k: rows[:, sl] for k, sl in self._slices.items()}
 
 
 class MeanLatentDecoder(nn.Module):
