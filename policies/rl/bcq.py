@@ -9,6 +9,7 @@ the author-provided implementation's values (appendix B.1), not in the tables.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 
 import torch
@@ -105,11 +106,12 @@ class BCQ(AgentState):
         q = critic(torch.cat([s, a], -1))  # (2, B, 1), one batched matmul per layer
         return self.cfg.lmbda * q.min(0).values + (1.0 - self.cfg.lmbda) * q.max(0).values
 
+    # a disabled torch.autocast still costs its enter/exit on every call: fp32 skips it
     def _target_precision(self):
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision != "fp32")
+        return torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.precision != "fp32" else nullcontext()
 
     def _train_precision(self):
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.cfg.precision == "bf16")
+        return torch.autocast("cpu", dtype=torch.bfloat16) if self.cfg.precision == "bf16" else nullcontext()
 
     @torch.no_grad()
     def next_value(self, next_obs: torch.Tensor, z_next: torch.Tensor) -> torch.Tensor:

@@ -7,6 +7,7 @@ with lambda = alpha / mean|Q| (eq. 4.1, 4.2). States are normalized by the repla
 
 from __future__ import annotations
 
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 
 import torch
@@ -59,7 +60,8 @@ class TD3BC(ActorCritic):
         self._reset_actor_metrics()  # the actor's metrics repeat between its delayed updates
 
     def _autocast(self, enabled: bool):
-        return torch.autocast("cpu", dtype=torch.bfloat16, enabled=enabled)
+        # a disabled torch.autocast still costs its enter/exit on every call: fp32 skips it
+        return torch.autocast("cpu", dtype=torch.bfloat16) if enabled else nullcontext()
 
     @torch.no_grad()
     def compute_target(self, batch: dict[str, torch.Tensor], noise: torch.Tensor) -> torch.Tensor:
