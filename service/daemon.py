@@ -5,10 +5,19 @@ missed runs coalesced into one. Accelerated mode: ticks back to back in simulate
 worker thread (for the simulated building). A failed tick is logged and counted; the next one
 runs anyway.
 
-Learning jobs: the nightly retrain (cron, site time) and the WISMAQ online fine-tune (every
-``finetune_every_hours``) run on their own thread, their training in a child process, one at a
-time (a job due while another runs is skipped). In accelerated mode they follow the site's
-simulated clock (:class:`SiteClockJobs`), as they would on a real building.
+Learning jobs: every night at ``retrain_hour`` (site time) the nightly job runs one of two: a full
+retrain when one is due (every ``retrain_every_days``; the first on the first night with enough
+data), else a warm-started fine-tune of each promoted policy (:meth:`Daemon.nightly_job`); an
+optional extra fine-tune every ``finetune_every_hours``. Their training runs in a child process,
+one job at a time (a job due while another runs is skipped). In wall-clock mode they run on their
+own thread beside the ticks. In accelerated mode they follow the site's simulated clock
+(:class:`SiteClockJobs`) and hold it (``accelerated_jobs_hold_clock``): no tick while a job runs,
+as a job of minutes in a real night would not see the building move; an accelerated year then
+shows what a real year would.
+
+Commissioning exploration: a site that starts with no learned policy runs its rule with bounded
+excitation (:mod:`service.sim.explore`, source ``explore``) for ``explore_days`` of site time
+(:meth:`Daemon._exploration`).
 """
 
 from __future__ import annotations
@@ -30,7 +39,7 @@ from service.loop import ControlLoop
 from service.control.names import Controller, Mode
 from service.metrics import Metrics
 from service.control.modes import MODES, ModeStore
-from service.learning.registry import PolicyRegistry
+from service.learning.registry import ALL_GROUPS, PolicyRegistry
 from service.learning.shadow import ShadowBoard
 from service.settings import Settings
 from service.site import SiteConfig, SiteFileError, load_site
@@ -94,6 +103,8 @@ class Daemon:
         self.last_finetune: dict | None = None
         self.last_tick_time: datetime | None = None
         self._site_jobs: SiteClockJobs | None = None
+        self.last_full_retrain_at: datetime | None = None  # site time of the last retrain that trained
+        self.excitation = None  # the commissioning exploration, while it may run (service.sim.explore)
         self.finished = threading.Event()
         self.ticks_done = 0
         self.last_tick_ok_at: float | None = None
@@ -118,10 +129,11 @@ class Daemon:
             log.error("store unavailable at start, spooling locally: %s", exc)
         comfort = self._load_comfort()
         self.adapter = make_adapter(self.site)
+        self.excitation = self._exploration()
         self.loop = ControlLoop(self.site, self.adapter, self.store, site_id=self.site_id, comfort=comfort,
                                 controller=Controller.AUTO, metrics=self.metrics, modes=self._modes_for_tick,
                                 policy_snapshot=self._policy_snapshot, persister=self.persister,
-                                shadow_snapshot=self._shadow_snapshot,
+                                shadow_snapshot=self._shadow_snapshot, behaviour=self.excitation,
                                 exploration_noise=self.settings.exploration_noise, lock=self._tick_lock)
         if self.site_id is not None:
             self._resume_with_retries()
@@ -141,7 +153,7 @@ class Daemon:
                 self._site_jobs = SiteClockJobs(time_of_day(self.settings.retrain_hour, self.settings.retrain_minute),
                                                 timedelta(hours=every_h) if every_h > 0 else None)
             else:  # their own scheduler threads; the training itself runs in a child process
-                self.scheduler.add_job(self.nightly_retrain, "cron", hour=self.settings.retrain_hour,
+                self.scheduler.add_job(self.nightly_job, "cron", hour=self.settings.retrain_hour,
                                        minute=self.settings.retrain_minute, max_instances=1, coalesce=True, id="retrain")
                 if every_h > 0:
                     self.scheduler.add_job(self.fine_tune, "interval", hours=every_h, max_instances=1, coalesce=True,
@@ -154,7 +166,11 @@ class Daemon:
 
         s = self.settings
         cfg = RetrainConfig(algorithm=s.retrain_algorithm, steps=s.retrain_steps, time_budget_s=s.retrain_time_budget_s,
-                            memory_limit_mb=s.retrain_memory_mb, warm_start=s.retrain_warm_start)
+                            memory_limit_mb=s.retrain_memory_mb, warm_start=s.retrain_warm_start,
+                            holdout_days=s.retrain_holdout_days, short_history_days=s.retrain_short_history_days,
+                            short_holdout_days=s.retrain_short_holdout_days)
+        if groups is None and s.retrain_scope == "site":
+            groups = [ALL_GROUPS]  # one policy for every zone
         return self._learning_job("retrain", lambda site_id: retrain_site(
             self.store, self.site, site_id, self.registry, cfg, s.model_dir, groups=groups,
             comfort=self.loop.comfort if self.loop else None))
@@ -167,7 +183,7 @@ class Daemon:
         cfg = FineTuneConfig(time_budget_s=s.finetune_time_budget_s, memory_limit_mb=s.retrain_memory_mb,
                              holdout_days=s.finetune_holdout_days, max_window_days=s.finetune_max_window_days,
                              updates_per_transition=s.finetune_updates_per_transition,
-                             max_updates=s.finetune_max_updates)
+                             max_updates=s.finetune_max_updates, steps=s.finetune_steps)
         return self._learning_job("finetune", lambda site_id: finetune_site(
             self.store, self.site, site_id, self.registry, cfg, s.model_dir, groups=groups,
             comfort=self.loop.comfort if self.loop else None))
@@ -192,14 +208,80 @@ class Daemon:
         return report
 
     def _start_due_jobs(self) -> None:
-        """Accelerated mode: start the learning jobs the site's clock made due, off the tick thread."""
+        """Accelerated mode: run the learning jobs the site's clock made due. Holding the clock
+        (``accelerated_jobs_hold_clock``), on the tick thread: the next tick waits for them; else
+        off it, beside the ticks."""
         if self._site_jobs is None or self.last_tick_time is None:
             return
         for kind in self._site_jobs.due(self.last_tick_time):
             if self._retrain_lock.locked():
                 continue  # one is running; this one is skipped (coalesced), as the scheduler would
-            job = self.nightly_retrain if kind == "retrain" else self.fine_tune
-            threading.Thread(target=job, name=f"regula-{kind}", daemon=True).start()
+            job = self.nightly_job if kind == "retrain" else self.fine_tune
+            if self.settings.accelerated_jobs_hold_clock:
+                job()
+            else:
+                threading.Thread(target=job, name=f"regula-{kind}", daemon=True).start()
+
+    # ---------------------------------------------------------------- learning cadence
+    def nightly_job(self) -> dict:
+        """The nightly slot: a full retrain when due (:meth:`full_retrain_due`), else a warm-started
+        fine-tune of each promoted policy. Never raises."""
+        now = self.last_tick_time or datetime.now()
+        if self.full_retrain_due(now):
+            report = self.nightly_retrain()
+            if report.get("outcome") != "skipped":  # a night without enough data does not count
+                self.last_full_retrain_at = now
+            return report
+        return self.fine_tune()
+
+    def full_retrain_due(self, now: datetime) -> bool:
+        """Every ``retrain_every_days`` of site time since the last retrain that trained (in this
+        process; after a restart, the newest full-retrain candidate's ``trained_until``, which is
+        earlier than its retrain: a restart retrains early rather than late)."""
+        last = self.last_full_retrain_at or self._last_full_retrain_from_registry()
+        return last is None or now - last >= timedelta(days=self.settings.retrain_every_days) - timedelta(minutes=1)
+
+    def _last_full_retrain_from_registry(self) -> datetime | None:
+        if self.registry is None:
+            return None
+        out = None
+        for m in self.registry.list():
+            metrics = m.metrics or {}
+            if m.kind == "policy" and metrics.get("trained_until") and "parent_id" not in metrics:
+                t = datetime.fromisoformat(metrics["trained_until"])
+                out = t if out is None or t > out else out
+        return out
+
+    # ---------------------------------------------------------------- commissioning exploration
+    def _exploration(self):
+        """The commissioning excitation (:class:`service.sim.explore.Excitation`) for a site that
+        starts with no learned policy, for ``explore_days`` from its first stored tick (this run's
+        first tick on a new site); None when off, when a policy is promoted at a site's first start,
+        when the period has passed, or when the store cannot say (never excite blind)."""
+        from service.sim.explore import Excitation
+        from service.store.queries import first_tick_time
+
+        s = self.settings
+        if s.explore_days <= 0 or self.registry is None:
+            return None
+        try:
+            first = first_tick_time(self.store, self.site_id)
+            promoted = self.registry.promoted()
+        except Exception as exc:  # noqa: BLE001 - the store blinked: no exploration this run
+            log.warning("commissioning exploration off: the store did not answer (%s)", exc)
+            return None
+        if first is None and promoted:
+            return None  # started with a learned policy: nothing to commission
+        ex = Excitation(seed=s.explore_seed, hold_ticks=s.explore_hold_ticks)
+        if first is not None:
+            ex.until = first + timedelta(days=s.explore_days)
+        self._explore_days = s.explore_days
+        return ex
+
+    def _explore_period_starts(self, tick_time: datetime) -> None:
+        """A new site's first tick sets the end of its commissioning period."""
+        if self.excitation is not None and self.excitation.until is None:
+            self.excitation.until = tick_time + timedelta(days=self._explore_days)
 
     def resolve_site_id(self) -> int:
         """The site's row in the store, creating the schema and row on first contact."""
@@ -311,6 +393,8 @@ class Daemon:
                 with collector_paused():  # no full GC inside a large tick (service/gc_pause.py)
                     report = self.loop.tick()
                 self.last_tick_time = report.tick_time
+                self._explore_period_starts(report.tick_time)
+                self._account(report)
                 self.ticks_done += 1
                 self.last_tick_ok_at = time.time()
                 self.last_error = None
@@ -327,6 +411,13 @@ class Daemon:
                     self.metrics.ticks.labels("failed").inc()
                 log.exception("tick failed")
                 return False
+
+    def _account(self, report) -> None:
+        """What an operator (and bench/deployment.py) checks nothing was lost: transitions formed
+        (against regula_transitions_written_total) and writes the post-check refused."""
+        self.metrics.transitions_formed.inc(report.transitions)
+        if report.unsafe_writes:
+            self.metrics.unsafe_writes.inc(report.unsafe_writes)
 
     def _run_accelerated(self) -> None:
         while not self._stop.is_set() and not self.finished.is_set():

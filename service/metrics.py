@@ -171,6 +171,10 @@ class Metrics:
         self.spool_full = Counter("regula_spool_full_total", "Ticks that could not be spooled (spool full)", registry=r)
         self.zones_relinquished = Counter("regula_zone_relinquished_total",
                                           "Zones handed back to the BMS after consecutive failed ticks", registry=r)
+        # Formed by the loop (the daemon counts them): formed - written = lost (or still spooled).
+        self.transitions_formed = Counter("regula_transitions_formed_total", "Transitions formed by the loop", registry=r)
+        self.unsafe_writes = Counter("regula_unsafe_writes_total",
+                                     "Commands the actuator's post-check refused as unsafe (a broken guard)", registry=r)
 
         for labels, metric in ((TICK_OUTCOMES, self.ticks), (DECISION_SOURCES, self.decisions),
                                (BMS_OPERATIONS, self.bms_errors), (FALLBACK_REASONS, self.fallbacks),

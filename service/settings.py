@@ -36,9 +36,9 @@ class Settings(BaseSettings):
     retrain_time_budget_s: float = Field(default=3600.0, gt=0)
     retrain_memory_mb: int = Field(default=8192, ge=256)
     retrain_warm_start: bool = Field(default=False, description="Start from the incumbent's networks (same algorithm)")
-    # WISMAQ online fine-tuning on live transitions between nightly retrains (gated like them);
-    # only groups whose promoted policy is a WISMAQ bundle are fine-tuned. 0 h = off.
-    finetune_every_hours: float = Field(default=6.0, ge=0, le=24 * 7)
+    # Extra fine-tunes on a wall-clock (site-clock when accelerated) interval, beside the nightly
+    # one (retrain_every_days below), e.g. WISMAQ's online phase every few hours. 0 h = off.
+    finetune_every_hours: float = Field(default=0.0, ge=0, le=24 * 7)
     finetune_holdout_days: float = Field(default=1.0, gt=0)
     finetune_max_window_days: float = Field(default=7.0, gt=0)
     finetune_updates_per_transition: float = Field(default=1.0, gt=0)
@@ -58,6 +58,36 @@ class Settings(BaseSettings):
     api_max_override_hours: float = Field(default=24.0, gt=0, le=24 * 31)
     api_cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS; empty = closed")
     api_max_body_bytes: int = Field(default=64 * 1024, ge=1024, le=16 * 1024 * 1024)
+    # The learning cadence a real site uses (issue #15, item 5): a full retrain of
+    # ``retrain_algorithm`` every ``retrain_every_days`` nights at retrain_hour:retrain_minute (the
+    # first on the first night with enough data: a skipped night does not count), and on every other
+    # night a warm-started fine-tune of each promoted policy: BCM / RUBICON / the other offline
+    # algorithms continue from the incumbent's weights.pt for ``finetune_steps`` updates on the last
+    # ``finetune_max_window_days`` (the newest ``finetune_holdout_days`` held out for the gate);
+    # WISMAQ runs its online phase (finetune_updates_per_transition). 1 = the full retrain nightly.
+    retrain_every_days: int = Field(default=7, ge=1, le=365)
+    finetune_steps: int = Field(default=2_000, ge=1)
+    # The retrain's hold-out: the newest ``retrain_holdout_days`` of the store, except while it holds
+    # less than ``retrain_short_history_days``: then only the newest ``retrain_short_holdout_days``
+    # (a first retrain after 2 nights, not after 8).
+    retrain_holdout_days: float = Field(default=7.0, gt=0)
+    retrain_short_history_days: float = Field(default=14.0, ge=0)
+    retrain_short_holdout_days: float = Field(default=1.0, gt=0)
+    # Commissioning exploration in the daemon: a site that starts with no learned policy runs its
+    # rule with bounded excitation (service.sim.explore, source "explore") on the zones the rule
+    # decides, for this many days of site time from its first stored tick; 0 = off. An operator
+    # stops it as any mode (mode rbc / hold); the guard clamps every excited action as any other.
+    explore_days: float = Field(default=14.0, ge=0)
+    explore_hold_ticks: int = Field(default=4, ge=1)
+    explore_seed: int = 0
+    # Accelerated mode: a learning job holds the simulated clock (no tick while it runs: the
+    # simulated night lasts as long as the job needs), as a job of minutes would on a real night.
+    # False: jobs run beside the ticks (then a year can pass during one training).
+    accelerated_jobs_hold_clock: bool = True
+    # What one retrain trains: "site" = one policy for every zone (promoted for the group "*"; all
+    # zones' transitions, a third of the training time of three floors), "floor" = one per zone
+    # group (floor), each on its own zones' transitions.
+    retrain_scope: str = Field(default="site", pattern="^(site|floor)$")
 
     @model_validator(mode="after")
     def _derive(self) -> "Settings":

@@ -16,7 +16,6 @@ from sqlalchemy import select
 
 from policies.comfort import IsoPmvComfort
 from policies.rl.bundle import load_bundle
-from policies.rl.fqe import FQEConfig
 from service.sim.behaviour import BehaviourNoise
 from service.learning.export import export_dataset
 from service.learning.gate import GateConfig
@@ -31,13 +30,9 @@ from tests.conftest import short_site
 TINY = {"hidden": [32, 32], "n_ensemble": 2, "batch_size": 64, "window": 20, "sma_lag": 19, "min_queue": 256}
 
 
-def permissive_gate() -> GateConfig:
-    return GateConfig(fqe=FQEConfig(steps=200, n_bootstrap=2), fqe_margin=-1e9, max_clamp_share=1.0,
-                      max_action_divergence=2.0)
-
-
 def ft_config(**kw) -> FineTuneConfig:
-    base = dict(holdout_days=0.5, updates_per_transition=0.05, min_transitions=200, gate=permissive_gate())
+    # The default gate (issue #15, item 8): whether a fine-tune is promoted depends on it alone.
+    base = dict(holdout_days=0.5, updates_per_transition=0.05, min_transitions=200)
     return FineTuneConfig(**{**base, **kw})
 
 
@@ -75,12 +70,13 @@ def _fresh_registry(live, bundle) -> tuple[PolicyRegistry, ModelRecord]:
     return reg, rec
 
 
-def test_promoted_wismaq_is_fine_tuned_on_its_live_transitions_and_promoted(live, tmp_path):
+def test_promoted_wismaq_is_fine_tuned_online_on_its_live_transitions_and_gated(live, tmp_path):
     store, sid, site = live["store"], live["site_id"], live["site"]
     reg, parent = _fresh_registry(live, live["wismaq"])
     report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(), tmp_path)
-    assert report["outcome"] == "promoted", json.dumps(report, default=str)[:3000]
-    assert report["kind"] == "finetune" and report["parent"]["id"] == parent.id
+    assert report["outcome"] in ("promoted", "rejected"), json.dumps(report, default=str)[:3000]
+    assert report["kind"] == "finetune" and report["method"] == "online-from-log"
+    assert report["parent"]["id"] == parent.id
     # trained on the policy's own days minus the held-out half day; the gate saw that half day
     train, hold = report["data"]["train"]["transitions"], report["data"]["holdout"]["transitions"]
     assert train > 1000 and hold > 500
@@ -98,26 +94,71 @@ def test_promoted_wismaq_is_fine_tuned_on_its_live_transitions_and_promoted(live
     # the weights moved, from the parent's
     s = torch.as_tensor(np.load(live["history"])["observations"][:64])
     assert not np.allclose(cand.act(s.numpy())[0], load_bundle(live["wismaq"]).act(s.numpy())[0])
+    # the default gate alone decided, as recorded
+    gate = report["gate"]
+    assert gate["config"]["fqe_margin"] == GateConfig().fqe_margin and gate["config"]["max_clamp_share"] == 0.2
+    assert (report["outcome"] == "promoted") == gate["passed"] == (not gate["failed_checks"])
+    with store.sessions() as ses:
+        rec = ses.get(ModelRecord, report["candidate"]["id"])
+        assert rec.status == ("promoted" if gate["passed"] else "rejected")
+        assert rec.metrics["parent_id"] == parent.id and rec.metrics["trained_until"] == report["data"]["holdout_start"]
+
+
+def _bc(data, out, steps=300, **kw):
+    from policies.rl.train import train
+
+    return train("bc", data, steps=steps, seed=0, out_dir=out, progress=False, ood_vae_steps=100, **kw)
+
+
+def _wasteful(data_path, out):
+    """A BC of the history with every action replaced by 17 degC, a 1 degC band and the box wide open
+    (cooling fights reheat): a policy really worse than what the building logged."""
+    data = dict(np.load(data_path))
+    extreme = np.tile(np.array([(17.0 - 22.5) / 7.5, -1.0, 1.0], np.float32), (len(data["rewards"]), 1))
+    return _bc(dict(data, actions=extreme), out)
+
+
+def test_warm_started_fine_tune_of_a_wasteful_policy_is_really_better_and_promoted(live, tmp_path):
+    """BCM / RUBICON / BC incumbents are fine-tuned by a warm start (their own weights.pt) on the
+    last week: a wasteful incumbent, continued on what the building logged, passes the default
+    gate against itself; promoted at the next tick boundary, recorded, reversible."""
+    store, sid, site = live["store"], live["site_id"], live["site"]
+    wasteful = _wasteful(live["history"], tmp_path / "wasteful")
+    reg, parent = _fresh_registry(live, wasteful)
+    report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(steps=600), tmp_path)
+    assert report["outcome"] == "promoted", json.dumps(report, default=str)[:3000]
+    assert report["method"] == "warm-start" and report["algorithm"] == "bc" and report["steps"] == 600
+    assert report["data"]["since_anchor"] == "max_window"
+    checks = report["gate"]["checks"]
+    assert checks["fqe"]["candidate"]["mean"] > checks["fqe"]["incumbent"]["mean"]
+    assert checks["safety"]["action_divergence"] < 0.5 and checks["safety"]["unsafe_share"] <= 0.2
+    cand = load_bundle(report["candidate"]["path"])
+    assert cand.manifest["training"]["warm_start"] == str(wasteful) and cand.manifest["training"]["steps"] == 600
+    assert cand.manifest["normalization"] == load_bundle(wasteful).manifest["normalization"]
     # promoted at the next tick boundary, recorded, reversible
     assert str(reg.snapshot()("floor-1").path) == report["candidate"]["path"]
     with store.sessions() as ses:
         rec = ses.get(ModelRecord, report["candidate"]["id"])
-        assert rec.metrics["parent_id"] == parent.id and rec.metrics["trained_until"] == report["data"]["holdout_start"]
+        assert rec.metrics["parent_id"] == parent.id and rec.metrics["method"] == "warm-start"
         assert ses.scalars(select(AuditRecord).where(AuditRecord.action == "model.promote")
                            .order_by(AuditRecord.id.desc())).first().actor == "finetune"
-    # The next run starts where this one stopped: the held-out half day is all that is new.
-    again = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(), tmp_path)
-    assert again["outcome"] == "skipped" and "held out" in again["reason"]
     assert reg.rollback(None, actor="operator").id == parent.id
-    assert str(reg.snapshot()("floor-1").path) == str(live["wismaq"])
+    assert str(reg.snapshot()("floor-1").path) == str(wasteful)
 
 
 def test_fine_tune_worse_than_the_incumbent_is_rejected_and_the_incumbent_serves(live, tmp_path):
+    """The same default gate rejects a fine-tune that made the incumbent really worse (a warm
+    start whose VAE learning rate blows its decoder up), naming the failed checks."""
+    from service.learning.export import export_dataset
+
     store, sid, site = live["store"], live["site_id"], live["site"]
-    reg, parent = _fresh_registry(live, live["wismaq"])
-    strict = GateConfig(fqe=FQEConfig(steps=200, n_bootstrap=2), fqe_margin=1e9)
-    report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(gate=strict), tmp_path)
-    assert report["outcome"] == "rejected" and "fqe" in report["gate"]["failed_checks"]
+    export_dataset(store, tmp_path / "live.npz", site_id=sid)
+    good = _bc(tmp_path / "live.npz", tmp_path / "good", steps=600)  # imitates what the building logged
+    reg, parent = _fresh_registry(live, good)
+    report = finetune_group(store, site, sid, reg, ALL_GROUPS, ft_config(steps=300, hparams={"vae_lr": 5.0}),
+                            tmp_path)
+    assert report["outcome"] == "rejected", json.dumps(report, default=str)[:3000]
+    assert {"safety", "fqe"} & set(report["gate"]["failed_checks"])
     assert reg.promoted()[ALL_GROUPS].id == parent.id
     with store.sessions() as ses:
         assert ses.get(ModelRecord, report["candidate"]["id"]).status == "rejected"
@@ -134,15 +175,27 @@ def test_crash_mid_fine_tune_leaves_the_incumbent_serving(live, tmp_path):
     assert str(reg.snapshot()("floor-2").path) == str(live["wismaq"])
 
 
-def test_only_wismaq_incumbents_are_fine_tuned(live, tmp_path):
-    from policies.rl.train import train
+def test_an_incumbent_with_nothing_to_continue_from_is_skipped(live, tmp_path):
+    """A bundle without weights.pt (e.g. written before warm starts existed) nor a WISMAQ checkpoint."""
+    import shutil
 
     store, sid, site = live["store"], live["site_id"], live["site"]
-    bc = train("bc", live["history"], steps=50, seed=0, out_dir=tmp_path / "bc", progress=False, ood_vae_steps=50)
-    reg, _ = _fresh_registry(live, bc)
+    bc = _bc(live["history"], tmp_path / "bc", steps=50)
+    bare = tmp_path / "bare"
+    shutil.copytree(bc, bare)
+    manifest = json.loads((bare / "manifest.json").read_text())
+    manifest["files"].pop("weights.pt")
+    (bare / "weights.pt").unlink()
+    (bare / "manifest.json").write_text(json.dumps(manifest))
+    reg = PolicyRegistry(store, sid)
+    for rec in reg.promoted().values():
+        with store.sessions.begin() as s:
+            s.get(ModelRecord, rec.id).status = "retired"
+    rec = reg.register(bare, actor="test")
+    reg.promote(rec.id, actor="test")
     report = finetune_site(store, site, sid, reg, ft_config(), tmp_path)
     assert report["outcome"] == "skipped"
-    assert "only WISMAQ bundles" in report["groups"][0]["reason"]
+    assert "cannot be fine-tuned" in report["groups"][0]["reason"]
 
 
 def test_warm_start_continues_from_the_incumbents_networks(live, tmp_path):

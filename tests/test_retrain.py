@@ -1,6 +1,12 @@
 """Nightly retrain: the gate rejects a worse candidate naming the failed check, promotes a better
 one at a tick boundary, rolls it back on command; a crashed retrain leaves the incumbent serving;
-shadow decisions never reach the adapter."""
+shadow decisions never reach the adapter.
+
+The gate runs with its default settings (issue #15, item 8): the history is two days of the
+site's better rule (rbc_min_airflow, with operator noise) on a site whose own rule is algorithm 4
+(rbc, the default fallback); the better candidate imitates that history (less energy than rbc at
+no more discomfort), the worse one is wasteful and cold. The same gate promotes the one and
+rejects the other."""
 
 from __future__ import annotations
 
@@ -20,7 +26,6 @@ from service.learning.shadow import ShadowBoard, shadow_report
 from service.sim.simulate import Controller, run_simulation
 from service.store.db import Store
 from service.store.models import AuditRecord, ModelRecord, ShadowDecision
-from policies.rl.fqe import FQEConfig
 from tests.conftest import short_site
 
 RUN = "history"
@@ -28,7 +33,7 @@ RUN = "history"
 
 @pytest.fixture(scope="module")
 def history(tmp_path_factory, example_site):
-    """Three days of a noisy RBC history in a real store, and two bundles trained from it."""
+    """Two days of a noisy rbc_min_airflow history in a real store, and two bundles trained from it."""
     from policies.rl.train import train
 
     tmp = tmp_path_factory.mktemp("retrain")
@@ -36,12 +41,12 @@ def history(tmp_path_factory, example_site):
     site = site.model_copy(update={"site": site.site.model_copy(update={"name": RUN, "comfort_model": "iso"})})
     store = Store(f"sqlite:///{tmp / 'h.db'}")
     store.upgrade()
-    run_simulation(site, Controller.parse("rbc"), days=2, store=store, run_name=RUN, comfort=IsoPmvComfort(),
-                   behaviour=BehaviourNoise(seed=0, scale=1.0))
+    run_simulation(site, Controller.parse("rbc_min_airflow"), days=2, store=store, run_name=RUN,
+                   comfort=IsoPmvComfort(), behaviour=BehaviourNoise(seed=0, scale=1.0))
     sid = store.site_id(RUN)
     export_dataset(store, tmp / "all.npz", site_id=sid)
     data = dict(np.load(tmp / "all.npz"))
-    good = train("bc", data, steps=300, seed=0, out_dir=tmp / "good", progress=False, ood_vae_steps=300)
+    good = train("bc", data, steps=1000, seed=0, out_dir=tmp / "good", progress=False, ood_vae_steps=300)
     # Wasteful and cold: 17 degC with a 1 degC band (cooling fights reheat) and the box wide open.
     extreme = dict(data, actions=np.tile(np.array([(17.0 - 22.5) / 7.5, -1.0, 1.0], np.float32), (len(data["rewards"]), 1)))
     bad = train("bc", extreme, steps=300, seed=0, out_dir=tmp / "bad", progress=False, ood_vae_steps=300)
@@ -49,21 +54,19 @@ def history(tmp_path_factory, example_site):
     store.close()
 
 
-def fast_gate(**kw) -> GateConfig:
-    # Test tolerances: a one-day replay of a 300-step BC of a noisy RBC history is compared with
-    # the rules it imitates (it lands within ~15 % of their energy); the defaults are 0 % / 0.25.
-    base = dict(fqe=FQEConfig(steps=300, n_bootstrap=2), energy_tolerance_pct=25.0, tdis_tolerance_kh_per_zone=1.0)
-    return GateConfig(**{**base, **kw})
-
-
 def test_worse_candidate_is_rejected_with_the_failed_check_named(history):
     store, sid, site = history["store"], history["site_id"], history["site"]
     reg = PolicyRegistry(store, sid)
-    cfg = RetrainConfig(holdout_days=1, gate=fast_gate())
-    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"], candidate=history["bad"])
+    cfg = RetrainConfig(holdout_days=1)  # the default gate
+    assert cfg.gate == GateConfig()
+    report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"], candidate=history["bad"],
+                           simulate=simulated_replay(site, IsoPmvComfort()))
     assert report["outcome"] == "rejected"
-    assert "safety" in report["gate"]["failed_checks"]
+    failed = report["gate"]["failed_checks"]
+    assert "safety" in failed and "simulation" in failed
     assert report["gate"]["checks"]["safety"]["action_divergence"] > 0.5
+    sim = report["gate"]["checks"]["simulation"]
+    assert sim["kpis"]["candidate"]["energy_kwh"] > sim["kpis"]["rbc"]["energy_kwh"]  # it wastes energy
     with store.sessions() as s:
         rec = s.get(ModelRecord, report["candidate"]["id"])
         assert rec.status == "rejected"
@@ -78,13 +81,15 @@ def test_better_candidate_is_promoted_at_a_tick_boundary_and_rolled_back(history
     bad = reg.register(history["bad"], actor="test")
     reg.promote(bad.id, actor="test")  # a poor incumbent, put there by hand
     before_tick = reg.snapshot()  # the loop takes this at the start of a tick
-    cfg = RetrainConfig(holdout_days=1, gate=fast_gate())
+    cfg = RetrainConfig(holdout_days=1)  # the default gate, as for the worse candidate
     report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"], candidate=history["good"],
                            simulate=simulated_replay(site, IsoPmvComfort()))
     assert report["outcome"] == "promoted", json.dumps(report["gate"]["checks"], default=str)[:3000]
     checks = report["gate"]["checks"]
     assert checks["fqe"]["candidate"]["mean"] > checks["fqe"]["incumbent"]["mean"]
     assert checks["simulation"]["passed"] and checks["safety"]["passed"]
+    sim = checks["simulation"]["kpis"]
+    assert sim["candidate"]["energy_kwh"] < sim["rbc"]["energy_kwh"]  # really better than the site's rule
     # It passed on a replay it controlled, with no action the guard had to pull back as unsafe.
     assert checks["simulation"]["decision_share"] >= GateConfig().min_decision_share
     assert checks["safety"]["unsafe_share"] == 0.0
@@ -171,10 +176,11 @@ def test_warm_started_retrain_continues_from_the_incumbent(history):
     reg = PolicyRegistry(store, sid)
     rec = reg.register(history["good"], actor="test")
     reg.promote(rec.id, actor="test")
-    cfg = RetrainConfig(algorithm="bc", steps=20, warm_start=True, holdout_days=1, min_transitions=10,
-                        hparams={"batch_size": 64}, gate=fast_gate())
+    # the default hold-out (7 days) on a 2-day history: the newest day only (RetrainConfig.holdout_for)
+    cfg = RetrainConfig(algorithm="bc", steps=20, warm_start=True, min_transitions=10, hparams={"batch_size": 64})
     report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"])
     assert report["outcome"] in ("promoted", "rejected"), json.dumps(report, default=str)[:2000]
+    assert report["holdout_days"] == 1.0 and report["data"]["train"]["transitions"] > 0
     assert report["warm_start"] == {"id": rec.id, "version": rec.version}
     cand = load_bundle(report["candidate"]["path"])
     assert cand.manifest["training"]["warm_start"] == str(history["good"])

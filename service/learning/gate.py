@@ -25,7 +25,7 @@ import numpy as np
 
 from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
-from policies.rbc import RBCConfig, rbc_actions_normalized
+from policies.rbc import BASE_RULES, base_rule_config, rbc_actions_normalized
 from policies.rl.fqe import FQEConfig, fqe_value
 from service.control.names import Source
 from service.site import SiteConfig
@@ -57,7 +57,10 @@ def policy_fn(policy) -> PolicyFn:
 
 
 def rbc_policy(site: SiteConfig) -> PolicyFn:
-    cfg = RBCConfig(min_deadband_c=site.site.deadband_c, summer_months=site.site.summer_months)
+    """The site's rule (its ``fallback_controller``: what serves where no policy is promoted) on
+    states; g36, which needs the AHUs' state, is judged offline as algorithm 4 (rbc)."""
+    name = site.site.fallback_controller if site.site.fallback_controller in BASE_RULES else "rbc"
+    cfg = base_rule_config(name, min_deadband_c=site.site.deadband_c, summer_months=site.site.summer_months)
     return lambda states: rbc_actions_normalized(states, cfg)
 
 

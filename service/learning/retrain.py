@@ -8,10 +8,12 @@ at the next tick boundary, recorded in the audit log, reversible with ``rollback
 fails is registered as ``rejected`` with the report. A failure anywhere leaves the incumbent
 untouched. The last ``keep_bundles`` bundle directories of a group are kept.
 
-Between nightly retrains, :func:`finetune_group` continues a promoted WISMAQ policy online
-(dissertation ch. 5, algorithm 5) on the transitions the building logged since it was last
-trained, in the same kind of child process, and passes the fine-tuned weights through the same
-gate before they may be promoted.
+Between full retrains, :func:`finetune_group` continues a promoted policy on what the building
+logged recently, in the same kind of child process, and passes the fine-tuned weights through the
+same gate before they may be promoted: a WISMAQ policy online (dissertation ch. 5, algorithm 5, on
+the transitions since it was last trained), any other (BCM, RUBICON) by a warm start of a few
+thousand updates from its own networks on the last week. The daemon's cadence (weekly retrain,
+nightly fine-tune) is in :mod:`service.daemon`.
 """
 
 from __future__ import annotations
@@ -66,6 +68,17 @@ class RetrainConfig:
     warm_start: bool = False  # continue from the incumbent's networks when it is the same algorithm
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
+    # While the store holds less than ``short_history_days`` of transitions, only the newest
+    # ``short_holdout_days`` are held out (a 7-day hold-out would need 8 days of data before the
+    # first retrain could train on anything); 0 = always ``holdout_days``.
+    short_history_days: float = 14.0
+    short_holdout_days: float = 1.0
+
+    def holdout_for(self, history_days: float) -> float:
+        """The hold-out (days) for a store holding ``history_days`` of transitions."""
+        if history_days < self.short_history_days:
+            return min(self.holdout_days, self.short_holdout_days)
+        return self.holdout_days
 
 
 @dataclass(frozen=True)
@@ -85,6 +98,9 @@ class FineTuneConfig:
     keep_bundles: int = 5
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
+    # Offline algorithms (BCM, RUBICON, ...): updates of the warm-started fine-tune (the incumbent's
+    # weights.pt and normalization, on the last ``max_window_days`` minus the hold-out).
+    steps: int = 2_000
 
 
 def _limit_memory(mb: int) -> Callable[[], None]:
@@ -151,13 +167,16 @@ def fine_tune_candidate(bundle: Path, data: Path, out: Path, cfg: FineTuneConfig
     return _run_worker(args, out, cfg.time_budget_s, cfg.memory_limit_mb)
 
 
-def _window(store: Store, site_id: int, cfg: RetrainConfig) -> tuple[datetime, datetime, datetime]:
+def _window(store: Store, site_id: int, cfg: RetrainConfig) -> tuple[datetime, datetime, datetime, float]:
+    """(since, holdout_start, until, holdout_days): the hold-out follows :meth:`RetrainConfig.holdout_for`."""
     with store.sessions() as s:
-        last = s.scalar(select(func.max(Transition.tick_time)).where(Transition.site_id == site_id))
+        first, last = s.execute(select(func.min(Transition.tick_time), func.max(Transition.tick_time))
+                                .where(Transition.site_id == site_id)).one()
     if last is None:
         raise NotEnoughData("no transitions in the store yet")
-    holdout_start = last - timedelta(days=cfg.holdout_days)
-    return last - timedelta(days=cfg.window_days), holdout_start, last + timedelta(seconds=1)
+    holdout_days = cfg.holdout_for((last - first).total_seconds() / 86400.0)
+    holdout_start = last - timedelta(days=holdout_days)
+    return last - timedelta(days=cfg.window_days), holdout_start, last + timedelta(seconds=1), holdout_days
 
 
 def _group_zone_ids(site: SiteConfig, group: str) -> set[str]:
@@ -266,7 +285,8 @@ def retrain_group(
     def body() -> None:
         nonlocal candidate
         zone_ids = _group_zone_ids(site, group)
-        since, holdout_start, until = _window(store, site_id, cfg)
+        since, holdout_start, until, holdout_days = _window(store, site_id, cfg)
+        report["holdout_days"] = holdout_days
         _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
                       cfg.min_transitions if candidate is None else None)
         inc_rec = _incumbent(registry, group)
@@ -276,7 +296,7 @@ def retrain_group(
             candidate = train_candidate(work / "train.npz", _new_bundle_dir(model_dir, group, cfg.algorithm), cfg,
                                         warm_start=warm)
         _gate_and_decide(store, site, registry, group, Path(candidate), inc_rec, work / "holdout.npz", holdout_start,
-                         cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
+                         holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
                          extra_metrics={"trained_until": holdout_start.isoformat()})
         _prune(registry, group, cfg.keep_bundles)
 
@@ -313,6 +333,27 @@ def _finetune_window(store: Store, site_id: int, inc_rec: ModelRecord, zone_ids:
     return since, holdout_start, last + timedelta(seconds=1), anchor
 
 
+def _warm_window(store: Store, site_id: int, zone_ids: set[str], cfg: FineTuneConfig
+                 ) -> tuple[datetime, datetime, datetime]:
+    """(since, holdout_start, until) of a warm-started fine-tune: the last ``max_window_days`` of the
+    group's transitions, the newest ``holdout_days`` held out (each night's hold-out is a new day;
+    the days held out before are trained on now)."""
+    with store.sessions() as s:
+        last = s.scalar(select(func.max(Transition.tick_time)).where(Transition.site_id == site_id,
+                                                                     Transition.zone_id.in_(sorted(zone_ids))))
+    if last is None:
+        raise NotEnoughData("no transitions in the store yet")
+    return (last - timedelta(days=cfg.max_window_days), last - timedelta(days=cfg.holdout_days),
+            last + timedelta(seconds=1))
+
+
+def warm_finetune_candidate(incumbent: Path, algorithm: str, data: Path, out: Path, cfg: FineTuneConfig) -> Path:
+    """``cfg.steps`` updates of ``algorithm`` from the incumbent bundle's networks (child process)."""
+    rc = RetrainConfig(algorithm=algorithm, steps=cfg.steps, seed=cfg.seed, time_budget_s=cfg.time_budget_s,
+                       memory_limit_mb=cfg.memory_limit_mb, hparams=cfg.hparams)
+    return train_candidate(data, out, rc, warm_start=incumbent)
+
+
 def finetune_group(
     store: Store,
     site: SiteConfig,
@@ -325,36 +366,53 @@ def finetune_group(
     simulate: Callable[[Path, Path | None, datetime, float], dict] | None = None,
     actor: str = "finetune",
 ) -> dict:
-    """Fine-tune the group's promoted WISMAQ policy on its live transitions and gate the result.
+    """Fine-tune the group's promoted policy on its recent transitions and gate the result.
 
-    Skipped (incumbent untouched) when the group runs the RBC, when its policy is not a WISMAQ
-    bundle with a warm-start checkpoint, or when too few new transitions were logged."""
+    A WISMAQ incumbent (with its warm-start checkpoint) runs its online phase on the transitions
+    logged since it was last trained (algorithm 5 on the log). Any other incumbent with a
+    ``weights.pt`` (BCM, RUBICON, the offline baselines) is warm-started: ``cfg.steps`` updates of
+    its own algorithm from its networks and normalization, on the last ``max_window_days``.
+    Skipped (incumbent untouched) when the group runs the rule, when the incumbent has neither,
+    or when too few transitions were logged."""
     from policies.rl.bundle import load_bundle
+    from policies.rl.train import WEIGHTS_FILE
     from policies.rl.wismaq import CHECKPOINT_FILE
 
     t0 = time.perf_counter()
-    report: dict = {"group": group, "kind": "finetune", "algorithm": "wismaq", "started_at": datetime.utcnow().isoformat()}
+    report: dict = {"group": group, "kind": "finetune", "started_at": datetime.utcnow().isoformat()}
     work = Path(tempfile.mkdtemp(prefix="regula-finetune-"))
 
     def body() -> None:
         inc_rec = _incumbent(registry, group)
         if inc_rec is None:
-            raise NotEnoughData("no promoted policy to fine-tune (the RBC serves this group)")
-        if CHECKPOINT_FILE not in load_bundle(inc_rec.path).manifest["files"]:
-            raise NotEnoughData(f"the incumbent {inc_rec.version} ({inc_rec.algorithm}) has no {CHECKPOINT_FILE}: "
-                                "only WISMAQ bundles are fine-tuned online")
+            raise NotEnoughData("no promoted policy to fine-tune (the rule serves this group)")
+        files = load_bundle(inc_rec.path).manifest["files"]
+        online = CHECKPOINT_FILE in files
+        if not online and WEIGHTS_FILE not in files:
+            raise NotEnoughData(f"the incumbent {inc_rec.version} ({inc_rec.algorithm}) has neither {CHECKPOINT_FILE} "
+                                f"(WISMAQ's online phase) nor {WEIGHTS_FILE} (a warm start): it cannot be fine-tuned")
+        report["algorithm"] = "wismaq" if online else inc_rec.algorithm
+        report["method"] = "online-from-log" if online else "warm-start"
         report["parent"] = {"id": inc_rec.id, "version": inc_rec.version}
         zone_ids = _group_zone_ids(site, group)
-        since, holdout_start, until, anchor = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
+        if online:
+            since, holdout_start, until, anchor = _finetune_window(store, site_id, inc_rec, zone_ids, cfg)
+        else:
+            (since, holdout_start, until), anchor = _warm_window(store, site_id, zone_ids, cfg), "max_window"
         report["data"] = {"since_anchor": anchor}
         train_info = _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
                                    cfg.min_transitions)
-        out = fine_tune_candidate(Path(inc_rec.path), work / "train.npz", _new_bundle_dir(model_dir, group, "wismaq-ft"),
-                                  cfg)
+        if online:
+            out = fine_tune_candidate(Path(inc_rec.path), work / "train.npz",
+                                      _new_bundle_dir(model_dir, group, "wismaq-ft"), cfg)
+        else:
+            report["steps"] = cfg.steps
+            out = warm_finetune_candidate(Path(inc_rec.path), inc_rec.algorithm, work / "train.npz",
+                                          _new_bundle_dir(model_dir, group, f"{inc_rec.algorithm}-ft"), cfg)
         _gate_and_decide(store, site, registry, group, out, inc_rec, work / "holdout.npz", holdout_start,
                          cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
                          extra_metrics={"trained_until": holdout_start.isoformat(), "parent_id": inc_rec.id,
-                                        "fine_tuned_on": train_info["transitions"]})
+                                        "fine_tuned_on": train_info["transitions"], "method": report["method"]})
         _prune(registry, group, cfg.keep_bundles)
 
     return _guarded(report, group, "fine-tune", work, t0, body)
@@ -379,7 +437,8 @@ def _json_safe(obj):
 
 
 def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | None, datetime, float], dict]:
-    """Closed-loop replays of a held-out period on the simulated building (gate check (b))."""
+    """Closed-loop replays of a held-out period on the simulated building (gate check (b)); "rbc"
+    is the site's own rule (its ``fallback_controller``), what runs where no policy is promoted."""
     from service.sim.simulate import Controller, run_simulation
 
     def run(candidate: Path, incumbent: Path | None, start: datetime, days: float) -> dict:
@@ -387,7 +446,7 @@ def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | N
             return run_simulation(site, Controller.parse(spec), days=days, store=None, start_month=start.month,
                                   start_day=start.day, comfort=comfort)
 
-        out = {"candidate": one(f"policy:{candidate}"), "rbc": one("rbc")}
+        out = {"candidate": one(f"policy:{candidate}"), "rbc": one(site.site.fallback_controller)}
         out["incumbent"] = one(f"policy:{incumbent}") if incumbent else out["rbc"]
         return out
 
@@ -412,8 +471,8 @@ def retrain_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyR
 
 def finetune_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyRegistry, cfg: FineTuneConfig,
                   model_dir: Path, *, groups: list[str] | None = None, comfort=None, actor: str = "finetune") -> dict:
-    """Fine-tune every group whose promoted policy is a WISMAQ bundle (one policy promoted for all
-    groups is fine-tuned once, on every zone's transitions)."""
+    """Fine-tune every group with a promoted policy (:func:`finetune_group`; one policy promoted for
+    all groups is fine-tuned once, on every zone's transitions)."""
     promoted = registry.promoted()
     if groups is None:
         floors = sorted({z.group for z in site.zones})

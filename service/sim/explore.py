@@ -26,6 +26,7 @@ without excitation, then the override's values).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from datetime import datetime
 
 import numpy as np
 
@@ -42,6 +43,9 @@ AIRFLOW_ABOVE_FRAC = 0.2  # the excited airflow is at most this fraction of the 
 class Excitation:
     seed: int = 0
     hold_ticks: int = 4  # ticks each step is held (4 x 9 min = 36 min)
+    # Site time from which nothing is excited any more (the daemon's commissioning period,
+    # REGULA_EXPLORE_DAYS); None = for as long as it wraps the tick (``regula explore``).
+    until: datetime | None = None
     _steps: dict[int, np.ndarray] = field(default_factory=dict)  # zone row -> held step u in [-1, 1]^3
     _ticks: int = 0
 
@@ -69,6 +73,9 @@ class Excitation:
         lo[:, 2] = floor_cfm
         hi[:, 2] = np.maximum(floor_cfm, np.minimum(base[:, 2] + AIRFLOW_ABOVE_FRAC * max_cfm, max_cfm))
         return lo, hi
+
+    def active(self, ts: datetime) -> bool:
+        return self.until is None or ts < self.until
 
     def next_tick(self) -> None:
         """A tick begins: every ``hold_ticks`` ticks the held steps end (new ones are drawn)."""
@@ -111,8 +118,15 @@ class ExploringDecider(Decider):
 
     excitation: Excitation
 
+    def decide(self, ts, states, valid, reasons, maxflow_cfm):
+        self._tick_ts = ts  # the commissioning period ends at a site time (Excitation.until)
+        return super().decide(ts, states, valid, reasons, maxflow_cfm)
+
     def _by_mode(self, w: _Work, modes: dict[str, str]):
         live, native_idx, to_release = super()._by_mode(w, modes)
+        if not self.excitation.active(self._tick_ts):
+            self._explore_rows, self.rule_base = set(), {}
+            return live, native_idx, to_release
         # Only zones in mode auto explore: an operator's rbc / hold / relinquish stops it.
         self._explore_rows = {i for i in live if self.mode(self.zones[self.zone_ids[i]], modes) == Mode.AUTO}
         self.rule_base = {}

@@ -7,11 +7,11 @@ from datetime import datetime
 from types import SimpleNamespace
 from typing import Callable
 
-from sqlalchemy import bindparam, insert, select, update
+from sqlalchemy import bindparam, func, insert, select, update
 
 from service.store.auth_models import ApiToken
 from service.store.db import Store
-from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override
+from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override, Tick
 
 
 def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
@@ -231,3 +231,9 @@ def touch_token(store: Store, token_id: int, now: datetime) -> None:
         r = s.get(ApiToken, token_id)
         if r is not None:
             r.last_used_at = now
+
+
+def first_tick_time(store: Store, site_id: int) -> datetime | None:
+    """The site time of the site's first stored tick (None: the site has not ticked yet)."""
+    with store.sessions() as s:
+        return s.scalar(select(func.min(Tick.tick_time)).where(Tick.site_id == site_id))
