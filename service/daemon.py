@@ -117,7 +117,10 @@ class Daemon:
         not-ready until the store answers."""
         import torch
 
+        from service.learning.retrain import allow_training
+
         torch.set_num_threads(self.settings.torch_threads)
+        allow_training()  # a daemon stopped earlier in this process (tests, tools) blocked them
         self._upgrade = upgrade
         self.spool = Spool(self.settings.data_dir / "spool" / "ticks.jsonl", max_bytes=self.settings.spool_max_bytes)
         self.persister = SpoolPersister(self.store, self.spool, self.metrics, self.resolve_site_id)
@@ -359,7 +362,7 @@ class Daemon:
         return modes
 
     def stop(self) -> None:
-        from service.learning.retrain import stop_training
+        from service.learning.retrain import allow_training, stop_training
 
         self._stop.set()
         if stop_training():  # a learning job must not hold the shutdown up; its incumbent serves on
@@ -368,6 +371,7 @@ class Daemon:
             self.scheduler.shutdown(wait=True)
         if self._worker is not None:
             self._worker.join(timeout=60)
+        allow_training()  # the jobs have ended; another daemon in this process may train
         with self._tick_lock:
             if self.adapter is not None:
                 try:

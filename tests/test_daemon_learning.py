@@ -178,3 +178,18 @@ def tiny_bundle(tmp_path_factory, example_site):
     export_dataset(store, tmp / "h.npz", site_id=store.site_id("h"))
     store.close()
     return train("bc", tmp / "h.npz", steps=50, seed=0, out_dir=tmp / "bc", progress=False, ood_vae_steps=50)
+
+
+def test_after_a_stop_no_learning_job_starts_another_training_child(tmp_path):
+    """A shutdown kills the running training child; a retrain of several groups must not go on to
+    start the next group's child (it would outlive the daemon)."""
+    from service.learning.retrain import RetrainError, allow_training, stop_training, train_candidate
+
+    stop_training()
+    try:
+        with pytest.raises(RetrainError, match="shutting down"):
+            train_candidate(tmp_path / "none.npz", tmp_path / "out", RetrainConfig(algorithm="bc", steps=1))
+    finally:
+        allow_training()
+    with pytest.raises(RetrainError, match="training failed"):  # it starts again (and fails: no data file)
+        train_candidate(tmp_path / "none.npz", tmp_path / "out", RetrainConfig(algorithm="bc", steps=1))

@@ -107,7 +107,9 @@ def test_promoted_wismaq_is_fine_tuned_online_on_its_live_transitions_and_gated(
 def _bc(data, out, steps=300, **kw):
     from policies.rl.train import train
 
-    return train("bc", data, steps=steps, seed=0, out_dir=out, progress=False, ood_vae_steps=100, **kw)
+    # CORL's deterministic BC actor (fast); the warm start keeps it (the incumbent's hyper-parameters)
+    return train("bc", data, steps=steps, seed=0, out_dir=out, progress=False, ood_vae_steps=100,
+                 hparams={"policy": "mlp"}, **kw)
 
 
 def _wasteful(data_path, out):

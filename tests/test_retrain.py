@@ -46,10 +46,11 @@ def history(tmp_path_factory, example_site):
     sid = store.site_id(RUN)
     export_dataset(store, tmp / "all.npz", site_id=sid)
     data = dict(np.load(tmp / "all.npz"))
-    good = train("bc", data, steps=1000, seed=0, out_dir=tmp / "good", progress=False, ood_vae_steps=300)
+    mlp = {"policy": "mlp"}  # CORL's deterministic BC actor: a faithful imitation in seconds
+    good = train("bc", data, steps=1500, seed=0, out_dir=tmp / "good", progress=False, ood_vae_steps=300, hparams=mlp)
     # Wasteful and cold: 17 degC with a 1 degC band (cooling fights reheat) and the box wide open.
     extreme = dict(data, actions=np.tile(np.array([(17.0 - 22.5) / 7.5, -1.0, 1.0], np.float32), (len(data["rewards"]), 1)))
-    bad = train("bc", extreme, steps=300, seed=0, out_dir=tmp / "bad", progress=False, ood_vae_steps=300)
+    bad = train("bc", extreme, steps=300, seed=0, out_dir=tmp / "bad", progress=False, ood_vae_steps=300, hparams=mlp)
     yield {"site": site, "store": store, "site_id": sid, "good": good, "bad": bad, "tmp": tmp}
     store.close()
 
@@ -177,7 +178,8 @@ def test_warm_started_retrain_continues_from_the_incumbent(history):
     rec = reg.register(history["good"], actor="test")
     reg.promote(rec.id, actor="test")
     # the default hold-out (7 days) on a 2-day history: the newest day only (RetrainConfig.holdout_for)
-    cfg = RetrainConfig(algorithm="bc", steps=20, warm_start=True, min_transitions=10, hparams={"batch_size": 64})
+    cfg = RetrainConfig(algorithm="bc", steps=20, warm_start=True, min_transitions=10,
+                        hparams={"batch_size": 64, "policy": "mlp"})
     report = retrain_group(store, site, sid, reg, ALL_GROUPS, cfg, history["tmp"])
     assert report["outcome"] in ("promoted", "rejected"), json.dumps(report, default=str)[:2000]
     assert report["holdout_days"] == 1.0 and report["data"]["train"]["transitions"] > 0

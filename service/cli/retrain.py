@@ -51,22 +51,24 @@ def retrain(
 
 def finetune(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the report here"),
-    group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s) (default: every group with a WISMAQ policy)"),
+    group: Optional[list[str]] = typer.Option(None, "--group", help="Zone group(s) (default: every group with a promoted policy)"),
     seed: int = typer.Option(0),
     holdout_days: float = typer.Option(1.0, min=0.01, help="The newest days held out for the gate"),
     max_window_days: float = typer.Option(7.0, min=0.01),
     updates_per_transition: float = typer.Option(1.0, min=0.001),
     max_updates: int = typer.Option(20_000, min=1),
     time_budget_s: float = typer.Option(1800.0, min=1.0),
+    steps: int = typer.Option(2_000, min=1, help="Updates of a warm-started fine-tune (BCM, RUBICON, ...)"),
     site_file: Optional[Path] = typer.Option(None, "--site"),
     run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: the site's name)"),
 ) -> None:
-    """WISMAQ online fine-tuning of the promoted policies on their live transitions, gated."""
+    """Fine-tune the promoted policies on their recent transitions, gated: WISMAQ online (algorithm 5),
+    the others by a warm start of ``--steps`` updates from their own networks."""
     from service.learning.retrain import FineTuneConfig, finetune_site
 
     cfg = FineTuneConfig(seed=seed, holdout_days=holdout_days, max_window_days=max_window_days,
                          updates_per_transition=updates_per_transition, max_updates=max_updates,
-                         time_budget_s=time_budget_s)
+                         time_budget_s=time_budget_s, steps=steps)
     _learning_cli(json_out, site_file, run_name, lambda store, site, site_id, reg, s, comfort: finetune_site(
         store, site, site_id, reg, cfg, s.model_dir, groups=group or None, comfort=comfort, actor="cli"))
 

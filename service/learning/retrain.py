@@ -113,25 +113,35 @@ def _limit_memory(mb: int) -> Callable[[], None]:
 
 _children: set[subprocess.Popen] = set()
 _children_lock = threading.Lock()
+_stopping = threading.Event()  # set at shutdown: no job starts another training child after it
 
 
 def stop_training() -> int:
-    """Kill every training child process (daemon shutdown); their jobs then fail, the incumbents
-    keep serving. Returns how many were killed."""
+    """Kill every training child process (daemon shutdown) and start no other (a retrain of
+    several groups would go on to the next one); their jobs then fail, the incumbents keep
+    serving. Returns how many were killed."""
     with _children_lock:
+        _stopping.set()
         procs = list(_children)
     for p in procs:
         p.kill()
     return len(procs)
 
 
+def allow_training() -> None:
+    """Training children may start again (a daemon started after another stopped, in one process)."""
+    _stopping.clear()
+
+
 def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_mb: int) -> Path:
     """``python -m service.learning.retrain_worker ARGS`` with a time and memory limit; RetrainError on
     overrun, crash or memory exhaustion."""
     cmd = [sys.executable, "-m", "service.learning.retrain_worker", *args, "--out", str(out)]
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                         preexec_fn=_limit_memory(memory_limit_mb))
     with _children_lock:
+        if _stopping.is_set():
+            raise RetrainError("the daemon is shutting down: no training started")
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                             preexec_fn=_limit_memory(memory_limit_mb))
         _children.add(p)
     try:
         _, stderr = p.communicate(timeout=time_budget_s)
@@ -347,10 +357,24 @@ def _warm_window(store: Store, site_id: int, zone_ids: set[str], cfg: FineTuneCo
             last + timedelta(seconds=1))
 
 
+def incumbent_hparams(bundle: Path, algorithm: str) -> dict:
+    """The hyper-parameters the incumbent was trained with (its manifest), as overrides of
+    ``algorithm``'s config: a warm start continues the same networks and the same objective."""
+    from dataclasses import fields
+
+    from policies.rl.bundle import load_bundle
+    from policies.rl.registry import algorithm as algorithm_cls
+
+    names = {f.name for f in fields(algorithm_cls(algorithm).Config)}
+    return {k: v for k, v in (load_bundle(bundle).manifest.get("hyperparameters") or {}).items() if k in names}
+
+
 def warm_finetune_candidate(incumbent: Path, algorithm: str, data: Path, out: Path, cfg: FineTuneConfig) -> Path:
-    """``cfg.steps`` updates of ``algorithm`` from the incumbent bundle's networks (child process)."""
+    """``cfg.steps`` updates of ``algorithm`` from the incumbent bundle's networks (child process),
+    with the incumbent's own hyper-parameters (``cfg.hparams`` override them)."""
     rc = RetrainConfig(algorithm=algorithm, steps=cfg.steps, seed=cfg.seed, time_budget_s=cfg.time_budget_s,
-                       memory_limit_mb=cfg.memory_limit_mb, hparams=cfg.hparams)
+                       memory_limit_mb=cfg.memory_limit_mb,
+                       hparams={**incumbent_hparams(incumbent, algorithm), **cfg.hparams})
     return train_candidate(data, out, rc, warm_start=incumbent)
 
 
