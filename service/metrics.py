@@ -249,3 +249,42 @@ def _comfort_version(comfort: Any) -> str:
     if getattr(comfort, "name", "") == "iso_pmv":
         return "iso7730"
     return "unknown"
+
+
+# ---------------------------------------------------------------------- the fleet retrain (regula fleet retrain)
+# promoted / rejected / skipped (not enough data): as a site's nightly job; already_done: this night's
+# job ran before (an idempotent rerun); failed: the job's own error; timeout: killed over its budget
+# (or when the night window closed); lost: its worker died more often than the retries allow.
+FLEET_OUTCOMES = ("promoted", "rejected", "skipped", "already_done", "failed", "timeout", "lost")
+
+
+class FleetMetrics:
+    """One fleet retrain run's metrics (its own registry: a batch job exposes them as a node-exporter
+    textfile, ``regula fleet retrain --metrics-file``)."""
+
+    def __init__(self, registry: CollectorRegistry | None = None):
+        self.registry = r = registry or CollectorRegistry()
+        self.jobs = Counter("regula_fleet_jobs_total", "Fleet retrain jobs (site, zone group) by outcome", ["outcome"],
+                            registry=r)
+        self.job_duration = Histogram("regula_fleet_job_duration_seconds", "Wall time of one fleet retrain job, by outcome",
+                                      ["outcome"], registry=r,
+                                      buckets=(10, 30, 60, 300, 600, 1800, 3600, 7200, 14400))
+        self.run_duration = Gauge("regula_fleet_run_duration_seconds", "Wall time of the last fleet retrain run", registry=r)
+        self.last_run = Gauge("regula_fleet_last_run_timestamp_seconds", "Unix time the last fleet retrain run ended",
+                              registry=r)
+        for outcome in FLEET_OUTCOMES:
+            self.jobs.labels(outcome)
+            self.job_duration.labels(outcome)
+
+    def observe_job(self, outcome: str, duration_s: float) -> None:
+        self.jobs.labels(outcome).inc()
+        self.job_duration.labels(outcome).observe(max(0.0, float(duration_s)))
+
+    def observe_run(self, duration_s: float) -> None:
+        self.run_duration.set(duration_s)
+        self.last_run.set(time.time())
+
+    def write_textfile(self, path) -> None:
+        from prometheus_client import write_to_textfile
+
+        write_to_textfile(str(path), self.registry)

@@ -58,6 +58,10 @@ class Settings(BaseSettings):
     api_max_override_hours: float = Field(default=24.0, gt=0, le=24 * 31)
     api_cors_origins: list[str] = Field(default_factory=list, description="Origins allowed by CORS; empty = closed")
     api_max_body_bytes: int = Field(default=64 * 1024, ge=1024, le=16 * 1024 * 1024)
+    # The fleet retrain (`regula fleet retrain`): the Ray cluster it submits to (ray://HOST:PORT,
+    # HOST:PORT, auto, or local = a cluster of this machine), and the directory of the sites' TOML files.
+    fleet_ray_address: str = Field(default="local", min_length=1)
+    fleet_site_dir: Path = Field(default=REPO_ROOT / "sites", description="The fleet's site TOML files, by site name")
 
     @model_validator(mode="after")
     def _derive(self) -> "Settings":

@@ -21,9 +21,6 @@ from tests.conftest import REPO
 K8S = REPO / "deploy" / "k8s"
 CRD_FILES = sorted((K8S / "crds").glob("*.yaml"))
 KUBERNETES_VERSION = "1.30.0"  # the oldest minor still supported by the big providers (CronJob timeZone is GA since 1.27)
-# Commands of #16 not built yet on this branch (item 3: the Ray fleet retrain).
-PENDING_COMMANDS = {("fleet", "retrain")}
-
 
 def _manifests() -> list[tuple[str, dict]]:
     docs = []
@@ -238,8 +235,6 @@ def _commands() -> list[tuple[str, list[str]]]:
 
 @pytest.mark.parametrize("name,command", _commands(), ids=[n for n, _ in _commands()])
 def test_every_manifest_command_is_a_real_cli_command(name, command):
-    if tuple(command) in PENDING_COMMANDS:
-        pytest.skip(f"`regula {' '.join(command)}` is #16's, not on this branch yet")
     from service.cli import app
 
     result = CliRunner().invoke(app, [*command, "--help"])

@@ -17,6 +17,8 @@ data:
   REGULA_STORE_RETENTION_MONTHS: "0"
   # Months of partitions created ahead by `regula db maintain` and the daemon.
   REGULA_STORE_PARTITIONS_AHEAD_MONTHS: "2"
+  # `regula fleet retrain`: the sites' TOML files (the image's sites/), matched to the store's sites by name.
+  REGULA_FLEET_SITE_DIR: "/opt/regula-sites"
 ---
 # Policy bundles and comfort models: written by the fleet retrain on the Ray workers, read by the
 # site daemons (the registry in PostgreSQL stores their paths), so every pod mounts the same volume.

@@ -10,7 +10,7 @@ metadata:
     app.kubernetes.io/name: regula-fleet
     app.kubernetes.io/part-of: regula
 spec:
-  rayVersion: "2.40.0"
+  rayVersion: "2.60.0"  # the image's Ray (pyproject: the fleet extra, ray==2.60.0)
   enableInTreeAutoscaling: true
   headGroupSpec:
     rayStartParams:

@@ -167,6 +167,7 @@ def _mount() -> None:
     from service.cli import comfort as cli_comfort
     from service.cli import dataset as cli_dataset
     from service.cli import explore as cli_explore
+    from service.cli import fleet as cli_fleet
     from service.cli import model_export as cli_model_export
     from service.cli import retrain as cli_retrain
     from service.cli import site as cli_site
@@ -185,6 +186,7 @@ def _mount() -> None:
     app.add_typer(cli_site.site_app, name="site")  # regula site from-brick
     cli_bacnet.register(app)  # bms-sim, bacnet discover
     cli_token.register(app)  # token create / list / revoke
+    app.add_typer(cli_fleet.app, name="fleet")  # regula fleet retrain (Ray)
     app.command("explore", help="Commissioning exploration on the simulated building: the rule with bounded excitation.")(
         cli_explore.explore)
 

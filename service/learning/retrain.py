@@ -91,8 +91,19 @@ def _limit_memory(mb: int) -> Callable[[], None]:
     def apply() -> None:  # runs in the child before exec
         limit = mb * 1024 * 1024
         resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+        _die_with_parent()
 
     return apply
+
+
+def _die_with_parent() -> None:
+    """Linux: the training child is killed when its parent dies (a daemon or a fleet worker killed
+    with SIGKILL), so no orphan goes on writing a bundle nobody will register."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
 _children: set[subprocess.Popen] = set()
@@ -254,10 +265,12 @@ def retrain_group(
     simulate: Callable[[Path, Path | None, datetime, float], dict] | None = None,
     actor: str = "retrain",
     candidate: Path | None = None,
+    extra_metrics: dict | None = None,
 ) -> dict:
     """One group's retrain. ``simulate(candidate, incumbent_or_None, start, days)`` returns the
     closed-loop KPIs of {"candidate", "incumbent", "rbc"} on a simulated building. ``candidate``
-    skips training and gates the given bundle."""
+    skips training and gates the given bundle. ``extra_metrics`` are recorded with the registered
+    candidate (the fleet retrain tags its night there)."""
     t0 = time.perf_counter()
     report: dict = {"group": group, "kind": "retrain", "algorithm": cfg.algorithm,
                     "started_at": datetime.utcnow().isoformat()}
@@ -277,7 +290,7 @@ def retrain_group(
                                         warm_start=warm)
         _gate_and_decide(store, site, registry, group, Path(candidate), inc_rec, work / "holdout.npz", holdout_start,
                          cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
-                         extra_metrics={"trained_until": holdout_start.isoformat()})
+                         extra_metrics={**(extra_metrics or {}), "trained_until": holdout_start.isoformat()})
         _prune(registry, group, cfg.keep_bundles)
 
     return _guarded(report, group, "retrain", work, t0, body)
@@ -403,11 +416,12 @@ def _site_report(reports: list[dict], cfg) -> dict:
 
 def retrain_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyRegistry, cfg: RetrainConfig,
                  model_dir: Path, *, groups: list[str] | None = None, comfort=None, actor: str = "retrain",
-                 candidate: Path | None = None) -> dict:
+                 candidate: Path | None = None, extra_metrics: dict | None = None) -> dict:
     groups = groups or sorted({z.group for z in site.zones})
     simulate = simulated_replay(site, comfort) if site.adapter.kind == "energyplus" else None
     return _site_report([retrain_group(store, site, site_id, registry, g, cfg, model_dir, simulate=simulate,
-                                       actor=actor, candidate=candidate) for g in groups], cfg)
+                                       actor=actor, candidate=candidate, extra_metrics=extra_metrics)
+                         for g in groups], cfg)
 
 
 def finetune_site(store: Store, site: SiteConfig, site_id: int, registry: PolicyRegistry, cfg: FineTuneConfig,

@@ -11,7 +11,7 @@ from sqlalchemy import bindparam, insert, select, update
 
 from service.store.auth_models import ApiToken
 from service.store.db import Store
-from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override
+from service.store.models import AuditRecord, ControlMode, Decision, ModelRecord, Observation, Override, Site
 
 
 def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
@@ -231,3 +231,14 @@ def touch_token(store: Store, token_id: int, now: datetime) -> None:
         r = s.get(ApiToken, token_id)
         if r is not None:
             r.last_used_at = now
+
+
+def list_sites(store: Store, *, names: list[str] | None = None, controller: str | None = None) -> list[Site]:
+    """The store's sites by id (those named, or those run by ``controller``: "auto" = live daemons)."""
+    q = select(Site).order_by(Site.id)
+    if names is not None:
+        q = q.where(Site.name.in_(names))
+    if controller is not None:
+        q = q.where(Site.controller == controller)
+    with store.sessions() as s:
+        return list(s.scalars(q))
