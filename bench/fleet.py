@@ -116,7 +116,16 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="A fresh clone's smoke run: 3 sites of 4 zones, 20/60 steps")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
+    ap.add_argument("--recompute", type=Path, default=None,
+                    help="Measure nothing: recompute the computed part (and the PNG) from this earlier JSON's "
+                         "measurements")
     args = ap.parse_args()
+    if args.recompute is not None:
+        earlier = json.loads(args.recompute.read_text())
+        report(argparse.Namespace(**{**earlier["args"], "json": args.json, "png": args.png,
+                                     "recompute": str(args.recompute)}),
+               earlier["measured"], earlier["sites"], earlier, measured_at=earlier["commit"])
+        return
     if args.quick:
         args.sites, args.zones, args.zones_per_group, args.days = 3, 4, 4, 1.5
         args.algo, args.steps, args.fqe_steps, args.serial_jobs = "bcq", [20, 60], 50, 1
@@ -157,15 +166,22 @@ def main() -> None:
                 c.execute(insert(Transition), [{**r, "site_id": sid} for r in rows])
         groups = sorted({z.group for z in next(iter(sites.values())).zones})
         gate = GateConfig(fqe=FQEConfig(steps=args.fqe_steps))
-        ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
+        for k in range(3):  # again if the raylet misses Ray's fixed 30 s start-up wait (a loaded machine)
+            try:
+                ray.init(num_cpus=args.cpus, include_dashboard=False, log_to_driver=False)
+                break
+            except Exception:  # noqa: BLE001
+                ray.shutdown()
+                if k == 2:
+                    raise
         for i, steps in enumerate(args.steps):
             cfg = RetrainConfig(algorithm=args.algo, steps=steps, seed=args.seed, holdout_days=min(1.0, args.days / 4),
                                 min_transitions=50, gate=gate)
             fleet_cfg = FleetConfig(retrain=cfg, job_budget_s=3600, job_memory_mb=1024)
-            report = retrain_fleet(store, sites, models, fleet_cfg, night=f"bench-{steps}-{i}")
-            jobs = report["jobs"]
+            run_report = retrain_fleet(store, sites, models, fleet_cfg, night=f"bench-{steps}-{i}")
+            jobs = run_report["jobs"]
             done = [r for r in jobs if r["outcome"] in ("promoted", "rejected")]
-            jph = len(done) / report["wall_s"] * 3600.0
+            jph = len(done) / run_report["wall_s"] * 3600.0
             # The baseline in this process: the same jobs, one after another, without Ray.
             base = []
             for name in list(sites)[: args.serial_jobs]:
@@ -173,7 +189,7 @@ def main() -> None:
                 base.append(run_job(job, sites[name], url, str(models), cfg))
             serial_jph = len(base) / sum(r["wall_s"] for r in base) * 3600.0 if base else None
             results.append({
-                "steps": steps, "jobs": len(jobs), "outcomes": report["outcomes"], "wall_s": report["wall_s"],
+                "steps": steps, "jobs": len(jobs), "outcomes": run_report["outcomes"], "wall_s": run_report["wall_s"],
                 "jobs_per_hour": round(jph, 1), "jobs_per_hour_per_cpu": round(jph / args.cpus, 2),
                 "job_wall_s": _stats(done, "wall_s"), "job_cpu_s": _stats(done, "cpu_s"),
                 "child_peak_rss_mb": _stats(done, "child_peak_rss_mb"),
@@ -195,6 +211,15 @@ def main() -> None:
 
         shutil.rmtree(models, ignore_errors=True)
 
+    sites_info = {"count": args.sites, "zones": args.zones,
+                  "zone_groups": math.ceil(args.zones / args.zones_per_group), "history_days": args.days,
+                  "transitions_per_site": len(rows), "history_generation_s": round(history_s, 1)}
+    report(args, results, sites_info, {"load_average_before": [round(x, 2) for x in load_before],
+                                       "load_average_after": [round(x, 2) for x in os.getloadavg()]})
+
+
+def report(args, results: list[dict], sites_info: dict, load: dict, measured_at: str | None = None) -> None:
+    """The computed sizing beside the measurements; prints and writes the JSON and the PNG."""
     target_jobs = args.target_sites * args.target_groups
     computed = []
     for r in results:
@@ -205,10 +230,15 @@ def main() -> None:
                                                                 target_jobs, args.window_h)})
     projection = None
     pts = [(r["steps"], r["job_cpu_s"]["mean"]) for r in results if r["job_cpu_s"]]
+    slope = None
     if len({s for s, _ in pts}) >= 2:
         xs, ys = zip(*pts)
         mx, my = statistics.fmean(xs), statistics.fmean(ys)
         slope = sum((x - mx) * (y - my) for x, y in pts) / sum((x - mx) ** 2 for x in xs)
+    if slope is not None and slope <= 0:
+        projection = {"what": "not projected: the measured CPU s per job did not grow with steps between the "
+                              f"measured sizes ({sorted({s for s, _ in pts})}): fixed costs dominate them"}
+    elif slope is not None:
         fixed = my - slope * mx
         cpu_default = fixed + slope * DEFAULT_STEPS
         peak = max(r["child_peak_rss_mb"].get("max", 1024.0) for r in results)
@@ -221,11 +251,10 @@ def main() -> None:
                       **sizing(eff * 3600.0 / cpu_default, cpu_default, peak, target_jobs, args.window_h)}
     summary = {
         "args": vars(args) | {"json": str(args.json) if args.json else None, "png": str(args.png) if args.png else None},
-        "commit": _commit(), "cpu_count": os.cpu_count(), "load_average_before": [round(x, 2) for x in load_before],
-        "load_average_after": [round(x, 2) for x in os.getloadavg()],
-        "seeds": {"history": args.seed, "training": args.seed},
-        "sites": {"count": args.sites, "zones": args.zones, "zone_groups": math.ceil(args.zones / args.zones_per_group),
-                  "history_days": args.days, "transitions_per_site": len(rows), "history_generation_s": round(history_s, 1)},
+        "commit": measured_at or _commit(), "cpu_count": os.cpu_count(),
+        **({"computed_at_commit": _commit()} if measured_at else {}),
+        "load_average_before": load.get("load_average_before"), "load_average_after": load.get("load_average_after"),
+        "seeds": {"history": args.seed, "training": args.seed}, "sites": sites_info,
         "measured": results,
         "computed": {
             "target": {"sites": args.target_sites, "zone_groups_per_site": args.target_groups, "jobs": target_jobs,
@@ -265,16 +294,18 @@ def main() -> None:
         a1.set_xticks(list(x), [f"{s} steps" for s in steps])
         a1.set_ylabel("jobs / hour (measured)")
         a1.legend(fontsize=7)
-        a1.set_title(f"{args.sites} sites x {summary['sites']['zone_groups']} groups, {args.algo}", fontsize=9)
+        a1.set_title(f"{args.sites} sites x {sites_info['zone_groups']} groups, {args.algo}", fontsize=9)
         for c in computed:
             a2.bar(f"{c['job_size_steps']} steps\n(measured size)", c["worker_pods_from_measured_cpu_s"], color="C0")
-        if projection:
+        if projection and "worker_pods_from_measured_cpu_s" in projection:
             a2.bar(f"{DEFAULT_STEPS} steps\n(projected)", projection["worker_pods_from_measured_cpu_s"], color="C1")
         a2.set_ylabel(f"{POD_CPUS}-CPU worker pods (computed)")
         a2.set_title(f"{target_jobs} jobs in {args.window_h:g} h, from measured CPU s/job", fontsize=9)
         fig.tight_layout()
         fig.savefig(png, dpi=110)
         print(f"wrote {png}", file=sys.stderr)
+
+
 
 
 if __name__ == "__main__":
