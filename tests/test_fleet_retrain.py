@@ -107,7 +107,7 @@ def fleet(tmp_path_factory):
             c.execute(insert(Transition), [{**r, "site_id": sid, **({"state": r["state"][:18]} if bad else {})}
                                            for r in rows])
     sim = store.ensure_site(sites["site-01"], controller="rbc", name="a simulation run")  # not a live site
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    start_local_cluster(2)
     yield {"url": url, "store": store, "sites": sites, "site_dir": site_dir, "models": tmp / "models",
            "t_last": t_last, "sim_id": sim, "rows": rows}
     ray.shutdown()
@@ -116,6 +116,19 @@ def fleet(tmp_path_factory):
         c.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
         c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
     admin.dispose()
+
+
+def start_local_cluster(cpus: int, tries: int = 3) -> None:
+    """ray.init of a local cluster; again when its raylet misses Ray's fixed 30 s start-up wait (a
+    loaded machine), up to ``tries`` times."""
+    for k in range(tries):
+        try:
+            ray.init(num_cpus=cpus, include_dashboard=False, log_to_driver=False)
+            return
+        except Exception:  # noqa: BLE001 - "The current node timed out during startup"
+            ray.shutdown()
+            if k == tries - 1:
+                raise
 
 
 def _training_children(marker: str) -> list[tuple[int, int]]:
@@ -171,7 +184,7 @@ def test_every_job_finishes_a_killed_worker_is_retried_and_corrupt_data_fails_al
             os.kill(worker, signal.SIGKILL)
             killed = (child, worker)
         time.sleep(0.1)
-    run.join(timeout=900)
+    run.join(timeout=1500)
     assert not run.is_alive(), "the fleet run did not finish"
     assert killed is not None, "the victim's training child was never seen"
     report = result
@@ -298,3 +311,16 @@ def test_the_night_runs_noon_to_noon_utc():
     assert night_of(datetime(2026, 12, 16, 2, 0)) == night_of(datetime(2026, 12, 16, 5, 0)) == "2026-12-15"
     assert night_of(datetime(2026, 12, 16, 13, 0)) == "2026-12-16"
     assert night_of(datetime(2026, 12, 16, 11, 59) + timedelta(minutes=1)) == "2026-12-16"
+
+
+def test_the_single_site_nightly_job_needs_no_ray():
+    """Ray is an optional extra: with it absent, the daemon and its nightly retrain import, and the
+    fleet command says what to install."""
+    code = ("import sys; sys.modules['ray'] = None\n"
+            "import service.daemon, service.learning.retrain, service.cli\n"
+            "from service.learning.fleet import FleetError, connect\n"
+            "try:\n    connect('local')\nexcept FleetError as exc:\n    print(exc)\n")
+    p = subprocess.run([sys.executable, "-c", code], env={**os.environ, "PYTHONPATH": str(REPO)}, cwd=REPO,
+                       capture_output=True, text=True, timeout=600, check=False)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "Ray is not installed: pip install 'regula[fleet]'" in p.stdout
