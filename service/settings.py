@@ -88,6 +88,10 @@ class Settings(BaseSettings):
     # zones' transitions, a third of the training time of three floors), "floor" = one per zone
     # group (floor), each on its own zones' transitions.
     retrain_scope: str = Field(default="site", pattern="^(site|floor)$")
+    # The fleet retrain (`regula fleet retrain`): the Ray cluster it submits to (ray://HOST:PORT,
+    # HOST:PORT, auto, or local = a cluster of this machine), and the directory of the sites' TOML files.
+    fleet_ray_address: str = Field(default="local", min_length=1)
+    fleet_site_dir: Path = Field(default=REPO_ROOT / "sites", description="The fleet's site TOML files, by site name")
 
     @model_validator(mode="after")
     def _derive(self) -> "Settings":

@@ -12,7 +12,7 @@ from sqlalchemy import bindparam, func, insert, select, update
 from service.store.auth_models import ApiToken
 from service.store.db import Store
 from service.store.models import (AhuDecision, AhuObservation, AhuOverride, AuditRecord, ControlMode, Decision,
-                                  ModelRecord, Observation, Override, Tick)
+                                  ModelRecord, Observation, Override, Site, Tick)
 
 
 def audit(session, actor: str, action: str, target: str, before: dict | None, after: dict | None,
@@ -322,3 +322,14 @@ def first_tick_time(store: Store, site_id: int) -> datetime | None:
     """The site time of the site's first stored tick (None: the site has not ticked yet)."""
     with store.sessions() as s:
         return s.scalar(select(func.min(Tick.tick_time)).where(Tick.site_id == site_id))
+
+
+def list_sites(store: Store, *, names: list[str] | None = None, controller: str | None = None) -> list[Site]:
+    """The store's sites by id (those named, or those run by ``controller``: "auto" = live daemons)."""
+    q = select(Site).order_by(Site.id)
+    if names is not None:
+        q = q.where(Site.name.in_(names))
+    if controller is not None:
+        q = q.where(Site.controller == controller)
+    with store.sessions() as s:
+        return list(s.scalars(q))
