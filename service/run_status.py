@@ -110,7 +110,10 @@ class EventWatcher:
         self._degraded_zones(report)
         if persister is not None:
             self._spooling(persister)
-        if store is not None and site_id is not None:
+        # Only while overrides are in play (a zone decided by one now or at the last look): no
+        # store read on the usual tick. (One that expires before any tick applied it goes unannounced.)
+        in_play = any(o.source == "override" for o in report.outcomes)
+        if store is not None and site_id is not None and (in_play or self._overrides):
             self._expired_overrides(store, site_id, report.tick_time)
         self._first = False
 
