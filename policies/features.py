@@ -52,6 +52,22 @@ accepts** for that zone (policies.guard.SafetyGuard): the deadband between the g
 minimum between the zone's safe airflow floor and its box maximum. A policy output is therefore
 never clamped for being out of range (the guard's rate limits may still act).
 :func:`normalize_actions` / :func:`denormalize_actions` map with the box read from the state.
+
+Action modes
+------------
+A bundle records its ``action_mode`` (:data:`ACTION_MODES`):
+
+* ``absolute``: the policy's [-1, 1] output is the command, mapped onto the safe box as above;
+* ``residual``: the policy's [-1, 1] output is a bounded **correction** to a named base rule's
+  command (the site's fallback: ``rbc``, ``rbc_min_airflow`` or ``g36``, recorded in the bundle as
+  ``base_rule``). Each dimension's correction is at most :data:`RESIDUAL_BOUNDS` (centre +/- 1.5 K,
+  deadband +/- 1 K, VAV minimum +/- 25 % of the zone's range from its safe floor to its box
+  maximum); the sum base + correction is then placed in the safe box (deadband first, then the
+  centre within the box of that deadband, then the airflow), so a residual command is never
+  clamped for range either (:func:`residual_to_physical`). The base rule's command is computed at
+  decision time from the state and its context (it may depend on the setpoints in force: the
+  rule is not learned); training targets are the logged action minus the base rule's action at
+  the logged state (:func:`residual_targets`), clipped to the bounds.
 """
 
 from __future__ import annotations
@@ -117,6 +133,20 @@ ACTION_BOX = {
     "zone_temp_setpoint_c": "[setpoint_min_c + deadband_c / 2, setpoint_max_c - deadband_c / 2]",
     "deadband_c": "[deadband_min_c, deadband_max_c]",
     "supply_airflow_setpoint_cfm": "[safe_airflow_floor_cfm, supply_airflow_max_cfm]",
+}
+
+
+ACTION_MODE_ABSOLUTE = "absolute"
+ACTION_MODE_RESIDUAL = "residual"
+ACTION_MODES: tuple[str, ...] = (ACTION_MODE_ABSOLUTE, ACTION_MODE_RESIDUAL)
+# Largest correction a residual policy adds to its base rule, per action dimension: degC for the
+# centre and the deadband; for the VAV minimum a share of the zone's range (box maximum - safe
+# floor). 1.5 K covers the centre moves of an operator's afternoon or of the commissioning
+# excitation (+/- 1 K, service.sim.explore) with margin; the deadband's +/- 1 K is the excitation's.
+RESIDUAL_BOUNDS: dict[str, float] = {
+    "zone_temp_setpoint_c": 1.5,
+    "deadband_c": 1.0,
+    "supply_airflow_setpoint_cfm": 0.25,
 }
 
 
@@ -229,6 +259,52 @@ def denormalize_actions(actions_unit: np.ndarray, states_raw: np.ndarray) -> np.
     out[:, 0] = _from_unit(u[:, 0], b["sp_min"] + db / 2.0, b["sp_max"] - db / 2.0)
     out[:, 2] = _from_unit(u[:, 2], b["flow_min"], b["flow_max"])
     return out
+
+
+def residual_half_widths(states_raw: np.ndarray, bounds: Mapping[str, float] | None = None) -> np.ndarray:
+    """(N, 3) physical size of a full correction (+/- 1) for each row: degC, degC, cfm."""
+    b = action_box(states_raw)
+    r = dict(RESIDUAL_BOUNDS if bounds is None else bounds)
+    n = len(b["sp_min"])
+    out = np.empty((n, ACTION_DIM))
+    out[:, 0] = float(r["zone_temp_setpoint_c"])
+    out[:, 1] = float(r["deadband_c"])
+    out[:, 2] = float(r["supply_airflow_setpoint_cfm"]) * np.maximum(b["flow_max"] - b["flow_min"], 0.0)
+    return out
+
+
+def place_in_box(actions_raw: np.ndarray, states_raw: np.ndarray) -> np.ndarray:
+    """Physical (N, 3) actions moved into each row's safe box: the deadband into its bounds, then the
+    centre into the box of that deadband, then the airflow (what the guard accepts, unclamped)."""
+    a = np.array(np.atleast_2d(actions_raw), dtype=np.float64)
+    b = action_box(states_raw)
+    db = np.clip(a[:, 1], b["db_min"], b["db_max"])
+    a[:, 1] = db
+    a[:, 0] = np.clip(a[:, 0], b["sp_min"] + db / 2.0, b["sp_max"] - db / 2.0)
+    a[:, 2] = np.clip(a[:, 2], b["flow_min"], b["flow_max"])
+    return a
+
+
+def residual_to_physical(correction_unit: np.ndarray, base_raw: np.ndarray, states_raw: np.ndarray,
+                         bounds: Mapping[str, float] | None = None) -> np.ndarray:
+    """A residual policy's command: base rule's physical action + correction (in [-1, 1], scaled
+    by :data:`RESIDUAL_BOUNDS`), placed in the safe box (:func:`place_in_box`)."""
+    u = np.clip(np.atleast_2d(np.asarray(correction_unit, dtype=np.float64)), -1.0, 1.0)
+    base = np.atleast_2d(np.asarray(base_raw, dtype=np.float64))
+    return place_in_box(base + u * residual_half_widths(states_raw, bounds), states_raw)
+
+
+def residual_targets(actions_raw: np.ndarray, base_raw: np.ndarray, states_raw: np.ndarray,
+                     bounds: Mapping[str, float] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(corrections in [-1, 1] (N, 3), per-row flag: a dimension needed more than the bound): the
+    logged action minus the base rule's at the logged state, in units of the bounds."""
+    a = np.atleast_2d(np.asarray(actions_raw, dtype=np.float64))
+    base = np.atleast_2d(np.asarray(base_raw, dtype=np.float64))
+    half = residual_half_widths(states_raw, bounds)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = np.where(half > 1e-9, (a - base) / np.where(half > 1e-9, half, 1.0), 0.0)
+    clipped = (np.abs(u) > 1.0 + 1e-6).any(axis=1)
+    return np.clip(u, -1.0, 1.0), clipped
 
 
 # The zone readings every tick validates and stores (the loop's required fields).

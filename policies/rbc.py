@@ -93,6 +93,12 @@ BASE_RULES: dict[str, RBCConfig] = {
 }
 
 
+# Every rule a site can fall back to (service.site fallback_controller) and so a residual policy's
+# base: the two of algorithm 4 above, and Guideline 36 (policies.g36; a stateful controller whose
+# zone actions the export replays over the logged ticks, service.learning.export).
+SITE_RULES: tuple[str, ...] = (*BASE_RULES, "g36")
+
+
 def base_rule_config(name: str, *, min_deadband_c: float | None = None,
                      summer_months: tuple[int, ...] | None = None) -> RBCConfig:
     """The named base rule's config (site deadband / summer months applied when given)."""
@@ -102,3 +108,42 @@ def base_rule_config(name: str, *, min_deadband_c: float | None = None,
     return RBCConfig(min_deadband_c=cfg.min_deadband_c if min_deadband_c is None else min_deadband_c,
                      airflow_mode=cfg.airflow_mode,
                      summer_months=cfg.summer_months if summer_months is None else tuple(summer_months))
+
+
+
+class RuleTrack:
+    """Algorithm 4 as it runs alone: each zone's pair (and held VAV minimum) taken from the rule's
+    own last command instead of the setpoints in force - the decision-time base of a residual policy.
+
+    The rule nudges the pair in force, i.e. it integrates its past commands. Under a residual
+    policy the pair in force is base + correction, so a rule fed the pair in force integrates every
+    correction: a correction d adds d to every later base, and a deadband correction is one-sided
+    (the rule widens a pair but never narrows it below the site's deadband), so zero-mean fit noise
+    alone drifts the deadband wider. Measured (1 June day, BC of a noisy rbc_min_airflow history):
+    -8.5 % energy, tdis 1.11 vs 0.59 K.h/zone with the pair in force as the base. Tracked, the
+    base is what the site's rule would command had it been in charge, and a correction stays a
+    bounded offset from it. A zone without a command of the rule one tick back (first tick, a
+    restart, a gap, a degraded tick) starts from the setpoints in force, as the rule itself does.
+    """
+
+    def __init__(self, config: RBCConfig, tick_s: float):
+        self.config = config
+        self.tick_s = float(tick_s)
+        self._last: dict[str, tuple[object, float, float, float]] = {}  # zone -> (ts, heat, cool, airflow)
+
+    def actions(self, ts, zone_ids, states_raw: np.ndarray) -> np.ndarray:
+        """Physical actions (N, 3) of the tracked rule for ``zone_ids`` at ``ts`` (once per tick)."""
+        s = np.array(np.atleast_2d(states_raw), dtype=np.float64)
+        ih, ic, ia = (STATE_INDEX[k] for k in ("heating_setpoint_c", "cooling_setpoint_c",
+                                               "supply_airflow_setpoint_cfm"))
+        for k, z in enumerate(zone_ids):
+            prev = self._last.get(z)
+            if prev is not None and 0.0 < (ts - prev[0]).total_seconds() <= 1.5 * self.tick_s:
+                s[k, ih], s[k, ic], s[k, ia] = prev[1], prev[2], prev[3]
+        a = rbc_actions(s, self.config)
+        for k, z in enumerate(zone_ids):
+            if np.all(np.isfinite(a[k])):
+                self._last[z] = (ts, a[k, 0] - a[k, 1] / 2.0, a[k, 0] + a[k, 1] / 2.0, a[k, 2])
+            else:
+                self._last.pop(z, None)
+        return a

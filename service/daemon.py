@@ -201,6 +201,12 @@ class Daemon:
             job = self.nightly_retrain if kind == "retrain" else self.fine_tune
             threading.Thread(target=job, name=f"regula-{kind}", daemon=True).start()
 
+    def _load_bundle(self, path: str):
+        """A verified bundle; a residual one must correct the rule this site falls back to."""
+        from policies.rl.bundle import load_bundle
+
+        return load_bundle(path, fallback_rule=self.site.site.fallback_controller)
+
     def resolve_site_id(self) -> int:
         """The site's row in the store, creating the schema and row on first contact."""
         if self.site_id is None:
@@ -208,7 +214,8 @@ class Daemon:
                 self.store.upgrade()
             self.store.check_schema()
             self.site_id = self.store.ensure_site(self.site, controller=str(Controller.AUTO))
-            self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused)
+            self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused,
+                                           loader=self._load_bundle)
             self.modes = ModeStore(self.store, self.site_id)
             self.shadows = ShadowBoard(self.store, self.site_id)
             if self.loop is not None:

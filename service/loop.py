@@ -75,7 +75,8 @@ class ControlLoop:
             self.zones, self.zone_ids, self.controller, self.actuator, self.metrics,
             rbc_config or rbc_config_for(site, "safe_floor" if self.rule == Controller.RBC_MIN_AIRFLOW else "hold"),
             policy_source=policy_source, modes=modes or (lambda: {}), comfort=self.comfort,
-            overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None))
+            overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None),
+            rule_name=self.rule, tick_s=self.tick_period.total_seconds())
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
         self.states = StateBuilder(zone_statics(site))  # policies.features: the state and its history
@@ -129,7 +130,9 @@ class ControlLoop:
             batch = tick_batch(frame, a, outcomes, decision.versions, transitions, self.zone_ids, self.site_id,
                                self.seq, started_at)
             batch.shadow_decisions = shadow_rows(self.shadow_snapshot, frame.ts, a.states, frame.valid, outcomes,
-                                                 self.zones, self.zone_ids, self.guard, self.site_id)
+                                                 self.zones, self.zone_ids, self.guard, self.site_id,
+                                                 base=lambda idx: self._core.rule(a.states, idx),
+                                                 rule_name=str(self.rule))
             self.persister.begin(batch)
         watch.lap("spool")
         w = self.actuator.write([o.command for o in outcomes if o.command is not None and o.source not in NOT_WRITTEN])

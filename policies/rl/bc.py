@@ -32,6 +32,11 @@ class BCConfig:
     kl_weight: float = 0.5  # BCQ code
     policy: str = "vae"  # "vae": D(s, z=0) of BCQ's VAE (table B.12); "mlp": deterministic MLP, MSE
     mlp_hidden: tuple[int, ...] = (256, 256)  # policy="mlp": CORL's BC actor
+    # policy="mlp": "mse" fits the conditional mean of the logged actions, "l1" their conditional
+    # median. A rule's history with symmetric noise that the guard truncates where the rule sits
+    # (the VAV minimum at the safe floor: 51 % of the logged residuals of a noisy rbc_min_airflow
+    # history are exactly 0, the rest one-sided) has its median, not its mean, at the rule's action.
+    mlp_loss: str = "mse"
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -47,6 +52,8 @@ class BC(AgentState):
     def __init__(self, state_dim: int, action_dim: int, cfg: BCConfig, generator: torch.Generator):
         if cfg.policy not in ("vae", "mlp"):
             raise ValueError(f"BC policy must be 'vae' or 'mlp', got {cfg.policy!r}")
+        if cfg.mlp_loss not in ("mse", "l1"):
+            raise ValueError(f"BC mlp_loss must be 'mse' or 'l1', got {cfg.mlp_loss!r}")
         self.cfg, self.g = cfg, generator
         self.step = 0
         if cfg.policy == "mlp":
@@ -65,7 +72,8 @@ class BC(AgentState):
     def update(self, batch: dict[str, torch.Tensor], noise: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         s, a = batch["obs"], batch["act"]
         if self.cfg.policy == "mlp":
-            loss = F.mse_loss(self.actor(s), a)
+            pred = self.actor(s)
+            loss = F.mse_loss(pred, a) if self.cfg.mlp_loss == "mse" else F.l1_loss(pred, a)
             optimize(self.opt, loss)
             self.step += 1
             return {"bc_loss": loss.detach()}

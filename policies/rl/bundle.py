@@ -15,6 +15,15 @@ Layout (every file's SHA-256 is in the manifest)::
     parity_states.npy  up to 4096 recorded RAW states (training data) the exports are checked on
     curves.csv/png  learning curves (written by policies.rl.train)
 
+Action mode (policies.features): an ``absolute`` bundle's actor outputs the command in the safe
+box (format ``regula-policy-bundle/1``, as every bundle before action modes: a manifest without
+``action_mode`` is absolute). A ``residual`` bundle's actor outputs a bounded correction to the
+rule named in ``base_rule`` (``residual_bounds`` in the manifest); it has format
+``regula-policy-bundle/2``, so a Regula that predates residual bundles refuses it by its format
+instead of running its corrections as commands. ``load_bundle(path, fallback_rule=...)`` refuses a
+residual bundle whose base rule is not the site's fallback. A residual bundle has no ONNX actor
+(its command needs the base rule's, computed outside the network).
+
 :func:`load_bundle` needs only torch, numpy, json and :mod:`policies.features` - it never imports
 the training code (the algorithms live in sibling modules that this file does not import).
 """
@@ -34,9 +43,25 @@ import numpy as np
 import torch
 import torch.nn as nn
 
-from policies.features import ACTION_DIM, INPUT_DIM, SPEC_NAME, STATE_DIM, FeatureSpec, policy_inputs, spec_name
+from policies.features import (
+    ACTION_DIM,
+    ACTION_MODE_ABSOLUTE,
+    ACTION_MODE_RESIDUAL,
+    ACTION_MODES,
+    INPUT_DIM,
+    RESIDUAL_BOUNDS,
+    SPEC_NAME,
+    STATE_DIM,
+    FeatureSpec,
+    policy_inputs,
+    spec_name,
+)
 
-FORMAT = "regula-policy-bundle/1"
+FORMAT = "regula-policy-bundle/1"  # absolute bundles (and every bundle before action modes)
+FORMAT_RESIDUAL = "regula-policy-bundle/2"  # residual bundles: an older Regula refuses them by this
+# The rules a residual bundle may correct (policies.rbc.SITE_RULES; not imported: load_bundle needs
+# only torch, numpy, json and policies.features).
+BASE_RULE_NAMES = ("rbc", "rbc_min_airflow", "g36")
 MANIFEST = "manifest.json"
 ACTOR_FILE = "actor.pt"
 OOD_FILE = "ood.pt"
@@ -129,13 +154,20 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
                 mean: np.ndarray, std: np.ndarray, ood_threshold: float, ood_info: dict,
                 hyperparameters: dict, data: dict, training: dict, extra_files: tuple[str, ...] = (),
                 state_dim: int = INPUT_DIM, action_dim: int = ACTION_DIM,
-                spec: dict | None = None, parity_states: np.ndarray | None = None) -> Path:
+                spec: dict | None = None, parity_states: np.ndarray | None = None,
+                action_mode: str = ACTION_MODE_ABSOLUTE, base_rule: str | None = None,
+                residual_info: dict | None = None) -> Path:
     """Write a bundle. ``policy`` maps normalized states -> [-1, 1]; ``scorer`` (normalized s, a) -> (N,).
 
     ``extra_files`` are names of files already in ``out_dir`` to checksum (e.g. learning curves).
     ``parity_states``: recorded RAW states (e.g. the training data's); a sample is kept in the bundle and the
     ONNX actor is checked on it (without them: states drawn from N(mean, std), recorded as such).
     """
+    if action_mode not in ACTION_MODES:
+        raise ValueError(f"action_mode must be one of {ACTION_MODES}, got {action_mode!r}")
+    residual = action_mode == ACTION_MODE_RESIDUAL
+    if residual and base_rule not in BASE_RULE_NAMES:
+        raise ValueError(f"a residual bundle needs its base rule, one of {BASE_RULE_NAMES}; got {base_rule!r}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     actor_ts, ood_ts = script_modules(policy, scorer, mean, std)
@@ -143,7 +175,11 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     ood_ts.save(str(out / OOD_FILE))
     onnx_status: dict[str, Any]
     full_states = parity_states is not None and np.ndim(parity_states) == 2 and np.shape(parity_states)[1] == STATE_DIM
-    if state_dim == INPUT_DIM and action_dim == ACTION_DIM and full_states:
+    if residual:
+        onnx_status = {"exported": False, "reason": f"residual bundle: its command is the {base_rule} rule's plus "
+                                                    "the actor's bounded correction, and the rule runs outside the "
+                                                    "network"}
+    elif state_dim == INPUT_DIM and action_dim == ACTION_DIM and full_states:
         from policies.rl import onnx_export  # here, not at the top: load_bundle never needs onnx
 
         states, source = onnx_export.sample_states(parity_states), "recorded (training data sample)"
@@ -173,8 +209,10 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
     version = f"{algorithm}-{created:%Y%m%dT%H%M%SZ}-{files[ACTOR_FILE][:8]}"
     regula_version = _regula_version()
     manifest = {
-        "format": FORMAT,
+        "format": FORMAT_RESIDUAL if residual else FORMAT,
         "algorithm": algorithm,
+        "action_mode": action_mode,
+        "base_rule": base_rule if residual else None,
         "version": version,
         "regula_version": regula_version,
         "hyperparameters": _jsonable(hyperparameters),
@@ -191,6 +229,9 @@ def save_bundle(out_dir: str | Path, *, algorithm: str, policy: nn.Module, score
         "torch_version": torch.__version__,
         "files": files,
     }
+    if residual:
+        manifest["residual_bounds"] = dict(RESIDUAL_BOUNDS)
+        manifest["residual"] = _jsonable(residual_info or {})
     (out / MANIFEST).write_text(json.dumps(manifest, indent=2, allow_nan=False) + "\n")
     return out
 
@@ -208,6 +249,10 @@ class PolicyBundle:
         self.version: str = manifest["version"]
         self.ood_threshold: float = float(manifest["ood"]["threshold"])
         self.state_dim: int = int(manifest["state_dim"])
+        # absolute: actions are commands in the safe box; residual: corrections to base_rule
+        self.action_mode: str = manifest.get("action_mode") or ACTION_MODE_ABSOLUTE
+        self.base_rule: str | None = manifest.get("base_rule")
+        self.residual_bounds: dict | None = manifest.get("residual_bounds")
         self._actor = actor
         self._ood = ood
 
@@ -239,8 +284,39 @@ class PolicyBundle:
         return f"PolicyBundle({self.algorithm!r}, version={self.version!r}, path='{self.path}')"
 
 
-def load_bundle(path: str | Path) -> PolicyBundle:
-    """Load and verify a bundle; raise :class:`BundleError` on any mismatch, tamper or truncation."""
+def check_action_mode(manifest: dict, where: str = "bundle") -> None:
+    """Refuse a manifest whose format and action mode disagree, or a residual one without its rule."""
+    fmt, mode = manifest.get("format"), manifest.get("action_mode") or ACTION_MODE_ABSOLUTE
+    if mode not in ACTION_MODES:
+        raise BundleError(f"{where} has action_mode {mode!r}; this build knows {list(ACTION_MODES)}")
+    if fmt == FORMAT and mode != ACTION_MODE_ABSOLUTE:
+        raise BundleError(f"{where} has format {FORMAT!r} but action_mode {mode!r} (a residual bundle is "
+                          f"{FORMAT_RESIDUAL!r})")
+    if fmt == FORMAT_RESIDUAL:
+        if mode != ACTION_MODE_RESIDUAL:
+            raise BundleError(f"{where} has format {FORMAT_RESIDUAL!r} but action_mode {mode!r}")
+        rule = manifest.get("base_rule")
+        if rule not in BASE_RULE_NAMES:
+            raise BundleError(f"residual {where} names no known base rule (base_rule {rule!r}; one of "
+                              f"{list(BASE_RULE_NAMES)}): it cannot say what its corrections correct")
+        bounds = manifest.get("residual_bounds")
+        if not isinstance(bounds, dict) or set(bounds) != set(RESIDUAL_BOUNDS) or not all(
+                isinstance(v, (int, float)) and math.isfinite(float(v)) and float(v) >= 0 for v in bounds.values()):
+            raise BundleError(f"residual {where} lacks valid residual_bounds for {sorted(RESIDUAL_BOUNDS)}")
+
+
+def check_base_rule(bundle: PolicyBundle, fallback_rule: str | None) -> None:
+    """A residual bundle runs only on a site that falls back to its base rule."""
+    if bundle.action_mode == ACTION_MODE_RESIDUAL and fallback_rule is not None and bundle.base_rule != str(fallback_rule):
+        raise BundleError(f"bundle {bundle.path} is residual to the rule {bundle.base_rule!r}, but this site falls back "
+                          f"to {str(fallback_rule)!r}: its corrections would be added to another rule's commands. "
+                          f"Retrain it with --residual-base {str(fallback_rule)} (or set the site's "
+                          f"fallback_controller to {bundle.base_rule!r})")
+
+
+def load_bundle(path: str | Path, *, fallback_rule: str | None = None) -> PolicyBundle:
+    """Load and verify a bundle; raise :class:`BundleError` on any mismatch, tamper or truncation.
+    ``fallback_rule``: the rule the site falls back to; a residual bundle of another base rule is refused."""
     p = Path(path)
     if not p.is_dir():
         raise BundleError(f"policy bundle {p} is not a directory")
@@ -256,8 +332,9 @@ def load_bundle(path: str | Path) -> PolicyBundle:
     missing = [k for k in REQUIRED_KEYS if k not in manifest]
     if missing:
         raise BundleError(f"{mpath} lacks required keys {missing}")
-    if manifest["format"] != FORMAT:
-        raise BundleError(f"bundle format {manifest['format']!r} is not {FORMAT!r}")
+    if manifest["format"] not in (FORMAT, FORMAT_RESIDUAL):
+        raise BundleError(f"bundle format {manifest['format']!r} is not {FORMAT!r} or {FORMAT_RESIDUAL!r}")
+    check_action_mode(manifest, f"bundle {p}")
     files = manifest["files"]
     if not isinstance(files, dict):
         raise BundleError("manifest 'files' must map file name -> sha256")
@@ -301,6 +378,7 @@ def load_bundle(path: str | Path) -> PolicyBundle:
         raise BundleError(f"bundle modules fail on a test state: {type(e).__name__}: {e}") from e
     if a.shape != (1, ACTION_DIM) or sc.shape != (1,):
         raise BundleError(f"bundle actor/scorer return shapes {a.shape}, {sc.shape}; expected (1, 3), (1,)")
+    check_base_rule(bundle, fallback_rule)
     return bundle
 
 

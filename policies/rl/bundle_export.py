@@ -29,6 +29,10 @@ def export_bundle(bundle_dir: str | Path, fmt: str, out: str | Path, *,
     if fmt not in FORMATS:
         raise ExportError(f"unknown export format {fmt!r}: one of {', '.join(FORMATS)}")
     b = load_bundle(bundle_dir)
+    if b.action_mode != "absolute":
+        raise ExportError(f"bundle {b.path} is {b.action_mode} to the rule {b.base_rule!r}: its command is that "
+                          "rule's plus the actor's bounded correction, and the rule runs outside the network - "
+                          "there is no standalone actor to export")
     if states_raw is None:
         if PARITY_FILE not in b.manifest["files"]:
             raise ExportError(f"bundle {b.path} has no recorded states ({PARITY_FILE}; bundles before the "

@@ -208,6 +208,7 @@ class VAEScore(nn.Module):
 # ----------------------------------------------------------------------------------- data
 
 _KEYS = ("observations", "actions", "rewards", "next_observations", "terminals")
+BASE_ACTIONS_PREFIX = "base_actions_raw_"  # + rule: that rule's physical action at each state (the export's)
 
 
 class DatasetError(SpecError):
@@ -243,9 +244,12 @@ class Dataset:
             have = sorted(set(self.extra["sources"].tolist()))
             raise DatasetError(f"no transition decided by {list(sources)} (the dataset has {have})")
         pick = lambda x: None if x is None else x[keep]  # noqa: E731
+        n = len(self)
+        extra = {k: (v[keep] if isinstance(v, np.ndarray) and v.ndim >= 1 and v.shape[0] == n else v)
+                 for k, v in self.extra.items()}  # per-row arrays (sources, base-rule actions) follow the rows
         return Dataset(self.observations[keep], self.actions[keep], self.rewards[keep], self.next_observations[keep],
                        self.terminals[keep], pick(self.timeouts), self.spec, self.sha256, self.source,
-                       {**self.extra, "sources": self.extra["sources"][keep]}, pick(self.full_observations))
+                       extra, pick(self.full_observations))
 
     @property
     def obs_dim(self) -> int:
@@ -362,6 +366,12 @@ def load_dataset(data: "str | os.PathLike | Mapping[str, Any] | Dataset") -> Dat
         # (policies.features.INPUT_NAMES); the full states stay for the base rule.
         full, obs, nobs = obs, np.ascontiguousarray(obs[:, INPUT_INDEX]), np.ascontiguousarray(nobs[:, INPUT_INDEX])
     extra = {"sources": np.asarray(d["sources"]).astype(str)} if "sources" in d else {}
+    for k in d:  # a Regula export's base-rule actions (service.learning.export), for residual training
+        if k.startswith(BASE_ACTIONS_PREFIX):
+            base = np.asarray(d[k], dtype=np.float64)
+            if base.shape != (n, ACTION_DIM):
+                raise DatasetError(f"dataset '{k}' has shape {base.shape}, expected {(n, ACTION_DIM)}")
+            extra[k] = base
     return Dataset(obs, act, rew, nobs, term, to, spec, sha, source, extra=extra, full_observations=full)
 
 

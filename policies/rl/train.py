@@ -4,6 +4,14 @@
 
 Learning curves (mean of each metric over every ``log_every`` steps, plus each evaluation's dict)
 go to ``curves.csv`` and ``curves.png`` in the bundle directory and are checksummed with it.
+
+Residual mode (``residual_base="rbc_min_airflow"`` | ``"g36"`` | ``"rbc"``; policies.features):
+the networks learn a bounded correction to that rule instead of the command. The targets are the
+logged action minus the rule's action at the logged state (:func:`residual_dataset`; the rule's
+actions come from the export, ``base_actions_raw_<rule>``, or for algorithm 4 from the state when
+the export has none), in units of the bounds and clipped to them. RUBICON's reference policy
+pi_rbc (eq. 4.4) is then the correction 0: the rule itself. The bundle records
+``action_mode: residual`` and ``base_rule``.
 """
 
 from __future__ import annotations
@@ -18,10 +26,12 @@ from typing import Any, Callable, Mapping
 import numpy as np
 import torch
 
-from policies.features import policy_inputs
+from policies.features import (ACTION_MODE_ABSOLUTE, ACTION_MODE_RESIDUAL, RESIDUAL_BOUNDS, denormalize_actions,
+                               normalize_actions, policy_inputs, residual_targets)
 from policies.rl import bundle as bundle_mod
 from policies.rl.algorithm import Algorithm
-from policies.rl.common import NORM_EPS, Dataset, EvalFn, ReplayBuffer, VAEScore, fit_vae, load_dataset, set_seed
+from policies.rl.common import (BASE_ACTIONS_PREFIX, NORM_EPS, Dataset, DatasetError, EvalFn, ReplayBuffer, VAEScore,
+                                fit_vae, load_dataset, set_seed)
 from policies.rl.registry import ALGORITHMS, algorithm  # noqa: F401 - ALGORITHMS stays importable from here
 
 OOD_PERCENTILE = 99.0
@@ -42,20 +52,78 @@ def make_config(algo: str, overrides: Mapping[str, Any] | None = None):
     return cls(**kw)
 
 
+def residual_dataset(ds: Dataset, base_rule: str) -> tuple[Dataset, dict]:
+    """``ds`` with its actions replaced by the residual targets to ``base_rule`` (in [-1, 1]: the
+    logged action minus the rule's at the logged state, over policies.features.RESIDUAL_BOUNDS,
+    clipped); and what was done (recorded in the bundle)."""
+    from policies.rbc import BASE_RULES, SITE_RULES, base_rule_config, rbc_actions
+
+    if base_rule not in SITE_RULES:
+        raise ValueError(f"unknown residual base rule {base_rule!r}; one of {list(SITE_RULES)}")
+    if ds.full_observations is None:
+        raise DatasetError("residual training needs a Regula export (full states with their context): the base "
+                           "rule's action is computed from it")
+    full = ds.full_observations.astype(np.float64)
+    key = BASE_ACTIONS_PREFIX + base_rule
+    if key in ds.extra:
+        base, origin = np.asarray(ds.extra[key], dtype=np.float64), "export (the site's rule settings)"
+    elif base_rule in BASE_RULES:
+        base, origin = rbc_actions(full, base_rule_config(base_rule)), "the state (the rule's default settings)"
+    else:
+        raise DatasetError(f"the dataset has no {key!r}: {base_rule}'s actions need the site's history replayed - "
+                           "export it with the site (service.learning.export.export_dataset(..., site=SITE); "
+                           "`regula export` and `regula dataset generate` do with the site file)")
+    missing = ~np.isfinite(base).all(axis=1)
+    logged = denormalize_actions(ds.actions.astype(np.float64), full)
+    targets, clipped = residual_targets(logged, np.where(missing[:, None], logged, base), full)
+    targets[missing] = 0.0  # no rule action recorded (a zone the replay did not see): no correction learned
+    out = Dataset(ds.observations, targets.astype(np.float32), ds.rewards, ds.next_observations, ds.terminals,
+                  ds.timeouts, ds.spec, ds.sha256, ds.source, dict(ds.extra), ds.full_observations)
+    info = {"base_rule": base_rule, "bounds": dict(RESIDUAL_BOUNDS), "base_actions_from": origin,
+            "targets_clipped_share_in_file": round(float(clipped.mean()), 6) if len(clipped) else 0.0,
+            "rows_without_base_action": int(missing.sum()),
+            "mean_abs_target": [round(float(x), 6) for x in np.abs(targets).mean(0)] if len(targets) else []}
+    return out, info
+
+
 def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None = None,
-          warm_start: "str | Path | None" = None) -> tuple[Algorithm, ReplayBuffer, torch.Generator]:
+          warm_start: "str | Path | None" = None, residual_base: str | None = None
+          ) -> tuple[Algorithm, ReplayBuffer, torch.Generator]:
     """(algorithm instance, replay buffer, generator) - seeded, ready to ``update``.
 
     ``warm_start``: a bundle of the same algorithm written by :func:`train`; its networks and its
-    normalization are loaded (the optimizers start fresh)."""
+    normalization are loaded (the optimizers start fresh). ``residual_base``: ``ds`` holds residual
+    targets to this rule (:func:`residual_dataset`); RUBICON's pi_rbc is then the correction 0."""
     cfg = make_config(algo, overrides)
     g = set_seed(seed)
-    ck = load_weights(warm_start, algo) if warm_start is not None else None
+    ck = load_weights(warm_start, algo, residual_base) if warm_start is not None else None
     norm = (ck["mean"].numpy(), ck["std"].numpy()) if ck is not None else None
     cls = algorithm(algo)
     # RUBICON: pi_rbc is the site's fallback rule, named in its config (base_rule) and bundle
     base_rule = getattr(cfg, "base_rule", None) if cls.needs_rbc else None
-    buf = ReplayBuffer(ds, g, with_rbc=(base_rule or True) if cls.needs_rbc else False, norm=norm)
+    recorded = None
+    if cls.needs_rbc and residual_base is not None:
+        if base_rule != residual_base:
+            raise ValueError(f"{algo} regularizes toward base_rule {base_rule!r} but the policy is residual to "
+                             f"{residual_base!r}: they must be the same rule")
+    elif cls.needs_rbc and base_rule and BASE_ACTIONS_PREFIX + base_rule in ds.extra:
+        from policies.rbc import BASE_RULES
+
+        if base_rule not in BASE_RULES:  # g36: the export's replay of the rule (not a function of one state)
+            recorded = np.asarray(ds.extra[BASE_ACTIONS_PREFIX + base_rule], dtype=np.float64)
+    elif cls.needs_rbc and base_rule is not None and base_rule not in ("rbc", "rbc_min_airflow"):
+        raise DatasetError(f"{algo} toward {base_rule!r} needs that rule's actions in the export "
+                           f"({BASE_ACTIONS_PREFIX}{base_rule}); export with the site")
+    computed = cls.needs_rbc and residual_base is None and recorded is None
+    buf = ReplayBuffer(ds, g, with_rbc=(base_rule or True) if computed else False, norm=norm)
+    if cls.needs_rbc and residual_base is not None:
+        # eq. 4.4 in correction space: pi_rbc(s) = the base rule itself = correction 0
+        buf.rbc = torch.zeros_like(buf.act)
+    elif recorded is not None:
+        full = ds.full_observations.astype(np.float64)
+        ok = np.isfinite(recorded).all(axis=1)
+        unit = normalize_actions(np.where(ok[:, None], recorded, denormalize_actions(ds.actions, full)), full)
+        buf.rbc = torch.from_numpy(np.clip(unit, -1.0, 1.0).astype(np.float32))
     agent = cls(ds.obs_dim, ds.act_dim, cfg, g)
     if ck is not None:
         try:
@@ -66,7 +134,7 @@ def build(algo: str, ds: Dataset, seed: int, overrides: Mapping[str, Any] | None
     return agent, buf, g
 
 
-def load_weights(bundle_dir: "str | Path", algo: str) -> dict:
+def load_weights(bundle_dir: "str | Path", algo: str, residual_base: str | None = None) -> dict:
     """The verified ``weights.pt`` of a bundle (checksummed in its manifest) for a warm start."""
     import io
 
@@ -77,6 +145,11 @@ def load_weights(bundle_dir: "str | Path", algo: str) -> dict:
         raise ValueError(f"bundle {bundle_dir} has no {WEIGHTS_FILE}: it cannot be warm-started from")
     if b.manifest["algorithm"] != algo:
         raise ValueError(f"cannot warm-start {algo} from a {b.manifest['algorithm']} bundle")
+    want = ACTION_MODE_RESIDUAL if residual_base is not None else ACTION_MODE_ABSOLUTE
+    if b.action_mode != want or (residual_base is not None and b.base_rule != residual_base):
+        have = b.action_mode + (f" to {b.base_rule}" if b.base_rule else "")
+        raise ValueError(f"cannot warm-start a policy in {want} mode{f' to {residual_base}' if residual_base else ''} from "
+                         f"bundle {bundle_dir} ({have}): its outputs mean something else")
     ck = torch.load(io.BytesIO((Path(bundle_dir) / WEIGHTS_FILE).read_bytes()), map_location="cpu", weights_only=True)
     if ck.get("format") != WEIGHTS_FORMAT:
         raise ValueError(f"{WEIGHTS_FILE} of {bundle_dir} has format {ck.get('format')!r}, not {WEIGHTS_FORMAT!r}")
@@ -108,7 +181,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
           hparams: Mapping[str, Any] | None = None, eval_fn: EvalFn | None = None, *,
           eval_every: int = 5_000, log_every: int | None = None, progress: bool = True,
           ood_vae_steps: int | None = None, warm_start: "str | Path | None" = None,
-          sources: "tuple[str, ...] | list[str] | None" = None) -> Path:
+          sources: "tuple[str, ...] | list[str] | None" = None, residual_base: str | None = None) -> Path:
     """Train ``algo`` for ``steps`` updates and save a bundle in ``out_dir``; return its path.
 
     ``eval_fn(act)`` - ``act(states_raw (N, STATE_DIM)) -> actions in [-1, 1]`` - is called every
@@ -117,13 +190,20 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     (default min(max(steps, 2000), 20000)). ``warm_start``: continue from this bundle's networks
     (same algorithm and sizes; see :func:`build`). ``sources``: train only on the transitions these
     deciders logged (e.g. ``("native",)``: the building's own control, without operator episodes).
+    ``residual_base``: learn a bounded correction to this rule (the site's fallback) instead of the
+    command (module docstring); ``eval_fn``'s ``act`` then returns the corrections.
     """
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
     n_all = len(ds)
+    residual_info = None
+    if residual_base is not None:
+        ds, residual_info = residual_dataset(ds, residual_base)
+        if "base_rule" in {f.name for f in fields(algorithm(algo).Config)}:
+            hparams = {"base_rule": residual_base, **dict(hparams or {})}
     if sources:
         ds = ds.only_sources(tuple(sources))
-    agent, buf, g = build(algo, ds, seed, hparams, warm_start)
+    agent, buf, g = build(algo, ds, seed, hparams, warm_start, residual_base)
     cfg = agent.cfg
     bs = cfg.batch_size
     log_every = log_every or max(1, min(1000, steps // 100))
@@ -232,11 +312,15 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
                  "has_spec": ds.spec is not None}
     if sources:
         data_info.update(sources=list(sources), n_transitions_in_file=n_all)
+    if residual_info is not None:
+        residual_info["mean_abs_target"] = [round(float(x), 6) for x in buf.act.abs().mean(0).tolist()]
     return bundle_mod.save_bundle(
         out, algorithm=algo, policy=policy, scorer=scorer, mean=buf.mean, std=buf.std,
         ood_threshold=threshold, ood_info=ood_info, hyperparameters={**cfg.to_dict(), "norm_eps": NORM_EPS},
         data=data_info, training=training, extra_files=("curves.csv", "curves.png", WEIGHTS_FILE),
-        state_dim=ds.obs_dim, action_dim=ds.act_dim, parity_states=ds.full_observations)
+        state_dim=ds.obs_dim, action_dim=ds.act_dim, parity_states=ds.full_observations,
+        action_mode=ACTION_MODE_RESIDUAL if residual_base is not None else ACTION_MODE_ABSOLUTE,
+        base_rule=residual_base, residual_info=residual_info)
 
 
 def write_curves(rows: list[dict[str, float]], csv_path: Path, png_path: Path, title: str = "") -> None:

@@ -67,7 +67,7 @@ def generate(
         kpis = run_simulation(site, Controller.parse(base), days=days, store=store, run_name=run_name, weather=weather,
                               start_month=start_month, start_day=start_day, seed=seed, comfort=comfort,
                               behaviour=behaviour, on_tick=lambda r: prog.advance(task))
-    info = export_dataset(store, out, site_id=store.site_id(run_name))
+    info = export_dataset(store, out, site_id=store.site_id(run_name), site=site)  # + the site rules' actions
     store.close()
     meta = {"dataset": info, "controller": controller, "noise": noise, "seed": seed, "days": days,
             "weather": weather, "comfort_model": kpis["comfort_model"], "kpis": kpis}

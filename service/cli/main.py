@@ -103,12 +103,16 @@ def simulate(
 def export(
     out: Path = typer.Option(..., "--out", help="Dataset file (.npz)"),
     run_name: Optional[str] = typer.Option(None, help="Site / run name in the store (default: all)"),
+    site_file: Optional[Path] = typer.Option(None, "--site", help="Site file: the export then also holds its "
+                                                                  "fallback rules' actions (residual training)"),
 ) -> None:
     """Transitions in the store -> an offline-RL dataset with its feature and action spec."""
+    from service.cli.common import _load_site_or_exit, _settings
     from service.learning.export import export_dataset
     from service.store.db import Store
 
-    s = Settings()
+    s = _settings(site_file) if site_file is not None else Settings()
+    site = _load_site_or_exit(s.site_file) if site_file is not None else None
     store = Store(s.database_url)
     try:
         store.check_schema()
@@ -117,7 +121,7 @@ def export(
             site_id = store.site_id(run_name)
             if site_id is None:
                 fail(f"no run named {run_name!r} in the store")
-        info = export_dataset(store, out, site_id=site_id)
+        info = export_dataset(store, out, site_id=site_id, site=site)
     finally:
         store.close()
     print(json.dumps(info, indent=2))

@@ -65,6 +65,10 @@ def train(
     sources: Optional[str] = typer.Option(None, "--sources",
                                           help="Comma list: train only on transitions these deciders logged "
                                                "(e.g. native; default all)."),
+    residual_base: Optional[str] = typer.Option(None, "--residual-base",
+                                                help="Learn a bounded correction to this rule (rbc | rbc_min_airflow "
+                                                     "| g36: the site's fallback) instead of the command; the "
+                                                     "bundle runs only on a site that falls back to it."),
 ) -> None:
     """Train ALGO on DATA for STEPS updates and write a verified policy bundle to OUT."""
     import torch
@@ -73,6 +77,11 @@ def train(
     from policies.rl.common import DatasetError
     from policies.rl.train import train as run_train
 
+    from policies.rbc import SITE_RULES
+
+    if residual_base is not None and residual_base not in SITE_RULES:
+        console.print(f"[red]error:[/] --residual-base must be one of {', '.join(SITE_RULES)}, got {residual_base!r}")
+        raise typer.Exit(2)
     if threads:
         torch.set_num_threads(threads)
     overrides = _parse_hp(hp)
@@ -81,12 +90,15 @@ def train(
     try:
         path = run_train(algo.value, data, steps=steps, seed=seed, out_dir=out, hparams=overrides,
                          progress=not quiet, ood_vae_steps=ood_vae_steps,
-                         sources=tuple(x for x in sources.split(",") if x) if sources else None)
+                         sources=tuple(x for x in sources.split(",") if x) if sources else None,
+                         residual_base=residual_base)
     except (DatasetError, ValueError) as e:
         console.print(f"[red]error:[/] {e}")
         raise typer.Exit(2) from e
     b = load_bundle(path)  # verify what was written
     tr = b.manifest["training"]
+    if b.action_mode == "residual":
+        console.print(f"residual to {b.base_rule}: {b.manifest.get('residual', {})}")
     console.print(f"saved {path}  ({b.algorithm} {b.version}, {tr['steps_per_s']:.1f} steps/s, "
                   f"OOD threshold {b.ood_threshold:.4g})")
     console.print(json.dumps(tr.get("final_metrics", {}), indent=None))

@@ -6,6 +6,14 @@ group's policy (one batched forward pass per group) where it is sure (finite act
 within the bundle's threshold), the RBC (algorithm 4) otherwise, then any active operator
 override, and everything passes the guard. Simulation and learning wrap this from outside
 (``service.sim.behaviour``, ``service.sim.replay``, ``service.learning.exploration``).
+
+A residual policy (bundle ``action_mode`` residual, policies.features) outputs a bounded correction
+to its ``base_rule``; its command is that rule's action this tick (:meth:`Decider.rule`: the site's
+fallback, computed from the state and its context, never excited or perturbed by a wrapper) plus
+the correction, placed in the safe box. A residual policy whose base rule is not the rule this
+loop falls back to is refused (its zones fall back, reason ``base_rule_mismatch``): its
+corrections would be added to another rule's commands. Under g36 the AHUs' supply air stays the
+rule's (the policy decides the zones only).
 """
 
 from __future__ import annotations
@@ -18,8 +26,13 @@ from typing import Callable, Mapping
 import numpy as np
 
 from adapters.base import ZoneCommand
-from policies.features import denormalize_actions
-from policies.rbc import RBCConfig, rbc_actions
+from policies.features import (
+    ACTION_MODE_ABSOLUTE,
+    ACTION_MODE_RESIDUAL,
+    denormalize_actions,
+    residual_to_physical,
+)
+from policies.rbc import RBCConfig, RuleTrack, rbc_actions
 from service.control.actuator import Actuator
 from service.control.names import Controller, Mode, Source
 from service.control.ports import NoOverrides, OverrideSource, Policy
@@ -30,6 +43,15 @@ from service.site import ZoneConfig
 log = logging.getLogger(__name__)
 
 PolicyFor = Callable[[str], "Policy | None"]
+
+
+def policy_commands(policy, a_unit: np.ndarray, states: np.ndarray, base: Callable[[], np.ndarray]) -> np.ndarray:
+    """Physical commands of a policy's [-1, 1] outputs: placed in the safe box (absolute), or the
+    base rule's command ``base()`` plus the bounded correction, in the safe box (residual)."""
+    a = np.asarray(a_unit, dtype=np.float64)
+    if getattr(policy, "action_mode", ACTION_MODE_ABSOLUTE) == ACTION_MODE_RESIDUAL:
+        return residual_to_physical(a, base(), states, getattr(policy, "residual_bounds", None))
+    return denormalize_actions(a, states)
 
 
 @dataclass
@@ -64,7 +86,8 @@ class Decider:
     def __init__(self, zones: Mapping[str, ZoneConfig], zone_ids: list[str], controller: Controller,
                  actuator: Actuator, metrics: Metrics, rbc_config: RBCConfig, *,
                  policy_source: Callable[[], PolicyFor], modes: Callable[[], dict[str, str]],
-                 overrides: OverrideSource | None = None, comfort=None):
+                 overrides: OverrideSource | None = None, comfort=None, rule_name: str | None = None,
+                 tick_s: float = 540.0):
         self.zones, self.zone_ids = zones, zone_ids
         self.index = {z: i for i, z in enumerate(zone_ids)}
         self.controller = controller
@@ -77,12 +100,31 @@ class Decider:
         self.modes = modes
         self.overrides = overrides or NoOverrides()
         self.comfort = comfort  # for the model-info metric
+        # The rule deciding where no policy does (a residual policy's base must be this one).
+        self.rule_name = str(rule_name) if rule_name is not None else None
+        self._mismatch_logged: set[str] = set()
+        self.tick_s = float(tick_s)
+        self._track: RuleTrack | None = None  # algorithm 4 from its own last command (residual base)
 
     # ---------------------------------------------------------------- hooks (wrapped by sim)
-    def rbc(self, states: np.ndarray, idx: list[int], maxflow_cfm: np.ndarray) -> np.ndarray:
+    def rule(self, states: np.ndarray, idx: list[int]) -> np.ndarray:
+        """The site's rule alone (no wrapper's excitation or noise): the fallback and a residual
+        policy's base."""
         if self.rule_actions is not None:  # the g36 rule has decided every zone this tick
-            return self.rule_actions[idx]
+            return np.asarray(self.rule_actions)[idx]
         return rbc_actions(states[idx], self.rbc_config)
+
+    def rbc(self, states: np.ndarray, idx: list[int], maxflow_cfm: np.ndarray) -> np.ndarray:
+        return Decider.rule(self, states, idx)
+
+    def residual_base(self, ts: datetime, states: np.ndarray, idx: list[int]) -> np.ndarray:
+        """A residual policy's base this tick: g36's zone actions, or algorithm 4 as it runs alone
+        (policies.rbc.RuleTrack: from its own last command, so corrections are not integrated)."""
+        if self.rule_actions is not None:
+            return np.asarray(self.rule_actions)[idx]
+        if self._track is None or self._track.config != self.rbc_config:
+            self._track = RuleTrack(self.rbc_config, self.tick_s)
+        return self._track.actions(ts, [self.zone_ids[i] for i in idx], states[idx])
 
     def native_episodes(self, states: np.ndarray, native_idx: list[int], maxflow_cfm: np.ndarray):
         """Zones the BMS's operators take over this tick (none in service): {row: action}, [ended rows]."""
@@ -110,7 +152,7 @@ class Decider:
             to_release.extend(self.zone_ids[i] for i in ended)
         self.actuator.relinquish(to_release)
         if self.controller in (Controller.AUTO, Controller.POLICY) and live:
-            self._policies(w, live, modes, policy_for, states)
+            self._policies(w, live, modes, policy_for, states, ts)
         for reason in w.fallback:
             if reason:
                 self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
@@ -150,7 +192,7 @@ class Decider:
         return live, native_idx, to_release
 
     def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
-                  states: np.ndarray) -> None:
+                  states: np.ndarray, ts: datetime | None = None) -> None:
         """Each group's policy where it is sure; the reason where it is not (RBC then)."""
         groups: dict[str, list[int]] = {}
         for i in live:
@@ -161,9 +203,20 @@ class Decider:
             policy = policy_for(group)
             if policy is None:
                 continue
+            base_rule = getattr(policy, "base_rule", None)
+            if (getattr(policy, "action_mode", ACTION_MODE_ABSOLUTE) == ACTION_MODE_RESIDUAL
+                    and self.rule_name is not None and base_rule != self.rule_name):
+                key = f"{getattr(policy, 'version', '?')}:{group}"
+                if key not in self._mismatch_logged:
+                    self._mismatch_logged.add(key)
+                    log.error("policy %s corrects the rule %r but this site falls back to %r: refused for group %s",
+                              getattr(policy, "version", "?"), base_rule, self.rule_name, group)
+                for i in idx:
+                    w.fallback[i] = "base_rule_mismatch"
+                continue
             try:
                 a_unit, score = policy.act(states[idx])
-                a_raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), states[idx])
+                a_raw = policy_commands(policy, a_unit, states[idx], lambda idx=idx: Decider.residual_base(self, ts, states, idx))
             except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
                 log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
                 for i in idx:

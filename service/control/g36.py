@@ -116,6 +116,18 @@ class G36Rule:
                                        **base))
         return actions, outcomes
 
+    def zone_actions(self, states: np.ndarray, ts: datetime, dt_s: float | None = None) -> np.ndarray:
+        """The zones' rule actions (N, 3) at ``ts`` from stored states alone, without AHU readings:
+        the replay of a logged history (service.learning.export) for a residual policy's base. The
+        zone setpoints follow the group modes (schedule, optimal start, setback/setup), which need no
+        AHU point; the fan is taken as G36 commands it and the measured airflow as unknown (both only
+        move the SAT's trim & respond). Call once per logged tick, in time order."""
+        n = len(self.zone_ids)
+        with np.errstate(invalid="ignore"):
+            actions, _ = self.controller.decide(states, self.tick.total_seconds() if dt_s is None else dt_s, None,
+                                                self._schedule_shift_h(ts), supply_airflow_cfm=np.full(n, np.nan))
+        return actions
+
     def _schedule_shift_h(self, ts: datetime) -> float:
         """EnergyPlus stamps ticks in local standard time while the model's schedules follow
         daylight saving (RunPeriodControl:DaylightSavingTime, the US rule of the site's time

@@ -10,7 +10,6 @@ from typing import Callable
 
 import numpy as np
 
-from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
 from service.control.assess import Assessment
 from service.control.readings import REQUIRED_FIELDS, ReadingFrame
@@ -82,9 +81,13 @@ def mark_written(batch: TickBatch, written: set[str], failed: dict[str, str]) ->
 
 
 def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, states: np.ndarray, valid: np.ndarray,
-                outcomes: list[ZoneOutcome], zones, zone_ids: list[str], guard: SafetyGuard, site_id) -> list[dict]:
+                outcomes: list[ZoneOutcome], zones, zone_ids: list[str], guard: SafetyGuard, site_id, *,
+                base: Callable[[list[int]], np.ndarray] | None = None, rule_name: str | None = None) -> list[dict]:
     """What each shadow candidate would decide for the valid zones of its group: through the
-    guard's bounds (no state change), logged only - this never reaches the adapter."""
+    guard's bounds (no state change), logged only - this never reaches the adapter. ``base(idx)``:
+    the site's rule at those rows (a residual candidate's base; one of another base rule is skipped)."""
+    from service.control.decide import policy_commands
+
     if snapshot is None:
         return []
     rows: list[dict] = []
@@ -92,12 +95,15 @@ def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, state
         idx = [i for i in np.flatnonzero(valid) if group is None or zones[zone_ids[i]].group == group]
         if not idx:
             continue
+        if getattr(policy, "action_mode", "absolute") == "residual" and (
+                base is None or (rule_name is not None and getattr(policy, "base_rule", None) != rule_name)):
+            continue  # its corrections are to another rule than this site's
         try:
             a_unit, score = policy.act(states[idx])
+            raw = policy_commands(policy, a_unit, states[idx], lambda idx=idx: base(idx))
         except Exception:  # noqa: BLE001 - a broken shadow never disturbs control
             log.exception("shadow model %s failed", model_id)
             continue
-        raw = denormalize_actions(np.asarray(a_unit, dtype=np.float64), states[idx])
         ids = [zone_ids[i] for i in idx]
         safe, clamps = guard.check_many(ids, raw, rate_limit=False, commit=False)
         for k, i in enumerate(idx):

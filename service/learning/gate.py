@@ -25,7 +25,7 @@ import numpy as np
 
 from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
-from policies.rbc import RBCConfig, rbc_actions_normalized
+from policies.rbc import RBCConfig, rbc_actions, rbc_actions_normalized
 from policies.rl.fqe import FQEConfig, fqe_value
 from service.control.names import Source
 from service.site import SiteConfig
@@ -51,9 +51,46 @@ class GateConfig:
 _PULL_TOL = 1e-6
 
 
-def policy_fn(policy) -> PolicyFn:
-    """A bundle (``act`` -> (actions, ood)) as raw states -> actions."""
-    return lambda states: policy.act(states)[0]
+def policy_fn(policy, site: SiteConfig | None = None, holdout: Mapping[str, np.ndarray] | None = None) -> PolicyFn:
+    """A bundle (``act`` -> (actions, ood)) as raw states -> actions in the safe box's [-1, 1].
+
+    A residual bundle's actions are its base rule's plus its corrections, mapped back to [-1, 1]:
+    the rule's action at a held-out state is the export's (``base_actions_raw_<rule>``, found by
+    the state); at any other state (the FQE's next states) algorithm 4 runs on the state, and g36's
+    is taken as the setpoints in force (its zone setpoints change only with its mode)."""
+    if getattr(policy, "action_mode", "absolute") != "residual":
+        return lambda states: policy.act(states)[0]
+    from policies.features import STATE_INDEX, normalize_actions, residual_to_physical
+    from service.control.decide import rbc_config_for
+
+    rule = policy.base_rule
+    known: dict[bytes, np.ndarray] = {}
+    key = f"base_actions_raw_{rule}"
+    if holdout is not None and key in holdout:
+        obs = np.asarray(holdout["observations"], dtype=np.float64)
+        for s, b in zip(obs, np.asarray(holdout[key], dtype=np.float64)):
+            if np.isfinite(b).all():
+                known[s.tobytes()] = b
+
+    def base_of(states: np.ndarray) -> np.ndarray:
+        s = np.asarray(states, dtype=np.float64)
+        if rule in ("rbc", "rbc_min_airflow") and site is not None:
+            out = rbc_actions(s, rbc_config_for(site, "safe_floor" if rule == "rbc_min_airflow" else "hold"))
+        else:
+            heat, cool = s[:, STATE_INDEX["heating_setpoint_c"]], s[:, STATE_INDEX["cooling_setpoint_c"]]
+            out = np.stack([(heat + cool) / 2, cool - heat, s[:, STATE_INDEX["safe_airflow_floor_cfm"]]], axis=1)
+        for k, row in enumerate(s):
+            b = known.get(row.tobytes())
+            if b is not None:
+                out[k] = b
+        return out
+
+    def act(states: np.ndarray) -> np.ndarray:
+        s = np.asarray(states, dtype=np.float64)
+        raw = residual_to_physical(policy.act(s)[0], base_of(s), s, getattr(policy, "residual_bounds", None))
+        return np.clip(normalize_actions(raw, s), -1.0, 1.0)
+
+    return act
 
 
 def rbc_policy(site: SiteConfig) -> PolicyFn:

@@ -66,6 +66,9 @@ class RetrainConfig:
     warm_start: bool = False  # continue from the incumbent's networks when it is the same algorithm
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
+    # Train a residual policy: a bounded correction to the site's fallback rule (policies.features;
+    # bc, bcq, bcm, td3bc, rubicon). RUBICON regularizes toward the site's fallback either way.
+    residual: bool = False
 
 
 @dataclass(frozen=True)
@@ -134,12 +137,21 @@ def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_m
     return out
 
 
-def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path | None = None) -> Path:
-    """Train in a child process; raise RetrainError on overrun, crash or memory exhaustion."""
+def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path | None = None,
+                    fallback_rule: str | None = None) -> Path:
+    """Train in a child process; raise RetrainError on overrun, crash or memory exhaustion.
+    ``fallback_rule``: the site's fallback - RUBICON's pi_rbc, and the base of a residual policy."""
+    hp = dict(cfg.hparams)
+    if cfg.algorithm == "rubicon" and fallback_rule is not None:
+        hp.setdefault("base_rule", fallback_rule)  # item 4 of issue 15: the rule the site actually uses
     args = ["--algo", cfg.algorithm, "--data", str(data), "--steps", str(cfg.steps), "--seed", str(cfg.seed),
-            "--hp", json.dumps(cfg.hparams)]
+            "--hp", json.dumps(hp)]
     if warm_start is not None:
         args += ["--warm-start", str(warm_start)]
+    if cfg.residual:
+        if fallback_rule is None:
+            raise RetrainError("a residual retrain needs the site's fallback rule")
+        args += ["--residual-base", str(fallback_rule)]
     return _run_worker(args, out, cfg.time_budget_s, cfg.memory_limit_mb)
 
 
@@ -182,15 +194,17 @@ def _gate_and_decide(store: Store, site: SiteConfig, registry: PolicyRegistry, g
     """Gate ``candidate`` against the incumbent (or the RBC); register it and promote or reject."""
     from policies.rl.bundle import load_bundle
 
-    cand = load_bundle(candidate)
-    incumbent = policy_fn(load_bundle(inc_rec.path)) if inc_rec else rbc_policy(site)
-    report["incumbent"] = {"id": inc_rec.id, "version": inc_rec.version} if inc_rec else {"rbc": True}
+    fallback = site.site.fallback_controller  # a residual bundle must correct this rule
+    cand = load_bundle(candidate, fallback_rule=fallback)
     holdout = dict(np.load(holdout_npz))
+    incumbent = policy_fn(load_bundle(inc_rec.path, fallback_rule=fallback), site, holdout) if inc_rec \
+        else rbc_policy(site)
+    report["incumbent"] = {"id": inc_rec.id, "version": inc_rec.version} if inc_rec else {"rbc": True}
     sim = None
     if simulate is not None:
         days = max(1.0, holdout_days)
         sim = lambda: simulate(Path(candidate), Path(inc_rec.path) if inc_rec else None, holdout_start, days)  # noqa: E731
-    gate = evaluate(holdout, policy_fn(cand), incumbent, site, gate_cfg, simulate=sim, seed=seed)
+    gate = evaluate(holdout, policy_fn(cand, site, holdout), incumbent, site, gate_cfg, simulate=sim, seed=seed)
     report["gate"] = gate
     zone_group = None if group == ALL_GROUPS else group
     rec = registry.register(candidate, actor=actor, zone_group=zone_group,
@@ -225,14 +239,15 @@ def _guarded(report: dict, group: str, what: str, work: Path, t0: float, body: C
 
 
 def _export_split(store: Store, work: Path, site_id: int, zone_ids: set[str], since: datetime,
-                  holdout_start: datetime, until: datetime, report: dict, min_train: int | None) -> dict:
+                  holdout_start: datetime, until: datetime, report: dict, min_train: int | None,
+                  site: SiteConfig | None = None) -> dict:
     """The window's transitions -> ``work/train.npz`` (before ``holdout_start``) and
     ``work/holdout.npz`` (from it); the counts go in ``report["data"]``. NotEnoughData when the
     held-out part is empty or the training part has fewer than ``min_train`` (None: no minimum)."""
     train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
-                                zone_ids=zone_ids)
+                                zone_ids=zone_ids, site=site)
     hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
-                               zone_ids=zone_ids)
+                               zone_ids=zone_ids, site=site)
     report.setdefault("data", {}).update(train=train_info, holdout=hold_info, since=since.isoformat(),
                                          holdout_start=holdout_start.isoformat())
     if min_train is not None and train_info["transitions"] < min_train:
@@ -267,14 +282,16 @@ def retrain_group(
         nonlocal candidate
         zone_ids = _group_zone_ids(site, group)
         since, holdout_start, until = _window(store, site_id, cfg)
+        # with the site: the export holds its fallback rules' actions (RUBICON toward g36, residual bases)
         _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
-                      cfg.min_transitions if candidate is None else None)
+                      cfg.min_transitions if candidate is None else None, site=site)
         inc_rec = _incumbent(registry, group)
         if candidate is None:
             warm = Path(inc_rec.path) if cfg.warm_start and inc_rec and inc_rec.algorithm == cfg.algorithm else None
             report["warm_start"] = {"id": inc_rec.id, "version": inc_rec.version} if warm else None
+            report["residual_base"] = site.site.fallback_controller if cfg.residual else None
             candidate = train_candidate(work / "train.npz", _new_bundle_dir(model_dir, group, cfg.algorithm), cfg,
-                                        warm_start=warm)
+                                        warm_start=warm, fallback_rule=site.site.fallback_controller)
         _gate_and_decide(store, site, registry, group, Path(candidate), inc_rec, work / "holdout.npz", holdout_start,
                          cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
                          extra_metrics={"trained_until": holdout_start.isoformat()})

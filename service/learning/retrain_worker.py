@@ -28,6 +28,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--updates-per-transition", type=float, default=1.0)
     ap.add_argument("--max-updates", type=int, default=None)
     ap.add_argument("--continuing", action="store_true", help="no episode ends (not_done = 1)")
+    ap.add_argument("--residual-base", default=None,
+                    help="learn a bounded correction to this rule (the site's fallback) instead of the command")
     ap.add_argument("--alpha-online-only", action="store_true",
                     help="the paper's alpha_online whatever decided the logged actions (see fine_tune_from_log)")
     args = ap.parse_args(argv)
@@ -44,6 +46,8 @@ def main(argv: list[str] | None = None) -> int:
                                   updates_per_transition=args.updates_per_transition, max_updates=args.max_updates,
                                   continuing=args.continuing, overrides=hp or None,
                                   alpha_by_behaviour=not args.alpha_online_only)
+    elif args.algo == "wismaq" and args.residual_base is not None:
+        ap.error("wismaq has no residual mode")
     elif args.algo == "wismaq":  # the offline phase, with the warm-start checkpoint fine-tuning needs
         from policies.rl.wismaq import train_wismaq
 
@@ -53,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
         from policies.rl.train import train
 
         path = train(args.algo, args.data, steps=args.steps, seed=args.seed, out_dir=args.out, hparams=hp,
-                     progress=False, warm_start=args.warm_start)
+                     progress=False, warm_start=args.warm_start, residual_base=args.residual_base)
     print(json.dumps({"bundle": str(path)}))
     return 0
 

@@ -17,11 +17,22 @@ from service.control.report import ZoneOutcome
 
 
 class ReplayingDecider:
+    _OWN = frozenset({"inner", "stored", "zone_ids"})
+
     def __init__(self, inner, stored: dict[datetime, dict[str, StoredDecision]], zone_ids: list[str]):
         self.inner, self.stored, self.zone_ids = inner, stored, zone_ids
 
     def __getattr__(self, name: str):
         return getattr(self.inner, name)
+
+    def __setattr__(self, name: str, value) -> None:
+        # What the loop sets on its decider reaches the one deciding: the g36 rule's actions of the
+        # tick (else the inner decider kept None and every zone of a stored g36 run was decided by
+        # algorithm 4, only the AHUs by g36), a reloaded site's RBC settings.
+        if name in self._OWN:
+            object.__setattr__(self, name, value)
+        else:
+            setattr(self.inner, name, value)
 
     def decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None],
                maxflow_cfm: np.ndarray) -> Decision:

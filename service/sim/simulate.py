@@ -83,7 +83,8 @@ def run_simulation(
     if controller.kind == ControllerKind.POLICY:
         from policies.rl.bundle import load_bundle
 
-        bundle = load_bundle(controller.bundle_path)
+        # a residual bundle must correct the rule this run falls back to (service.control.g36.fallback_rule)
+        bundle = load_bundle(controller.bundle_path, fallback_rule=site.site.fallback_controller)
         policies = lambda group: bundle  # noqa: E731 - one bundle serves every group
     site_id = None
     if store is not None:
