@@ -37,7 +37,8 @@ def simulated_dataset(site, controller: str, *, days: float, seed: int, start: t
                           start_month=start[0], start_day=start[1], seed=seed, comfort=comfort, behaviour=behaviour,
                           on_tick=on_tick)
     gen_s = time.perf_counter() - t0
-    info = export_dataset(store, out, site_id=store.site_id(run_name))
+    # with the site: the export also holds the site's fallback rules' actions (residual training)
+    info = export_dataset(store, out, site_id=store.site_id(run_name), site=site)
     store.close()
     db.unlink(missing_ok=True)
     meta = {"spec": spec, "dataset": info, "generation_wall_s": round(gen_s, 1),

@@ -2,7 +2,10 @@
 the same period, reproduces that controller.
 
 For each controller (``native``: the building's own schedules; ``rbc_min_airflow``: the rule of
-algorithm 4 with the VAV minimum at the safe floor):
+algorithm 4 with the VAV minimum at the safe floor; ``g36``: ASHRAE Guideline 36, zones and AHU
+supply air) and each variant (``absolute``: BC of the commands; ``residual``: BC of the bounded
+correction to the controller's own rule, the site's fallback set to that rule - policies.features;
+only for a rule: native is no rule a site can fall back to):
 
 1. its history over the period, logged through the service's own path (closed loop -> replay
    store -> export, as ``regula dataset generate``) with operator behaviour variability
@@ -39,7 +42,9 @@ sys.path.insert(0, str(ROOT))
 from bench.datasets import cache_key, simulated_dataset  # noqa: E402
 
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
-CONTROLLERS = ("native", "rbc_min_airflow")
+CONTROLLERS = ("native", "rbc_min_airflow", "g36")
+RULES = ("rbc", "rbc_min_airflow", "g36")  # controllers a site can fall back to: residual bases
+VARIANTS = ("absolute", "residual")
 ENERGY_TOL = 0.05  # clone energy within 5 % of the controller's
 TDIS_TOL_REL, TDIS_TOL_ABS = 0.10, 1.0  # clone tdis within max(10 %, 1 K.h/zone)
 # How BC learns a controller (the test in tests/test_imitation.py uses the same recipe): the
@@ -48,7 +53,30 @@ TDIS_TOL_REL, TDIS_TOL_ABS = 0.10, 1.0  # clone tdis within max(10 %, 1 K.h/zone
 # 20k steps: at 5k the fit error alone moved the native clone's tdis by +14 % (7 June days:
 # 35.5 vs 31.2 K.h/zone), at 20k +5 % (32.7).
 IMITATION_BC = {"steps": 20_000, "hparams": {"policy": "mlp"}, "ood_vae_steps": 2000,
-                "sources": {"native": ("native",), "rbc": ("rbc",), "rbc_min_airflow": ("rbc",)}}
+                "sources": {"native": ("native",), "rbc": ("rbc",), "rbc_min_airflow": ("rbc",), "g36": ("rbc",)}}
+# Residual: the correction to the controller's own rule (0 for its own noise-free decisions), fitted
+# by absolute error: the logged residuals of a noisy rule history are its noise, which the guard
+# truncates where the rule sits (VAV minimum at the safe floor: half of them exactly 0), so their
+# median, not their mean, is the rule (policies.rl.bc, mlp_loss).
+IMITATION_RESIDUAL = {"hparams": {"policy": "mlp", "mlp_loss": "l1"}}
+
+
+def imitation_recipe(controller: str, variant: str) -> dict:
+    """train() kwargs (besides data, steps, seed, out_dir) of BC for one controller and variant."""
+    if variant == "residual":
+        if controller not in RULES:
+            raise ValueError(f"residual imitation needs a rule (one of {RULES}), not {controller!r}")
+        return {"hparams": dict(IMITATION_RESIDUAL["hparams"]), "sources": IMITATION_BC["sources"][controller],
+                "ood_vae_steps": IMITATION_BC["ood_vae_steps"], "residual_base": controller}
+    return {"hparams": dict(IMITATION_BC["hparams"]), "sources": IMITATION_BC["sources"][controller],
+            "ood_vae_steps": IMITATION_BC["ood_vae_steps"]}
+
+
+def site_for(site, controller: str, variant: str):
+    """The site a clone runs on: a residual clone's site falls back to the rule it corrects."""
+    if variant != "residual":
+        return site
+    return site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": controller})})
 KPI_KEYS = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "tdis_cold_kh_per_zone",
             "tdis_warm_kh_per_zone", "comfort_violation_pct", "safe_airflow_violations", "fallback_share",
             "fallbacks_by_reason", "decisions_by_source", "ticks")
@@ -107,14 +135,16 @@ def run(args) -> dict:
     results: dict[str, dict] = {}
     t0 = time.perf_counter()
 
-    def closed_loop(spec: str, label: str, prog) -> dict:
+    def closed_loop(spec: str, label: str, prog, run_site=None) -> dict:
+        run_site = run_site or site
         key = cache_key({"spec": spec, "start": start, "days": args.days, "seed": args.data_seed,
-                         "comfort": args.comfort, "adapter": site.adapter.options, "v": 1})
+                         "comfort": args.comfort, "adapter": site.adapter.options,
+                         "fallback": run_site.site.fallback_controller, "v": 2})
         path = work / "runs" / f"{label}-{key}.json"
         if not path.is_file():
             task = prog.add_task(label, total=int(args.days * tpd))
             t1 = time.perf_counter()
-            k = run_simulation(site, Controller.parse(spec), days=args.days, store=None, start_month=start[0],
+            k = run_simulation(run_site, Controller.parse(spec), days=args.days, store=None, start_month=start[0],
                                start_day=start[1], seed=args.data_seed, comfort=comfort,
                                on_tick=lambda r, t=task: prog.advance(t))
             k["wall_s"] = round(time.perf_counter() - t1, 1)
@@ -125,8 +155,9 @@ def run(args) -> dict:
 
     with _progress() as prog:
         for ctl in args.controllers:
+            # v 2: the export holds the site rules' actions; stored g36 runs decide their zones by g36
             spec = {"controller": ctl, "days": args.days, "start": start, "noise": args.noise, "seed": args.data_seed,
-                    "comfort": args.comfort, "adapter": site.adapter.options, "v": 1}
+                    "comfort": args.comfort, "adapter": site.adapter.options, "v": 2}
             behaviour = BehaviourNoise(seed=args.data_seed, profile="native", scale=args.noise) if args.noise > 0 else None
             task = prog.add_task(f"{ctl} history", total=int(args.days * tpd))
             data, meta = simulated_dataset(site, ctl, days=args.days, seed=args.data_seed, start=start,
@@ -136,40 +167,57 @@ def run(args) -> dict:
             prog.remove_task(task)
             reference = closed_loop(ctl, f"{ctl}-reference", prog)
             digest = hashlib.sha256(data.read_bytes()).hexdigest()[:12]
-            clones = []
-            for seed in args.seeds:
-                sources = None if args.all_sources else IMITATION_BC["sources"][ctl]
-                hp = {"policy": args.bc_policy}
-                key = cache_key({"algo": "bc", "steps": args.steps, "seed": seed, "data": digest, "hp": hp,
-                                 "sources": sources, "ood_vae_steps": args.ood_vae_steps, "v": 1})
-                bdir = work / "bundles" / f"bc-{ctl}-{key}"
-                if not (bdir / "manifest.json").is_file():
-                    shutil.rmtree(bdir, ignore_errors=True)
-                    train_mod.train("bc", data, steps=args.steps, seed=seed, out_dir=bdir, progress=True,
-                                    eval_every=max(args.steps, 1), hparams=hp, sources=sources,
-                                    ood_vae_steps=args.ood_vae_steps)
-                b = load_bundle(bdir)
-                k = closed_loop(f"policy:{bdir}", f"{ctl}-bc-seed{seed}-{key}", prog)
-                clones.append({"seed": seed, "bundle": str(bdir), "bundle_version": b.version,
-                               "training_wall_s": b.manifest["training"]["wall_s"], "kpis": k,
-                               "invariant": invariant(reference, k)})
-            e = np.array([c["kpis"]["energy_kwh"] for c in clones])
-            t = np.array([c["kpis"]["tdis_kh_per_zone"] for c in clones])
-            mean_clone = {"energy_kwh": float(e.mean()), "tdis_kh_per_zone": float(t.mean())}
-            inv = invariant(reference, mean_clone)
-            results[ctl] = {
-                "history": {"dataset": meta["dataset"], "kpis": meta["kpis"]},
-                "reference": reference,
-                "clones": clones,
-                "clone_energy_kwh": {"mean": round(float(e.mean()), 3), "std": round(float(e.std(ddof=1)), 3)
-                                     if len(e) > 1 else 0.0},
-                "clone_tdis_kh_per_zone": {"mean": round(float(t.mean()), 4), "std": round(float(t.std(ddof=1)), 4)
-                                           if len(t) > 1 else 0.0},
-                "invariant": {**inv, "holds": bool(inv["energy_ok"] and inv["tdis_ok"]),
-                              "holds_for_every_seed": all(c["invariant"]["energy_ok"] and c["invariant"]["tdis_ok"]
-                                                          for c in clones)},
-            }
+            for variant in args.variants:
+                if variant == "residual" and ctl not in RULES:
+                    continue
+                name = ctl if variant == "absolute" else f"{ctl} residual"
+                recipe = imitation_recipe(ctl, variant)
+                if variant == "absolute":
+                    recipe["hparams"]["policy"] = args.bc_policy
+                if args.all_sources:
+                    recipe["sources"] = None
+                recipe["ood_vae_steps"] = args.ood_vae_steps
+                run_site = site_for(site, ctl, variant)
+                clones = []
+                for seed in args.seeds:
+                    key = cache_key({"algo": "bc", "steps": args.steps, "seed": seed, "data": digest, **recipe,
+                                     "v": 2})
+                    bdir = work / "bundles" / f"bc-{ctl}-{variant}-{key}"
+                    if not (bdir / "manifest.json").is_file():
+                        shutil.rmtree(bdir, ignore_errors=True)
+                        train_mod.train("bc", data, steps=args.steps, seed=seed, out_dir=bdir, progress=True,
+                                        eval_every=max(args.steps, 1), **recipe)
+                    b = load_bundle(bdir)
+                    k = closed_loop(f"policy:{bdir}", f"{ctl}-{variant}-bc-seed{seed}-{key}", prog, run_site)
+                    clones.append({"seed": seed, "bundle": str(bdir), "bundle_version": b.version,
+                                   "action_mode": b.action_mode, "base_rule": b.base_rule,
+                                   "residual": b.manifest.get("residual"),
+                                   "training_wall_s": b.manifest["training"]["wall_s"], "kpis": k,
+                                   "invariant": invariant(reference, k)})
+                results[name] = _summary(ctl, variant, recipe, meta, reference, clones)
     return {"results": results, "wall_s": round(time.perf_counter() - t0, 1)}
+
+
+def _summary(ctl: str, variant: str, recipe: dict, meta: dict, reference: dict, clones: list[dict]) -> dict:
+    """The invariant of one (controller, variant): every clone and the mean over seeds."""
+    e = np.array([c["kpis"]["energy_kwh"] for c in clones])
+    t = np.array([c["kpis"]["tdis_kh_per_zone"] for c in clones])
+    mean_clone = {"energy_kwh": float(e.mean()), "tdis_kh_per_zone": float(t.mean())}
+    inv = invariant(reference, mean_clone)
+    return {
+        "controller": ctl, "variant": variant,
+        "recipe": {k: (list(v) if isinstance(v, tuple) else v) for k, v in recipe.items()},
+        "history": {"dataset": meta["dataset"], "kpis": meta["kpis"]},
+        "reference": reference,
+        "clones": clones,
+        "clone_energy_kwh": {"mean": round(float(e.mean()), 3), "std": round(float(e.std(ddof=1)), 3)
+                             if len(e) > 1 else 0.0},
+        "clone_tdis_kh_per_zone": {"mean": round(float(t.mean()), 4), "std": round(float(t.std(ddof=1)), 4)
+                                   if len(t) > 1 else 0.0},
+        "invariant": {**inv, "holds": bool(inv["energy_ok"] and inv["tdis_ok"]),
+                      "holds_for_every_seed": all(c["invariant"]["energy_ok"] and c["invariant"]["tdis_ok"]
+                                                  for c in clones)},
+    }
 
 
 def plot(out: dict, png: Path) -> str:
@@ -179,7 +227,7 @@ def plot(out: dict, png: Path) -> str:
     import matplotlib.pyplot as plt
 
     res = out["results"]
-    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8))
+    fig, axes = plt.subplots(1, 2, figsize=(max(9.5, 2.2 * len(res)), 4.2))
     for ax, key, unit, ctl_key in ((axes[0], "energy_kwh", "HVAC energy [kWh]", "clone_energy_kwh"),
                                    (axes[1], "tdis_kh_per_zone", "tdis [K.h / zone]", "clone_tdis_kh_per_zone")):
         names = list(res)
@@ -192,7 +240,7 @@ def plot(out: dict, png: Path) -> str:
         for i, n in enumerate(names):
             for c in res[n]["clones"]:
                 ax.plot(x[i] + 0.2, c["kpis"][key], "k.", ms=4)
-        ax.set_xticks(x, names)
+        ax.set_xticks(x, [n.replace(" ", "\n") for n in names], fontsize=8)
         ax.set_ylabel(unit)
         ax.grid(axis="y", alpha=0.3)
     axes[0].legend(fontsize=8)
@@ -209,6 +257,8 @@ def parse_args(argv=None):
     ap.add_argument("--json", default="-", help="write the result JSON here (also printed)")
     ap.add_argument("--png", type=Path, default=None, help="PNG path (default <workdir>/imitation.png)")
     ap.add_argument("--controllers", default=",".join(CONTROLLERS))
+    ap.add_argument("--variants", default=",".join(VARIANTS),
+                    help="absolute (BC of the commands) and/or residual (BC of the correction to the rule)")
     ap.add_argument("--days", type=float, default=7.0, help="days of the period (history and closed loops)")
     ap.add_argument("--start-month", type=int, default=6)
     ap.add_argument("--start-day", type=int, default=5, help="2017-06-05 is a Monday")
@@ -228,8 +278,11 @@ def parse_args(argv=None):
     ap.add_argument("--workdir", type=Path, default=ROOT / "out" / "bench-imitation")
     args = ap.parse_args(argv)
     args.controllers = [c for c in args.controllers.split(",") if c]
+    args.variants = [v for v in args.variants.split(",") if v]
+    if not args.variants or any(v not in VARIANTS for v in args.variants):
+        ap.error(f"--variants: one or more of {VARIANTS}")
     args.seeds = [int(s) for s in args.seeds.split(",") if s]
-    bad = [c for c in args.controllers if c not in ("native", "rbc", "rbc_min_airflow")]
+    bad = [c for c in args.controllers if c not in ("native", *RULES)]
     if bad:
         ap.error(f"unknown controller(s) {bad}")
     if len(args.seeds) < 1:

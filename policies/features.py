@@ -65,9 +65,12 @@ A bundle records its ``action_mode`` (:data:`ACTION_MODES`):
   maximum); the sum base + correction is then placed in the safe box (deadband first, then the
   centre within the box of that deadband, then the airflow), so a residual command is never
   clamped for range either (:func:`residual_to_physical`). The base rule's command is computed at
-  decision time from the state and its context (it may depend on the setpoints in force: the
-  rule is not learned); training targets are the logged action minus the base rule's action at
-  the logged state (:func:`residual_targets`), clipped to the bounds.
+  decision time from the state and its context (the rule is not learned): g36's zone actions of
+  the tick, or algorithm 4 as it runs alone (policies.rbc.RuleTrack: from its own last command,
+  since from the setpoints in force it would integrate every correction). Training targets are
+  the logged action minus the base rule's action at the logged state (:func:`residual_targets`;
+  service.learning.export records it), clipped to the bounds. Under g36 the AHU supply-air
+  temperature stays the rule's: a residual policy decides the zones only.
 """
 
 from __future__ import annotations

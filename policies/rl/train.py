@@ -12,6 +12,20 @@ actions come from the export, ``base_actions_raw_<rule>``, or for algorithm 4 fr
 the export has none), in units of the bounds and clipped to them. RUBICON's reference policy
 pi_rbc (eq. 4.4) is then the correction 0: the rule itself. The bundle records
 ``action_mode: residual`` and ``base_rule``.
+
+RUBICON in residual mode against the dissertation (ch. 4, eq. 4.3-4.4, algorithm 3; table B.9):
+eq. 4.4 picks, per mini-batch, the reference with the higher mean Q between pi_b(s) (the logged
+action) and pi_rbc(s) (the rule's); with the base = pi_rbc = the site's fallback, pi_rbc(s) is the
+correction 0 and pi_b(s) the logged correction, so eq. 4.3-4.4 are unchanged, written in the
+correction space: the actor is pulled toward "do what the rule does" or "do what was logged",
+whichever the critic rates higher, exactly as in the absolute space. Two differences, both of
+scale, not of form: (1) the squared distance xi (pi(s) - pi_Qmax(s))^2 is measured in units of the
+bounds (1.5 K, 1 K, 25 % of the airflow range) instead of the safe box's half-widths (about 5 K,
+5.5 K, 50 %), so the same xi = 1 (table B.9) holds the policy 3-5x closer (per unit) to its
+reference; (2) a logged action farther from the rule than the bound enters the critic clipped to
+the bound (the bundle records the share, ``targets_clipped_share_in_file``). The critic sees the
+policy input only, as in absolute mode; the rule's action is a function of the full state (it
+reads the context), so Q(s, correction) is what it is for the rule the policy will run on.
 """
 
 from __future__ import annotations

@@ -9,8 +9,9 @@ override, native), and ``spec`` (JSON: features, units, normalization).
 With the site (``site=``) the export also holds, for every rule the site can fall back to,
 ``base_actions_raw_<rule>`` (N, 3, physical): that rule's action at each logged state - what a
 residual policy is trained to correct (policies.features.residual_targets). ``rbc`` and
-``rbc_min_airflow`` are functions of the state and its context (the setpoints in force), as in
-the residual decision (service.control.decide); ``g36`` (sites with AHUs) is its
+``rbc_min_airflow`` are functions of the state and its context (one step from the setpoints in
+force: what the rule does at that logged state; in a history the rule decided, the same as the
+residual decision's tracked base, policies.rbc.RuleTrack); ``g36`` (sites with AHUs) is its
 controller replayed over the logged ticks in time order, all zones of the site together
 (:meth:`service.control.g36.G36Rule.zone_actions`): its optimal-start slopes are learned from the
 exported window only, so the first mornings of a window may start warm-up at another time than
