@@ -198,3 +198,19 @@ def test_absolute_bundles_load_on_any_fallback_and_warm_starts_keep_the_mode(res
     with pytest.raises(ValueError, match="cannot warm-start a policy in absolute mode"):
         train("bc", dataset(), steps=2, seed=0, out_dir=tmp_path / "w", progress=False,
               hparams={"policy": "mlp", "mlp_hidden": (16, 16)}, ood_vae_steps=5, warm_start=residual_bundle)
+
+
+@pytest.mark.parametrize("algo,hp", [("bcm", {"hidden": (16, 16), "vae_hidden": (16, 16)}),
+                                     ("rubicon", {"hidden": (16, 16)})])
+def test_bcm_and_rubicon_train_residual_bundles(algo, hp, tmp_path):
+    from policies.rl.bundle import load_bundle
+    from policies.rl.train import train
+
+    path = train(algo, dataset(noise=0.2), steps=20, seed=0, out_dir=tmp_path / algo, progress=False, hparams=hp,
+                 ood_vae_steps=10, residual_base="rbc_min_airflow")
+    b = load_bundle(path, fallback_rule="rbc_min_airflow")
+    assert b.action_mode == "residual" and b.base_rule == "rbc_min_airflow"
+    if algo == "rubicon":  # RUBICON's pi_rbc is the base rule, recorded with it
+        assert b.manifest["hyperparameters"]["base_rule"] == "rbc_min_airflow"
+    a, score = b.act(states(8))
+    assert a.shape == (8, 3) and np.all(np.abs(a) <= 1) and np.isfinite(score).all()
