@@ -78,7 +78,8 @@ class ControlLoop:
             self.zones, self.zone_ids, self.controller, self.actuator, self.metrics,
             rbc_config or rbc_config_for(site, "safe_floor" if self.rule == Controller.RBC_MIN_AIRFLOW else "hold"),
             policy_source=policy_source, modes=modes or (lambda: {}), comfort=self.comfort,
-            overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None))
+            overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None),
+            rule_name=self.rule, tick_s=self.tick_period.total_seconds())
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
         self.states = StateBuilder(zone_statics(site))  # policies.features: the state and its history
@@ -137,7 +138,9 @@ class ControlLoop:
             batch = tick_batch(frame, a, outcomes, decision.versions, transitions, self.zone_ids, self.site_id,
                                self.seq, started_at)
             batch.shadow_decisions = shadow_rows(self.shadow_snapshot, frame.ts, a.states, frame.valid, outcomes,
-                                                 self.zones, self.zone_ids, self.guard, self.site_id)
+                                                 self.zones, self.zone_ids, self.guard, self.site_id,
+                                                 base=lambda idx: self._core.rule(a.states, idx),
+                                                 rule_name=str(self.rule))
             batch.ahu_observations = self.ahus.observation_rows(reading, ahus, self.site_id)
             batch.ahu_decisions = self.ahus.decision_rows(frame.ts, ahus, self.site_id)
             self.persister.begin(batch)
