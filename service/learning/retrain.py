@@ -73,15 +73,15 @@ class RetrainConfig:
     # first retrain could train on anything); 0 = always ``holdout_days``.
     short_history_days: float = 14.0
     short_holdout_days: float = 1.0
+    # Train a residual policy: a bounded correction to the site's fallback rule (policies.features;
+    # bc, bcq, bcm, td3bc, rubicon). RUBICON regularizes toward the site's fallback either way.
+    residual: bool = False
 
     def holdout_for(self, history_days: float) -> float:
         """The hold-out (days) for a store holding ``history_days`` of transitions."""
         if history_days < self.short_history_days:
             return min(self.holdout_days, self.short_holdout_days)
         return self.holdout_days
-    # Train a residual policy: a bounded correction to the site's fallback rule (policies.features;
-    # bc, bcq, bcm, td3bc, rubicon). RUBICON regularizes toward the site's fallback either way.
-    residual: bool = False
 
 
 @dataclass(frozen=True)
