@@ -58,10 +58,13 @@ class TickReport:
     unsafe_writes: int = 0
     timings: dict[str, float] = field(default_factory=dict)  # seconds per phase
     ahus: list = field(default_factory=list)  # the g36 rule's AHU outcomes (service.control.g36.AhuOutcome)
+    # The supply airflow each zone's terminal delivered (measured, as read this tick; NaN where unread):
+    # the safe-airflow KPI judges what reached the zone, not the command after the guard.
+    supply_airflow_cfm: np.ndarray | None = None
 
 
 def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict], unsafe_writes: int,
-                 watch: "Stopwatch", tick_period) -> TickReport:
+                 watch: Stopwatch, tick_period) -> TickReport:
     """The report of a tick (frame: service.control.readings.ReadingFrame, a: its Assessment)."""
     r = frame.reading
     return TickReport(
@@ -71,7 +74,8 @@ def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict],
         zone_air_temp_c=frame.col["zone_air_temp_c"], power_estimate_w=a.power_w, month=int(frame.ts.month),
         tick_hours=tick_period.total_seconds() / 3600.0, hvac_electricity_kwh=r.hvac_electricity_kwh,
         hvac_gas_kwh=r.hvac_gas_kwh, outcomes=outcomes, transitions=len(transitions),
-        rewards=[t["reward"] for t in transitions], unsafe_writes=unsafe_writes, timings=dict(watch.timings))
+        rewards=[t["reward"] for t in transitions], unsafe_writes=unsafe_writes, timings=dict(watch.timings),
+        supply_airflow_cfm=frame.col["supply_airflow_cfm"])
 
 
 def tick_outcome(n_valid: int, n: int) -> str:
