@@ -1,31 +1,51 @@
-"""Closed-loop control benchmark: offline RL trained on the building's own history vs three rules.
+"""The offline protocol (issue #15 item 5): offline RL trained on what a real site has, against the
+rules, closed loop on a year of weather it never saw.
 
-1. Dataset: a ``native`` year (the building's own schedules, Chicago O'Hare TMY3) with operator
-   behaviour variability (service.sim.behaviour, profile ``native``), run through the same loop,
-   replay store and export as ``regula dataset generate``. The reward is computed at tick time
-   with the benchmark's reward weights (a copy of the site with its RewardConfig replaced).
-2. Training: BC, BCQ, BCM, TD3+BC, RUBICON (policies.rl.train.train), seeded, on that dataset.
-3. Evaluation: closed loops of ``--days`` days on weather not used in training (Champaign IL,
-   University of Illinois-Willard TMY3), a summer and a winter fortnight, with the HVAC hard-sized
-   from the Chicago design (EnergyPlusOptions.sizing_weather): only the weather changes. Controllers
-   native, rbc, rbc_min_airflow and policy:BUNDLE for each algorithm (service.sim.simulate).
+1. Data (Chicago O'Hare TMY3, the building's own weather): a ``native`` year (the building's own
+   schedules) with operator behaviour variability (service.sim.behaviour, profile ``native``) plus
+   ``--explore-periods`` (default four weeks, one per season) of the site's rule with commissioning
+   exploration (service.sim.explore, ``regula explore``, source ``explore``), each through the
+   service's own path (closed loop -> replay store -> export, as ``regula dataset generate``). The
+   reward is computed at tick time with the benchmark's weights. The JSON reports each source's
+   share of the training transitions.
+2. Training: each learned variant (``--variants``; a variant is an algorithm with its training
+   keyword arguments, ``--variant NAME=ALGO[:JSON]`` adds one, e.g. a residual mode) for each of
+   ``--seeds``, on the concatenated arrays as a continuing task (terminals off).
+3. Evaluation on Champaign IL (University of Illinois-Willard TMY3), never used in training, with
+   the HVAC hard-sized from the Chicago design (EnergyPlusOptions.sizing_weather): the full year
+   and the two fortnights of docs/bench/control-full.json (from Mon 2017-07-10 and Mon 2017-01-23),
+   for the rules (native, rbc, rbc_min_airflow, g36) and each variant x seed (``policy:BUNDLE``,
+   the daemon's serving path with fallback to the site's rule).
 
-Everything is cached under ``--workdir`` keyed by its settings (dataset, bundles, each run's KPIs),
-so an interrupted run resumes. Prints the result JSON (and writes it to ``--json FILE``) and PNGs.
+Per controller and period: HVAC kWh (electricity + gas), tdis, occupied share outside the band,
+safe-airflow violations (delivered airflow below the floor, service.sim.kpi), fallback share,
+guard clamp share; mean and std over seeds; the *best rule* (lowest energy among the rules whose
+tdis is no worse than native's, computed); a normalized score (0 = native, 100 = the best rule,
+on energy, reported only where tdis is no worse than the best rule's); Pareto dominance; and the
+issue's targets, computed.
 
-    python bench/control.py --json out.json                     # the full benchmark (hours on 2 cores)
-    python bench/control.py --quick --json quick.json           # 3 training days, 1 eval day, 300 steps
+Every simulation, dataset and training is a job with a checkpoint under ``--workdir`` keyed by its
+settings, the code version (bench.provenance.code_version) and the comfort model, so an
+interrupted run resumes; ``--jobs N`` runs independent jobs in N worker processes. The JSON (and
+PNG) is rewritten after every finished job: ``complete`` says whether every job finished and
+``missing`` names those that did not.
+
+    python bench/control.py --quick --jobs 2 --json quick.json        # minutes
+    nohup python bench/control.py --jobs 2 --json docs/bench/control-year.json &   # hours
 """
 
 from __future__ import annotations
 
 import argparse
-import hashlib
+import concurrent.futures as cf
 import json
+import multiprocessing as mp
 import os
 import shutil
 import sys
 import time
+import traceback
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -33,107 +53,130 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.datasets import cache_key, simulated_dataset  # noqa: E402
+from bench.datasets import cache_key, simulated_dataset
+from bench.provenance import SIM_CODE, code_version, git_commit
 
 TRAIN_WEATHER = "USA_IL_Chicago-OHare.Intl.AP.725300_TMY3.epw"
 EVAL_WEATHER = "USA_IL_University.of.Illinois-Willard.AP.725315_TMY3.epw"
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
-ALGOS = ("bc", "bcq", "bcm", "td3bc", "rubicon")
-RULES = ("native", "rbc", "rbc_min_airflow")
+RULES = ("native", "rbc", "rbc_min_airflow", "g36")
+PRODUCT = ("bcm", "rubicon")  # the algorithms the service ships; the others are baselines
+# name -> (algorithm, train keyword arguments: hparams, sources, ood_vae_steps, steps)
+VARIANTS: dict[str, tuple[str, dict]] = {"bcm": ("bcm", {}), "rubicon": ("rubicon", {}), "bc": ("bc", {}),
+                                         "td3bc": ("td3bc", {}), "bcq": ("bcq", {})}
 # Both fortnights start on a Monday of the simulation year (2017) and hold none of the model's
 # holidays (RunPeriodControl:SpecialDays: MLK day is Jan 16, Independence Day Jul 4).
-SEASONS = {"summer": (7, 10), "winter": (1, 23)}
+PERIODS = {"year": (1, 1, 365), "summer": (7, 10, 14), "winter": (1, 23, 14)}
+# One commissioning week per season on Chicago, each from a Monday, none inside an evaluation fortnight.
+EXPLORE_PERIODS = "1-9:7,4-10:7,7-31:7,10-9:7"
 KPI_KEYS = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "tdis_cold_kh_per_zone",
-            "tdis_warm_kh_per_zone", "comfort_violation_pct", "safe_airflow_violations", "fallback_share",
-            "fallbacks_by_reason", "decisions_by_source", "mean_reward", "ticks", "wall_s")
+            "tdis_warm_kh_per_zone", "occupied_outside_band_pct", "comfort_violation_pct", "safe_airflow_violations",
+            "occupied_no_supply_air_zone_ticks", "airflow_commands_below_floor", "fallback_share", "guard_clamp_share",
+            "mean_reward", "ticks", "occupied_zone_ticks", "decisions_by_source", "fallbacks_by_reason",
+            "guard_clamps_by_reason", "comfort_model", "wall_s")
+NUMERIC = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "occupied_outside_band_pct",
+           "comfort_violation_pct", "safe_airflow_violations", "occupied_no_supply_air_zone_ticks",
+           "airflow_commands_below_floor", "fallback_share", "guard_clamp_share", "mean_reward")
+SUMMED = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "safe_airflow_violations",
+          "occupied_no_supply_air_zone_ticks", "airflow_commands_below_floor")
 
 
-def _progress():
-    from rich.progress import (
-        BarColumn,
-        MofNCompleteColumn,
-        Progress,
-        TextColumn,
-        TimeElapsedColumn,
-        TimeRemainingColumn,
-    )
+# ---------------------------------------------------------------------------- settings shared by workers
 
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TimeRemainingColumn(), transient=False)
-
-
-def bench_site(args):
-    """The shipped site with the benchmark's reward weights (used for generation and evaluation)."""
+def bench_site(s: dict):
+    """The shipped site with the benchmark's reward weights and fallback rule (data and evaluation)."""
     from adapters.factory import with_adapter_options
     from service.site import RewardConfig, load_site
 
-    site = load_site(args.site)
-    reward = RewardConfig(**{**site.reward.model_dump(), "alpha": args.alpha, "beta_per_kw": args.beta,
-                             "delta_per_cfm": args.delta, "comfort_term": args.comfort_term})
+    site = load_site(Path(s["site"]))
+    reward = RewardConfig(**{**site.reward.model_dump(), "alpha": s["alpha"], "beta_per_kw": s["beta"],
+                             "delta_per_cfm": s["delta"], "comfort_term": s["comfort_term"]})
     # prime_vav_minimum: without it EnergyPlus keeps the model's 0.3 VAV minimum as a floor and a
     # lower airflow command has no effect (EnergyPlusOptions.prime_vav_minimum).
-    site = with_adapter_options(site, prime_vav_minimum=not args.no_prime)
-    return site.model_copy(update={"reward": reward})
+    site = with_adapter_options(site, prime_vav_minimum=s["prime_vav_minimum"])
+    # The rule the site runs (with exploration while commissioning) and a policy falls back to.
+    site = site.model_copy(update={"reward": reward,
+                                   "site": site.site.model_copy(update={"fallback_controller": s["site_rule"]})})
+    return site
 
 
-def comfort_model():
-    from policies.comfort_gbdt import load_default_comfort
-    from service.settings import Settings
-
-    model, why = load_default_comfort(Settings().model_dir, "gbdt")
-    if why:
-        print(f"comfort model: ISO PMV ({why})", file=sys.stderr)
-    return model
+_COMFORT: dict = {}
 
 
-# ---------------------------------------------------------------------------- 1. dataset
+def _comfort(kind: str):
+    from bench.provenance import comfort
 
-def generate_dataset(args, site, work: Path) -> tuple[Path, dict]:
-    """The native year with behaviour variability -> <work>/data/native-<key>.npz (cached)."""
+    if kind not in _COMFORT:
+        _COMFORT[kind] = comfort(kind)
+    return _COMFORT[kind]
+
+
+# ---------------------------------------------------------------------------- jobs (run in workers)
+
+def _write_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)  # atomic: a killed run never leaves a truncated checkpoint
+
+
+def job_dataset(spec: dict, work: str) -> dict:
     from adapters.factory import with_adapter_options
     from service.sim.behaviour import BehaviourNoise
-    from service.sim.simulate import ticks_per_day
+    from service.sim.explore import Excitation
+    from service.sim.simulate import Controller
 
-    spec = {"controller": "native", "days": args.train_days, "noise": args.noise, "seed": args.seed,
-            "weather": TRAIN_WEATHER, "reward": site.reward.model_dump(), "start": [1, 1],
-            "adapter": site.adapter.options, "v": 1}
-    with _progress() as prog:
-        task = prog.add_task(f"dataset native, {args.train_days:g} d Chicago", total=int(args.train_days * ticks_per_day(site)))
-        return simulated_dataset(with_adapter_options(site, weather=TRAIN_WEATHER), "native", days=args.train_days,
-                                 seed=args.seed, start=(1, 1), weather=TRAIN_WEATHER, comfort=comfort_model(),
-                                 behaviour=BehaviourNoise(seed=args.seed, profile="native", scale=args.noise), spec=spec,
-                                 prefix="native", run_name=f"bench dataset native noise={args.noise} seed={args.seed}",
-                                 work=work, kpi_keys=KPI_KEYS, on_tick=lambda r: prog.advance(task))
+    s = spec["settings"]
+    site = with_adapter_options(bench_site(s), weather=TRAIN_WEATHER)
+    comfort, _ = _comfort(s["comfort"])
+    m, d, days = spec["period"]
+    if spec["source"] == "native":
+        ctl, behaviour = "native", BehaviourNoise(seed=spec["seed"], profile="native", scale=spec["noise"])
+    else:  # the site's rule with commissioning exploration (regula explore)
+        ctl, behaviour = Controller.explore(), Excitation(seed=spec["seed"], hold_ticks=spec["hold_ticks"])
+    path, meta = simulated_dataset(site, ctl, days=days, seed=spec["seed"], start=(m, d), weather=TRAIN_WEATHER,
+                                   comfort=comfort, behaviour=behaviour, spec=spec, prefix=spec["name"],
+                                   run_name=f"bench control {spec['name']}", work=Path(work), kpi_keys=KPI_KEYS)
+    return {"path": str(path), **meta}
 
 
-def training_dataset(path: Path, episode_ends: str) -> tuple[Path, dict]:
-    """The arrays the agents train on. ``episode_ends="none"``: a continuing task (terminals off).
+def job_merge(spec: dict, work: str, inputs: list[dict]) -> dict:
+    """The training arrays: every dataset concatenated, terminals off (a continuing task).
 
-    The export marks a transition terminal when |comfort| leaves the band while occupied (the
-    dissertation's episode end). With rewards that are all negative, a terminal transition
-    *stops* the penalties, so a bootstrapped critic learns that discomfort is good; the building
-    never resets, so the benchmark trains on the continuing task by default.
+    The export marks a transition terminal when |comfort| leaves the band while occupied. With
+    rewards that are all negative a terminal *stops* the penalties, so a bootstrapped critic would
+    learn that discomfort is good; the building never resets.
     """
-    d = dict(np.load(path, allow_pickle=False))
-    stats = {"transitions": len(d["rewards"]), "terminal_share_in_export": round(float(d["terminals"].mean()), 4),
-             "episode_ends": episode_ends}
-    if episode_ends == "comfort":
-        return path, stats
-    out = path.with_name(path.stem + "-continuing.npz")
-    if not out.is_file():
+    out = Path(work) / "data" / f"train-{spec['key']}.npz"
+    parts = []
+    for inp in inputs:
+        with np.load(inp["path"], allow_pickle=False) as z:
+            parts.append({k: z[k] for k in z.files})
+    spec_json = parts[0]["spec"]
+    d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "spec"}
+    terminal_share = float(d["terminals"].mean()) if len(d["terminals"]) else 0.0
+    if spec["episode_ends"] == "none":
         d["terminals"] = np.zeros_like(d["terminals"])
-        tmp = out.with_name(out.name + f".{os.getpid()}.tmp")
+    d["spec"] = spec_json
+    if not out.is_file():
+        tmp = out.with_name(out.name + f".{os.getpid()}.tmp.npz")
         with open(tmp, "wb") as fh:
             np.savez_compressed(fh, **d)
-        os.replace(tmp, out)  # atomic: an interrupted run never leaves a truncated file
-    return out, stats
+        os.replace(tmp, out)
+    src, n = np.unique(d["sources"], return_counts=True)
+    total = int(n.sum())
+    return {"path": str(out), "transitions": total, "terminal_share_in_export": round(terminal_share, 4),
+            "episode_ends": spec["episode_ends"],
+            "transitions_by_source": {str(a): int(b) for a, b in zip(src, n)},
+            "source_share": {str(a): round(int(b) / total, 5) for a, b in zip(src, n)} if total else {},
+            "summary": dataset_summary(d)}
 
 
-def dataset_summary(path: Path) -> dict:
+def dataset_summary(d: dict) -> dict:
     from policies.features import STATE_INDEX as I
 
-    d = np.load(path)
     s, a = d["observations"], d["actions_raw"]
+    if not len(s):
+        return {}
     frac = a[:, 2] / np.maximum(s[:, I["supply_airflow_max_cfm"]], 1e-9)
     floor = s[:, I["safe_airflow_floor_cfm"]] / np.maximum(s[:, I["supply_airflow_max_cfm"]], 1e-9)
     return {"airflow_fraction_pct_5_50_95": [round(float(x), 3) for x in np.percentile(frac, [5, 50, 95])],
@@ -142,79 +185,298 @@ def dataset_summary(path: Path) -> dict:
             "reward_mean": round(float(d["rewards"].mean()), 4)}
 
 
-# ---------------------------------------------------------------------------- 2. training
-
-def train_all(args, data: Path, work: Path) -> dict[str, dict]:
+def job_train(spec: dict, work: str, data: dict) -> dict:
     import torch
 
     from policies.rl import train as train_mod
     from policies.rl.bundle import load_bundle
 
-    torch.set_num_threads(args.threads)
-    train_mod.OOD_PERCENTILE = args.ood_percentile
-    digest = hashlib.sha256(data.read_bytes()).hexdigest()[:12]
-    out: dict[str, dict] = {}
-    for algo in args.algos:
-        key = cache_key({"algo": algo, "steps": args.steps, "seed": args.seed, "data": digest,
-                    "ood": args.ood_percentile, "ood_vae_steps": args.ood_vae_steps, "v": 1})
-        bdir = work / "bundles" / f"{algo}-{key}"
-        info_path = bdir.with_suffix(".json")
-        if not (info_path.is_file() and bdir.is_dir()):
-            shutil.rmtree(bdir, ignore_errors=True)
-            t0 = time.perf_counter()
-            train_mod.train(algo, data, steps=args.steps, seed=args.seed, out_dir=bdir,
-                            eval_every=max(args.steps, 1), progress=True, ood_vae_steps=args.ood_vae_steps)
-            wall = time.perf_counter() - t0
-            b = load_bundle(bdir)  # verifies the checksum; the loop loads it the same way
-            man = json.loads((bdir / "manifest.json").read_text()) if (bdir / "manifest.json").is_file() else {}
-            training = man.get("training", {})
-            info = {"bundle": str(bdir), "wall_s": round(wall, 1), "steps": args.steps,
-                    "steps_per_s": training.get("steps_per_s"), "ood_threshold": float(b.ood_threshold),
-                    "ood_info": man.get("ood", man.get("ood_info")), "final_metrics": training.get("final_metrics")}
-            info_path.write_text(json.dumps(info, indent=2, default=str))
-        out[algo] = json.loads(info_path.read_text())
-    return out
+    torch.set_num_threads(spec["threads"])
+    train_mod.OOD_PERCENTILE = spec["ood_percentile"]
+    bdir = Path(work) / "bundles" / f"{spec['variant']}-s{spec['seed']}-{spec['key']}"
+    shutil.rmtree(bdir, ignore_errors=True)
+    kw = dict(spec["kwargs"])
+    steps = int(kw.pop("steps", spec["steps"]))
+    t0 = time.perf_counter()
+    train_mod.train(spec["algo"], data["path"], steps=steps, seed=spec["seed"], out_dir=bdir,
+                    eval_every=max(steps, 1), progress=False,
+                    ood_vae_steps=kw.pop("ood_vae_steps", spec["ood_vae_steps"]), **kw)
+    wall = time.perf_counter() - t0
+    b = load_bundle(bdir)  # verifies the checksum; the loop loads it the same way
+    man = json.loads((bdir / "manifest.json").read_text()) if (bdir / "manifest.json").is_file() else {}
+    training = man.get("training", {})
+    return {"bundle": str(bdir), "wall_s": round(wall, 1), "steps": steps, "steps_per_s": training.get("steps_per_s"),
+            "ood_threshold": float(b.ood_threshold), "final_metrics": training.get("final_metrics")}
 
 
-# ---------------------------------------------------------------------------- 3. evaluation
-
-def evaluate(args, site, bundles: dict[str, dict], work: Path) -> dict[str, dict[str, dict]]:
+def job_eval(spec: dict, work: str, bundle: dict | None = None) -> dict:
     import torch
 
     from adapters.factory import with_adapter_options
-    from service.sim.simulate import Controller, run_simulation, ticks_per_day
+    from service.sim.simulate import Controller, run_simulation
 
-    torch.set_num_threads(args.threads)
-    esite = with_adapter_options(site, weather=args.eval_weather, sizing_weather=TRAIN_WEATHER)
-    comfort = comfort_model()
-    runs = work / "runs"
-    runs.mkdir(parents=True, exist_ok=True)
-    jobs = []
-    for season in args.seasons:
-        for ctl in args.controllers:
-            spec = ctl if ctl in RULES else f"policy:{bundles[ctl]['bundle']}"
-            jobs.append((season, ctl, spec))
-    results: dict[str, dict[str, dict]] = {s: {} for s in args.seasons}
-    with _progress() as prog:
-        overall = prog.add_task("closed loops", total=len(jobs))
-        for season, ctl, spec in jobs:
-            m, d = SEASONS[season]
-            key = cache_key({"spec": spec, "season": season, "start": [m, d], "days": args.days, "weather": args.eval_weather,
-                        "reward": site.reward.model_dump(), "adapter": site.adapter.options, "v": 1})
-            path = runs / f"{season}-{ctl}-{key}.json"
-            if not path.is_file():
-                task = prog.add_task(f"{season} {ctl}", total=int(args.days * ticks_per_day(site)))
-                t0 = time.perf_counter()
-                k = run_simulation(esite, Controller.parse(spec), days=args.days, store=None, weather=args.eval_weather,
-                                   start_month=m, start_day=d, seed=args.seed, comfort=comfort,
-                                   on_tick=lambda r, t=task: prog.advance(t))
-                k["wall_s"] = round(time.perf_counter() - t0, 1)
-                prog.remove_task(task)
-                path.write_text(json.dumps(k, indent=2, default=str))
-            k = json.loads(path.read_text())
-            results[season][ctl] = {x: k[x] for x in KPI_KEYS if x in k}
-            prog.advance(overall)
-    return results
+    torch.set_num_threads(spec["threads"])
+    s = spec["settings"]
+    site = with_adapter_options(bench_site(s), weather=spec["weather"], sizing_weather=TRAIN_WEATHER)
+    comfort, _ = _comfort(s["comfort"])
+    ctl = spec["controller"] if bundle is None else f"policy:{bundle['bundle']}"
+    m, d, days = spec["period"]
+    t0 = time.perf_counter()
+    k = run_simulation(site, Controller.parse(ctl), days=days, store=None, weather=spec["weather"], start_month=m,
+                       start_day=d, seed=spec["seed_sim"], comfort=comfort)
+    k["wall_s"] = round(time.perf_counter() - t0, 1)
+    return {x: k[x] for x in KPI_KEYS if x in k}
+
+
+KINDS = {"dataset": job_dataset, "merge": job_merge, "train": job_train, "eval": job_eval}
+
+
+def run_job(kind: str, spec: dict, work: str, dep_results: list[dict], checkpoint: str) -> dict:
+    """A job in a worker process: its result is checkpointed before it is handed back."""
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    fn = KINDS[kind]
+    if kind == "merge":
+        res = fn(spec, work, dep_results)
+    elif dep_results:  # a training (its data) or a policy's run (its bundle)
+        res = fn(spec, work, dep_results[0])
+    else:
+        res = fn(spec, work)
+    _write_json(Path(checkpoint), {"spec": spec, "result": res})
+    return res
+
+
+# ---------------------------------------------------------------------------- the job graph
+
+@dataclass
+class Job:
+    name: str
+    kind: str
+    spec: dict
+    deps: list[str] = field(default_factory=list)
+    priority: int = 0
+
+    @property
+    def key(self) -> str:
+        return cache_key(self.spec)
+
+    def checkpoint(self, work: Path) -> Path:
+        return work / "jobs" / f"{self.name.replace(':', '_').replace('/', '_')}-{self.key}.json"
+
+
+# Among the jobs ready to run, the lowest first: the exploration weeks and the rules' fortnights (short,
+# the first comparison), then the native year and the product's first seed on the fortnights and the
+# year; the baselines and the other seeds after (so a partial run says the most).
+PRIORITY = {"explore": 0, "rule_fortnight": 1, "native": 2, "merge": 2, "rule_year": 5}
+
+
+def _prio(what: str, variant: str, seed_index: int) -> int:
+    product = variant in PRODUCT or variant.split("_")[0] in PRODUCT
+    if product and seed_index == 0:
+        return {"train": 3, "fortnight": 4, "year": 6}[what]
+    return (7 if seed_index == 0 else 10) + {"train": 0, "fortnight": 1, "year": 2}[what]
+
+
+def chunks(m: int, d: int, days: float, chunk_days: float) -> list[tuple[int, int, float]]:
+    """A period as consecutive runs of at most ``chunk_days`` (each a job with its own checkpoint: a
+    killed year loses one chunk, and chunks run in parallel). 91 days = 13 weeks: every chunk of a
+    year from Sunday Jan 1 starts on a Sunday. The KPIs of the chunks are summed (:func:`combine`)."""
+    from datetime import date, timedelta
+
+    out, t, left = [], date(2017, m, d), float(days)
+    while left > 1e-9:
+        n = chunk_days if left - chunk_days > 1.0 + 1e-9 else left  # no stub of one day at the end
+        out.append((t.month, t.day, n))
+        t += timedelta(days=n)
+        left -= n
+    return out
+
+
+def build_jobs(args, settings: dict, versions: dict, comfort_id: dict) -> list[Job]:
+    jobs: list[Job] = []
+    base = {"settings": settings, "comfort": comfort_id, "v": 2}
+    data_jobs = []
+    parts = chunks(*args.train_period, args.chunk_days)
+    for k, (m, d, n) in enumerate(parts):
+        name = "native" if len(parts) == 1 else f"native-{m:02d}{d:02d}"
+        j = Job(f"data:{name}", "dataset", {**base, "name": name, "source": "native", "period": [m, d, n],
+                                            "noise": args.noise, "seed": args.data_seed + k, "code": versions["sim"]},
+                priority=PRIORITY["native"])
+        jobs.append(j)
+        data_jobs.append(j)
+    for i, (m, d, n) in enumerate(args.explore_periods):
+        j = Job(f"data:explore:{m:02d}{d:02d}", "dataset",
+                {**base, "name": f"explore-{m:02d}{d:02d}", "source": "explore", "period": [m, d, n],
+                 "seed": args.data_seed + 100 + i, "hold_ticks": args.hold_ticks, "code": versions["sim"]},
+                priority=PRIORITY["explore"])
+        jobs.append(j)
+        data_jobs.append(j)
+    merge_spec = {"inputs": [x.key for x in data_jobs], "episode_ends": args.episode_ends, "v": 2}
+    merge_spec["key"] = cache_key(merge_spec)
+    merge = Job("data:train", "merge", merge_spec, deps=[x.name for x in data_jobs], priority=PRIORITY["merge"])
+    jobs.append(merge)
+    for pname in args.periods:
+        m, d, n = PERIODS[pname] if pname != "year" or args.year_days is None else (1, 1, args.year_days)
+        n = args.days if (pname != "year" and args.days is not None) else n
+        ev = {**base, "weather": args.eval_weather, "seed_sim": args.data_seed, "threads": args.threads}
+        long = n > 60
+        parts = chunks(m, d, n, args.chunk_days)
+
+        def suffix(k: int, parts=parts) -> str:
+            return "" if len(parts) == 1 else f":c{k + 1}of{len(parts)}"
+
+        for rule in args.rules:
+            for k, per in enumerate(parts):
+                jobs.append(Job(f"eval:{pname}:{rule}{suffix(k)}", "eval",
+                                {**ev, "period": list(per), "controller": rule, "code": versions["sim"]},
+                                priority=PRIORITY["rule_year" if long else "rule_fortnight"]))
+        for v in args.variants:
+            algo, kw = args.variant_specs[v]
+            for si, seed in enumerate(args.seeds):
+                tname = f"train:{v}:s{seed}"
+                if not any(x.name == tname for x in jobs):
+                    tspec = {"variant": v, "algo": algo, "kwargs": kw, "seed": seed, "steps": args.steps,
+                             "ood_percentile": args.ood_percentile, "ood_vae_steps": args.ood_vae_steps,
+                             "data": merge.key, "threads": args.threads, "code": versions["full"], "v": 2}
+                    tspec["key"] = cache_key(tspec)
+                    jobs.append(Job(tname, "train", tspec, deps=[merge.name], priority=_prio("train", v, si)))
+                tj = next(x for x in jobs if x.name == tname)
+                for k, per in enumerate(parts):
+                    jobs.append(Job(f"eval:{pname}:{v}:s{seed}{suffix(k)}", "eval",
+                                    {**ev, "period": list(per), "controller": f"policy:{v}:s{seed}", "bundle": tj.key,
+                                     "code": versions["full"]},
+                                    deps=[tname], priority=_prio("year" if long else "fortnight", v, si)))
+    return jobs
+
+
+class Scheduler:
+    """Runs the job graph in ``n`` worker processes (each job in a fresh process: EnergyPlus and torch
+    state never leak between jobs); ``on_change`` after every finished job."""
+
+    def __init__(self, jobs: list[Job], work: Path, n: int, on_change, log=print):
+        self.jobs = {j.name: j for j in jobs}
+        self.work, self.n, self.on_change, self.log = work, n, on_change, log
+        self.done: dict[str, dict] = {}
+        self.failed: dict[str, str] = {}
+        self.wall: dict[str, float] = {}
+        (work / "jobs").mkdir(parents=True, exist_ok=True)
+        for j in jobs:  # checkpoints of earlier runs: resume
+            p = j.checkpoint(work)
+            if p.is_file():
+                self.done[j.name] = json.loads(p.read_text())["result"]
+
+    def blocked(self, j: Job) -> bool:
+        return any(d in self.failed or (d in self.jobs and self.blocked(self.jobs[d])) for d in j.deps)
+
+    def run(self) -> None:
+        pending = [j for j in self.jobs.values() if j.name not in self.done]
+        running: dict[cf.Future, tuple[Job, float]] = {}
+        pool = None
+        if self.n > 1 and pending:
+            pool = cf.ProcessPoolExecutor(self.n, mp_context=mp.get_context("spawn"), max_tasks_per_child=1)
+        try:
+            while pending or running:
+                pending = [j for j in pending if not self.blocked(j)]
+                ready = sorted((j for j in pending if all(d in self.done for d in j.deps)),
+                               key=lambda j: (j.priority, list(self.jobs).index(j.name)))
+                while ready and len(running) < max(self.n, 1):
+                    j = ready.pop(0)
+                    pending.remove(j)
+                    deps = [self.done[d] for d in j.deps]
+                    call = (j.kind, j.spec, str(self.work), deps, str(j.checkpoint(self.work)))
+                    self.log(f"[{time.strftime('%H:%M:%S')}] start {j.name}")
+                    if pool is None:
+                        fut: cf.Future = cf.Future()
+                        t0 = time.perf_counter()
+                        try:
+                            fut.set_result(run_job(*call))
+                        except Exception as e:  # noqa: BLE001 - recorded in the JSON, the rest goes on
+                            fut.set_exception(e)
+                        running[fut] = (j, t0)
+                        break
+                    running[pool.submit(run_job, *call)] = (j, time.perf_counter())
+                if not running:
+                    break
+                finished, _ = cf.wait(list(running), return_when=cf.FIRST_COMPLETED)
+                for fut in finished:
+                    j, t0 = running.pop(fut)
+                    self.wall[j.name] = round(time.perf_counter() - t0, 1)
+                    try:
+                        self.done[j.name] = fut.result()
+                        self.log(f"[{time.strftime('%H:%M:%S')}] done  {j.name} ({self.wall[j.name]:.0f} s)")
+                    except Exception as e:  # noqa: BLE001
+                        self.failed[j.name] = "".join(traceback.format_exception_only(type(e), e)).strip()
+                        self.log(f"[{time.strftime('%H:%M:%S')}] FAILED {j.name}: {self.failed[j.name]}")
+                self.on_change(self)
+        finally:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
+
+
+# ---------------------------------------------------------------------------- summary
+
+def _stats(runs: dict[str, dict]) -> dict:
+    """mean and std (ddof 1 where > 1 run) of the numeric KPIs over seeds."""
+    vals = list(runs.values())
+    mean = {k: round(float(np.mean([r[k] for r in vals])), 4) for k in NUMERIC if all(k in r for r in vals)}
+    std = {k: (round(float(np.std([r[k] for r in vals], ddof=1)), 4) if len(vals) > 1 else 0.0) for k in mean}
+    return {"n": len(vals), "mean": mean, "std": std}
+
+
+def combine(parts: list[dict]) -> dict:
+    """The KPIs of consecutive runs (a year's chunks, or both fortnights) as one run's."""
+    out = {k: round(sum(p[k] for p in parts), 3) for k in SUMMED if all(k in p for p in parts)}
+    occ = [p.get("occupied_zone_ticks", 0) for p in parts]
+    for k in ("occupied_outside_band_pct", "comfort_violation_pct"):
+        if all(k in p for p in parts):
+            out[k] = round(sum(p[k] * o for p, o in zip(parts, occ)) / max(sum(occ), 1), 3)
+    # shares of the decided zone-ticks (native decides nothing: 0), weighted by each part's decisions
+    decided = [sum(n for src, n in p.get("decisions_by_source", {}).items() if src != "native") for p in parts]
+    for k in ("fallback_share", "guard_clamp_share"):
+        if all(k in p for p in parts):
+            out[k] = round(sum(p[k] * n for p, n in zip(parts, decided)) / sum(decided), 5) if sum(decided) else 0.0
+    ticks = [p.get("ticks", 0) for p in parts]
+    if all("mean_reward" in p for p in parts):
+        out["mean_reward"] = round(sum(p["mean_reward"] * t for p, t in zip(parts, ticks)) / max(sum(ticks), 1), 5)
+    out["occupied_zone_ticks"], out["ticks"] = sum(occ), sum(ticks)
+    for k in ("decisions_by_source", "fallbacks_by_reason", "guard_clamps_by_reason"):
+        acc: dict[str, int] = {}
+        for p in parts:
+            for a, n in p.get(k, {}).items():
+                acc[a] = acc.get(a, 0) + n
+        out[k] = acc
+    out["wall_s"] = round(sum(p.get("wall_s", 0.0) for p in parts), 1)
+    out["runs_combined"] = len(parts)
+    return out
+
+
+def tables(results: dict[str, dict], args, jobs: dict[str, Job]) -> dict[str, dict[str, dict]]:
+    """period -> controller -> {"runs": {seed|"-": kpis}, n, mean, std}, plus "both_fortnights";
+    a run enters only when all its chunks have finished (the JSON's ``missing`` names those that have not)."""
+    out: dict[str, dict[str, dict]] = {}
+
+    def run(p: str, c: str, seed: str) -> dict | None:
+        stem = f"eval:{p}:{c}" if c in RULES else f"eval:{p}:{c}:{seed}"
+        names = [n for n in jobs if n == stem or n.startswith(stem + ":c")]
+        if not names or any(n not in results for n in names):
+            return None
+        return results[names[0]] if names == [stem] else combine([results[n] for n in names])
+
+    for pname in [*args.periods, "both_fortnights"]:
+        tab: dict[str, dict] = {}
+        for c in [*args.rules, *args.variants]:
+            runs: dict[str, dict] = {}
+            for seed in (["-"] if c in RULES else [f"s{s}" for s in args.seeds]):
+                if pname == "both_fortnights":
+                    a, b = run("summer", c, seed), run("winter", c, seed)
+                    if a is not None and b is not None:
+                        runs[seed] = combine([a, b])
+                elif (r := run(pname, c, seed)) is not None:
+                    runs[seed] = r
+            if runs:
+                tab[c] = {"runs": runs, **_stats(runs)}
+        if tab:
+            out[pname] = tab
+    return out
 
 
 def _dominates(a: dict, b: dict) -> bool:
@@ -222,198 +484,285 @@ def _dominates(a: dict, b: dict) -> bool:
     return a["energy_kwh"] < b["energy_kwh"] and a["tdis_kh_per_zone"] <= b["tdis_kh_per_zone"] + 1e-9
 
 
-def summarize(results: dict[str, dict[str, dict]], args) -> dict:
-    """Energy change vs native, Pareto dominance of each rule, per season and both seasons together."""
-    seasons = list(results)
-    ctls = list(next(iter(results.values())))
-    total: dict[str, dict] = {}
-    for c in ctls:
-        rs = [results[s][c] for s in seasons]
-        total[c] = {"energy_kwh": round(sum(r["energy_kwh"] for r in rs), 3),
-                    "tdis_kh_per_zone": round(sum(r["tdis_kh_per_zone"] for r in rs), 3),
-                    "safe_airflow_violations": sum(r["safe_airflow_violations"] for r in rs),
-                    "comfort_violation_pct": round(float(np.mean([r["comfort_violation_pct"] for r in rs])), 3),
-                    "fallback_share": round(float(np.mean([r["fallback_share"] for r in rs])), 5),
-                    "mean_reward": round(float(np.mean([r["mean_reward"] for r in rs])), 5)}
-    tables = {**{s: results[s] for s in seasons}, "both": total}
-    for name, tab in tables.items():
-        if "native" not in tab:
+def best_rule(tab: dict[str, dict]) -> str | None:
+    """The rule with the lowest energy among those whose tdis is no worse than native's."""
+    if "native" not in tab:
+        return None
+    nat = tab["native"]["mean"]
+    ok = [r for r in RULES if r != "native" and r in tab
+          and tab[r]["mean"]["tdis_kh_per_zone"] <= nat["tdis_kh_per_zone"] + 1e-9]
+    return min(ok, key=lambda r: tab[r]["mean"]["energy_kwh"]) if ok else None
+
+
+def score_table(tab: dict[str, dict], rules_expected: list[str]) -> dict:
+    """Per controller: energy change vs native, the normalized score, Pareto dominance of each rule."""
+    best = best_rule(tab)
+    rules_present = [r for r in RULES if r in tab]
+    nat = tab.get("native", {}).get("mean")
+    b = tab[best]["mean"] if best else None
+    scores: dict[str, dict] = {}
+    for c, row in tab.items():
+        m = row["mean"]
+        e: dict = {}
+        if nat:
+            e["energy_change_vs_native_pct"] = round(100.0 * (m["energy_kwh"] - nat["energy_kwh"]) / nat["energy_kwh"], 2)
+        if b:
+            e["energy_change_vs_best_rule_pct"] = round(100.0 * (m["energy_kwh"] - b["energy_kwh"]) / b["energy_kwh"], 2)
+            tdis_ok = m["tdis_kh_per_zone"] <= b["tdis_kh_per_zone"] + 1e-9
+            span = nat["energy_kwh"] - b["energy_kwh"]
+            e["tdis_no_worse_than_best_rule"] = bool(tdis_ok)
+            e["score"] = round(100.0 * (nat["energy_kwh"] - m["energy_kwh"]) / span, 1) if tdis_ok and span else None
+            if not tdis_ok:
+                e["score_withheld"] = "tdis worse than the best rule's"
+        e["pareto_dominates"] = {r: _dominates(m, tab[r]["mean"]) for r in rules_present if r != c}
+        scores[c] = e
+    return {"best_rule": best, "best_rule_candidates": [r for r in rules_expected if r != "native"],
+            "rules_missing": [r for r in rules_expected if r not in tab], "controllers": scores}
+
+
+def targets(tab: dict[str, dict], sc: dict, variants: list[str]) -> dict:
+    """The issue's offline targets on one period, for each product variant and for the best of them."""
+    best = sc["best_rule"]
+    out: dict[str, dict] = {}
+    if not best or "native" not in tab:
+        return {"evaluable": False, "why": "native or a qualifying rule is missing"}
+    b, nat = tab[best]["mean"], tab["native"]["mean"]
+    rules_present = [r for r in RULES if r in tab]
+    for v in variants:
+        if v not in tab:
             continue
-        base = tab["native"]["energy_kwh"]
-        for c, r in tab.items():
-            r["energy_change_vs_native_pct"] = round(100.0 * (r["energy_kwh"] - base) / base, 2) if base else None
-            r["pareto_dominates"] = {b: _dominates(r, tab[b]) for b in RULES if b in tab and b != c}
-    targets = {}
-    for c in ("bcm", "rubicon"):
-        if c not in total or "native" not in total:
-            continue
-        checks = {}
-        for name, tab in tables.items():
-            r = tab[c]
-            checks[name] = {"energy_at_least_20pct_below_native": r["energy_change_vs_native_pct"] <= -20.0,
-                            "tdis_no_worse_than_native": r["tdis_kh_per_zone"] <= tab["native"]["tdis_kh_per_zone"] + 1e-9,
-                            "zero_safe_airflow_violations": r["safe_airflow_violations"] == 0,
-                            "dominates_all_rules": all(r["pareto_dominates"].get(b, False) for b in RULES)}
-            checks[name]["met"] = all(checks[name].values())
-        targets[c] = checks
-    diagnostics = {}
-    for name, tab in tables.items():
-        if "rbc" in tab and "rbc_min_airflow" in tab:
-            # The two rules differ only in the VAV minimum they write: identical energy means the
-            # simulated building did not act on the airflow command.
-            diagnostics[f"{name}_rbc_min_airflow_energy_equals_rbc"] = (
-                abs(tab["rbc"]["energy_kwh"] - tab["rbc_min_airflow"]["energy_kwh"]) < 1e-6)
-    return {"per_season": {s: results[s] for s in seasons}, "both_seasons": total, "targets": targets,
-            "diagnostics": diagnostics}
+        m, runs = tab[v]["mean"], tab[v]["runs"]
+        checks = {
+            "energy_at_least_10pct_below_best_rule": m["energy_kwh"] <= 0.9 * b["energy_kwh"],
+            "tdis_no_worse_than_best_rule": m["tdis_kh_per_zone"] <= b["tdis_kh_per_zone"] + 1e-9,
+            "zero_safe_airflow_violations": all(r["safe_airflow_violations"] == 0 for r in runs.values()),
+            "pareto_dominates_every_rule": all(_dominates(m, tab[r]["mean"]) for r in rules_present),
+            "energy_at_least_25pct_below_native": m["energy_kwh"] <= 0.75 * nat["energy_kwh"],
+        }
+        out[v] = {**{k: bool(x) for k, x in checks.items()}, "met": bool(all(checks.values())),
+                  "seeds": len(runs), "energy_vs_best_rule_pct": sc["controllers"][v].get("energy_change_vs_best_rule_pct")}
+    product = [v for v in out if v in PRODUCT or v.split("_")[0] in PRODUCT]
+    if product:
+        pick = min(product, key=lambda v: (not out[v]["met"], tab[v]["mean"]["energy_kwh"]))
+        out["best_of_bcm_rubicon"] = {"variant": pick, "met": out[pick]["met"]}
+    return {"evaluable": True, "best_rule": best, **out}
 
 
-# ---------------------------------------------------------------------------- plots
+def summarize(results: dict[str, dict], args, jobs: dict[str, Job]) -> dict:
+    tabs = tables(results, args, jobs)
+    scores = {p: score_table(t, args.rules) for p, t in tabs.items()}
+    tgt = {p: targets(tabs[p], scores[p], args.variants) for p in tabs}
+    return {"results": tabs, "scores": scores, "targets": tgt}
 
-def plots(summary: dict, bundles: dict[str, dict], work: Path, png_prefix: Path) -> list[str]:
-    import csv
 
+# ---------------------------------------------------------------------------- plot
+
+def plot(summary: dict, path: Path) -> str:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    written = []
-    tabs = {**summary["per_season"], "both": summary["both_seasons"]}
-    fig, axes = plt.subplots(1, len(tabs), figsize=(5.2 * len(tabs), 4.2), squeeze=False)
-    for ax, (name, tab) in zip(axes.flat, tabs.items()):
-        for c, r in tab.items():
+    tabs = summary["results"]
+    names = [p for p in ("year", "summer", "winter", "both_fortnights") if p in tabs] or ["none"]
+    fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 4.4), squeeze=False)
+    for ax, p in zip(axes.flat, names):
+        for c, row in tabs.get(p, {}).items():
+            m, s = row["mean"], row["std"]
             rule = c in RULES
-            ax.scatter(r["energy_kwh"], r["tdis_kh_per_zone"], marker="s" if rule else "o", s=46,
-                       color="tab:gray" if rule else None, zorder=3)
-            ax.annotate(c, (r["energy_kwh"], r["tdis_kh_per_zone"]), fontsize=8, xytext=(4, 3), textcoords="offset points")
-        ax.set_xlabel("metered HVAC energy [kWh]")
-        ax.set_ylabel("thermal discomfort [K.h / zone]")
-        ax.set_title(f"{name} (unseen weather)" if name != "both" else "both fortnights")
+            ax.errorbar(m["energy_kwh"] / 1000.0, m["tdis_kh_per_zone"], xerr=s["energy_kwh"] / 1000.0,
+                        yerr=s["tdis_kh_per_zone"], fmt="s" if rule else "o", ms=6, capsize=3,
+                        color="tab:gray" if rule else None, zorder=3)
+            label = c if rule else f"{c} (n={row['n']})"
+            ax.annotate(label, (m["energy_kwh"] / 1000.0, m["tdis_kh_per_zone"]), fontsize=8, xytext=(4, 3),
+                        textcoords="offset points")
+        best = summary["scores"].get(p, {}).get("best_rule")
+        ax.set_xlabel("HVAC electricity + gas [MWh]")
+        ax.set_ylabel("tdis [K.h / zone]")
+        ax.set_title(f"{p} (Champaign, unseen){' - best rule ' + best if best else ''}", fontsize=9)
         ax.grid(alpha=0.3)
+    fig.suptitle("offline protocol: trained on Chicago (native year + exploration weeks); squares = rules, "
+                 "circles = learned (mean ± std over seeds)", fontsize=9)
     fig.tight_layout()
-    p = png_prefix.with_name(png_prefix.name + "-pareto.png")
-    fig.savefig(p, dpi=100)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + f".{os.getpid()}.tmp.png")
+    fig.savefig(tmp, dpi=100)
     plt.close(fig)
-    written.append(str(p))
-
-    curves_dir = work / "curves"
-    curves_dir.mkdir(exist_ok=True)
-    metrics = ("critic_loss", "q_mean", "actor_loss", "vae_loss")
-    fig, axes = plt.subplots(1, len(metrics), figsize=(4.2 * len(metrics), 3.4), squeeze=False)
-    for algo, info in bundles.items():
-        b = Path(info["bundle"])
-        if (b / "curves.png").is_file():
-            shutil.copyfile(b / "curves.png", curves_dir / f"{algo}.png")
-            written.append(str(curves_dir / f"{algo}.png"))
-        if not (b / "curves.csv").is_file():
-            continue
-        with open(b / "curves.csv", newline="") as fh:
-            rows = list(csv.DictReader(fh))
-        for ax, m in zip(axes.flat, metrics):
-            pts = [(float(r["step"]), float(r[m])) for r in rows if r.get(m) not in (None, "")]
-            if pts:
-                x, y = zip(*pts)
-                ax.plot(x, y, label=algo)
-    for ax, m in zip(axes.flat, metrics):
-        ax.set_title(m, fontsize=9)
-        ax.set_xlabel("step", fontsize=8)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    p = png_prefix.with_name(png_prefix.name + "-curves.png")
-    fig.savefig(p, dpi=90)
-    plt.close(fig)
-    written.append(str(p))
-    return written
+    os.replace(tmp, path)
+    return str(path)
 
 
 # ---------------------------------------------------------------------------- main
 
+def _date(p) -> str:
+    m, d, n = p
+    return f"2017-{m:02d}-{d:02d} + {n:g} d"
+
+
+def _period(text: str) -> tuple[int, int, float]:
+    try:
+        date, days = text.split(":")
+        m, d = date.split("-")
+        return int(m), int(d), float(days)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"a period is M-D:DAYS (e.g. 1-9:7), got {text!r}") from None
+
+
+def _variant(text: str) -> tuple[str, tuple[str, dict]]:
+    try:
+        name, rest = text.split("=", 1)
+        algo, _, kw = rest.partition(":")
+        kwargs = json.loads(kw) if kw else {}
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"--variant wants NAME=ALGO[:JSON kwargs], got {text!r} ({e})") from None
+    if not name or not isinstance(kwargs, dict) or set(kwargs) - {"hparams", "sources", "ood_vae_steps", "steps"}:
+        raise argparse.ArgumentTypeError(f"--variant {text!r}: kwargs are hparams, sources, ood_vae_steps, steps")
+    return name, (algo, kwargs)
+
+
 def parse_args(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--json", nargs="?", const="-", default="-", help="write the result JSON here (also printed)")
-    ap.add_argument("--days", type=float, default=None, help="days of each closed loop (default 14; quick 1)")
-    ap.add_argument("--steps", type=int, default=None, help="training steps per algorithm (default 20000; quick 300)")
-    ap.add_argument("--train-days", type=float, default=None, help="days of the native dataset (default 365; quick 3)")
-    ap.add_argument("--quick", action="store_true", help="3 training days, 1-day loops, 300 steps")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default="-", help="write the result JSON here (also printed at the end)")
+    ap.add_argument("--png", type=Path, default=None, help="PNG path (default: next to --json)")
+    ap.add_argument("--quick", action="store_true",
+                    help="2 native days + 1 explore day, 1-day fortnights, no year, bcm/rubicon/bc, 300 steps, 2 seeds")
+    ap.add_argument("--jobs", type=int, default=1, help="worker processes for independent jobs")
+    ap.add_argument("--train-period", type=_period, default=None, help="native history M-D:DAYS (default 1-1:365)")
+    ap.add_argument("--explore-periods", default=None, help=f"comma list of M-D:DAYS (default {EXPLORE_PERIODS})")
+    ap.add_argument("--hold-ticks", type=int, default=4, help="ticks each exploration step is held")
+    ap.add_argument("--periods", default=None, help="evaluation periods among year,summer,winter (default all)")
+    ap.add_argument("--days", type=float, default=None, help="days of each fortnight loop (default 14)")
+    ap.add_argument("--year-days", type=float, default=None, help="days of the 'year' loop (default 365)")
+    ap.add_argument("--chunk-days", type=float, default=91.0,
+                    help="longer periods (the native year, the evaluation year) run as chunks of this many days")
+    ap.add_argument("--steps", type=int, default=None, help="training steps per variant (default 20000; quick 300)")
+    ap.add_argument("--seeds", default=None, help="training seeds (default 0,1,2; quick 0,1)")
+    ap.add_argument("--data-seed", type=int, default=0, help="seed of the histories and the simulations")
     ap.add_argument("--noise", type=float, default=3.0, help="BehaviourNoise scale of the native history")
+    ap.add_argument("--site-rule", default="rbc_min_airflow", choices=("rbc", "rbc_min_airflow", "g36"),
+                    help="the rule the site runs while exploring and a policy falls back to")
     ap.add_argument("--alpha", type=float, default=2.0, help="reward: comfort weight")
     ap.add_argument("--beta", type=float, default=0.1, help="reward: energy weight per kW")
     ap.add_argument("--delta", type=float, default=0.01, help="reward: safe-airflow shortfall weight per cfm")
     ap.add_argument("--comfort-term", choices=("band", "abs"), default="band")
+    ap.add_argument("--comfort", choices=("gbdt", "iso"), default="gbdt", help="comfort model (state and reward)")
     ap.add_argument("--episode-ends", choices=("none", "comfort"), default="none",
                     help="none: continuing task (terminals off); comfort: the export's comfort terminals")
     ap.add_argument("--ood-percentile", type=float, default=99.0, help="OOD threshold percentile of training scores")
-    ap.add_argument("--ood-vae-steps", type=int, default=None,
-                    help="TD3+BC / RUBICON: steps of the (s, a) VAE of the OOD scorer (default: train's)")
-    ap.add_argument("--algos", default=",".join(ALGOS))
-    ap.add_argument("--controllers", default=None, help="comma list (default: the rules and every algo)")
-    ap.add_argument("--seasons", default="summer,winter")
+    ap.add_argument("--ood-vae-steps", type=int, default=None, help="steps of the OOD scorer's VAE (default: train's)")
+    ap.add_argument("--variants", default=None, help=f"learned variants (default {','.join(VARIANTS)})")
+    ap.add_argument("--variant", action="append", type=_variant, default=[],
+                    help='add a variant NAME=ALGO[:JSON], e.g. bcm_res=bcm:\'{"hparams": {...}}\' (repeatable)')
+    ap.add_argument("--rules", default=",".join(RULES), help="rule baselines")
     ap.add_argument("--eval-weather", default=EVAL_WEATHER)
     ap.add_argument("--site", type=Path, default=SITE_FILE)
     ap.add_argument("--no-prime", action="store_true",
                     help="do not prime the VAV-minimum floor (airflow commands below 0.3 then do nothing)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads per job")
     ap.add_argument("--workdir", type=Path, default=None, help="cache (default out/bench-control[-quick])")
-    ap.add_argument("--png", type=Path, default=None, help="PNG prefix (default <workdir>/control)")
     args = ap.parse_args(argv)
     q = args.quick
-    args.days = args.days if args.days is not None else (1.0 if q else 14.0)
+    args.train_period = args.train_period or ((1, 23, 2.0) if q else (1, 1, 365.0))
+    args.explore_periods = [_period(p) for p in (args.explore_periods or ("1-30:1" if q else EXPLORE_PERIODS)).split(",")
+                            if p]
+    args.periods = [p for p in (args.periods or ("summer,winter" if q else "year,summer,winter")).split(",") if p]
+    args.days = args.days if args.days is not None else (1.0 if q else None)
     args.steps = args.steps if args.steps is not None else (300 if q else 20_000)
-    args.train_days = args.train_days if args.train_days is not None else (3.0 if q else 365.0)
-    args.algos = [a for a in args.algos.split(",") if a]
-    args.controllers = [c for c in (args.controllers.split(",") if args.controllers else [*RULES, *args.algos]) if c]
-    args.seasons = [s for s in args.seasons.split(",") if s]
-    bad = [c for c in args.controllers if c not in RULES and c not in args.algos]
-    if bad or any(s not in SEASONS for s in args.seasons) or any(a not in ALGOS for a in args.algos):
-        ap.error(f"unknown controller/season/algo in {args.controllers} {args.seasons} {args.algos}")
+    args.seeds = [int(s) for s in (args.seeds or ("0,1" if q else "0,1,2")).split(",") if s]
+    args.variant_specs = {**VARIANTS, **dict(args.variant)}
+    default_variants = ["bcm", "rubicon", "bc"] if q else list(VARIANTS)
+    args.variants = [v for v in (args.variants or ",".join([*default_variants, *dict(args.variant)])).split(",") if v]
+    args.rules = [r for r in args.rules.split(",") if r]
+    bad = ([v for v in args.variants if v not in args.variant_specs] + [r for r in args.rules if r not in RULES]
+           + [p for p in args.periods if p not in PERIODS])
+    if bad:
+        ap.error(f"unknown variant / rule / period: {bad}")
+    if "native" not in args.rules:
+        ap.error("native is the baseline: keep it in --rules")
+    if args.jobs < 1 or not args.seeds:
+        ap.error("--jobs >= 1 and at least one seed")
     args.workdir = args.workdir or ROOT / "out" / ("bench-control-quick" if q else "bench-control")
     return args
 
 
 def main(argv=None) -> dict:
     args = parse_args(argv)
-    import torch
-
-    torch.set_num_threads(args.threads)
+    argv_list = sys.argv[1:] if argv is None else list(argv)
     work = args.workdir
     work.mkdir(parents=True, exist_ok=True)
+    commit = git_commit()
+    # Datasets and rule runs depend on the simulation code; trainings and policy runs on all of it.
+    versions = {"sim": code_version(exclude=("policies/rl",)), "full": code_version()}
+    _, comfort_id = _comfort(args.comfort)
+    settings = {"site": str(args.site), "alpha": args.alpha, "beta": args.beta, "delta": args.delta,
+                "comfort_term": args.comfort_term, "comfort": args.comfort, "prime_vav_minimum": not args.no_prime,
+                "site_rule": args.site_rule}
+    jobs = build_jobs(args, settings, versions, comfort_id)
+    png = args.png or (Path(args.json).with_suffix(".png") if args.json != "-" else work / "control.png")
     t0 = time.perf_counter()
-    site = bench_site(args)
-    raw, meta = generate_dataset(args, site, work)
-    t_data = time.perf_counter() - t0
-    data, tstats = training_dataset(raw, args.episode_ends)
-    bundles = train_all(args, data, work)
-    t_train = time.perf_counter() - t0 - t_data
-    results = evaluate(args, site, bundles, work)
-    t_eval = time.perf_counter() - t0 - t_data - t_train
-    summary = summarize(results, args)
-    pngs = plots(summary, bundles, work, args.png or work / "control")
-    out = {
-        "benchmark": "bench/control.py",
-        "settings": {"quick": args.quick, "train_days": args.train_days, "eval_days": args.days, "steps": args.steps,
-                     "seed": args.seed, "noise": args.noise, "reward": site.reward.model_dump(),
-                     "episode_ends": args.episode_ends, "ood_percentile": args.ood_percentile,
-                     "train_weather": TRAIN_WEATHER, "eval_weather": args.eval_weather,
-                     "sizing_weather": TRAIN_WEATHER, "prime_vav_minimum": not args.no_prime,
-                     "seasons": {s: f"2017-{SEASONS[s][0]:02d}-{SEASONS[s][1]:02d} + {args.days:g} d" for s in args.seasons},
-                     "torch_threads": args.threads},
-        "dataset": {**meta, "training_arrays": tstats, "summary": dataset_summary(raw)},
-        "training": bundles,
-        **summary,
-        "pngs": pngs,
-        "timings_s": {"dataset": round(t_data, 1), "training": round(t_train, 1), "evaluation": round(t_eval, 1),
-                      "total": round(time.perf_counter() - t0, 1),
-                      # what each stage took when it ran (this call may have found it cached)
-                      "as_measured": {"dataset_generation": meta.get("generation_wall_s"),
-                                      "training_per_algo": {a: b.get("wall_s") for a, b in bundles.items()},
-                                      "closed_loops_sum": round(sum(r.get("wall_s", 0.0) for t in results.values()
-                                                                    for r in t.values()), 1)}},
-    }
-    text = json.dumps(out, indent=2, default=str)
-    print(text)
-    if args.json and args.json != "-":
-        Path(args.json).write_text(text + "\n")
+    state: dict = {}
+
+    def report(sched: Scheduler) -> dict:
+        done = sched.done
+        evals = {n: r for n, r in done.items() if n.startswith("eval:")}
+        summary = summarize(evals, args, sched.jobs)
+        missing = [n for n in sched.jobs if n not in done]
+        data = {n: {k: v for k, v in r.items() if k != "spec"} for n, r in done.items() if n.startswith("data:")}
+        trained = {n: r for n, r in done.items() if n.startswith("train:")}
+        out = {
+            "benchmark": "bench/control.py",
+            "protocol": "offline (issue #15 item 5)",
+            "complete": not missing and not sched.failed,
+            "missing": missing,
+            "failed": sched.failed,
+            "jobs_finished": f"{len(done)}/{len(sched.jobs)}",
+            "argv": argv_list,
+            "git": commit,
+            "code_version": versions,
+            "code_version_covers": {"sim": [p for p in SIM_CODE] + ["(without policies/rl)"], "full": list(SIM_CODE)},
+            "comfort_model": comfort_id,
+            "seeds": {"training": args.seeds, "evaluation_simulations": args.data_seed,
+                      "native_history_chunks": [j.spec["seed"] for j in sched.jobs.values()
+                                                if j.spec.get("source") == "native"],
+                      "exploration": [j.spec["seed"] for j in sched.jobs.values() if j.spec.get("source") == "explore"]},
+            "settings": {**settings, "quick": args.quick, "jobs": args.jobs, "steps": args.steps,
+                         "noise": args.noise, "episode_ends": args.episode_ends, "ood_percentile": args.ood_percentile,
+                         "ood_vae_steps": args.ood_vae_steps, "hold_ticks": args.hold_ticks,
+                         "train_weather": TRAIN_WEATHER, "eval_weather": args.eval_weather,
+                         "sizing_weather": TRAIN_WEATHER,
+                         "train_period": _date(args.train_period),
+                         "train_chunks": [_date(j.spec["period"]) for j in sched.jobs.values()
+                                          if j.spec.get("source") == "native"],
+                         "explore_periods": [_date(p) for p in args.explore_periods],
+                         "eval_periods": {p: [_date(j.spec["period"]) for j in sched.jobs.values()
+                                              if j.name.startswith(f"eval:{p}:native")] for p in args.periods},
+                         "chunk_days": args.chunk_days,
+                         "variants": {v: {"algo": args.variant_specs[v][0], "kwargs": args.variant_specs[v][1],
+                                          "product": v in PRODUCT} for v in args.variants},
+                         "rules": args.rules, "torch_threads": args.threads},
+            "data": {"sources": {n: {"transitions": r.get("dataset", {}).get("transitions"),
+                                     "decisions_by_source": r.get("kpis", {}).get("decisions_by_source"),
+                                     "generation_wall_s": r.get("generation_wall_s"), "kpis": r.get("kpis")}
+                                 for n, r in data.items() if n != "data:train"},
+                     "training": data.get("data:train")},
+            "training": trained,
+            **summary,
+            "timings_s": {"this_call": round(time.perf_counter() - t0, 1), "jobs_this_call": dict(sched.wall)},
+        }
+        out["png"] = plot(summary, png)
+        text = json.dumps(out, indent=2, default=str)
+        if args.json and args.json != "-":
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+            tmp = Path(args.json).with_name(Path(args.json).name + f".{os.getpid()}.tmp")
+            tmp.write_text(text + "\n")
+            os.replace(tmp, args.json)
+        state["out"] = out
+        return out
+
+    sched = Scheduler(jobs, work, args.jobs, report, log=lambda s: print(s, file=sys.stderr, flush=True))
+    sched.run()
+    out = report(sched)
+    print(json.dumps(out, indent=2, default=str))
     return out
 
 

@@ -34,6 +34,8 @@ import argparse
 import contextlib
 import json
 import math
+import os
+import shlex
 import sys
 import time
 import warnings
@@ -44,14 +46,22 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.datasets import cache_key, simulated_dataset  # noqa: E402
+from bench.datasets import cache_key, simulated_dataset
+from bench.provenance import code_version, git_commit
 
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
 METHODS = ("wismaq", "td3bc_ft", "awac")
 
 
 def _progress():
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+    from rich.progress import (
+        BarColumn,
+        MofNCompleteColumn,
+        Progress,
+        TextColumn,
+        TimeElapsedColumn,
+        TimeRemainingColumn,
+    )
 
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                     TimeElapsedColumn(), TimeRemainingColumn(), transient=False)
@@ -66,24 +76,28 @@ def load_bench_site():
 
 
 def comfort_model():
-    from policies.comfort_gbdt import load_default_comfort
-    from service.settings import Settings
+    return comfort_with_identity()[0]
 
-    model, why = load_default_comfort(Settings().model_dir, "gbdt")
-    if why:
-        print(f"comfort model: ISO PMV ({why})", file=sys.stderr)
-    return model
+
+def comfort_with_identity():
+    """(the comfort model, its identity: what the JSON records and the caches are keyed by)."""
+    from bench.provenance import comfort
+
+    return comfort("gbdt")
 
 
 # ---------------------------------------------------------------------------- 1. data
 
-def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None, start=(1, 1)) -> tuple[Path, dict]:
-    """The RBC run with behaviour variability -> export .npz (cached by its settings)."""
+def rbc_dataset(site, days: float, seed: int, work: Path, comfort, prog=None, start=(1, 1), *,
+                versions: dict | None = None) -> tuple[Path, dict]:
+    """The RBC run with behaviour variability -> export .npz (cached by its settings, the code version
+    and the comfort model: ``versions``)."""
     from service.sim.behaviour import BehaviourNoise
     from service.sim.simulate import ticks_per_day
 
     spec = {"controller": "rbc", "days": days, "noise": 1.0, "seed": seed, "start": list(start),
-            "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1}
+            "adapter": site.adapter.options, "reward": site.reward.model_dump(), "v": 1,
+            **({"code": versions["sim"], "comfort": versions["comfort"]} if versions else {})}
     task = prog.add_task(f"RBC dataset, {days:g} d", total=int(days * ticks_per_day(site)), info="") if prog else None
     return simulated_dataset(site, "rbc", days=days, seed=seed, start=tuple(start),
                              behaviour=BehaviourNoise(seed=seed, profile="native", scale=1.0), spec=spec, prefix="rbc",
@@ -132,7 +146,7 @@ class D3Learner:
         from d3rlpy.dataset import TransitionMiniBatch
 
         n = b["obs"].shape[0]
-        f = lambda x: np.ascontiguousarray(x.numpy().astype(np.float32))  # noqa: E731
+        f = lambda x: np.ascontiguousarray(x.numpy().astype(np.float32))
         return TransitionMiniBatch(observations=f(b["obs"]), actions=f(b["act"]), rewards=f(b["rew"]),
                                    next_observations=f(b["next_obs"]), next_actions=f(b["act"]),
                                    terminals=f(1.0 - b["not_done"]), intervals=np.ones((n, 1), np.float32),
@@ -302,12 +316,15 @@ def main(argv=None) -> dict:
     torch.set_num_threads(args.threads)
     from policies.rl.common import ReplayBuffer, load_dataset, set_seed
     from policies.rl.online import OnlineStart, _date
-    from service.sim.finetune import fine_tune_online, run_period
     from policies.rl.wismaq import WISMAQConfig, seed_queue, train_wismaq
+    from service.sim.finetune import fine_tune_online, run_period
 
     t_all = time.perf_counter()
+    argv_list = sys.argv[1:] if argv is None else [str(a) for a in argv]
     site = load_bench_site()
-    comfort = comfort_model()
+    comfort, comfort_id = comfort_with_identity()
+    # Caches (the dataset, the offline bundles) are keyed by the code that computes them and the comfort model.
+    versions = {"sim": code_version(exclude=("policies/rl",)), "full": code_version(), "comfort": comfort_id}
     work = args.work
     work.mkdir(parents=True, exist_ok=True)
     from service.sim.simulate import ticks_per_day
@@ -315,10 +332,20 @@ def main(argv=None) -> dict:
     tpd = ticks_per_day(site)
     qcap = None if args.queue_days is None else int(round(args.queue_days * tpd * len(site.zones)))
     em, ed = 7, 10  # fine-tuning start and fixed evaluation day: Mon Jul 10 (no holiday)
-    result: dict = {"settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "methods": {}}
+    result: dict = {
+        "benchmark": "bench/o2o.py",
+        "argv": argv_list,
+        "command": "python bench/o2o.py " + shlex.join(argv_list),
+        "git": git_commit(),
+        "code_version": {k: v for k, v in versions.items() if k != "comfort"},
+        "comfort_model": comfort_id,
+        "seeds": {"data_offline_online": args.seed, "rbc_eval_simulation": args.seed + 1000},
+        "machine": {"cpu_count": os.cpu_count(), "load_average_at_start": list(os.getloadavg()),
+                    "torch_threads": args.threads},
+        "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}, "methods": {}}
     with _progress() as prog:
         data_path, data_meta = rbc_dataset(site, args.dataset_days, args.seed, work, comfort, prog,
-                                            start=args.dataset_start)
+                                            start=args.dataset_start, versions=versions)
         raw = continuing(data_path)
         ds = load_dataset(raw)
         result["dataset"] = {"path": str(data_path), "n_transitions": len(ds), "kpis": data_meta.get("kpis")}
@@ -344,9 +371,10 @@ def main(argv=None) -> dict:
                                                                                       sma_term=False, cer=False)
                 if name == "wismaq" and args.sma_offline:  # only then in the key: old bundles keep theirs
                     hp.update(sma_offline=True, sma_form=args.sma_form)
-                bdir = work / "bundles" / f"{name}-{cache_key({'hp': hp, 'data': str(data_path), 'seed': args.seed})}"
+                bdir = work / "bundles" / f"{name}-{cache_key({'hp': hp, 'data': str(data_path), 'seed': args.seed, 'code': versions['full'], 'comfort': comfort_id})}"
                 off_sma = None
-                if not (bdir / "manifest.json").is_file():
+                from_cache = (bdir / "manifest.json").is_file()
+                if not from_cache:
                     with _count_offline_sma() as off_sma:
                         train_wismaq(raw, args.offline_steps, args.seed, bdir, hp, progress=off_prog,
                                      ood_vae_steps=min(2000, max(200, args.offline_steps)))
@@ -355,6 +383,7 @@ def main(argv=None) -> dict:
                 start = bdir if qcap is None else with_queue(bdir, raw, qcap, args.seed)
                 off_s = time.perf_counter() - t0
             else:
+                from_cache = False  # the d3rlpy peer is trained in every run
                 g = set_seed(args.seed)
                 buf = ReplayBuffer(ds, g)
                 peer = D3Learner(raw, buf.mean, buf.std, args.hidden, 256, args.seed)
@@ -390,12 +419,16 @@ def main(argv=None) -> dict:
                 res["sma"]["offline"] = (off_sma if off_sma is not None else
                                          "offline bundle from the cache: not counted in this run")
             res["offline_wall_s"] = round(off_s, 1)
+            # a cached offline bundle (same key: identical weights) took no time here; its own run timed it
+            res["offline_bundle_from_cache"] = bool(from_cache)
             if res["first_online"] is not None:
                 res["r3"] = r3_verdict(res["pretrained"], res["first_online"], args.collapse_tol)
             result["methods"][name] = res
             args.json.parent.mkdir(parents=True, exist_ok=True)
             args.json.write_text(json.dumps({**result, "partial": True}, indent=2, default=str) + "\n")  # so far
     result["wall_s"] = round(time.perf_counter() - t_all, 1)
+    result["machine"]["load_average_at_end"] = list(os.getloadavg())
+    result.pop("partial", None)
     result["summary"] = {n: summarize(r) for n, r in result["methods"].items()}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     png = args.json.with_suffix(".png")

@@ -20,6 +20,11 @@ def test_quick_o2o_one_day_end_to_end(tmp_path):
                     "--methods", "wismaq", "--work", str(tmp_path / "work")])
     saved = json.loads(out.read_text())
     assert (tmp_path / "o2o.png").is_file()
+    # written by the script alone: its arguments, commit, code version, comfort model and seeds (issue #15 item 8)
+    assert saved["argv"][:2] == ["--json", str(out)] and saved["command"].startswith("python bench/o2o.py --json")
+    assert len(saved["git"]["commit"]) == 40 and saved["code_version"]["full"]
+    assert saved["comfort_model"]["used"] in ("gbdt", "iso") and saved["seeds"]["data_offline_online"] == 0
+    assert saved["methods"]["wismaq"]["offline_bundle_from_cache"] is False and "partial" not in saved
     curve = saved["methods"]["wismaq"]["curve"]
     assert [r["day"] for r in curve] == [0, 1]
     for row in curve:
