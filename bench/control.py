@@ -615,9 +615,21 @@ def _variant(text: str) -> tuple[str, tuple[str, dict]]:
         kwargs = json.loads(kw) if kw else {}
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"--variant wants NAME=ALGO[:JSON kwargs], got {text!r} ({e})") from None
-    if not name or not isinstance(kwargs, dict) or set(kwargs) - {"hparams", "sources", "ood_vae_steps", "steps"}:
-        raise argparse.ArgumentTypeError(f"--variant {text!r}: kwargs are hparams, sources, ood_vae_steps, steps")
+    allowed = _train_kwargs()
+    if not name or not isinstance(kwargs, dict) or set(kwargs) - allowed:
+        raise argparse.ArgumentTypeError(f"--variant {text!r}: kwargs are among {sorted(allowed)}")
     return name, (algo, kwargs)
+
+
+def _train_kwargs() -> set[str]:
+    """The keyword arguments of policies.rl.train.train a variant may set (e.g. ``residual_base`` where
+    that build has it), plus ``steps``; the benchmark sets the rest (data, seed, output, evaluation)."""
+    import inspect
+
+    from policies.rl import train as train_mod
+
+    params = set(inspect.signature(train_mod.train).parameters)
+    return (params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"}) | {"steps"}
 
 
 def parse_args(argv=None):
@@ -652,7 +664,11 @@ def parse_args(argv=None):
     ap.add_argument("--ood-vae-steps", type=int, default=None, help="steps of the OOD scorer's VAE (default: train's)")
     ap.add_argument("--variants", default=None, help=f"learned variants (default {','.join(VARIANTS)})")
     ap.add_argument("--variant", action="append", type=_variant, default=[],
-                    help='add a variant NAME=ALGO[:JSON], e.g. bcm_res=bcm:\'{"hparams": {...}}\' (repeatable)')
+                    help='add a variant NAME=ALGO[:JSON train kwargs], e.g. bcm_res=bcm:\'{"residual_base": '
+                         '"rbc_min_airflow"}\' where train() has a residual mode (repeatable)')
+    ap.add_argument("--residual", action="store_true",
+                    help="add bcm_res and rubicon_res: the residual action mode, a bounded correction to the site's "
+                         "rule (needs a build whose train() has residual_base)")
     ap.add_argument("--rules", default=",".join(RULES), help="rule baselines")
     ap.add_argument("--eval-weather", default=EVAL_WEATHER)
     ap.add_argument("--site", type=Path, default=SITE_FILE)
@@ -669,7 +685,18 @@ def parse_args(argv=None):
     args.days = args.days if args.days is not None else (1.0 if q else None)
     args.steps = args.steps if args.steps is not None else (300 if q else 20_000)
     args.seeds = [int(s) for s in (args.seeds or ("0,1" if q else "0,1,2")).split(",") if s]
+    if args.residual:
+        if "residual_base" not in _train_kwargs():
+            ap.error("--residual: this build's policies.rl.train.train has no residual_base (residual action mode)")
+        args.variant += [(f"{a}_res", (a, {"residual_base": args.site_rule})) for a in PRODUCT]
     args.variant_specs = {**VARIANTS, **dict(args.variant)}
+    # RUBICON regularizes toward the rule the site falls back to (issue #15 item 4), where it is a base
+    # rule of policies.rbc (g36 is not one yet: then its default, recorded in the bundle).
+    from policies.rbc import BASE_RULES
+
+    algo, kw = args.variant_specs["rubicon"]
+    if args.site_rule in BASE_RULES and "base_rule" not in kw.get("hparams", {}):
+        args.variant_specs["rubicon"] = (algo, {**kw, "hparams": {**kw.get("hparams", {}), "base_rule": args.site_rule}})
     default_variants = ["bcm", "rubicon", "bc"] if q else list(VARIANTS)
     args.variants = [v for v in (args.variants or ",".join([*default_variants, *dict(args.variant)])).split(",") if v]
     args.rules = [r for r in args.rules.split(",") if r]
