@@ -511,7 +511,7 @@ def score_table(tab: dict[str, dict], rules_expected: list[str]) -> dict:
             tdis_ok = m["tdis_kh_per_zone"] <= b["tdis_kh_per_zone"] + 1e-9
             span = nat["energy_kwh"] - b["energy_kwh"]
             e["tdis_no_worse_than_best_rule"] = bool(tdis_ok)
-            e["score"] = round(100.0 * (nat["energy_kwh"] - m["energy_kwh"]) / span, 1) if tdis_ok and span else None
+            e["score"] = round(100.0 * (nat["energy_kwh"] - m["energy_kwh"]) / span, 1) + 0.0 if tdis_ok and span else None
             if not tdis_ok:
                 e["score_withheld"] = "tdis worse than the best rule's"
         e["pareto_dominates"] = {r: _dominates(m, tab[r]["mean"]) for r in rules_present if r != c}
