@@ -51,11 +51,70 @@ def set_seed(seed: int, deterministic: bool = True) -> torch.Generator:
     return g
 
 
+class FusedAdam(torch.optim.Adam):
+    """``torch.optim.Adam(fused=True)`` with its per-step Python bookkeeping skipped.
+
+    ``Adam.step`` regroups the parameters by device and dtype and re-reads every option on each
+    call: measured on one CPU thread, longer than the fused kernel itself for a 142k-parameter
+    critic. Once every parameter has its state, :meth:`step` issues the same two kernels that
+    ``torch.optim.adam._fused_adam`` issues (step counters + 1, ``_fused_adam_``) on cached lists of
+    the state tensors; same state layout, same ``state_dict``, same numbers (tests/test_rl_state.py).
+    Anything the fast path does not cover (a parameter without a gradient or state, several groups,
+    a tensor learning rate, amsgrad, gradient scaling) goes through ``Adam.step``.
+    """
+
+    def __init__(self, params, lr: float):
+        super().__init__(params, lr=lr, fused=True)
+        self._fast: tuple | None = None
+
+    def _fast_lists(self) -> tuple | None:
+        if len(self.param_groups) != 1:
+            return None
+        group = self.param_groups[0]
+        if group["amsgrad"] or group["differentiable"] or group.get("decoupled_weight_decay", False) \
+                or isinstance(group["lr"], torch.Tensor):
+            return None
+        params = [p for p in group["params"]]
+        states = [self.state.get(p) for p in params]
+        if any(not st for st in states) or any(p.device.type != "cpu" or p.dtype != torch.float32 for p in params):
+            return None
+        return (params, [st["exp_avg"] for st in states], [st["exp_avg_sq"] for st in states],
+                [st["step"] for st in states])
+
+    @torch.no_grad()
+    def step(self, closure=None):
+        if closure is None:
+            if self._fast is None:
+                self._fast = self._fast_lists()
+            if self._fast is not None:
+                params, exp_avgs, exp_avg_sqs, steps = self._fast
+                grads = [p.grad for p in params]
+                if all(g is not None and not g.is_sparse for g in grads):
+                    g = self.param_groups[0]
+                    beta1, beta2 = g["betas"]
+                    torch._foreach_add_(steps, 1)
+                    torch._fused_adam_(params, grads, exp_avgs, exp_avg_sqs, [], steps, amsgrad=False, lr=g["lr"],
+                                       beta1=float(beta1), beta2=float(beta2), weight_decay=g["weight_decay"],
+                                       eps=g["eps"], maximize=g["maximize"], grad_scale=None, found_inf=None)
+                    return None
+        out = super().step(closure)
+        self._fast = None  # the state may just have been created
+        return out
+
+    def load_state_dict(self, state_dict) -> None:
+        super().load_state_dict(state_dict)
+        self._fast = None  # the state tensors were replaced
+
+    def add_param_group(self, param_group) -> None:
+        super().add_param_group(param_group)
+        self._fast = None
+
+
 def make_adam(params, lr: float) -> torch.optim.Optimizer:
-    """Adam with the fused (single kernel) implementation where available, else foreach."""
+    """Adam with the fused (single kernel) implementation (:class:`FusedAdam`), else foreach."""
     params = list(params)
     try:
-        return torch.optim.Adam(params, lr=lr, fused=True)
+        return FusedAdam(params, lr=lr)
     except (RuntimeError, TypeError, ValueError):  # pragma: no cover - older torch
         return torch.optim.Adam(params, lr=lr, foreach=True)
 
