@@ -2,7 +2,12 @@
 # Regula: small runtime image (no compilers), non-root, EnergyPlus runtime needs included.
 # The EnergyPlus library needs glibc >= 2.34 (bookworm has 2.36) and libgomp1.
 
-FROM python:3.11-slim-bookworm AS build
+# The base of both stages. Default: the official image. Where no image registry is reachable, a
+# Debian bookworm root filesystem with python3, python3-venv, python-is-python3, libgomp1 and
+# ca-certificates does (docs/container.md builds one with mmdebstrap): --build-arg BASE_IMAGE=...
+ARG BASE_IMAGE=python:3.11-slim-bookworm
+
+FROM ${BASE_IMAGE} AS build
 # Set to a CPU-only PyTorch index to keep the image small (the default index serves CUDA builds).
 ARG PIP_EXTRA_INDEX_URL=""
 # Optional extras, e.g. '[fleet]' for the Ray image of the fleet learning (deploy/k8s/).
@@ -18,7 +23,7 @@ COPY migrations ./migrations
 COPY sites ./sites
 RUN /opt/regula/bin/pip install --upgrade pip && /opt/regula/bin/pip install "/src${REGULA_EXTRAS}"
 
-FROM python:3.11-slim-bookworm AS runtime
+FROM ${BASE_IMAGE} AS runtime
 LABEL org.opencontainers.image.title="regula" \
       org.opencontainers.image.description="Supervisory HVAC control: offline-RL policies behind a safety guard"
 RUN apt-get update && apt-get install -y --no-install-recommends libgomp1 \
