@@ -239,8 +239,11 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
                           or not (z.setpoint_min_c - 1e-6 <= d.temp_setpoint_c <= z.setpoint_max_c + 1e-6)
                           or not (g.min_deadband_c - 1e-6 <= d.deadband_c <= g.max_deadband_c + 1e-6))
                 p["unsafe_written"] += int(unsafe)
-        for (tt,) in s.execute(select(Transition.tick_time).where(Transition.tick_time <= end)):
-            periods[_period_key(tt, start, by)]["transitions_stored"] += 1
+        stored_all = 0  # every row, for the lost-transition count (the loop formed them over the whole run)
+        for (tt,) in s.execute(select(Transition.tick_time)):
+            stored_all += 1
+            if tt <= end:
+                periods[_period_key(tt, start, by)]["transitions_stored"] += 1
         promoted_ids = {a.target for a in s.scalars(select(AuditRecord).where(AuditRecord.action == "model.promote"))}
         models = list(s.scalars(select(ModelRecord).where(ModelRecord.kind == "policy").order_by(ModelRecord.id)))
     store.close()
@@ -281,7 +284,7 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
                      "decisions_by_source": dict(src), "promotions": p["promotions"], "rejections": p["rejections"],
                      "unsafe_writes": p["unsafe_written"], "delivered_below_floor_occupied": p["delivered_below_floor"],
                      "transitions_stored": p["transitions_stored"]}
-    return {"periods": rows, "learning_events": events}
+    return {"periods": rows, "learning_events": events, "transitions_stored_all": stored_all}
 
 
 def _metric(metrics: dict[str, float], name: str, **labels) -> float:
@@ -314,7 +317,9 @@ def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float) ->
     for label, dm in (("deployment", d), ("rule_alone", r)):
         m = dm.metrics
         formed = _metric(m, "regula_transitions_formed_total")
-        tot[label].update(transitions_formed=int(formed), lost_transitions=int(formed - tot[label]["transitions_stored"]),
+        stored_all = (dep if label == "deployment" else rule)["transitions_stored_all"]
+        tot[label].update(transitions_formed=int(formed), transitions_stored_whole_run=stored_all,
+                          lost_transitions=int(formed - stored_all),
                           unsafe_writes_post_check=int(_metric(m, "regula_unsafe_writes_total")),
                           wall_s=round(dm.wall_s or 0.0, 1), ticks=dm.ticks())
     ev = dep["learning_events"]
