@@ -408,6 +408,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--comfort", default="gbdt", choices=("gbdt", "iso"), help="the site's comfort model")
     ap.add_argument("--seed", type=int, default=0, help="the simulation's seed (sensor noise); training seeds are 0")
     ap.add_argument("--site", default=str(SITE_FILE))
+    ap.add_argument("--explore-days", type=float, default=14.0,
+                    help="commissioning exploration of the deployment run (REGULA_EXPLORE_DAYS; the product default is off)")
     ap.add_argument("--set", action="append", default=[], metavar="REGULA_X=V",
                     help="a setting for the deployment daemon (repeatable); default: the product's defaults")
     ap.add_argument("--max-wall-s", type=float, default=None,
@@ -420,7 +422,7 @@ def main(argv: list[str] | None = None) -> dict:
     by = "month" if args.days >= 60 else "week"
     work = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="regula-deploy-bench-"))
     work.mkdir(parents=True, exist_ok=True)
-    extra = dict(kv.split("=", 1) for kv in args.set)
+    extra = {"REGULA_EXPLORE_DAYS": str(args.explore_days), **dict(kv.split("=", 1) for kv in args.set)}
     from service.settings import Settings
 
     defaults = Settings()

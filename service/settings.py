@@ -77,7 +77,9 @@ class Settings(BaseSettings):
     # rule with bounded excitation (service.sim.explore, source "explore") on the zones the rule
     # decides, for this many days of site time from its first stored tick; 0 = off. An operator
     # stops it as any mode (mode rbc / hold); the guard clamps every excited action as any other.
-    explore_days: float = Field(default=14.0, ge=0)
+    # Off by default: on the example site in January, 14 days of it cost +17 % energy and twice the
+    # rule's tdis (docs/bench/deployment-28d.json), so an operator opts in when commissioning.
+    explore_days: float = Field(default=0.0, ge=0)
     explore_hold_ticks: int = Field(default=4, ge=1)
     explore_seed: int = 0
     # Accelerated mode: a learning job holds the simulated clock (no tick while it runs: the
