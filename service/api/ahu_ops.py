@@ -17,7 +17,7 @@ from datetime import datetime
 
 from policies.ahu_guard import SAT_DEW_POINT_SAFE_MIN_C, SatBounds
 from service.api.errors import ApiError, conflict, not_found
-from service.api.ops import SiteClock, override_expiry
+from service.api.ops import SiteClock, override_expiry, override_status
 from service.site import SiteConfig
 from service.store import queries
 from service.store.db import Store
@@ -40,15 +40,7 @@ def bounds(site: SiteConfig, ahu) -> dict:
 
 
 def status(o: AhuOverride, now: datetime | None) -> str:
-    if o.cancelled_at is not None:
-        return "cancelled"
-    if now is None:
-        return "active"
-    if o.expires_at <= now:
-        return "expired"
-    if o.starts_at > now:
-        return "scheduled"
-    return "active"
+    return override_status(o, now)  # the same life cycle as a zone override
 
 
 def override_dict(o, now: datetime | None) -> dict:
