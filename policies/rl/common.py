@@ -481,6 +481,9 @@ class ReplayBuffer:
             rule = "rbc_min_airflow" if with_rbc is True else str(with_rbc)
             rbc = rbc_actions_normalized(ds.full_observations.astype(np.float64), base_rule_config(rule))
             cols["rbc"] = torch.from_numpy(np.clip(rbc, -1.0, 1.0).astype(np.float32))
+        self._pack(cols)
+
+    def _pack(self, cols: dict[str, torch.Tensor]) -> None:
         # One (N, sum of widths) table, each array a column block of it: a mini-batch is one row
         # gather (not one per array) and its arrays are views of the gathered rows.
         self._table = torch.cat(list(cols.values()), 1)
@@ -491,7 +494,19 @@ class ReplayBuffer:
             at += v.shape[1]
         self.obs, self.act, self.rew, self.next_obs, self.not_done = (self._table[:, self._slices[k]] for k in
                                                                       ("obs", "act", "rew", "next_obs", "not_done"))
-        self.rbc: torch.Tensor | None = self._table[:, self._slices["rbc"]] if "rbc" in cols else None
+
+    @property
+    def rbc(self) -> torch.Tensor | None:
+        return self._table[:, self._slices["rbc"]] if "rbc" in self._slices else None
+
+    @rbc.setter
+    def rbc(self, values: torch.Tensor | None) -> None:
+        """pi_rbc(s) given after construction (RUBICON in residual mode: the zero correction; toward
+        g36: the replayed actions): packed into the table, so every mini-batch carries it."""
+        cols = {k: self._table[:, sl] for k, sl in self._slices.items() if k != "rbc"}
+        if values is not None:
+            cols["rbc"] = values.to(self._table.dtype)
+        self._pack(cols)
 
     def sample(self, batch_size: int) -> dict[str, torch.Tensor]:
         idx = torch.randint(self.n, (batch_size,), generator=self.g)
