@@ -131,7 +131,7 @@ class Stack:
         _wait(lambda: httpx.get(f"{self.prom}/-/ready", timeout=1).status_code == 200, 60, "Prometheus ready", logs)
         self.t0 = time.time()
         _wait(lambda: self.daemon.poll() is None and httpx.get(f"{self.api}/readyz", timeout=2)
-              .json()["checks"]["ticks"]["done"] >= TICKS, 180, f"{TICKS} ticks", logs)
+              .json()["checks"]["ticks"]["done"] >= TICKS, 420, f"{TICKS} ticks", logs)  # start-up included; AHU rows cost ~40 ms a tick
         # Prometheus has scraped the final counts, then a few more scrapes for rate windows.
         _wait(lambda: any(float(r["value"][1]) >= TICKS for r in self.instant(
             f'regula_ticks_total{{outcome="ok", instance="{self.instance}"}}')), 30, "the last scrape", logs)
