@@ -110,7 +110,11 @@ class Stack:
         # ISO comfort keeps this from training the GBDT (as in test_daemon).
         site.write_text(EXAMPLE_SITE.read_text().replace("[site]\n", '[site]\ncomfort_model = "iso"\n', 1))
         env = {**os.environ, "REGULA_DATA_DIR": str(self.tmp / "data"), "REGULA_SITE_FILE": str(site),
-               "REGULA_API_PORT": str(self.api_port), "REGULA_API_HOST": "127.0.0.1", "REGULA_LOG_LEVEL": "WARNING"}
+               "REGULA_API_PORT": str(self.api_port), "REGULA_API_HOST": "127.0.0.1", "REGULA_LOG_LEVEL": "WARNING",
+               # The first night's retrain is skipped (too little data: regula_retrain_runs_total has a
+               # sample); the second night's would train, and in accelerated time a job holds the clock
+               # (minutes of training before the next tick). Here it runs beside the ticks, briefly.
+               "REGULA_ACCELERATED_JOBS_HOLD_CLOCK": "false", "REGULA_RETRAIN_STEPS": "50"}
         env.pop("REGULA_DATABASE_URL", None)
         cfg = self.tmp / "prometheus.yml"
         cfg.write_text(json.dumps({  # JSON is YAML
@@ -131,7 +135,7 @@ class Stack:
         _wait(lambda: httpx.get(f"{self.prom}/-/ready", timeout=1).status_code == 200, 60, "Prometheus ready", logs)
         self.t0 = time.time()
         _wait(lambda: self.daemon.poll() is None and httpx.get(f"{self.api}/readyz", timeout=2)
-              .json()["checks"]["ticks"]["done"] >= TICKS, 420, f"{TICKS} ticks", logs)  # start-up included; AHU rows cost ~40 ms a tick
+              .json()["checks"]["ticks"]["done"] >= TICKS, 240, f"{TICKS} ticks", logs)  # start-up included
         # Prometheus has scraped the final counts, then a few more scrapes for rate windows.
         _wait(lambda: any(float(r["value"][1]) >= TICKS for r in self.instant(
             f'regula_ticks_total{{outcome="ok", instance="{self.instance}"}}')), 30, "the last scrape", logs)

@@ -153,7 +153,9 @@ def test_json_events_from_a_real_daemon_process(pg_url, tmp_path):
     port = free_port()
     env = {**os.environ, "PYTHONPATH": str(REPO), "REGULA_DATA_DIR": str(tmp_path), "REGULA_API_PORT": str(port),
            "REGULA_DATABASE_URL": url, "REGULA_LOG_FORMAT": "json", "REGULA_SITE_FILE": str(site_file),
-           "REGULA_RETRAIN_HOUR": "0", "REGULA_RETRAIN_MINUTE": "30", "REGULA_FINETUNE_EVERY_HOURS": "0"}
+           "REGULA_RETRAIN_HOUR": "0", "REGULA_RETRAIN_MINUTE": "30", "REGULA_FINETUNE_EVERY_HOURS": "0",
+           # The second night trains (enough data by then); it runs beside the ticks, not holding the clock.
+           "REGULA_ACCELERATED_JOBS_HOLD_CLOCK": "false", "REGULA_RETRAIN_STEPS": "50"}
     log_path = tmp_path / "daemon.log"
     with open(log_path, "w") as log_file:
         p = subprocess.Popen([sys.executable, "-m", "service.cli", "run", "--accelerated"], cwd=REPO, env=env,
@@ -173,7 +175,7 @@ def test_json_events_from_a_real_daemon_process(pg_url, tmp_path):
         # The nightly retrain at 00:30 site time: too little data yet, so it is skipped, and says so.
         job = _wait_for(lambda: events("learning_job"), 120, "the learning job's outcome", p)[0]
         assert job["kind"] == "retrain" and job["outcome"] == "skipped" and job["level"] == "INFO"
-        assert {g["group"] for g in job["groups"]} == {"floor-1", "floor-2", "floor-3"}
+        assert {g["group"] for g in job["groups"]} == {"*"}  # retrain_scope = site: one policy for every zone
         assert all("training transitions" in g["reason"] for g in job["groups"])
 
         r = c.post("/api/v1/overrides", json={"zone_id": "core_mid", "zone_temp_setpoint_c": 22.0, "reason": "expire",
