@@ -103,9 +103,11 @@ class SiteSection(_Strict):
     comfort_model: Literal["gbdt", "iso"] = "gbdt"
     # Season for clothing insulation in the comfort model: clo 0.5 in these months, else 1.0.
     summer_months: tuple[int, ...] = (6, 7, 8, 9)
-    # The rule where no policy decides (daemon, policy runs): algorithm 4 ("rbc"), algorithm 4
-    # with the VAV minimum at the ventilation floor, or Guideline 36 (zones and AHU supply air).
-    fallback_controller: Literal["rbc", "rbc_min_airflow", "g36"] = "rbc"
+    # The rule where no policy decides (daemon, policy runs) and RUBICON's pi_rbc: algorithm 4
+    # ("rbc"), algorithm 4 with the VAV minimum at the ventilation floor, or Guideline 36 (zones and
+    # AHU supply air). Unset in a site file: "g36" when the site declares AHUs, else
+    # "rbc_min_airflow" (issue 15, item 4: the best rule the site's points allow).
+    fallback_controller: Literal["rbc", "rbc_min_airflow", "g36"] = "rbc_min_airflow"
 
     @field_validator("timezone")
     @classmethod
@@ -126,6 +128,15 @@ class SiteConfig(_Strict):
     reward: RewardConfig = RewardConfig()
     zones: tuple[ZoneConfig, ...] = Field(min_length=1, max_length=100_000)
     ahus: tuple[AhuConfig, ...] = Field(default=(), max_length=10_000)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _default_fallback(cls, data):
+        # A site with air handlers falls back to G36 (which also resets their supply air).
+        site = data.get("site") if isinstance(data, dict) else None
+        if isinstance(site, dict) and "fallback_controller" not in site and data.get("ahus"):
+            data = {**data, "site": {**site, "fallback_controller": "g36"}}
+        return data
 
     @model_validator(mode="after")
     def _unique_zones(self) -> "SiteConfig":

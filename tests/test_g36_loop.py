@@ -18,7 +18,7 @@ from policies.comfort import IsoPmvComfort  # noqa: E402
 from service.control.g36 import validate_ahu  # noqa: E402
 from service.loop import ControlLoop  # noqa: E402
 from service.sim.simulate import Controller  # noqa: E402
-from service.site import load_site  # noqa: E402
+from service.site import SiteConfig, load_site  # noqa: E402
 
 SITE_FILE = Path(__file__).resolve().parents[1] / "sites" / "medium-office-chicago.toml"
 
@@ -184,15 +184,19 @@ def test_an_adapter_without_ahu_points_is_never_written(run):
 
 def test_site_fallback_controller_picks_the_rule_of_a_daemon():
     site = load_site(SITE_FILE)
-    assert site.site.fallback_controller == "rbc"
-    loop = ControlLoop(site, None, None, comfort=IsoPmvComfort(), controller="auto")
+    assert site.site.fallback_controller == "g36"  # unset in the file: the site declares AHUs (issue 15, item 4)
+    r = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "rbc"})})
+    loop = ControlLoop(r, None, None, comfort=IsoPmvComfort(), controller="auto")
     assert loop.rule == "rbc" and loop.g36 is None and loop._core.rbc_config.airflow_mode == "hold"
-    g = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "g36"})})
+    g = site
     loop = ControlLoop(g, None, None, comfort=IsoPmvComfort(), controller="auto")
     assert loop.rule == "g36" and loop.g36 is not None
     assert ControlLoop(g, None, None, comfort=IsoPmvComfort(), controller="native").g36 is None
     m = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "rbc_min_airflow"})})
     assert ControlLoop(m, None, None, comfort=IsoPmvComfort(), controller="policy")._core.rbc_config.airflow_mode == "safe_floor"
+    # Without AHUs the default is algorithm 4 with the VAV minimum at the ventilation floor.
+    bare = SiteConfig.model_validate({**site.model_dump(exclude={"ahus"}), "site": site.site.model_dump(exclude={"fallback_controller"})})
+    assert bare.site.fallback_controller == "rbc_min_airflow"
 
 
 def test_apply_site_keeps_the_g36_state_and_takes_new_sat_bounds():

@@ -95,8 +95,9 @@ def policy_fn(policy, site: SiteConfig | None = None, holdout: Mapping[str, np.n
 
 def rbc_policy(site: SiteConfig) -> PolicyFn:
     """The site's rule (its ``fallback_controller``: what serves where no policy is promoted) on
-    states; g36, which needs the AHUs' state, is judged offline as algorithm 4 (rbc)."""
-    name = site.site.fallback_controller if site.site.fallback_controller in BASE_RULES else "rbc"
+    states; g36, whose AHU reset and optimal start need more than one state, is judged offline by its
+    zone logic's nearest state rule: algorithm 4 with the VAV minimum at the ventilation floor."""
+    name = site.site.fallback_controller if site.site.fallback_controller in BASE_RULES else "rbc_min_airflow"
     cfg = base_rule_config(name, min_deadband_c=site.site.deadband_c, summer_months=site.site.summer_months)
     return lambda states: rbc_actions_normalized(states, cfg)
 
