@@ -30,7 +30,6 @@ import json
 import math
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -38,6 +37,8 @@ import uuid
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench.provenance import commit_label  # noqa: E402
 
 ADMIN_URL = os.environ.get("REGULA_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 POD_CPUS, POD_MEMORY_MB = 4, 16 * 1024  # the RayCluster's worker group "train"
@@ -64,17 +65,6 @@ def history(site, days: float, seed: int) -> list[dict]:
     for _ in range(int(days * 24 * 60 / site.site.tick_minutes)):
         loop.tick()
     return [t for b in cap.batches for t in b.transitions]
-
-
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True).stdout.strip()
-        return sha + ("-dirty" if dirty else "")
-    except OSError:
-        return "unknown"
 
 
 def _stats(rows: list[dict], key: str) -> dict:
@@ -251,8 +241,8 @@ def report(args, results: list[dict], sites_info: dict, load: dict, measured_at:
                       **sizing(eff * 3600.0 / cpu_default, cpu_default, peak, target_jobs, args.window_h)}
     summary = {
         "args": vars(args) | {"json": str(args.json) if args.json else None, "png": str(args.png) if args.png else None},
-        "commit": measured_at or _commit(), "cpu_count": os.cpu_count(),
-        **({"computed_at_commit": _commit()} if measured_at else {}),
+        "commit": measured_at or commit_label(), "cpu_count": os.cpu_count(),
+        **({"computed_at_commit": commit_label()} if measured_at else {}),
         "load_average_before": load.get("load_average_before"), "load_average_after": load.get("load_average_after"),
         "seeds": {"history": args.seed, "training": args.seed}, "sites": sites_info,
         "measured": results,

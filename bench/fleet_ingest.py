@@ -24,7 +24,6 @@ import json
 import multiprocessing as mp
 import os
 import statistics
-import subprocess
 import sys
 import time
 import uuid
@@ -35,6 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.provenance import commit_label  # noqa: E402
 from service.store.db import Store, TickBatch  # noqa: E402
 
 ADMIN_URL = os.environ.get("REGULA_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
@@ -192,17 +192,6 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
         admin.dispose()
 
 
-def _commit() -> str:
-    root = Path(__file__).resolve().parent.parent
-    try:
-        sha = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
-                               capture_output=True, text=True).stdout.strip()
-        return sha + ("-dirty" if dirty else "")
-    except OSError:
-        return "unknown"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--writers", type=int, nargs="+", default=[1, 4, 16, 64])
@@ -242,7 +231,7 @@ def main() -> None:
         r["rows_per_s_ratio_to_goal"] = round(r["rows_per_s"] / GOAL_ROWS_PER_S, 3)
     summary = {"args": vars(args) | {"json": str(args.json) if args.json else None,
                                      "png": str(args.png) if args.png else None},
-               "commit": _commit(), "cpu_count": os.cpu_count(), "goal_rows_per_s": GOAL_ROWS_PER_S,
+               "commit": commit_label(), "cpu_count": os.cpu_count(), "goal_rows_per_s": GOAL_ROWS_PER_S,
                "load_average_1m_before": round(load_before, 2),
                "zones_per_writer": zones[:max(args.writers)], "results": results}
     text = json.dumps(summary, indent=2)

@@ -27,6 +27,12 @@ def git_commit() -> dict:
     return {"commit": head, "dirty": bool(status) if status is not None else None}
 
 
+def commit_label() -> str:
+    """HEAD as one string, ``-dirty`` appended when tracked files have uncommitted changes."""
+    c = git_commit()
+    return "unknown" if c["commit"] is None else c["commit"] + ("-dirty" if c["dirty"] else "")
+
+
 def code_version(paths=SIM_CODE, exclude: tuple[str, ...] = ()) -> str:
     """A digest of the Python sources under ``paths`` (relative to the repository root): caches keyed
     by it are never reused by code that would compute something else."""
