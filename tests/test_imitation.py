@@ -1,8 +1,8 @@
 """The imitation invariant (issue 15): BC trained on a controller's logged history, run closed loop
 on the same period, reproduces that controller within 5 % HVAC energy and within max(10 %,
 1 K.h/zone) tdis - for the building's own control (native, BC of the commands) and for the rules a
-site falls back to (rbc_min_airflow and g36: BC of the bounded correction to the rule, residual
-mode, on a site that falls back to that rule). A short history (2 weekdays) through the product's
+site falls back to (g36 here, rbc_min_airflow too in bench/imitation.py: BC of the bounded
+correction to the rule, residual mode, on a site that falls back to that rule). A short history (2 weekdays) through the product's
 own path: closed loop with behaviour variability -> replay store -> export (with the site: the
 rules' actions) -> train -> closed loop of the bundle. The thresholds and recipes are
 bench/imitation.py's (the same functions judge both)."""
@@ -46,7 +46,10 @@ def _history(site, controller, tmp_path, comfort):
 # off the invariant (measured 2 days: energy -0.2 %, tdis 3.39 vs 1.56 K.h/zone): the rule nudges
 # the setpoints in force, i.e. it integrates its own past commands, and those are context, not
 # policy input (an echo of the decision) - a memoryless clone of the commands misses the integrator.
-CASES = [("native", "absolute"), ("rbc_min_airflow", "residual"), ("g36", "residual")]
+# The suite checks the two the issue names - the building's own control and the site's rule (g36:
+# the example site has AHUs); rbc_min_airflow's residual clone is bench/imitation.py's (the same
+# recipe, measured there), which keeps the suite's time for the rest.
+CASES = [("native", "absolute"), ("g36", "residual")]
 
 
 @pytest.mark.slow

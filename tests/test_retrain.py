@@ -4,7 +4,7 @@ shadow decisions never reach the adapter.
 
 The gate runs with its default settings (issue #15, item 8): the history is two days of the
 site's better rule (rbc_min_airflow, with operator noise) on a site whose own rule is algorithm 4
-(rbc, the default fallback); the better candidate imitates that history (less energy than rbc at
+(rbc, set as its fallback); the better candidate imitates that history (less energy than rbc at
 no more discomfort), the worse one is wasteful and cold. The same gate promotes the one and
 rejects the other."""
 
@@ -38,7 +38,9 @@ def history(tmp_path_factory, example_site):
 
     tmp = tmp_path_factory.mktemp("retrain")
     site = short_site(example_site, days=2)
-    site = site.model_copy(update={"site": site.site.model_copy(update={"name": RUN, "comfort_model": "iso"})})
+    # The site's own rule is algorithm 4 (rbc), named here: the example site's default is G36.
+    site = site.model_copy(update={"site": site.site.model_copy(update={"name": RUN, "comfort_model": "iso",
+                                                                        "fallback_controller": "rbc"})})
     store = Store(f"sqlite:///{tmp / 'h.db'}")
     store.upgrade()
     run_simulation(site, Controller.parse("rbc_min_airflow"), days=2, store=store, run_name=RUN,
