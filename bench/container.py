@@ -152,6 +152,7 @@ def build_base(rep: Report, cache_dir: Path, keep: bool) -> None:
             tmp.rename(tar)
         rec["tarball_bytes"] = tar.stat().st_size
     with rep.step("base_import") as rec:
+        old_id = image_id(BASE_TAG)
         ctr = sh([*BUILDAH, "from", "scratch"], rep.remaining(120)).strip()
         try:
             sh([*BUILDAH, "add", ctr, str(tar), "/"], rep.remaining(1800))
@@ -159,6 +160,7 @@ def build_base(rep: Report, cache_dir: Path, keep: bool) -> None:
             sh([*BUILDAH, "commit", ctr, BASE_TAG], rep.remaining(1800))
         finally:
             subprocess.run([*BUILDAH, "rm", ctr], capture_output=True)
+        drop_superseded(old_id, BASE_TAG)
         rec["tag"] = BASE_TAG
 
 
@@ -183,6 +185,18 @@ def pip_setup(work: Path) -> tuple[list[str], list[str], dict]:
     return args, vols, {"indexes": indexes, "find_links": flat, "host_ca": ca}
 
 
+def image_id(tag: str) -> str | None:
+    p = subprocess.run([*BUILDAH, "inspect", "--type", "image", "--format", "{{.FromImageID}}", tag], capture_output=True, text=True)
+    return p.stdout.strip() or None if p.returncode == 0 else None
+
+
+def drop_superseded(old_id: str | None, tag: str) -> None:
+    """A rebuild moves ``tag``; the image it leaves untagged (2 GB under vfs) is removed, so reruns do
+    not fill the disk. Refused by buildah while a container or image still uses it: then kept."""
+    if old_id is not None and old_id != image_id(tag):
+        subprocess.run([*BUILDAH, "rmi", old_id], capture_output=True)
+
+
 def image_exists(tag: str) -> bool:
     return subprocess.run([*BUILDAH, "inspect", "--type", "image", tag], capture_output=True).returncode == 0
 
@@ -196,11 +210,13 @@ def build_image(rep: Report, work: Path, keep: bool) -> None:
         args, vols, rec["pip"] = pip_setup(work)
         log = work / "build.log"
         rec["log"] = str(log)
+        old_id = image_id(IMAGE_TAG)
         sh([*BUILDAH, "bud", "--format", "docker", "--isolation", "chroot", "--network", "host", "--layers=false",
             "--build-arg", f"BASE_IMAGE={BASE_TAG}", *args, *vols, "-t", IMAGE_TAG, "-f", str(ROOT / "Dockerfile"), str(ROOT)],
            rep.remaining(5400), log=log)
         text = log.read_text(errors="replace")
         rec["warnings"] = sorted({ln.strip() for ln in text.splitlines() if "WARN" in ln and "HEALTHCHECK" in ln})
+        drop_superseded(old_id, IMAGE_TAG)
 
 
 def inspect_image(rep: Report) -> dict:
@@ -216,7 +232,10 @@ def inspect_image(rep: Report) -> dict:
                "ExposedPorts": sorted((docker_cfg.get("ExposedPorts") or oci_cfg.get("ExposedPorts") or {}))}
         images = json.loads(sh([*BUILDAH, "images", "--json"], rep.remaining(120)) or "[]")
         size = next((im.get("size") for im in images if IMAGE_TAG in (im.get("names") or [])), None)
-        rep.data["image"] = {"tag": IMAGE_TAG, "id": info.get("FromImageID"), "size_bytes": size, "config": cfg}
+        layers = json.loads(info.get("Manifest") or "{}").get("layers") or []  # uncompressed in local storage
+        rep.data["image"] = {"tag": IMAGE_TAG, "id": info.get("FromImageID"), "size": size,
+                             "size_bytes": sum(layer["size"] for layer in layers), "layers_bytes": [layer["size"] for layer in layers],
+                             "manifest_type": json.loads(info.get("Manifest") or "{}").get("mediaType"), "config": cfg}
         checks = {"healthcheck_present": bool(hc.get("Test")) and hc["Test"][0] != "NONE",
                   "user_regula": cfg["User"] == "regula:regula",
                   "entrypoint_regula": cfg["Entrypoint"] == ["regula"]}
@@ -284,8 +303,11 @@ def proc_argv(pid: int) -> list[str]:
 
 def find_daemon(run_pid: int, uid: int, argv_tail: list[str]) -> int | None:
     """The daemon under this ``buildah run``: the topmost descendant running as the image's uid with
-    the entrypoint's arguments (buildah's chroot-exec wrapper in between runs as root)."""
-    found = [p for p in descendants(run_pid) if proc_uid(p) == uid and proc_argv(p)[-len(argv_tail):] == argv_tail]
+    the entrypoint's arguments that is not buildah's own. (buildah-chroot-runtime forks
+    buildah-chroot-exec, which takes the image's uid, keeps the command line and forks the command:
+    a SIGTERM to it kills it, not the daemon, and ``buildah run`` exits 1 "subprocess exited on killed".)"""
+    found = [p for p in descendants(run_pid)
+             if proc_uid(p) == uid and (a := proc_argv(p)) and not a[0].startswith("buildah") and a[-len(argv_tail):] == argv_tail]
     parents = {p: int(Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[1]) for p in found if Path(f"/proc/{p}").exists()}
     top = [p for p in found if parents.get(p) not in found]
     return top[0] if top else None
