@@ -1,6 +1,6 @@
 """The image is built and run (issue 17 item 5): bench/container.py end to end, opt-in.
 
-A build takes ~25 min on 2 cores (longer than the whole suite's budget) and needs root, buildah and
+A build takes 4 min on 2 idle cores, 25 min under load (the suite has 15 min in all) and needs root, buildah and
 mmdebstrap, so it runs only with REGULA_CONTAINER_BUILD=1 (REGULA_CONTAINER_ARGS adds options,
 e.g. "--keep-base")."""
 
@@ -20,7 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def test_image_builds_runs_healthy_and_stops_cleanly(tmp_path):
     if os.environ.get("REGULA_CONTAINER_BUILD") != "1":
-        pytest.skip("REGULA_CONTAINER_BUILD=1 not set: the image build takes ~25 min on 2 cores and needs "
+        pytest.skip("REGULA_CONTAINER_BUILD=1 not set: the image build takes 4 to 25 min on 2 cores (by load) and needs "
                     "root, buildah and mmdebstrap")
     out = tmp_path / "container.json"
     extra = shlex.split(os.environ.get("REGULA_CONTAINER_ARGS", ""))
