@@ -78,9 +78,10 @@ def test_module_level_guard_fails_collection_under_ci(tmp_path):
 def test_ci_script_runs_readme_command_and_ends_nothing_by_name():
     script = (REPO / ".ci" / "run").read_text()
     readme = (REPO / "README.md").read_text()
-    assert "python -m pytest -q tests\n" in readme
+    command = "python -m pytest -q -n 2 --dist loadfile tests"
+    assert command + "\n" in readme
     lines = [ln.strip() for ln in script.splitlines() if ln.strip() and not ln.strip().startswith("#")]
-    assert lines[-1] == "python -m pytest -q tests" and "export CI=true" in lines
+    assert lines[-1] == command and "export CI=true" in lines
     assert not re.search(r"\b(pkill|killall)\b", "\n".join(lines))
     assert "policy-rc.d" in script and "exit 101" in script
     assert "warning:" not in script  # a package that cannot be installed is an error, not a warning
