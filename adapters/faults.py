@@ -3,17 +3,28 @@
 Configured in the site file as ``[adapter.options.fault_injection]``: per read, the probability
 of a whole-read timeout, of a partial read (some zones missing), and of an impossible jump in one
 zone's temperature; per write, the probability of a write error. Seeded: a drill replays.
+
+Every injected fault is logged (logger ``adapters.faults``, WARNING) as a ``fault_injected``
+event: its kind, the tick time of the reading it hit (a write error: the tick's reading), the
+zones it touched, and the running count per kind (:attr:`FaultInjectingAdapter.injected`). In the
+JSON log format (``REGULA_LOG_FORMAT=json``) these are the line's keys: what a drill's audit
+(bench/soak.py) derives the ticks and transitions it expects from. Logging changes no control.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import random
+from datetime import datetime
 from typing import Sequence
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from adapters.base import AdapterError, BMSAdapter, SiteReading, WriteResult, ZoneCommand
+
+log = logging.getLogger(__name__)
+FAULT_KINDS = ("read_timeout", "partial_read", "jump", "write_error")
 
 
 class FaultInjection(BaseModel):
@@ -30,32 +41,43 @@ class FaultInjectingAdapter:
         self.inner = inner
         self.config = config
         self.rng = random.Random(config.seed)
-        self.injected = {"read_timeout": 0, "partial_read": 0, "jump": 0, "write_error": 0}
+        self.injected = dict.fromkeys(FAULT_KINDS, 0)
+        self._tick_time: datetime | None = None  # of the last reading: the tick a write belongs to
+
+    def _injected(self, kind: str, zones: Sequence[str]) -> None:
+        self.injected[kind] += 1
+        t = self._tick_time.isoformat() if self._tick_time is not None else None
+        fields = {"kind": kind, "tick_time": t, "zones": list(zones), "injected": dict(self.injected)}
+        log.warning("injected fault: %s at %s (%s)", kind, t, ", ".join(zones) or "all zones",
+                    extra={"event": "fault_injected", "fields": fields})
 
     def read_zones(self) -> SiteReading:
         reading = self.inner.read_zones()  # the building moves on whether or not we hear it
+        self._tick_time = reading.timestamp
         c = self.config
         if self.rng.random() < c.read_timeout_prob:
-            self.injected["read_timeout"] += 1
+            self._injected("read_timeout", [])
             raise AdapterError("injected fault: BMS read timed out")
         zones = dict(reading.zones)
         errors = dict(reading.zone_errors)
         if zones and self.rng.random() < c.partial_read_prob:
-            self.injected["partial_read"] += 1
-            for zid in self.rng.sample(sorted(zones), k=max(1, len(zones) // 5)):
+            dropped = self.rng.sample(sorted(zones), k=max(1, len(zones) // 5))
+            for zid in dropped:
                 zones.pop(zid)
                 errors[zid] = "injected fault: no answer"
+            self._injected("partial_read", sorted(dropped))
         if zones and self.rng.random() < c.jump_prob:
-            self.injected["jump"] += 1
             zid = self.rng.choice(sorted(zones))
             z = zones[zid]
             if z.zone_air_temp_c is not None:
                 zones[zid] = dataclasses.replace(z, zone_air_temp_c=z.zone_air_temp_c + 25.0)
+            # A zone with no temperature reads as missing whatever the jump; counted all the same.
+            self._injected("jump", [zid])
         return dataclasses.replace(reading, zones=zones, zone_errors=errors)
 
     def write_setpoints(self, commands: Sequence[ZoneCommand]) -> WriteResult:
         if commands and self.rng.random() < self.config.write_error_prob:
-            self.injected["write_error"] += 1
+            self._injected("write_error", sorted(c.zone_id for c in commands))
             raise AdapterError("injected fault: BMS write rejected")
         return self.inner.write_setpoints(commands)
 
