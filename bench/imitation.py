@@ -73,10 +73,12 @@ def imitation_recipe(controller: str, variant: str) -> dict:
 
 
 def site_for(site, controller: str, variant: str):
-    """The site a clone runs on: a residual clone's site falls back to the rule it corrects."""
-    if variant != "residual":
-        return site
-    return site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": controller})})
+    """The site a clone runs on. A clone of a rule falls back to that rule (a residual clone corrects
+    it). The native clone falls back to algorithm 4 (``rbc``), which decides zones only: the AHUs stay
+    on the building's own schedule as in the native history (the site's default G36 would reset them)."""
+    rule = controller if controller in RULES else "rbc"
+    return site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": rule})})
+
 KPI_KEYS = ("energy_kwh", "energy_electricity_kwh", "energy_gas_kwh", "tdis_kh_per_zone", "tdis_cold_kh_per_zone",
             "tdis_warm_kh_per_zone", "comfort_violation_pct", "safe_airflow_violations", "fallback_share",
             "fallbacks_by_reason", "decisions_by_source", "ticks")

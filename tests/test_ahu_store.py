@@ -223,5 +223,6 @@ def test_a_store_outage_loses_no_ahu_row(pg_url, tmp_path, example_site, monkeyp
                                                                           Transition.ahu_id.is_not(None)))
     eng.dispose()
     assert n_ticks == 10 and len(obs) == len(set(obs)) == 30 and len(dec) == 30
-    assert {s for s, _ in dec} == {"native"} and {e for _, e in dec} == {None}
+    # The site's rule is G36 (it declares AHUs): it decides every AHU's supply air (source "rbc").
+    assert {s for s, _ in dec} == {"rbc"} and {e for _, e in dec} == {None}
     assert ctx == 9 * 15  # every zone's transition carries its AHU

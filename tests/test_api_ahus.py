@@ -6,7 +6,7 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from tests.test_api_server import harness
+from tests.test_api_server import harness, iso_site
 
 ROLES = (None, "viewer", "operator", "admin")
 RANK = {None: -1, "viewer": 0, "operator": 1, "admin": 2}
@@ -14,7 +14,11 @@ RANK = {None: -1, "viewer": 0, "operator": 1, "admin": 2}
 
 @pytest.fixture(scope="module")
 def api(tmp_path_factory):
-    with harness(tmp_path_factory.mktemp("api-ahus"), ticks=2) as h:
+    # The site's rule is algorithm 4 here (the example site's default, G36, resets the supply air
+    # itself): the AHUs follow their own schedule (12.8 degC) until an operator overrides one.
+    site = iso_site(2)
+    site = site.model_copy(update={"site": site.site.model_copy(update={"fallback_controller": "rbc"})})
+    with harness(tmp_path_factory.mktemp("api-ahus"), ticks=2, site=site) as h:
         yield h
 
 

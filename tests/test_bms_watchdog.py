@@ -64,10 +64,12 @@ def test_watchdog_clears_priority_13_after_sigkill(tmp_path):
         _stop(daemon)
         out = _stop(sim)
     assert "watchdog: heartbeat unchanged" in out, out[-3000:]
-    # every zone's commandable points, plus each AHU's SAT setpoint (not written by this daemon's rule)
+    # every zone's commandable points and each AHU's SAT setpoint: the site's rule is G36 (it declares
+    # AHUs), which writes the supply air too
     n_ahus = len(load_site(site).ahus)
-    assert n_ahus == 3
-    assert f"cleared priority 13 on {len(points)} of {len(points) + n_ahus} supervised points" in out, out[-3000:]
+    assert n_ahus == 3 and load_site(site).site.fallback_controller == "g36"
+    n = len(points) + n_ahus
+    assert f"cleared priority 13 on {n} of {n} supervised points" in out, out[-3000:]
     # the daemon logged the outranked zone once, with the priority holding it, and its release once
     assert daemon_out.count(f"zone {ozid} outranked: held at priority 8 (Regula writes at 13)") == 1, daemon_out[-3000:]
     assert daemon_out.count(f"zone {ozid} no longer outranked (was held at priority 8)") == 1, daemon_out[-3000:]

@@ -68,7 +68,8 @@ def test_console_login_create_see_cancel(api, page):
 
     # zone view with a chart of temperature, setpoints and comfort
     page.click(f"#zones tbody tr[data-zone='{zid}']")
-    page.wait_for_selector("#chart svg path[data-series='zone_air_temp_c']")
+    # attached, not "visible": a flat line (a zone held at its setback by the rule) has a zero-height box
+    page.wait_for_selector("#chart svg path[data-series='zone_air_temp_c']", state="attached")
     for series in ("heating_setpoint_c", "cooling_setpoint_c", "comfort_index"):
         assert page.locator(f"#chart svg path[data-series='{series}']").count() == 1
     assert page.input_value("#ov-zone") == zid

@@ -71,6 +71,13 @@ class RecordingAdapter:
     def relinquish(self, zone_ids=None):
         return self.inner.relinquish(zone_ids)
 
+    # The AHU points pass through (the site's rule, G36, writes the supply air).
+    def write_ahus(self, commands):
+        return self.inner.write_ahus(commands)
+
+    def relinquish_ahus(self, ahu_ids=None):
+        return self.inner.relinquish_ahus(ahu_ids)
+
     def close(self):
         self.inner.close()
 

@@ -42,7 +42,10 @@ def live(tmp_path_factory, example_site):
     the office for two more days with exploration noise: its transitions are in the store."""
     tmp = tmp_path_factory.mktemp("finetune")
     site = short_site(example_site, days=2)
-    site = site.model_copy(update={"site": site.site.model_copy(update={"comfort_model": "iso"})})
+    # The site's rule is algorithm 4 (rbc, the history's controller), named: the example site's
+    # default is G36, which would also reset the AHUs' supply air under the policy.
+    site = site.model_copy(update={"site": site.site.model_copy(update={"comfort_model": "iso",
+                                                                        "fallback_controller": "rbc"})})
     hist = Store(f"sqlite:///{tmp / 'history.db'}")
     hist.upgrade()
     run_simulation(site, Controller.parse("rbc"), days=2, store=hist, run_name="history", comfort=IsoPmvComfort(),

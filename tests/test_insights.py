@@ -42,7 +42,9 @@ def paying_harness(tmp, database_url: str | None = None, ticks: int = 34):
     with harness(tmp, ticks=ticks, site=hourly_site(), settings=settings) as h:
         d = h.daemon
         reports = []
-        for name, gate in (("cand-rejected", fast_gate(fqe_margin=1e9)),
+        # The constant-action bundle is far from the site's logged (G36) actions: the safety check's
+        # divergence bound is relaxed for both, so the FQE margin alone decides.
+        for name, gate in (("cand-rejected", fast_gate(fqe_margin=1e9, max_clamp_share=1.0, max_action_divergence=2.0)),
                            ("cand-promoted", fast_gate(fqe_margin=-1e9, max_clamp_share=1.0, max_action_divergence=2.0))):
             cfg = RetrainConfig(holdout_days=7, gate=gate)
             reports.append(retrain_group(d.store, d.site, d.site_id, d.registry, "floor-1", cfg, d.settings.model_dir,
