@@ -94,6 +94,20 @@ class GuardResult:
         return bool(self.clamps)
 
 
+def deadband_bounds(config: GuardConfig, setpoint_min_c, setpoint_max_c) -> tuple[np.ndarray, np.ndarray]:
+    """The deadbands the guard accepts for zones with these setpoint bounds: the config's, never
+    wider than the zone's span (a heating setpoint never at or above the cooling one)."""
+    max_db = np.minimum(config.max_deadband_c, np.asarray(setpoint_max_c) - np.asarray(setpoint_min_c))
+    return np.minimum(config.min_deadband_c, max_db), max_db
+
+
+def centre_bounds(setpoint_min_c, setpoint_max_c, deadband_c) -> tuple[np.ndarray, np.ndarray]:
+    """The centres the guard accepts with this deadband: heating (centre - deadband / 2) at or
+    above the zone's minimum, cooling (centre + deadband / 2) at or below its maximum."""
+    half = np.asarray(deadband_c) / 2.0
+    return np.asarray(setpoint_min_c) + half, np.asarray(setpoint_max_c) - half
+
+
 def default_command(zone: ZoneLimits, deadband_c: float) -> Setpoints:
     """A safe starting point when nothing has been written yet: mid-band, airflow at the floor."""
     centre = min(max(22.5, zone.setpoint_min_c + deadband_c / 2), zone.setpoint_max_c - deadband_c / 2)
@@ -147,9 +161,7 @@ class SafetyGuard:
             p[bad, col] = last[bad, col]
             masks.append((reason, bad))
 
-        # Deadband: never a heating setpoint at or above the cooling setpoint.
-        max_db = np.minimum(cfg.max_deadband_c, sp_max - sp_min)
-        min_db = np.minimum(cfg.min_deadband_c, max_db)
+        min_db, max_db = deadband_bounds(cfg, sp_min, sp_max)
         db = np.clip(p[:, 1], min_db, max_db)
         masks.append((DEADBAND_BOUNDS, db != p[:, 1]))
         p[:, 1] = db
@@ -166,7 +178,7 @@ class SafetyGuard:
 
         # Bounds on the written pair (heating >= min, cooling <= max), after the rate limit so
         # bounds always win.
-        t = np.clip(p[:, 0], sp_min + p[:, 1] / 2.0, sp_max - p[:, 1] / 2.0)
+        t = np.clip(p[:, 0], *centre_bounds(sp_min, sp_max, p[:, 1]))
         masks.append((SETPOINT_BOUNDS, t != p[:, 0]))
         p[:, 0] = t
         f = np.minimum(p[:, 2], flow_max)

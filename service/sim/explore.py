@@ -7,15 +7,31 @@ it. Every ``hold_ticks`` ticks (default 4: 36 min of 9-minute ticks, long enough
 respond, short enough to cover many levels a day) each zone draws a new seeded step ``u`` in
 [-1, 1]^3 and holds it; each tick the rule's own action ``(centre, deadband, airflow)`` becomes
 
-* centre   = rule centre   + 1 K * u0                    (within +/- 1 K of the rule's)
-* deadband = rule deadband + 1 K * u1, within the guard's [min, max] deadband and never wider than
-  the rule's + 1 K
-* airflow  = between the zone's safe floor and min(rule airflow + 20 % of the zone's max, max):
-  u2 in [-1, 0] moves it down towards the floor, in [0, 1] up towards the top
+* deadband = rule deadband + 1 K * u1, within the guard's deadband bounds for the zone
+  (``policies.guard.deadband_bounds``)
+* centre   = rule centre   + 1 K * u0, within the guard's centre bounds for the widest deadband of
+  the box (``policies.guard.centre_bounds``: heating = centre - deadband / 2 at or above the zone's
+  minimum, cooling = centre + deadband / 2 at or below its maximum), so for every deadband in it
+* airflow  = between the zone's safe floor and min(rule airflow + 20 % of the zone's max, max)
 
-That is the comfort-safe box (:meth:`Excitation.box`). The result goes to the guard like any rule
-action (rate limits and bounds still act): nothing unsafe is ever written. Excited decisions carry
-the source ``explore``.
+That is the comfort-safe box (:meth:`Excitation.box`), built from the guard's own config and
+zones (the ones the loop's guard checks) and its own bound functions: every point of it passes
+the guard's range checks unchanged. Within it, u in [-1, 0] moves from the rule's own value
+(brought into the box where the rule's is outside the guard's range) down towards the box's
+bottom, u in [0, 1] up towards its top; where the box is not cut by the guard's range that is the
+rule's + 1 K * u (deadband, centre). Excited decisions carry the source ``explore``.
+
+Rate limits still act, and are left to the guard: a new held step may jump further than one
+tick's rate limit (an airflow step to the top of the box, mostly) and the guard ramps it there. A
+ramp in here would be the guard's own (clip to last command +/- step each tick, the same
+trajectory), with the guard's state read from here and the logged proposal no longer the held
+level; and the held level is reached within the default hold (bench/explore_clamps.py, a day in
+each season of the example site: no decision still ramped on the hold's last tick around G36, 18
+of 9,600 around ``rbc_min_airflow``, 244 around ``rbc``, whose airflow steps are the largest).
+The guard does not rate-limit the deadband: where it widens by more than twice the centre's step
+in one tick (the rule's own jump plus the excitation's), the rate-limited centre can be outside
+the new deadband's range and the guard's bounds win (1 of 9,600 around G36, together with
+``temp_rate_limit``): the proposal itself was in range.
 
 Only zones whose mode is ``auto`` (under the controller ``auto``) and that the rule decides are
 excited; an operator stops exploration as any mode: ``rbc`` or ``hold`` for the site or a zone
@@ -27,9 +43,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from datetime import datetime
+from typing import Sequence
 
 import numpy as np
 
+from policies.guard import GuardConfig, ZoneLimits, centre_bounds, deadband_bounds
 from service.control.decide import Decider, _Work
 from service.control.names import Mode, Source
 from service.control.ports import OverrideLike
@@ -63,15 +81,25 @@ class Excitation:
         return wrapped
 
     @staticmethod
-    def box(base: np.ndarray, floor_cfm: np.ndarray, max_cfm: np.ndarray, min_db_c: float,
-            max_db_c: float) -> tuple[np.ndarray, np.ndarray]:
-        """The comfort-safe box (lo, hi), (N, 3) each, around the rule's actions ``base`` (N, 3)."""
-        lo, hi = np.empty_like(base), np.empty_like(base)
-        lo[:, 0], hi[:, 0] = base[:, 0] - SETPOINT_SPAN_C, base[:, 0] + SETPOINT_SPAN_C
-        lo[:, 1] = np.clip(base[:, 1] - DEADBAND_WIDER_C, min_db_c, max_db_c)
-        hi[:, 1] = np.clip(base[:, 1] + DEADBAND_WIDER_C, min_db_c, max_db_c)
-        lo[:, 2] = floor_cfm
-        hi[:, 2] = np.maximum(floor_cfm, np.minimum(base[:, 2] + AIRFLOW_ABOVE_FRAC * max_cfm, max_cfm))
+    def box(base: np.ndarray, zones: Sequence[ZoneLimits],
+            guard: GuardConfig) -> tuple[np.ndarray, np.ndarray]:
+        """The comfort-safe box (lo, hi), (N, 3) each, around the rule's actions ``base`` (N, 3) of
+        ``zones``: every point of it passes ``guard``'s range checks unchanged (only its rate limits
+        may act), the deadband's and centre's bounds being the guard's own functions."""
+        sp_min = np.array([z.setpoint_min_c for z in zones], dtype=np.float64)
+        sp_max = np.array([z.setpoint_max_c for z in zones], dtype=np.float64)
+        floor = np.array([z.safe_airflow_floor_cfm for z in zones], dtype=np.float64)
+        top = np.array([z.supply_airflow_max_cfm for z in zones], dtype=np.float64)
+        lo, hi = np.empty_like(base, dtype=np.float64), np.empty_like(base, dtype=np.float64)
+        min_db, max_db = deadband_bounds(guard, sp_min, sp_max)
+        lo[:, 1] = np.clip(base[:, 1] - DEADBAND_WIDER_C, min_db, max_db)
+        hi[:, 1] = np.clip(base[:, 1] + DEADBAND_WIDER_C, min_db, max_db)
+        # The centre's range with the widest deadband of the box holds for every deadband in it.
+        c_lo, c_hi = centre_bounds(sp_min, sp_max, hi[:, 1])
+        lo[:, 0] = np.clip(base[:, 0] - SETPOINT_SPAN_C, c_lo, c_hi)
+        hi[:, 0] = np.clip(base[:, 0] + SETPOINT_SPAN_C, c_lo, c_hi)
+        lo[:, 2] = floor
+        hi[:, 2] = np.clip(base[:, 2] + AIRFLOW_ABOVE_FRAC * top, floor, np.maximum(floor, top))
         return lo, hi
 
     def active(self, ts: datetime) -> bool:
@@ -90,17 +118,15 @@ class Excitation:
                 self._steps[i] = self.rng.uniform(-1.0, 1.0, 3)
         return np.array([self._steps[i] for i in rows]).reshape(len(rows), 3)
 
-    def excite(self, base: np.ndarray, u: np.ndarray, floor_cfm: np.ndarray, max_cfm: np.ndarray,
-               min_db_c: float, max_db_c: float) -> np.ndarray:
-        lo, hi = self.box(base, floor_cfm, max_cfm, min_db_c, max_db_c)
-        out = np.empty_like(base)
-        out[:, 0] = base[:, 0] + SETPOINT_SPAN_C * u[:, 0]
-        out[:, 1] = np.clip(base[:, 1] + DEADBAND_WIDER_C * u[:, 1], lo[:, 1], hi[:, 1])
-        # Airflow: u2 < 0 towards the floor, u2 > 0 towards the top of the box, 0 = the rule's own.
-        rule_af = np.clip(base[:, 2], lo[:, 2], hi[:, 2])
-        out[:, 2] = np.where(u[:, 2] < 0, rule_af + u[:, 2] * (rule_af - lo[:, 2]),
-                             rule_af + u[:, 2] * (hi[:, 2] - rule_af))
-        return out
+    def excite(self, base: np.ndarray, u: np.ndarray, zones: Sequence[ZoneLimits],
+               guard: GuardConfig) -> np.ndarray:
+        """The rule's actions ``base`` (N, 3) moved by the steps ``u`` (N, 3) within :meth:`box`:
+        from the rule's own value (brought into the box), ``u`` in [-1, 0] moves towards the box's
+        bottom, in [0, 1] towards its top; 0 = the rule's."""
+        lo, hi = self.box(base, zones, guard)
+        own = np.clip(base, lo, hi)
+        out = np.where(u < 0, own + u * (own - lo), own + u * (hi - own))
+        return np.clip(out, lo, hi)  # the last rounding never leaves the box
 
 
 class _Fixed:
@@ -139,12 +165,10 @@ class ExploringDecider(Decider):
         if not rows:
             return actions
         ids = [idx[k] for k in rows]
-        zones = [self.zones[self.zone_ids[i]] for i in ids]
-        floor = np.array([z.safe_airflow_floor_cfm for z in zones])
-        cfg = self.actuator.guard.config
+        guard = self.actuator.guard  # the box lies inside what this guard accepts
         base = actions[rows]
-        excited = self.excitation.excite(base, self.excitation.steps(ids), floor, maxflow_cfm[ids],
-                                         cfg.min_deadband_c, cfg.max_deadband_c)
+        zones = [guard.zones[self.zone_ids[i]] for i in ids]
+        excited = self.excitation.excite(base, self.excitation.steps(ids), zones, guard.config)
         for k, i in enumerate(ids):
             self.rule_base[i] = base[k].copy()
         actions[rows] = excited
