@@ -43,7 +43,8 @@ def measure(site, *, days: float, month: int, day: int, seed: int, hold_ticks: i
     from service.sim.simulate import Controller, run_simulation
 
     by_kind: Counter = Counter()
-    n = {"decisions": 0, "clamped": 0, "out_of_range": 0, "rate_only": 0, "setpoint_bounds_after_rate_limit": 0,
+    n = {"decisions": 0, "clamped": 0, "out_of_range": 0, "rate_only": 0,
+         "setpoint_bounds_after_rate_limit": 0,
          "proposals_out_of_range": 0, "rate_limited_at_hold_end": 0}
     excitation = Excitation(seed=seed, hold_ticks=hold_ticks)
     ranges = g.SafetyGuard({z.id: z for z in site.zones}, site.guard, site.site.deadband_c)
@@ -70,8 +71,8 @@ def measure(site, *, days: float, month: int, day: int, seed: int, hold_ticks: i
             if {g.SETPOINT_BOUNDS, g.TEMP_RATE_LIMIT} <= kinds:
                 n["setpoint_bounds_after_rate_limit"] += 1
 
-    run_simulation(site, Controller.explore(), days=days, store=None, comfort=IsoPmvComfort(), start_month=month,
-                   start_day=day, seed=seed, behaviour=excitation, on_tick=on_tick)
+    run_simulation(site, Controller.explore(), days=days, store=None, comfort=IsoPmvComfort(),
+                   start_month=month, start_day=day, seed=seed, behaviour=excitation, on_tick=on_tick)
     return {"start": f"{month:02d}-{day:02d}", **n, "clamps_by_kind": dict(sorted(by_kind.items()))}
 
 
@@ -100,7 +101,8 @@ def main() -> None:
     ap.add_argument("--days", type=float, default=1.0, help="Simulated days per period")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--hold-ticks", type=int, default=4)
-    ap.add_argument("--rules", default="g36,rbc_min_airflow,rbc", help="Rules to explore around (fallback_controller)")
+    ap.add_argument("--rules", default="g36,rbc_min_airflow,rbc",
+                    help="Rules to explore around (fallback_controller)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     site = load_site(args.site)
