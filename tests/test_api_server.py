@@ -278,3 +278,35 @@ def test_overrides_and_audit_on_postgresql(tmp_path, pg_url):
             actions = [i["action"] for i in c.get("/api/v1/audit").json()["items"]]
             assert {"override.create", "override.supersede", "override.cancel"} <= set(actions)
             assert c.put("/api/v1/modes/floor-1", json={"mode": "rbc"}).status_code == 200
+
+
+def test_token_kdf_runs_once_per_token_and_an_expiry_revalidates_by_the_row(tmp_path, monkeypatch):
+    """A cache expiry costs a row read, not a KDF run per request in flight (the API's once-a-minute
+    tail); concurrent first requests share one KDF run; a revocation or a wrong secret still fails."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.api import auth
+    from service.store.db import Store
+
+    store = Store(f"sqlite:///{tmp_path / 'r.db'}")
+    store.upgrade()
+    try:
+        token, _ = auth.create_token(store, "herd", "operator")
+        runs = []
+        real = auth._kdf
+        monkeypatch.setattr(auth, "_kdf", lambda *a: (runs.append(1), time.sleep(0.05), real(*a))[2])
+        v = auth.TokenVerifier(store, ttl_s=0.2)
+        with ThreadPoolExecutor(16) as pool:
+            who = list(pool.map(lambda _: v.verify(token), range(32)))
+        assert all(w is not None and w.role == "operator" for w in who) and len(runs) == 1
+        time.sleep(0.25)  # expired: revalidated by its row, no KDF
+        with ThreadPoolExecutor(16) as pool:
+            assert all(pool.map(lambda _: v.verify(token), range(32)))
+        assert len(runs) == 1
+        wrong = token[:-4] + ("aaaa" if not token.endswith("aaaa") else "bbbb")
+        assert v.verify(wrong) is None and len(runs) == 2  # another secret: the KDF, and refused
+        auth.revoke_token(store, "herd")
+        time.sleep(0.25)
+        assert v.verify(token) is None  # revoked elsewhere: refused at the next revalidation
+    finally:
+        store.close()

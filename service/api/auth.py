@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
+import math
 import secrets
 import threading
 import time
@@ -97,7 +98,14 @@ def list_tokens(store) -> list[ApiToken]:
 
 
 class TokenVerifier:
-    """Checks bearer tokens against the store, with a short in-process cache of verified ones."""
+    """Checks bearer tokens against the store, with a short in-process cache of verified ones.
+
+    The KDF (scrypt, tens of ms of CPU) runs once per token and process, and once at a time: when
+    a cached entry expires (every ``ttl_s``, to notice a revocation made elsewhere, e.g. by the CLI)
+    the token is revalidated by its row alone - not revoked, same role, same stored hash as when its
+    secret was proven - and concurrent first requests with one new token wait for one KDF run.
+    Before, every request in flight at an expiry ran its own scrypt: at 200 requests/s that stalled
+    the API for about a second once a minute (POST /api/v1/overrides p99 1.1 s on 2 idle cores)."""
 
     def __init__(self, store, ttl_s: float = CACHE_TTL_S):
         self.store = store
@@ -105,6 +113,10 @@ class TokenVerifier:
         self._key = secrets.token_bytes(32)  # the cache never holds a token, only an HMAC of it
         self._cache: dict[bytes, tuple[Principal, float]] = {}
         self._rejected: dict[bytes, float] = {}
+        # digest -> (token id, the row's hash) of tokens whose secret passed the KDF in this process
+        self._proven: dict[bytes, tuple[int, str]] = {}
+        self._kdf_locks: dict[bytes, threading.Lock] = {}
+        self._touched: dict[int, float] = {}  # token id -> when its last_used_at was last written
         self._lock = threading.Lock()
 
     def _digest(self, token: str) -> bytes:
@@ -114,8 +126,10 @@ class TokenVerifier:
         with self._lock:
             if token_id is None:
                 self._cache.clear()
+                self._proven.clear()
             else:
                 self._cache = {k: v for k, v in self._cache.items() if v[0].token_id != token_id}
+                self._proven = {k: v for k, v in self._proven.items() if v[0] != token_id}
 
     def cached(self, token: str) -> Principal | None:
         """The principal of a recently verified token, without touching the store or the KDF."""
@@ -124,38 +138,69 @@ class TokenVerifier:
             return hit[0]
         return None
 
+    def _fresh(self, d: bytes, now: float) -> tuple[bool, Principal | None]:
+        """(decided, principal) from the caches alone: a live entry, or a recent rejection."""
+        with self._lock:
+            hit = self._cache.get(d)
+            bad = self._rejected.get(d)
+        if hit is not None and hit[1] > now:
+            return True, hit[0]
+        if bad is not None and bad > now:  # a wrong secret does not buy another KDF run for a while
+            return True, None
+        return False, None
+
     def verify(self, token: str) -> Principal | None:
         parsed = parse_token(token)
         if parsed is None:
             return None
         d = self._digest(token)
-        now = time.monotonic()
-        with self._lock:
-            hit = self._cache.get(d)
-            bad = self._rejected.get(d)
-        if hit is not None and hit[1] > now:
-            return hit[0]
-        if bad is not None and bad > now:  # a wrong secret does not buy another KDF run for a while
-            return None
+        decided, who = self._fresh(d, time.monotonic())
+        if decided:
+            return who
         key_id, secret = parsed
         row = queries.token_by_key_id(self.store, key_id)
         if row is None or row.revoked_at is not None:
             return None
-        try:
-            ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(), row.hash_hex)
-        except (TokenError, ValueError):
-            ok = False
-        if not ok or row.role not in ROLES:
+        with self._lock:
+            proven = self._proven.get(d)
+        if proven == (row.id, row.hash_hex) and row.role in ROLES:  # its secret passed the KDF here already
+            return self._admit(d, Principal(row.name, row.role, row.id))
+        with self._lock:
+            kdf_lock = self._kdf_locks.setdefault(d, threading.Lock())
+        with kdf_lock:  # one KDF run per token at a time; the others find its outcome cached
+            decided, who = self._fresh(d, time.monotonic())
+            if decided:
+                return who
+            try:
+                ok = hmac.compare_digest(_kdf(secret, bytes.fromhex(row.salt_hex), row.hash_scheme).hex(),
+                                         row.hash_hex)
+            except (TokenError, ValueError):
+                ok = False
+            now = time.monotonic()
             with self._lock:
-                if len(self._rejected) > 10_000:
-                    self._rejected.clear()
-                self._rejected[d] = now + self.ttl_s
-            return None
-        principal = Principal(row.name, row.role, row.id)
-        try:  # best effort: when the token was last verified (at most once per cache TTL)
-            queries.touch_token(self.store, principal.token_id, datetime.utcnow())
-        except Exception:  # noqa: BLE001 - bookkeeping only
-            pass
+                self._kdf_locks.pop(d, None)
+                if not ok or row.role not in ROLES:
+                    if len(self._rejected) > 10_000:
+                        self._rejected.clear()
+                    self._rejected[d] = now + self.ttl_s
+                    return None
+                if len(self._proven) > 10_000:
+                    self._proven.clear()
+                self._proven[d] = (row.id, row.hash_hex)
+            return self._admit(d, Principal(row.name, row.role, row.id))
+
+    def _admit(self, d: bytes, principal: Principal) -> Principal:
+        """Cache a verified principal for ``ttl_s`` and note when its token was last verified."""
+        now = time.monotonic()
+        with self._lock:  # the requests revalidating one token at an expiry write its row once
+            due = self._touched.get(principal.token_id, -math.inf) <= now - self.ttl_s
+            if due:
+                self._touched[principal.token_id] = now
+        if due:
+            try:  # best effort: when the token was last verified (at most once per cache TTL)
+                queries.touch_token(self.store, principal.token_id, datetime.utcnow())
+            except Exception:  # noqa: BLE001 - bookkeeping only
+                pass
         with self._lock:
             if len(self._cache) > 10_000:
                 self._cache.clear()
