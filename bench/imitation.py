@@ -72,7 +72,7 @@ def imitation_recipe(controller: str, variant: str) -> dict:
             "ood_vae_steps": IMITATION_BC["ood_vae_steps"]}
 
 
-def site_for(site, controller: str, variant: str):
+def site_for(site, controller: str):
     """The site a clone runs on. A clone of a rule falls back to that rule (a residual clone corrects
     it). The native clone falls back to algorithm 4 (``rbc``), which decides zones only: the AHUs stay
     on the building's own schedule as in the native history (the site's default G36 would reset them)."""
@@ -179,7 +179,7 @@ def run(args) -> dict:
                 if args.all_sources:
                     recipe["sources"] = None
                 recipe["ood_vae_steps"] = args.ood_vae_steps
-                run_site = site_for(site, ctl, variant)
+                run_site = site_for(site, ctl)
                 clones = []
                 for seed in args.seeds:
                     key = cache_key({"algo": "bc", "steps": args.steps, "seed": seed, "data": digest, **recipe,

@@ -14,13 +14,12 @@ import subprocess
 import sys
 import threading
 import time
-import uuid
 from datetime import datetime, timedelta
 from pathlib import Path
 
 import pytest
 import tomli_w
-from sqlalchemy import create_engine, insert, select, text
+from sqlalchemy import insert, select, text
 
 from policies.comfort import IsoPmvComfort
 from policies.rl.fqe import FQEConfig
@@ -32,7 +31,7 @@ from service.metrics import FleetMetrics
 from service.site import parse_site
 from service.store.db import Store
 from service.store.models import ModelRecord, Transition
-from tests.conftest import PG_ADMIN_URL, REPO, missing_tool, require_module
+from tests.conftest import REPO, fresh_pg_database, require_module
 
 # A job is the real nightly job (a training child process each): minutes on a loaded 2-core machine.
 pytestmark = [pytest.mark.postgres, pytest.mark.timeout(1800)]
@@ -80,14 +79,11 @@ def fast(**gate) -> RetrainConfig:
 @pytest.fixture(scope="module")
 def fleet(tmp_path_factory):
     """A fresh database with ten live sites and their transitions, and a local Ray cluster."""
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    name = f"regula_fleet_{uuid.uuid4().hex[:10]}"
-    try:
-        with admin.connect() as c:
-            c.execute(text(f'CREATE DATABASE "{name}"'))
-    except Exception as exc:  # noqa: BLE001
-        missing_tool(f"PostgreSQL not reachable at {PG_ADMIN_URL}: {exc}")
-    url = PG_ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
+    with fresh_pg_database("regula_fleet") as url:
+        yield from _fleet(url, tmp_path_factory)
+
+
+def _fleet(url, tmp_path_factory):
     tmp = tmp_path_factory.mktemp("fleet")
     store = Store(url)
     store.upgrade()
@@ -112,10 +108,6 @@ def fleet(tmp_path_factory):
            "t_last": t_last, "sim_id": sim, "rows": rows}
     ray.shutdown()
     store.close()
-    with admin.connect() as c:
-        c.execute(text(f"SELECT pg_terminate_backend(pid) FROM pg_stat_activity WHERE datname = '{name}'"))
-        c.execute(text(f'DROP DATABASE IF EXISTS "{name}"'))
-    admin.dispose()
 
 
 def start_local_cluster(cpus: int, tries: int = 3) -> None:

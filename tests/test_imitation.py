@@ -73,7 +73,7 @@ def test_bc_of_a_controllers_history_reproduces_it_closed_loop(controller, varia
                               start_day=START[1], seed=0, comfort=comfort)
 
     reference = closed_loop(controller, site)
-    clone = closed_loop(f"policy:{bundle}", site_for(site, controller, variant))  # residual: falls back to the rule
+    clone = closed_loop(f"policy:{bundle}", site_for(site, controller))  # falls back to the rule it imitates
     verdict = invariant(reference, clone)
     detail = (f"{controller} ({variant}): energy {clone['energy_kwh']:.1f} vs {reference['energy_kwh']:.1f} kWh, "
               f"tdis {clone['tdis_kh_per_zone']:.2f} vs {reference['tdis_kh_per_zone']:.2f} K.h/zone, "
