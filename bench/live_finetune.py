@@ -35,7 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.o2o import _progress, comfort_model, continuing, load_bench_site, rbc_dataset  # noqa: E402
+from bench.o2o import _progress, comfort_with_identity, continuing, load_bench_site, rbc_dataset  # noqa: E402
+from bench.provenance import code_version, git_commit  # noqa: E402
 
 SIM_YEAR = 2017
 
@@ -140,11 +141,14 @@ def main(argv=None) -> dict:
     t_start = time.perf_counter()
     a.work.mkdir(parents=True, exist_ok=True)
     site = load_bench_site()
-    comfort = comfort_model()
+    comfort, comfort_id = comfort_with_identity()
+    # The cached history is keyed by the simulation code and the comfort model that computed it.
+    versions = {"sim": code_version(exclude=("policies/rl",)), "full": code_version(), "comfort": comfort_id}
     prog = _progress()
     prog.start()
     try:
-        data, meta = rbc_dataset(site, a.history_days, a.seed, a.work, comfort, prog, start=tuple(a.start))
+        data, meta = rbc_dataset(site, a.history_days, a.seed, a.work, comfort, prog, start=tuple(a.start),
+                                 versions=versions)
         hist = a.work / f"{data.stem}-continuing.npz"
         np.savez_compressed(hist, **continuing(data))
         hp = {"hidden": a.hidden, "n_ensemble": a.ensemble}
@@ -209,6 +213,9 @@ def main(argv=None) -> dict:
         prog.stop()
 
     result = {
+        "benchmark": "live_finetune", "argv": sys.argv[1:] if argv is None else list(argv), "git": git_commit(),
+        "code_version": versions["full"], "comfort_model": comfort_id,
+        "seeds": {"history_training_and_fine_tune": a.seed, "live_simulation": a.seed + 1},
         "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()},
         "history": meta, "offline_wall_s": round(offline_s, 1), "live_start": live_start.isoformat(),
         "pretrained_safety_on_history": pre_safety,

@@ -51,6 +51,7 @@ from service.control.write_log import log_relinquish
 from service.run_status import EventWatcher, RunStats
 
 log = logging.getLogger(__name__)
+INITIAL_POLICY_ACTOR = "site:initial_policy"  # who registered and promoted a site's initial policy (audit)
 
 
 class SiteClockJobs:
@@ -310,6 +311,28 @@ class Daemon:
         if self.excitation is not None and self.excitation.until is None:
             self.excitation.until = tick_time + timedelta(days=self._explore_days)
 
+    def _register_initial_policy(self) -> None:
+        """``[site] initial_policy`` on the site's first start: registered and promoted for every
+        zone group when the store has never held a policy for this site (a site that later rolled
+        back to its rule stays there). A bundle that fails verification is refused with the reason
+        and the site runs its rule."""
+        from service.learning.registry import RegistryError
+
+        path = self.site.site.initial_policy
+        if path is None or any(m.kind == "policy" for m in self.registry.list()):
+            return
+        try:
+            rec = self.registry.register(path, actor=INITIAL_POLICY_ACTOR)
+            self.registry.promote(rec.id, actor=INITIAL_POLICY_ACTOR, zone_group=ALL_GROUPS)
+        except RegistryError as exc:
+            self.last_error = f"initial policy refused: {exc}"
+            self._policy_refused(ALL_GROUPS, str(exc))  # counted with the bundles refused at load
+            log.error("the site's initial policy %s was refused, running %s: %s", path,
+                      self.site.site.fallback_controller, exc)
+            return
+        log.info("first start: the site's initial policy %s (%s %s) is promoted for every zone", path,
+                 rec.algorithm, rec.version)
+
     def _load_bundle(self, path: str):
         """A verified bundle; a residual one must correct the rule this site falls back to."""
         from policies.rl.bundle import load_bundle
@@ -325,6 +348,7 @@ class Daemon:
             self.site_id = self.store.ensure_site(self.site, controller=str(Controller.AUTO))
             self.registry = PolicyRegistry(self.store, self.site_id, on_load_failure=self._policy_refused,
                                            loader=self._load_bundle)
+            self._register_initial_policy()
             self.modes = ModeStore(self.store, self.site_id)
             self.shadows = ShadowBoard(self.store, self.site_id)
             if self.loop is not None:

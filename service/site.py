@@ -108,6 +108,11 @@ class SiteSection(_Strict):
     # AHU supply air). Unset in a site file: "g36" when the site declares AHUs, else
     # "rbc_min_airflow" (issue 15, item 4: the best rule the site's points allow).
     fallback_controller: Literal["rbc", "rbc_min_airflow", "g36"] = "rbc_min_airflow"
+    # A learned policy for the site's first start: registered and promoted for every zone group
+    # when the store has never held a policy for this site, so the site runs it (with the fallback
+    # above) from its first tick. "shipped:NAME" (policies/bundles) or a bundle directory, relative
+    # to the site file. Resolved to an absolute path at load.
+    initial_policy: str | None = Field(default=None, min_length=1, max_length=4096)
 
     @field_validator("timezone")
     @classmethod
@@ -212,4 +217,18 @@ def load_site(path: Path | str) -> SiteConfig:
         data = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise SiteFileError(f"{path}: not valid TOML: {exc}") from None
-    return parse_site(data, path)
+    return _resolve_initial_policy(parse_site(data, path), path)
+
+
+def _resolve_initial_policy(site: SiteConfig, path: Path) -> SiteConfig:
+    """``[site] initial_policy`` as an absolute bundle directory (the daemon may run elsewhere)."""
+    from policies.bundles import BundleRefError, resolve_bundle_ref
+
+    ref = site.site.initial_policy
+    if ref is None:
+        return site
+    try:
+        bundle = resolve_bundle_ref(ref, relative_to=path.resolve().parent)
+    except BundleRefError as exc:
+        raise SiteFileError(f"{path}: site.initial_policy: {exc}") from None
+    return site.model_copy(update={"site": site.site.model_copy(update={"initial_policy": str(bundle)})})
