@@ -197,8 +197,12 @@ def job_train(spec: dict, work: str, data: dict) -> dict:
     shutil.rmtree(bdir, ignore_errors=True)
     kw = dict(spec["kwargs"])
     steps = int(kw.pop("steps", spec["steps"]))
+    path = data["path"]
+    if kw.get("band_weight_per_k"):  # the reward with the band term (policies.reward), relabelled
+        path = band_relabelled(path, float(kw.pop("band_weight_per_k")), Path(work) / "data" / f"band-{spec['key']}.npz")
+    kw.pop("band_weight_per_k", None)
     t0 = time.perf_counter()
-    train_mod.train(spec["algo"], data["path"], steps=steps, seed=spec["seed"], out_dir=bdir,
+    train_mod.train(spec["algo"], path, steps=steps, seed=spec["seed"], out_dir=bdir,
                     eval_every=max(steps, 1), progress=False,
                     ood_vae_steps=kw.pop("ood_vae_steps", spec["ood_vae_steps"]), **kw)
     wall = time.perf_counter() - t0
@@ -207,6 +211,29 @@ def job_train(spec: dict, work: str, data: dict) -> dict:
     training = man.get("training", {})
     return {"bundle": str(bdir), "wall_s": round(wall, 1), "steps": steps, "steps_per_s": training.get("steps_per_s"),
             "ood_threshold": float(b.ood_threshold), "final_metrics": training.get("final_metrics")}
+
+
+def band_relabelled(path: str, weight: float, out: Path) -> str:
+    """The training arrays with the reward's band term (``RewardConfig.band_weight_per_k``) added:
+    the term the daemon computes at tick time, here from each transition's next state (its zone
+    air temperature, occupancy and month), as the tick that measured it would have."""
+    from policies.features import STATE_INDEX as I
+    from policies.reward import RewardConfig, band_term
+    from service.site import load_site
+
+    summer_months = load_site(SITE_FILE).site.summer_months
+    with np.load(path, allow_pickle=False) as z:
+        d = {k: z[k] for k in z.files}
+    nxt = d["next_observations"].astype(np.float64)
+    summer = np.isin(np.rint(nxt[:, I["month"]]).astype(int), summer_months)
+    occupied = np.nan_to_num(nxt[:, I["occupancy_people"]]) > 0
+    term = band_term(nxt[:, I["zone_air_temp_c"]], summer, occupied, RewardConfig(band_weight_per_k=weight))
+    d["rewards"] = (d["rewards"].astype(np.float64) + term).astype(d["rewards"].dtype)
+    tmp = out.with_name(out.name + f".{os.getpid()}.tmp.npz")
+    with open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **d)
+    os.replace(tmp, out)
+    return str(out)
 
 
 def job_eval(spec: dict, work: str, bundle: dict | None = None) -> dict:
@@ -623,13 +650,15 @@ def _variant(text: str) -> tuple[str, tuple[str, dict]]:
 
 def _train_kwargs() -> set[str]:
     """The keyword arguments of policies.rl.train.train a variant may set (e.g. ``residual_base`` where
-    that build has it), plus ``steps``; the benchmark sets the rest (data, seed, output, evaluation)."""
+    that build has it), plus ``steps`` and ``band_weight_per_k`` (the reward's band term,
+    :func:`band_relabelled`); the benchmark sets the rest (data, seed, output, evaluation)."""
     import inspect
 
     from policies.rl import train as train_mod
 
     params = set(inspect.signature(train_mod.train).parameters)
-    return (params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"}) | {"steps"}
+    return ((params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"})
+            | {"steps", "band_weight_per_k"})  # band_weight_per_k: job_train relabels the rewards
 
 
 def parse_args(argv=None):

@@ -7,6 +7,17 @@ Regula charges energy with the zone's HVAC power P_t (kW, heat-transfer estimate
 takes the comfort term in the form the site selects ("abs" = 2.1, "band" = A.1), and always adds
 A.1's safe-airflow penalty on the measured supply airflow. The comfort term is applied only to
 occupied zones unless the site asks otherwise: nobody feels an empty room.
+
+Optionally (``band_weight_per_k`` > 0, not in the dissertation) an occupied zone also pays per
+kelvin its air is outside the seasonal band the KPIs judge (algorithm 4's band: summer 23-26 degC,
+otherwise 20-23.5 degC; ``service.sim.kpi`` tdis):
+
+    R_t += -w_band * occupied * (ReLU(T_lo - T_zone) + ReLU(T_zone - T_hi))
+
+Why: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
+colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone doubled tdis
+while raising the mean reward (docs/bench/control-year.json, issue #15). The term ties the
+learner's objective to what the site is judged on.
 """
 
 from __future__ import annotations
@@ -15,6 +26,8 @@ from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
+
+from policies.rbc import SUMMER_BAND_C, WINTER_BAND_C
 
 
 class RewardConfig(BaseModel):
@@ -27,6 +40,8 @@ class RewardConfig(BaseModel):
     comfort_threshold: float = Field(default=0.5, ge=0, le=3)
     # eq. 2.1 uses |TC| itself; eq. A.1 uses ReLU(|TC| - TC_c). "band" selects A.1.
     comfort_term: Literal["abs", "band"] = "band"
+    # Penalty per kelvin of occupied zone air outside the seasonal band (0 = eq. A.1 alone).
+    band_weight_per_k: float = Field(default=0.0, ge=0)
 
 
 def comfort_penalty(comfort_index: np.ndarray, cfg: RewardConfig) -> np.ndarray:
@@ -36,6 +51,22 @@ def comfort_penalty(comfort_index: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     return tc
 
 
+def band_excess_k(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool) -> np.ndarray:
+    """Kelvin of zone air outside the seasonal band (0 inside it; NaN readings give 0)."""
+    t = np.asarray(zone_air_temp_c, dtype=np.float64)
+    lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
+    hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+    return np.nan_to_num(np.maximum(lo - t, 0.0) + np.maximum(t - hi, 0.0))
+
+
+def band_term(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool, occupied: np.ndarray,
+              cfg: RewardConfig) -> np.ndarray:
+    """The (negative) band part of the reward: -w_band * occupied * band_excess_k."""
+    if cfg.band_weight_per_k == 0.0:
+        return np.zeros(np.shape(zone_air_temp_c))
+    return -cfg.band_weight_per_k * band_excess_k(zone_air_temp_c, summer) * np.asarray(occupied, dtype=np.float64)
+
+
 def reward(
     comfort_index: np.ndarray,
     power_w: np.ndarray,
@@ -43,11 +74,18 @@ def reward(
     safe_airflow_floor_cfm: np.ndarray,
     occupied: np.ndarray,
     cfg: RewardConfig,
+    zone_air_temp_c: np.ndarray | None = None,
+    summer: np.ndarray | bool = False,
 ) -> np.ndarray:
     comfort = comfort_penalty(comfort_index, cfg) * np.asarray(occupied, dtype=np.float64)
     energy = np.asarray(power_w, dtype=np.float64) / 1000.0
     shortfall = np.maximum(np.asarray(safe_airflow_floor_cfm) - np.asarray(supply_airflow_cfm), 0.0)
-    return -cfg.alpha * comfort - cfg.beta_per_kw * energy - cfg.delta_per_cfm * shortfall * np.asarray(occupied, dtype=np.float64)
+    r = -cfg.alpha * comfort - cfg.beta_per_kw * energy - cfg.delta_per_cfm * shortfall * np.asarray(occupied, dtype=np.float64)
+    if cfg.band_weight_per_k:
+        if zone_air_temp_c is None:
+            raise ValueError("band_weight_per_k > 0 needs the zone air temperature")
+        r = r + band_term(zone_air_temp_c, summer, occupied, cfg)
+    return r
 
 
 def episode_done(comfort_index: np.ndarray, occupied: np.ndarray, cfg: RewardConfig) -> np.ndarray:

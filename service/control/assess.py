@@ -63,6 +63,7 @@ def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfo
     states = builder.build(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts)
     # reward eq. 2.1/A.1 on the outcome of the previous step
     occupied = np.nan_to_num(col["occupancy_people"]) > 0
-    rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg)
+    rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg,
+                     zone_air_temp_c=col["zone_air_temp_c"], summer=month in summer_months)
     dones = episode_done(comfort_index, occupied, reward_cfg)
     return Assessment(comfort_index, iso_pmv, power_w, states, rewards, dones)

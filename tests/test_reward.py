@@ -1,0 +1,40 @@
+"""The reward (policies.reward): eq. A.1's terms, and the optional band term that charges occupied
+zone air outside the seasonal band the KPIs judge (service.sim.kpi's tdis)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from policies.rbc import SUMMER_BAND_C, WINTER_BAND_C
+from policies.reward import RewardConfig, band_excess_k, reward
+
+
+def _r(cfg, temp, summer=False, occupied=(True, True, True, False)):
+    n = len(temp)
+    return reward(np.zeros(n), np.full(n, 2000.0), np.full(n, 100.0), np.full(n, 50.0), np.array(occupied), cfg,
+                  zone_air_temp_c=np.array(temp), summer=summer)
+
+
+def test_band_excess_is_the_distance_outside_the_season_band():
+    lo, hi = WINTER_BAND_C
+    np.testing.assert_allclose(band_excess_k([lo - 1.5, lo, hi, hi + 0.25, np.nan], False), [1.5, 0, 0, 0.25, 0])
+    lo, hi = SUMMER_BAND_C
+    np.testing.assert_allclose(band_excess_k([lo - 2.0, hi + 1.0], np.array([True, True])), [2.0, 1.0])
+
+
+def test_band_weight_zero_is_eq_a1_and_a_weight_charges_occupied_zones_per_kelvin():
+    temps = [18.0, 21.0, 25.0, 15.0]  # winter: 2 K cold, inside, 1.5 K warm, cold but empty
+    base = _r(RewardConfig(), temps)
+    np.testing.assert_allclose(base, -0.1 * 2.0)  # energy only: comfort 0, airflow above the floor
+    with_band = _r(RewardConfig(band_weight_per_k=1.5), temps)
+    np.testing.assert_allclose(with_band - base, [-3.0, 0.0, -2.25, 0.0])
+    # the same temperatures in summer (23-26 degC): 5 K and 2 K cold, inside, empty
+    np.testing.assert_allclose(_r(RewardConfig(band_weight_per_k=1.0), temps, summer=True) - base, [-5.0, -2.0, 0.0, 0.0])
+
+
+def test_band_weight_needs_the_zone_temperature():
+    with pytest.raises(ValueError, match="zone air temperature"):
+        reward(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1, bool), RewardConfig(band_weight_per_k=1.0))
+    with pytest.raises(ValueError):
+        RewardConfig(band_weight_per_k=-1.0)
