@@ -6,6 +6,7 @@ body, and the domain rules stated in the OpenAPI document."""
 from __future__ import annotations
 
 import socket
+import time
 from datetime import datetime, timedelta
 
 import pytest
@@ -194,13 +195,15 @@ def test_openapi_states_the_domain_rules(api):
 
 
 def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_site, tmp_path):
-    """The override writer's group commit (one read, one insert, one update, one audit insert per
-    batch) leaves the same rows and audit trail as the requests committed one at a time, on both
-    backends: supersedes within the batch, across batches, expired ones left alone."""
+    """The override writer's group commit (one read, the inserts, the supersedes, the audit insert
+    per batch; on PostgreSQL pipelined in two round trips) leaves the same rows and audit trail, to
+    the stored JSON text, as the requests committed one at a time by the portable statements
+    (SQLAlchemy Core, one after the other), on both backends: supersedes within the batch, across
+    batches, expired ones left alone."""
     from sqlalchemy import create_engine, select, text
 
     from service.api.ops import _audit_view
-    from service.store.queries import insert_overrides
+    from service.store.queries import insert_overrides, insert_overrides_in
     from service.store.db import Store
     from service.store.models import AuditRecord, Override
 
@@ -222,13 +225,19 @@ def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_si
         sid = store.ensure_site(example_site, controller="rbc", name="batch")
         results = []
         for chunk in ([first, batch] if grouped else [[x] for x in first + batch]):
-            with store.engine.begin() as conn:
-                results += insert_overrides(conn, [{**x, "site_id": sid} for x in chunk], _audit_view)
+            chunk = [{**x, "site_id": sid} for x in chunk]
+            if grouped:
+                results += insert_overrides(store, chunk, _audit_view)
+            else:
+                with store.engine.begin() as conn:
+                    results += insert_overrides_in(conn, chunk, _audit_view)
         with store.sessions() as s:
-            rows = [(o.id, o.zone_id, o.reason, o.cancelled_at) for o in s.scalars(select(Override).order_by(Override.id))]
+            rows = [tuple(o) for o in s.execute(select(Override.__table__).order_by(Override.id))]
             audit = [(a.action, a.target, a.before, a.after) for a in s.scalars(select(AuditRecord).order_by(AuditRecord.id))]
+            as_text = "::text" if not url.startswith("sqlite") else ""  # the JSON as stored ('null', not NULL)
+            audit_text = s.execute(text(f"SELECT before{as_text}, after{as_text} FROM audit ORDER BY id")).all()
         store.close()
-        return [(r.id, [o.id for o in older]) for r, older in results], rows, audit
+        return [(r.id, [o.id for o in older]) for r, older in results], rows, audit, [tuple(a) for a in audit_text]
 
     if db_url.startswith("sqlite"):
         other = f"sqlite:///{tmp_path / 'one-by-one.db'}"
@@ -249,12 +258,63 @@ def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_si
                 c.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
             admin.dispose()
     assert grouped == single
-    results, rows, _audit = grouped
-    by_reason = {reason: (oid, cancelled) for oid, _z, reason, cancelled in rows}
+    results, rows, _audit, audit_text = grouped
+    assert audit_text[0][0] == "null" and len(audit_text) == 7 + 3  # 7 created, 3 superseded
+    cols = [c.name for c in Override.__table__.columns]
+    by_reason = {d["reason"]: (d["id"], d["cancelled_at"]) for d in (dict(zip(cols, v)) for v in rows)}
     assert [older for _id, older in results] == [[], [], [by_reason["r0"][0]], [], [by_reason["r2"][0]], [],
                                                  [by_reason["r4"][0]]]
     assert by_reason["r1"][1] is None  # expired before r3 arrived: left alone
     assert by_reason["r6"][1] is None and by_reason["r4"][1] == t0 + timedelta(seconds=4)
+
+
+@pytest.mark.postgres
+def test_the_override_writer_outlives_a_dead_held_connection(pg_url, example_site, monkeypatch):
+    """The writer keeps its connection between batches (no pre-ping round trip each): when the
+    server cut it meanwhile, the next request is still committed, once, on a fresh connection;
+    idle, the writer gives its connection back."""
+    from sqlalchemy import func, select
+
+    from service.api import ops
+    from service.store.db import Store
+    from service.store.models import AuditRecord, Override
+    from tests.test_fault_tolerance import proxied
+
+    monkeypatch.setattr(ops.OverrideWriter, "IDLE_RELEASE_S", 2.0)  # far longer than the cut below takes
+    proxy, url = proxied(pg_url)
+    proxy.start()
+    store = Store(url)
+    store.upgrade()
+
+    class Daemon:  # what the writer uses of one
+        pass
+
+    daemon = Daemon()
+    daemon.store = store
+    sid = store.ensure_site(example_site, controller="rbc", name="held")
+    t0 = datetime(2017, 1, 1, 9, 0)
+    item = dict(site_id=sid, zone_id="core_bot", zone_temp_setpoint_c=21.0, deadband_c=None,
+                supply_airflow_setpoint_cfm=None, reason="held", created_by="token:t", created_at=datetime(2026, 1, 1),
+                starts_at=t0, expires_at=t0 + timedelta(minutes=30), cancelled_at=None)
+    try:
+        writer = ops.OverrideWriter(daemon)
+        first, _ = writer.submit(item).result(timeout=30)
+        held = writer._conn[1]  # held for the next batch
+        proxy.cut()  # the held connection is reset under the writer
+        proxy.restore()
+        second, older = writer.submit({**item, "starts_at": t0 + timedelta(minutes=1),
+                                       "zone_temp_setpoint_c": 22.0}).result(timeout=30)
+        assert [o.id for o in older] == [first.id] and writer._conn[1] is not held  # the dead one discarded
+        with store.sessions() as s:
+            assert s.scalar(select(func.count()).select_from(Override)) == 2
+            assert s.scalar(select(func.count()).select_from(AuditRecord)) == 3  # 2 created, 1 superseded
+        deadline = time.monotonic() + 10
+        while writer._conn is not None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert writer._conn is None  # idle: given back
+    finally:
+        store.close()
+        proxy.close()
 
 
 def test_the_site_clock_is_revalidated_off_the_caller(api, monkeypatch):

@@ -430,15 +430,23 @@ class OverrideWriter:
     """Group commit for override creation, the API's hot write path: one writer thread takes
     every request queued meanwhile and commits them in one transaction, in arrival order (so a
     later override on a zone supersedes an earlier one of the same batch). One failing request
-    never sinks the others: a failed batch is retried one request per transaction."""
+    never sinks the others: a failed batch is retried one request per transaction.
+
+    While requests keep coming the writer keeps its store connection: a checkout from the pool
+    costs PostgreSQL's pre-ping, one more round trip per batch (a wakeup of the server and one
+    of this thread, each a wait on two busy cores). Idle for IDLE_RELEASE_S, it gives the
+    connection back, so the next batch after a pause checks a fresh one out (pinged); a held
+    connection that failed is discarded before the one-by-one retry."""
 
     MAX_BATCH = 64
+    IDLE_RELEASE_S = 1.0
 
     def __init__(self, daemon):
         import queue
 
         self.daemon = daemon
         self.q: "queue.Queue" = queue.Queue()
+        self._conn = None  # (store, its SQLAlchemy connection) while held
         self.thread = threading.Thread(target=self._run, name="regula-api-overrides", daemon=True)
         self.thread.start()
 
@@ -449,9 +457,29 @@ class OverrideWriter:
         self.q.put((values, fut))
         return fut
 
+    def _connection(self):
+        store = self.daemon.store
+        if self._conn is not None and self._conn[0] is not store:  # the daemon's store was replaced
+            self._release()
+        if self._conn is None:
+            self._conn = (store, store.engine.connect())
+        return store, self._conn[1]
+
+    def _release(self, failed: bool = False) -> None:
+        if self._conn is None:
+            return
+        conn, self._conn = self._conn[1], None
+        try:
+            if failed:
+                conn.invalidate()  # may be broken: never back into the pool
+            conn.close()
+        except Exception:  # noqa: BLE001 - a dead connection: nothing to give back
+            pass
+
     def _commit(self, batch) -> None:
-        with _override_lock, self.daemon.store.engine.begin() as conn:
-            results = queries.insert_overrides(conn, [v for v, _ in batch], _audit_view)
+        with _override_lock:
+            store, conn = self._connection()
+            results = queries.insert_overrides(store, [v for v, _ in batch], _audit_view, conn)
         bump(self.daemon)
         for (_, fut), res in zip(batch, results):
             fut.set_result(res)
@@ -460,7 +488,11 @@ class OverrideWriter:
         import queue
 
         while True:
-            batch = [self.q.get()]
+            try:
+                batch = [self.q.get(timeout=self.IDLE_RELEASE_S if self._conn is not None else None)]
+            except queue.Empty:
+                self._release()
+                continue
             while len(batch) < self.MAX_BATCH:
                 try:
                     batch.append(self.q.get_nowait())
@@ -469,10 +501,12 @@ class OverrideWriter:
             try:
                 self._commit(batch)
             except Exception:  # noqa: BLE001 - isolate the bad one
+                self._release(failed=True)
                 for item in batch:
                     try:
                         self._commit([item])
                     except Exception as exc:  # noqa: BLE001
+                        self._release(failed=True)
                         item[1].set_exception(exc)
 
 

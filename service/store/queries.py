@@ -10,7 +10,7 @@ from typing import Callable
 from sqlalchemy import bindparam, func, insert, select, update
 
 from service.store.auth_models import ApiToken
-from service.store.db import Store
+from service.store.db import Store, statement_deadline
 from service.store.models import (AhuDecision, AhuObservation, AhuOverride, AuditRecord, ControlMode, Decision,
                                   ModelRecord, Observation, Override, Site, Tick)
 
@@ -136,21 +136,30 @@ _INSERT = insert(_T).returning(_T.c.id, sort_by_parameter_order=True)
 _SUPERSEDE = update(_T).where(_T.c.id == bindparam("p_id")).values(cancelled_at=bindparam("p_cancelled"))
 _AUDIT = insert(AuditRecord.__table__)
 
+# The same statements for PostgreSQL's multi-statement strings (psycopg's placeholders), from the tables' columns.
+_OVR_COLS = [c.name for c in _T.columns]
+_OVR_INSERT_COLS = [c for c in _OVR_COLS if c != "id"]
+_AUDIT_COLS = [c.name for c in AuditRecord.__table__.columns if c.name != "id"]
+_PG_SEL_OLDER = (f"SELECT {', '.join(_OVR_COLS)} FROM {_T.name} WHERE site_id = %s AND zone_id = ANY(%s) "
+                 "AND cancelled_at IS NULL AND expires_at > %s ORDER BY id")
+_PG_INSERT = (f"INSERT INTO {_T.name} ({', '.join(_OVR_INSERT_COLS)}) "
+              f"VALUES ({', '.join(['%s'] * len(_OVR_INSERT_COLS))}) RETURNING id")
+_PG_SUPERSEDE = f"UPDATE {_T.name} SET cancelled_at = %s WHERE id = %s"
+_PG_AUDIT_HEAD = f"INSERT INTO {AuditRecord.__table__.name} ({', '.join(_AUDIT_COLS)}) VALUES "
+_PG_AUDIT_ROW = f"({', '.join(['%s'] * len(_AUDIT_COLS))})"
 
-def insert_overrides(conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
-    """Insert a batch of overrides as if one after the other, each superseding its zone's older
-    active ones, audited (``view(row, now)``: the audit record's picture of an override); a later
-    one in the batch supersedes an earlier one of the same zone. A constant number of statements
-    whatever the batch size (one read of the zones' active overrides, one multi-row insert, one
-    update and one audit insert, each executemany): a burst costs the single writer less per
-    request, not more."""
+
+def _older_rows(items: list[dict]) -> tuple[int, list[str], datetime]:
+    """The read of the zones' active overrides a batch may supersede: site, zones, earliest start."""
+    return items[0]["site_id"], sorted({v["zone_id"] for v in items}), min(v["starts_at"] for v in items)
+
+
+def _supersede(ids: list[int], items: list[dict], older_rows, view: Callable) -> tuple[list, list[dict], list[dict]]:
+    """Each new row (its id, its values) in batch order against the zone's rows not cancelled so
+    far (``older_rows``: the store's, by id): the results, the supersedes, the audit records."""
     active: dict[str, list] = {}  # zone -> its rows not cancelled so far, by id
-    earliest = min(v["starts_at"] for v in items)
-    for o in conn.execute(_SEL_OLDER, {"p_site": items[0]["site_id"], "p_zones": sorted({v["zone_id"] for v in items}),
-                                       "p_now": earliest}):
+    for o in older_rows:
         active.setdefault(o.zone_id, []).append(o)
-    ids = [r.id for r in conn.execute(_INSERT, items)] if len(items) > 1 else \
-        [conn.execute(_INSERT, items[0]).scalar_one()]
     out, audits, cancels = [], [], []
     for i, values in zip(ids, items):
         row = SimpleNamespace(id=i, **values)
@@ -169,9 +178,77 @@ def insert_overrides(conn, items: list[dict], view: Callable) -> list[tuple[Simp
                            before=None, after=view(row, now)))
         zone.append(row)
         out.append((row, older))
+    return out, cancels, audits
+
+
+def insert_overrides(store: Store, items: list[dict], view: Callable, conn=None) -> list[tuple[SimpleNamespace, list]]:
+    """Insert a batch of overrides as if one after the other, each superseding its zone's older
+    active ones, audited (``view(row, now)``: the audit record's picture of an override); a later
+    one in the batch supersedes an earlier one of the same zone. One transaction, committed (and
+    so durable: synchronous commit) before this returns. A constant number of statements whatever
+    the batch size (one read of the zones' active overrides, the inserts, the supersedes, the
+    audit records): a burst costs the single writer less per request, not more. On PostgreSQL
+    they go in two round trips (BEGIN, read and inserts; then supersedes, audit and COMMIT).
+    ``conn``: a connection the caller holds, not in a transaction (else one from the pool)."""
+    if conn is None:
+        with store.engine.connect() as conn:
+            return insert_overrides(store, items, view, conn)
+    if conn.dialect.name == "postgresql":
+        return _insert_overrides_pg(conn, items, view)
+    with conn.begin():
+        return insert_overrides_in(conn, items, view)
+
+
+def insert_overrides_in(conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
+    """:func:`insert_overrides` in the caller's transaction (SQLAlchemy Core; any backend), one
+    statement after the other."""
+    site_id, zones, earliest = _older_rows(items)
+    older_rows = conn.execute(_SEL_OLDER, {"p_site": site_id, "p_zones": zones, "p_now": earliest}).all()
+    ids = [r.id for r in conn.execute(_INSERT, items)] if len(items) > 1 else \
+        [conn.execute(_INSERT, items[0]).scalar_one()]
+    out, cancels, audits = _supersede(ids, items, older_rows, view)
     if cancels:
         conn.execute(_SUPERSEDE, cancels)
     conn.execute(_AUDIT, audits)
+    return out
+
+
+def _insert_overrides_pg(sa_conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
+    """:func:`insert_overrides` on PostgreSQL in two round trips, each one query string of several
+    statements: BEGIN, the read and the inserts; then the supersedes, the audit records and
+    COMMIT. Each statement waited for on its own (seven round trips a batch), or even queued in a
+    pipeline (a poll per statement), gave the GIL away at every wait: with the event loop busy
+    on the other thread, each cost this thread up to a switch interval (5 ms) to get it back.
+    Several statements in one query string take the simple query protocol, so the parameters are
+    bound client-side (psycopg's ClientCursor: its dumpers quote them, as literals of their
+    types; the JSON is the text ``json.dumps`` makes, as SQLAlchemy's JSON type writes it). The
+    connection is in autocommit so that BEGIN and COMMIT are statements of these strings, not
+    round trips of their own; COMMIT is the usual synchronous one: the batch is durable when this
+    returns. A failed statement ends its string; the transaction is rolled back."""
+    from psycopg import ClientCursor, pq
+    from psycopg.rows import namedtuple_row
+    from psycopg.types.json import Json
+
+    sa_conn.execution_options(isolation_level="AUTOCOMMIT")  # reset when the pool takes it back
+    dbapi = sa_conn.connection.driver_connection  # psycopg.Connection
+    try:
+        with statement_deadline(dbapi), ClientCursor(dbapi, row_factory=namedtuple_row) as cur:
+            cur.execute(";\n".join(["BEGIN", _PG_SEL_OLDER] + [_PG_INSERT] * len(items)),  # round trip 1
+                        [*_older_rows(items), *(v[c] for v in items for c in _OVR_INSERT_COLS)])
+            cur.nextset()  # BEGIN's
+            older_rows = cur.fetchall()
+            ids = []
+            while cur.nextset():
+                ids.append(cur.fetchone().id)
+            out, cancels, audits = _supersede(ids, items, older_rows, view)
+            rows = [tuple(Json(a[c]) if c in ("before", "after") else a[c] for c in _AUDIT_COLS) for a in audits]
+            audit_sql = _PG_AUDIT_HEAD + ", ".join([_PG_AUDIT_ROW] * len(rows))
+            cur.execute(";\n".join([_PG_SUPERSEDE] * len(cancels) + [audit_sql, "COMMIT"]),  # round trip 2
+                        [x for c in cancels for x in (c["p_cancelled"], c["p_id"])] + [x for r in rows for x in r])
+    except BaseException:
+        if not dbapi.closed and dbapi.pgconn.transaction_status != pq.TransactionStatus.IDLE:
+            dbapi.rollback()  # the pool resets autocommit only on an idle connection
+        raise
     return out
 
 
