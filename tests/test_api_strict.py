@@ -208,10 +208,11 @@ def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_si
     from service.store.models import AuditRecord, Override
 
     t0 = datetime(2017, 1, 1, 9, 0)
+    ACTOR = "token:it's; -- 100% \\ \"q\" \u00fc"  # bound client-side on PostgreSQL: stored as given
 
     def item(zone, k, minutes, starts=0.0):
         return dict(site_id=None, zone_id=zone, zone_temp_setpoint_c=20.0 + k, deadband_c=None,
-                    supply_airflow_setpoint_cfm=None, reason=f"r{k}", created_by="token:t",
+                    supply_airflow_setpoint_cfm=None, reason=f"r{k}", created_by=ACTOR,
                     created_at=datetime(2026, 1, 1, 0, 0, k), starts_at=t0 + timedelta(seconds=starts),
                     expires_at=t0 + timedelta(seconds=starts, minutes=minutes), cancelled_at=None)
 
@@ -259,8 +260,9 @@ def test_a_batch_of_overrides_is_stored_exactly_as_one_by_one(db_url, example_si
             admin.dispose()
     assert grouped == single
     results, rows, _audit, audit_text = grouped
-    assert audit_text[0][0] == "null" and len(audit_text) == 7 + 3  # 7 created, 3 superseded
     cols = [c.name for c in Override.__table__.columns]
+    assert audit_text[0][0] == "null" and len(audit_text) == 7 + 3  # 7 created, 3 superseded
+    assert {r[cols.index("created_by")] for r in rows} == {ACTOR}
     by_reason = {d["reason"]: (d["id"], d["cancelled_at"]) for d in (dict(zip(cols, v)) for v in rows)}
     assert [older for _id, older in results] == [[], [], [by_reason["r0"][0]], [], [by_reason["r2"][0]], [],
                                                  [by_reason["r4"][0]]]

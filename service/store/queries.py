@@ -216,9 +216,10 @@ def insert_overrides_in(conn, items: list[dict], view: Callable) -> list[tuple[S
 def _insert_overrides_pg(sa_conn, items: list[dict], view: Callable) -> list[tuple[SimpleNamespace, list]]:
     """:func:`insert_overrides` on PostgreSQL in two round trips, each one query string of several
     statements: BEGIN, the read and the inserts; then the supersedes, the audit records and
-    COMMIT. Each statement waited for on its own (seven round trips a batch), or even queued in a
-    pipeline (a poll per statement), gave the GIL away at every wait: with the event loop busy
-    on the other thread, each cost this thread up to a switch interval (5 ms) to get it back.
+    COMMIT. Each statement waited for on its own (seven round trips a batch, with the pool's
+    pre-ping), or even queued in psycopg's pipeline (a poll per statement, ~30 a batch), gave the
+    GIL away at every wait, and each wait is a wakeup of the server and of this thread: on two
+    busy cores, with the event loop holding the GIL on the other thread, each costs milliseconds.
     Several statements in one query string take the simple query protocol, so the parameters are
     bound client-side (psycopg's ClientCursor: its dumpers quote them, as literals of their
     types; the JSON is the text ``json.dumps`` makes, as SQLAlchemy's JSON type writes it). The
