@@ -348,3 +348,31 @@ def test_the_site_clock_is_revalidated_off_the_caller(api, monkeypatch):
     assert api.tick()  # a tick: the next call reads the new last tick at once
     assert ops.last_tick(api.daemon).tick_time > first.tick_time
     assert reads.count(threading.current_thread().name) == 2
+
+
+def test_a_zones_cache_miss_is_recomputed_once_for_every_request_waiting(api, monkeypatch):
+    """GET /zones after its cache expired: the requests that miss together share one recompute
+    (each ran its own: on PostgreSQL under load, GET's tail)."""
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from service.api import ops
+
+    d = api.daemon
+    runs = []
+    real = ops.zones_status
+
+    def slow(*a, **k):
+        runs.append(threading.current_thread().name)
+        time.sleep(0.2)  # every other request arrives while this one runs
+        return real(*a, **k)
+
+    monkeypatch.setattr(ops, "zones_status", slow)
+    ops._zones_cache.pop(d, None)
+    clk = ops.SiteClock(d)
+    with ThreadPoolExecutor(16) as pool:
+        bodies = list(pool.map(lambda _: ops.zones_json(d.store, d.site, clk, d.modes), range(16)))
+    assert len(runs) == 1 and len(set(bodies)) == 1 and bodies[0].startswith(b"[")
+    ops.bump(d)  # a mutation: the next request recomputes
+    ops.zones_json(d.store, d.site, clk, d.modes)
+    assert len(runs) == 2

@@ -115,17 +115,36 @@ def _refresh_last_tick(daemon, key: int) -> None:
 
 
 def zones_json(store: Store, site: SiteConfig, clk: "SiteClock", modes: ModeStore | None) -> bytes:
-    """GET /zones, serialized; recomputed after a tick, a mutation, or CACHE_TTL_S."""
+    """GET /zones, serialized; recomputed after a tick, a mutation, or CACHE_TTL_S. One recompute
+    at a time per daemon: the requests that miss meanwhile wait for it and take its body (each
+    running its own, at 200 requests/s on PostgreSQL, made six recomputes a second instead of one,
+    overlapping, 84 ms each at the median on busy cores: GET's p99 of 100-300 ms)."""
     from service.api.schemas import ZONES_ADAPTER
 
     daemon = clk.daemon
-    key, now = _key(daemon), time.monotonic()
-    hit = _zones_cache.get(daemon)
-    if hit is not None and hit[0] == key and hit[1] > now:
-        return hit[2]
-    body = ZONES_ADAPTER.dump_json(ZONES_ADAPTER.validate_python(zones_status(store, site, clk, modes)))
-    _zones_cache[daemon] = (key, now + CACHE_TTL_S, body)
-    return body
+    body = zones_json_cached(clk)
+    if body is not None:
+        return body
+    with _zones_lock(daemon):
+        key, now = _key(daemon), time.monotonic()
+        hit = _zones_cache.get(daemon)
+        if hit is not None and hit[0] == key and hit[1] > now:  # recomputed while this one waited
+            return hit[2]
+        body = ZONES_ADAPTER.dump_json(ZONES_ADAPTER.validate_python(zones_status(store, site, clk, modes)))
+        _zones_cache[daemon] = (key, now + CACHE_TTL_S, body)
+        return body
+
+
+_zones_locks: "weakref.WeakKeyDictionary[Any, threading.Lock]" = weakref.WeakKeyDictionary()
+_zones_locks_lock = threading.Lock()
+
+
+def _zones_lock(daemon) -> threading.Lock:
+    with _zones_locks_lock:
+        lock = _zones_locks.get(daemon)
+        if lock is None:
+            lock = _zones_locks[daemon] = threading.Lock()
+        return lock
 
 
 def zones_json_cached(clk: "SiteClock") -> bytes | None:
