@@ -89,14 +89,16 @@ def bench_site(s: dict):
     from service.site import RewardConfig, load_site
 
     site = load_site(Path(s["site"]))
+    # At tick time the reward is eq. A.1 (band term 0): a variant's band_weight_per_k relabels its
+    # training arrays (band_relabelled), so one dataset serves every weight.
     reward = RewardConfig(**{**site.reward.model_dump(), "alpha": s["alpha"], "beta_per_kw": s["beta"],
-                             "delta_per_cfm": s["delta"], "comfort_term": s["comfort_term"]})
+                             "delta_per_cfm": s["delta"], "comfort_term": s["comfort_term"], "band_weight_per_k": 0.0})
     # prime_vav_minimum: without it EnergyPlus keeps the model's 0.3 VAV minimum as a floor and a
     # lower airflow command has no effect (EnergyPlusOptions.prime_vav_minimum).
     site = with_adapter_options(site, prime_vav_minimum=s["prime_vav_minimum"])
     # The rule the site runs (with exploration while commissioning) and a policy falls back to.
-    site = site.model_copy(update={"reward": reward,
-                                   "site": site.site.model_copy(update={"fallback_controller": s["site_rule"]})})
+    site = site.model_copy(update={"reward": reward, "site": site.site.model_copy(
+        update={"fallback_controller": s["site_rule"], "initial_policy": None})})
     return site
 
 

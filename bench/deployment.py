@@ -75,6 +75,7 @@ def write_site(args, path: Path, name: str) -> Path:
     data = tomllib.loads(Path(args.site).read_text())
     m, d = args.start
     data["site"].update(name=name, fallback_controller=args.rule, comfort_model=args.comfort)
+    data["site"].pop("initial_policy", None)  # the protocol starts with no learned policy
     data["adapter"]["options"].update(weather=CHAMPAIGN, sizing_weather=CHICAGO, start_month=m, start_day=d,
                                       days=args.days, prime_vav_minimum=True, seed=args.seed)
     path.write_text(tomli_w.dumps(data))

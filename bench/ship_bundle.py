@@ -1,7 +1,8 @@
 """Build the policy bundle the package ships for the example site (issue #15 item 6), one command:
 
-    python bench/ship_bundle.py --variant rubicon_res --seed 0 --name medium-office-chicago-rubicon-res \\
-        --steps 50000 --jobs 2
+    python bench/ship_bundle.py --train rubicon_band --seed 0 --name medium-office-chicago-rubicon-band \\
+        --steps 50000 --jobs 2 \\
+        --variant 'rubicon_band=rubicon:{"band_weight_per_k": 1.0, "hparams": {"base_rule": "rbc_min_airflow"}}'
 
 It runs the offline protocol's own jobs (``bench/control.py``: the native Chicago year and the four
 commissioning weeks through the service's path, their merge, one training) with the same cache
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import shutil
 import sys
 import time
@@ -85,15 +87,13 @@ def compare(built: Path, shipped: Path, data: Path) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--variant", default="rubicon_res", help="a bench/control.py variant (its --variant syntax adds one)")
+    ap.add_argument("--train", default="rubicon", help="the bench/control.py variant to train (its --variant NAME=... defines one)")
     ap.add_argument("--seed", type=int, default=0, help="training seed")
     ap.add_argument("--name", required=True, help="the directory under policies/bundles")
     ap.add_argument("--check", action="store_true", help="rebuild and compare with the shipped bundle; copy nothing")
     args, rest = ap.parse_known_args(argv)
-    if args.variant == "rubicon_res" and not any(r.startswith("--variant") for r in rest):
-        rest += ["--variant", 'rubicon_res=rubicon:{"residual_base": "rbc_min_airflow"}']
     t0 = time.perf_counter()
-    trained, info = build(args.variant, args.seed, rest)
+    trained, info = build(args.train, args.seed, rest)
     src, dst = Path(trained["bundle"]), SHIPPED_DIR / args.name
     if args.check:
         out = {"built": str(src), "shipped": str(dst), **compare(src, dst, Path(info["data"])), "wall_s": round(time.perf_counter() - t0, 1)}
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.copy2(src / f, dst / f)
     shutil.copy2(src / "manifest.json", dst / "manifest.json")
     load_bundle(dst)
-    cmd = " ".join(["python bench/ship_bundle.py", *(argv if argv is not None else sys.argv[1:])])
+    cmd = shlex.join(["python", "bench/ship_bundle.py", *(argv if argv is not None else sys.argv[1:])])
     record = {"command": cmd, "git": git_commit(), "code_version": code_version(), "training_seed": args.seed,
               **{k: v for k, v in info.items() if k != "data"}, "training": {k: trained.get(k) for k in ("steps", "steps_per_s", "wall_s", "ood_threshold")}}
     (dst / "SHIPPED.md").write_text(

@@ -31,7 +31,9 @@ class Settings(BaseSettings):
     retrain_hour: int = Field(default=2, ge=0, le=23)
     retrain_minute: int = Field(default=0, ge=0, le=59)
     # BCM and RUBICON are what the service ships; the others are baselines (bench/control.py).
-    retrain_algorithm: str = Field(default="bcm", pattern="^(bcm|rubicon|bcq|td3bc|bc|wismaq)$")
+    # RUBICON by default: 0.45 GFLOP per update against BCM's 5.0 (docs/bench/train_speed.json), so
+    # a weekly 20k-step retrain takes minutes of a night on 2 cores where BCM's took over an hour.
+    retrain_algorithm: str = Field(default="rubicon", pattern="^(bcm|rubicon|bcq|td3bc|bc|wismaq)$")
     retrain_steps: int = Field(default=20_000, ge=1)
     retrain_time_budget_s: float = Field(default=3600.0, gt=0)
     retrain_memory_mb: int = Field(default=8192, ge=256)

@@ -110,9 +110,12 @@ def db_url(request, tmp_path):
 
 @pytest.fixture(scope="session")
 def example_site():
+    """The example site as the tests drive it: without its shipped initial policy, so a daemon
+    started on it runs its rule (tests/test_initial_policy.py covers the shipped one)."""
     from service.site import load_site
 
-    return load_site(EXAMPLE_SITE)
+    site = load_site(EXAMPLE_SITE)
+    return site.model_copy(update={"site": site.site.model_copy(update={"initial_policy": None})})
 
 
 def short_site(site, days: int = 1, **options):

@@ -15,15 +15,14 @@ from sqlalchemy import select
 from service.settings import Settings
 from service.site import SiteFileError, load_site
 from service.store.models import AuditRecord, Decision, ModelRecord
-from tests.conftest import EXAMPLE_SITE
+from tests.conftest import EXAMPLE_SITE, short_site
 from tests.test_api import make_bundle
 from tests.test_daemon_learning import _iso_site
 
 
 def _site_file(tmp_path: Path, initial_policy: str) -> Path:
     """The example site file with ``initial_policy`` set (and its run shortened to a day)."""
-    text = EXAMPLE_SITE.read_text()
-    text = text.replace("[site]\n", f"[site]\ninitial_policy = {json.dumps(initial_policy)}\n", 1)
+    text = EXAMPLE_SITE.read_text().replace("[site]\n", f"[site]\ninitial_policy = {json.dumps(initial_policy)}\n", 1)
     text = text.replace("days = 365", "days = 1", 1)
     path = tmp_path / "site.toml"
     path.write_text(text)
@@ -101,3 +100,34 @@ def test_a_tampered_initial_policy_is_refused_and_the_site_runs_its_rule(tmp_pat
             assert set(s.scalars(select(Decision.source))) <= {"explore", "rbc"}
     finally:
         d.stop()
+
+
+def test_the_shipped_policy_decides_the_example_site_from_its_first_tick(tmp_path):
+    """The shipped bundle (policies/bundles) verifies, is promoted on the first start and decides
+    the zones from the first tick, on the example site with the fallback it was trained and
+    evaluated beside (rbc_min_airflow; beside G36 its states are out of distribution)."""
+    from policies.bundles import resolve_bundle_ref
+    from policies.rl.bundle import load_bundle
+
+    path = resolve_bundle_ref("shipped:medium-office-chicago-rubicon-band")
+    bundle = load_bundle(path, fallback_rule="rbc_min_airflow")
+    assert bundle.algorithm == "rubicon" and bundle.action_mode == "absolute"
+    site = short_site(load_site(EXAMPLE_SITE), days=1)  # the site's own comfort model (gbdt): the policy's inputs
+    site = site.model_copy(update={"site": site.site.model_copy(
+        update={"initial_policy": str(path), "fallback_controller": "rbc_min_airflow"})})
+    d = _start(tmp_path, site)
+    try:
+        (rec,) = _policies(d.store)
+        assert rec.status == "promoted" and rec.algorithm == "rubicon"
+        for _ in range(8):
+            assert d.tick_once()
+        with d.store.sessions() as s:
+            rows = list(s.scalars(select(Decision).order_by(Decision.tick_time)))
+    finally:
+        d.stop()
+    assert len(rows) == 8 * len(site.zones)
+    last = rows[-len(site.zones):]
+    # The rule decides where a state is out of distribution (the first tick has no temperature
+    # trend yet: every zone); an hour in, the policy decides every zone.
+    assert {r.source for r in rows} == {"policy", "rbc"} and sum(r.source == "policy" for r in rows) >= 0.7 * len(rows)
+    assert [r.source for r in last] == ["policy"] * len(site.zones), [(r.source, r.fallback_reason) for r in last]

@@ -56,7 +56,7 @@ class NotEnoughData(RetrainError):
 
 @dataclass(frozen=True)
 class RetrainConfig:
-    algorithm: str = "bcm"
+    algorithm: str = "rubicon"  # the daemon's default (service.settings: retrain_algorithm)
     steps: int = 20_000
     seed: int = 0
     time_budget_s: float = 3600.0
