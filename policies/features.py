@@ -361,7 +361,8 @@ class StateBuilder:
         keep = max(ZONE_TREND_MINUTES, OUTDOOR_TREND_MINUTES)
         self._keep = timedelta(minutes=keep + 1.0)
         self._hist: deque[tuple[datetime, np.ndarray, float]] = deque()  # (ts, zone temps, outdoor temp)
-        self._occ_since: list[datetime | None] = [None] * self.n
+        # Per zone, when its reported occupancy last went from 0 to > 0 (NaT: unoccupied).
+        self._occ_since = np.full(self.n, np.datetime64("NaT"), dtype="datetime64[us]")
         self._last_ts: datetime | None = None
 
     def set_statics(self, statics: ZoneStatics) -> None:
@@ -403,17 +404,15 @@ class StateBuilder:
         o_now = np.full(n, out_t)
         states[:, STATE_INDEX["outdoor_air_temp_trend_c_per_h"]] = np.where(
             np.isfinite(o_now), self._trend(ts, o_now, OUTDOOR_TREND_MINUTES, lambda zt, ot: np.float64(ot)), np.nan)
+        finite_occ = np.isfinite(occ)
+        occupied = finite_occ & (occ > 0)
+        now = np.datetime64(ts, "us")
+        self._occ_since[finite_occ & ~occupied] = np.datetime64("NaT")
+        self._occ_since[occupied & np.isnat(self._occ_since)] = now
         occ_hours = np.zeros(n)
-        for i in range(n):
-            if not np.isfinite(occ[i]):
-                occ_hours[i] = np.nan  # an invalid reading: the zone is degraded this tick anyway
-                continue
-            if occ[i] > 0:
-                if self._occ_since[i] is None:
-                    self._occ_since[i] = ts
-                occ_hours[i] = (ts - self._occ_since[i]).total_seconds() / 3600.0
-            else:
-                self._occ_since[i] = None
+        # Whole microseconds / 1e6, as timedelta.total_seconds() divides them (the same float).
+        occ_hours[occupied] = (now - self._occ_since[occupied]).astype(np.int64) / 1e6 / 3600.0
+        occ_hours[~finite_occ] = np.nan  # an invalid reading: the zone is degraded this tick anyway
         states[:, STATE_INDEX["occupied_hours"]] = occ_hours
         states[:, STATE_INDEX["outdoor_air_temp_c"]] = out_t
         states[:, STATE_INDEX["outdoor_rh_pct"]] = outdoor_rh_pct if outdoor_rh_pct is not None else np.nan
@@ -439,7 +438,7 @@ class StateBuilder:
 
     def reset(self) -> None:
         self._hist.clear()
-        self._occ_since = [None] * self.n
+        self._occ_since = np.full(self.n, np.datetime64("NaT"), dtype="datetime64[us]")
         self._last_ts = None
 
     def rebuild(self, history: Iterable[tuple[datetime, Mapping[str, np.ndarray], float, float, np.ndarray]]

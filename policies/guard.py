@@ -12,6 +12,8 @@ One vectorized implementation (:meth:`SafetyGuard.check_many`) serves a whole si
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import compress
+from operator import attrgetter
 from typing import Mapping, Protocol, Sequence
 
 import numpy as np
@@ -135,11 +137,12 @@ class SafetyGuard:
         self.last_safe[command.zone_id] = res.command
 
     def _last(self, zone_ids: Sequence[str]) -> np.ndarray:
-        out = np.empty((len(zone_ids), 3))
-        for k, z in enumerate(zone_ids):
-            c = self.last_safe.get(z) or default_command(self.zones[z], self.default_deadband_c)
-            out[k] = (c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm)
-        return out
+        get = self.last_safe.get
+        rows = []
+        for z in zone_ids:
+            c = get(z) or default_command(self.zones[z], self.default_deadband_c)
+            rows.append(_SETPOINTS(c))
+        return np.array(rows, dtype=np.float64).reshape(len(zone_ids), 3)
 
     def check_many(self, zone_ids: Sequence[str], proposed: np.ndarray, *, rate_limit: bool = True,
                    commit: bool = False) -> tuple[np.ndarray, list[tuple[str, ...]]]:
@@ -189,11 +192,11 @@ class SafetyGuard:
         p[:, 2] = f
 
         clamps: list[tuple[str, ...]] = [()] * len(rows)
-        any_clamp = np.zeros(len(rows), dtype=bool)
-        for _, m in masks:
-            any_clamp |= m
-        for k in np.flatnonzero(any_clamp):
-            clamps[k] = tuple(reason for reason, m in masks if m[k])
+        hit = np.column_stack([m for _, m in masks])  # (N, reasons) in the order they were applied
+        any_clamp = hit.any(axis=1)
+        reasons = [reason for reason, _ in masks]
+        for k, row in zip(np.flatnonzero(any_clamp).tolist(), hit[any_clamp].tolist()):
+            clamps[k] = tuple(compress(reasons, row))
         if commit:
             for k, z in enumerate(zone_ids):
                 self.last_safe[z] = Setpoints(z, float(p[k, 0]), float(p[k, 1]), float(p[k, 2]))
@@ -209,8 +212,11 @@ class SafetyGuard:
         if not commands:
             return np.zeros(0, dtype=bool)
         rows = np.array([self._row[c.zone_id] for c in commands], dtype=np.intp)
-        v = np.array([[_num(c.zone_temp_setpoint_c), _num(c.deadband_c), _num(c.supply_airflow_setpoint_cfm)]
-                      for c in commands])
+        try:  # numbers (None -> NaN): numpy's conversion in one pass
+            v = np.array([_SETPOINTS(c) for c in commands], dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):  # something that is not a number: NaN where float() fails
+            v = np.array([[_num(c.zone_temp_setpoint_c), _num(c.deadband_c), _num(c.supply_airflow_setpoint_cfm)]
+                          for c in commands])
         eps = 1e-9
         with np.errstate(invalid="ignore"):
             ok = (np.isfinite(v).all(axis=1) & (v[:, 1] > 0)
@@ -232,6 +238,9 @@ class SafetyGuard:
             and cmd.supply_airflow_setpoint_cfm >= zone.safe_airflow_floor_cfm - eps
             and cmd.supply_airflow_setpoint_cfm <= zone.supply_airflow_max_cfm + eps
         )
+
+
+_SETPOINTS = attrgetter("zone_temp_setpoint_c", "deadband_c", "supply_airflow_setpoint_cfm")
 
 
 def _num(x) -> float:

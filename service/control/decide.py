@@ -73,6 +73,7 @@ class _Work:
     fallback: list = field(init=False)
     ood: np.ndarray = field(init=False)
     versions: dict = field(default_factory=dict)
+    groups: list = field(default_factory=list)  # each row's zone group (this tick)
 
     def __post_init__(self):
         self.outcomes = [None] * self.n
@@ -138,10 +139,10 @@ class Decider:
         self.actuator.relinquish_failing(self.zone_ids, valid, native=native)
         modes = self.modes() if self.controller == Controller.AUTO else {}
         policy_for = self.policy_source()
-        self.metrics.observe_models(self.comfort, policy_for, {z.group for z in self.zones.values()})
-        for i, zid in enumerate(self.zone_ids):
-            if not valid[i]:
-                w.outcomes[i] = ZoneOutcome(zid, False, reasons[i], Source.HOLD, None)
+        w.groups = [self.zones[zid].group for zid in self.zone_ids]  # once per tick (a reload may regroup)
+        self.metrics.observe_models(self.comfort, policy_for, set(w.groups))
+        for i in np.flatnonzero(~np.asarray(valid, dtype=bool)).tolist():
+            w.outcomes[i] = ZoneOutcome(self.zone_ids[i], False, reasons[i], Source.HOLD, None)
         live, native_idx, to_release = self._by_mode(w, modes)
         if native and native_idx:
             # Operator episodes in a logged BMS history: written like overrides, then given back.
@@ -153,10 +154,15 @@ class Decider:
         self.actuator.relinquish(to_release)
         if self.controller in (Controller.AUTO, Controller.POLICY) and live:
             self._policies(w, live, modes, policy_for, states, ts)
+        fallbacks: dict[str, int] = {}
         for reason in w.fallback:
             if reason:
-                self.metrics.fallbacks.labels(reason.split(":")[0]).inc()
-        rbc_idx = [i for i in live if w.source[i] not in (Source.POLICY, Source.OVERRIDE)]
+                key = reason.split(":")[0]
+                fallbacks[key] = fallbacks.get(key, 0) + 1
+        for key, count in fallbacks.items():
+            self.metrics.fallbacks.labels(key).inc(count)
+        decided = (Source.POLICY, Source.OVERRIDE)
+        rbc_idx = [i for i in live if w.source[i] not in decided]
         if rbc_idx:
             w.proposed[rbc_idx] = self.rbc(states, rbc_idx, maxflow_cfm)
             for i in rbc_idx:
@@ -175,30 +181,45 @@ class Decider:
         """Relinquished / native and held zones are decided here; the rest stay live."""
         native = self.controller == Controller.NATIVE
         live, native_idx, to_release = [], [], []
+        group_mode = self._group_modes(w, modes)
         for i in (i for i in range(w.n) if w.outcomes[i] is None):
-            zone = self.zones[self.zone_ids[i]]
-            mode = self.mode(zone, modes)
+            mode = group_mode(i)
             if native or mode == Mode.RELINQUISH:
+                zone = self.zones[self.zone_ids[i]]
                 if not native and zone.id not in self.actuator.relinquished:
                     to_release.append(zone.id)
                 w.outcomes[i] = ZoneOutcome(zone.id, True, None, Source.NATIVE if native else Source.RELINQUISH, None)
                 native_idx.append(i)
                 continue
             if mode == Mode.HOLD:
-                w.outcomes[i] = ZoneOutcome(zone.id, True, None, Source.HOLD, None)
+                w.outcomes[i] = ZoneOutcome(self.zone_ids[i], True, None, Source.HOLD, None)
                 continue
-            self.actuator.relinquished.discard(zone.id)
             live.append(i)
+        if self.actuator.relinquished:  # a live zone is no longer handed back
+            self.actuator.relinquished.difference_update(self.zone_ids[i] for i in live)
         return live, native_idx, to_release
+
+    def _group_modes(self, w: _Work, modes: dict[str, str]) -> Callable[[int], str]:
+        """Row -> its zone's mode; :meth:`mode` depends on the zone's group only: asked once per group."""
+        by_group: dict[str, str] = {}
+
+        def mode_of(i: int) -> str:
+            g = w.groups[i]
+            m = by_group.get(g)
+            if m is None:
+                m = by_group[g] = self.mode(self.zones[self.zone_ids[i]], modes)
+            return m
+
+        return mode_of
 
     def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
                   states: np.ndarray, ts: datetime | None = None) -> None:
         """Each group's policy where it is sure; the reason where it is not (RBC then)."""
         groups: dict[str, list[int]] = {}
+        group_mode = self._group_modes(w, modes)
         for i in live:
-            zone = self.zones[self.zone_ids[i]]
-            if self.mode(zone, modes) == Mode.AUTO:
-                groups.setdefault(zone.group, []).append(i)
+            if group_mode(i) == Mode.AUTO:
+                groups.setdefault(w.groups[i], []).append(i)
         for group, idx in groups.items():
             policy = policy_for(group)
             if policy is None:
@@ -222,16 +243,23 @@ class Decider:
                 for i in idx:
                     w.fallback[i] = f"policy_error:{type(exc).__name__}"
                 continue
-            for k, i in enumerate(idx):
-                w.ood[i] = score[k]
-                if not np.all(np.isfinite(a_raw[k])):
-                    w.fallback[i] = "non_finite_action"
-                elif not np.isfinite(score[k]) or score[k] > policy.ood_threshold:
-                    w.fallback[i] = "out_of_distribution"
-                else:
-                    w.proposed[i] = a_raw[k]
-                    w.source[i] = Source.POLICY
-                    w.versions[self.zone_ids[i]] = f"{policy.algorithm}:{policy.version}"
+            rows = np.asarray(idx, dtype=np.intp)
+            score = np.asarray(score, dtype=np.float64).reshape(-1)
+            a_raw = np.asarray(a_raw, dtype=np.float64)
+            w.ood[rows] = score
+            finite_action = np.isfinite(a_raw).all(axis=1)
+            with np.errstate(invalid="ignore"):
+                sure = np.isfinite(score) & ~(score > policy.ood_threshold)
+            for k in np.flatnonzero(~finite_action).tolist():
+                w.fallback[idx[k]] = "non_finite_action"
+            for k in np.flatnonzero(finite_action & ~sure).tolist():
+                w.fallback[idx[k]] = "out_of_distribution"
+            take = np.flatnonzero(finite_action & sure)
+            w.proposed[rows[take]] = a_raw[take]
+            version = f"{policy.algorithm}:{policy.version}"
+            for i in rows[take].tolist():
+                w.source[i] = Source.POLICY
+                w.versions[self.zone_ids[i]] = version
 
     def _overrides(self, w: _Work, ts: datetime) -> None:
         for zid, ov in self.overrides.active(ts).items():
@@ -247,15 +275,17 @@ class Decider:
         if not live:
             return
         live_ids = [self.zone_ids[i] for i in live]
-        safe, clamps = self.actuator.guard.check_many(live_ids, w.proposed[live])
+        proposed = w.proposed[live]
+        safe, clamps = self.actuator.guard.check_many(live_ids, proposed)
         counts: dict[str, int] = {}
+        for c in (c for cl in clamps if cl for c in cl):
+            counts[c] = counts.get(c, 0) + 1
+        safe_rows, proposed_rows, ood = safe.tolist(), proposed.tolist(), w.ood[live].tolist()
         for k, i in enumerate(live):
             zid = live_ids[k]
-            for c in clamps[k]:
-                counts[c] = counts.get(c, 0) + 1
-            w.outcomes[i] = ZoneOutcome(zid, True, w.fallback[i], w.source[i],
-                                        ZoneCommand(zid, float(safe[k, 0]), float(safe[k, 1]), float(safe[k, 2])),
-                                        clamps[k], proposed=tuple(w.proposed[i]), ood_score=float(w.ood[i]))
+            t, db, flow = safe_rows[k]
+            w.outcomes[i] = ZoneOutcome(zid, True, w.fallback[i], w.source[i], ZoneCommand(zid, t, db, flow),
+                                        clamps[k], proposed=tuple(proposed_rows[k]), ood_score=ood[k])
         for c, k in counts.items():
             self.metrics.guard_clamps.labels(c).inc(k)
 

@@ -8,6 +8,7 @@ never blocks the rest; an unusable outdoor reading degrades every zone.
 from __future__ import annotations
 
 import math
+from operator import attrgetter
 from dataclasses import dataclass
 from datetime import datetime, timedelta
 from typing import Mapping
@@ -98,22 +99,47 @@ class ReadingValidator:
         ts = reading.timestamp
         n = len(self.zone_ids)
         outdoor_ok = all(v is not None and math.isfinite(v) for v in (reading.outdoor_air_temp_c, reading.outdoor_rh_pct))
-        valid = np.zeros(n, dtype=bool)
-        reasons: list[str | None] = [None] * n
+        got = [reading.zones.get(zid) for zid in self.zone_ids]
+        present = np.fromiter((r is not None for r in got), dtype=bool, count=n)
         raw = np.full((n, len(REQUIRED_FIELDS)), np.nan)
         reheat = np.full(n, np.nan)
-        for i, zid in enumerate(self.zone_ids):
-            r = reading.zones.get(zid)
-            reason = "outdoor_invalid" if not outdoor_ok else self.check_zone(zid, r, ts, reading.zone_errors.get(zid))
-            if r is not None:
-                raw[i] = [getattr(r, f) if getattr(r, f) is not None else np.nan for f in REQUIRED_FIELDS]
-                if r.reheat_power_w is not None:
-                    reheat[i] = r.reheat_power_w
+        if present.any():  # None -> NaN (numpy's float conversion), column by column over the zones
+            vals = np.array([_VALUES(r) for r in got if r is not None], dtype=np.float64).reshape(-1, len(_VALUES_OF))
+            raw[present], reheat[present] = vals[:, :-1], vals[:, -1]
+        # Every zone these array checks pass is one check_zone passes (the same comparisons, on the
+        # same floats); the rest - rare - get their exact reason from check_zone, in its order.
+        ok = present & np.isfinite(raw).all(axis=1) if outdoor_ok else np.zeros(n, dtype=bool)
+        if ok.any():
+            c = {f: raw[:, j] for j, f in enumerate(REQUIRED_FIELDS)}
+            with np.errstate(invalid="ignore"):
+                for f, (lo, hi) in PLAUSIBLE.items():
+                    ok &= (lo <= c[f]) & (c[f] <= hi)
+                flow = c["supply_airflow_cfm"]
+                ok &= (flow >= 0) & (flow <= 3 * self._maxflow_cfm()) & (c["supply_airflow_setpoint_cfm"] >= 0)
+                prev = np.array([self.last_temp.get(zid, np.nan) for zid in self.zone_ids], dtype=np.float64)
+                ok &= ~(np.abs(c["zone_air_temp_c"] - prev) > MAX_TEMP_JUMP_C_PER_TICK)
+            for i in np.flatnonzero(ok):
+                sampled = got[i].sampled_at
+                if sampled is not None and ts - sampled > 2 * self.tick_period:
+                    ok[i] = False
+        reasons: list[str | None] = [None] * n
+        for i in np.flatnonzero(~ok):
+            zid = self.zone_ids[i]
+            reason = "outdoor_invalid" if not outdoor_ok else self.check_zone(zid, got[i], ts, reading.zone_errors.get(zid))
             reasons[i] = reason
-            valid[i] = reason is None
-            if reason is None:
-                self.last_temp[zid] = r.zone_air_temp_c
-            else:
+            if reason is not None:
                 self.metrics.degraded.labels(reason.split(":")[0]).inc()
+        valid = np.fromiter((r is None for r in reasons), dtype=bool, count=n)
+        temps = raw[:, 0].tolist()
+        self.last_temp.update((self.zone_ids[i], temps[i]) for i in np.flatnonzero(valid).tolist())
         col = {f: raw[:, j] for j, f in enumerate(REQUIRED_FIELDS)}
         return ReadingFrame(reading, valid, reasons, col, reheat, outdoor_ok)
+
+    def _maxflow_cfm(self) -> np.ndarray:
+        """The zones' box maxima in zone order (the mapping is the loop's: a reloaded site updates it)."""
+        return np.array([self.zones[zid].supply_airflow_max_cfm for zid in self.zone_ids], dtype=np.float64)
+
+
+# The float points of a reading, in the frame's column order, then the reheat power.
+_VALUES_OF = (*REQUIRED_FIELDS, "reheat_power_w")
+_VALUES = attrgetter(*_VALUES_OF)

@@ -4,6 +4,7 @@ phase stopwatch the loop keeps)."""
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
 
@@ -113,8 +114,8 @@ def observe_tick(m, report: TickReport, col: dict[str, np.ndarray], floor_cfm: n
     m.zones_controlled.set(int(report.valid.sum()))
     m.zones_degraded.set(int((~report.valid).sum()))
     m.observe_report(report)  # occupancy, comfort violations, per-zone decisions, tick period
-    for o in report.outcomes:
-        m.decisions.labels(o.source).inc()
+    for source, count in Counter(o.source for o in report.outcomes).items():
+        m.decisions.labels(source).inc(count)
     if report.hvac_electricity_kwh:
         m.hvac_energy.labels("electricity").inc(report.hvac_electricity_kwh)
     if report.hvac_gas_kwh:

@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 import math
 from datetime import datetime
+from itertools import repeat
 from typing import Callable
 
 import numpy as np
@@ -24,7 +25,12 @@ def _f(x):
 
 
 def _column(values: np.ndarray) -> list:
-    return [v if math.isfinite(v) else None for v in np.asarray(values, dtype=float).tolist()]
+    """Floats of a column, None where not finite (NULL in the store)."""
+    a = np.asarray(values, dtype=float)
+    out = a.tolist()
+    for k in np.flatnonzero(~np.isfinite(a)).tolist():
+        out[k] = None
+    return out
 
 
 def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> list[dict]:
@@ -34,10 +40,10 @@ def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_
                    power_estimate_w=_column(a.power_w))
     constant = dict(site_id=site_id, tick_time=r.timestamp, outdoor_air_temp_c=_f(r.outdoor_air_temp_c),
                     outdoor_rh_pct=_f(r.outdoor_rh_pct))
-    keys = list(columns)
-    valid_list = frame.valid.tolist()
-    return [dict(constant, zone_id=zid, valid=valid_list[i], degraded_reason=frame.reasons[i], **dict(zip(keys, vals)))
-            for i, (zid, vals) in enumerate(zip(zone_ids, zip(*columns.values())))]
+    # One dict per zone, built by C-level iteration: the constants, then the zone's columns.
+    keys = (*constant, "zone_id", "valid", "degraded_reason", *columns)
+    return list(map(dict, map(zip, repeat(keys), zip(*map(repeat, constant.values()), zone_ids, frame.valid.tolist(),
+                                                       frame.reasons, *columns.values()))))
 
 
 def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> list[dict]:
@@ -51,11 +57,14 @@ def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_i
         "deadband_c": _column(final[:, 1]), "airflow_setpoint_cfm": _column(final[:, 2]),
         "ood_score": _column(np.array([o.ood_score for o in outcomes], dtype=float)),
     }
-    dkeys = list(dcols)
-    return [dict(site_id=site_id, zone_id=o.zone_id, tick_time=ts, source=str(o.source),
-                 policy_version=versions.get(o.zone_id), clamps=list(o.clamps), fallback_reason=o.reason,
-                 written=False, write_error=None, **dict(zip(dkeys, vals)))
-            for o, vals in zip(outcomes, zip(*dcols.values()))]
+    zone_ids = [o.zone_id for o in outcomes]
+    keys = ("site_id", "zone_id", "tick_time", "source", "policy_version", "clamps", "fallback_reason", "written",
+            "write_error", *dcols)
+    # One dict per zone, built by C-level iteration (as the observations).
+    return list(map(dict, map(zip, repeat(keys), zip(
+        repeat(site_id), zone_ids, repeat(ts), [str(o.source) for o in outcomes], map(versions.get, zone_ids),
+        [list(o.clamps) for o in outcomes], [o.reason for o in outcomes], repeat(False), repeat(None),
+        *dcols.values()))))
 
 
 def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], versions: dict,

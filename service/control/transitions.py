@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from datetime import datetime, timedelta
+from itertools import repeat
 
 import numpy as np
 
@@ -12,6 +13,11 @@ from policies.features import normalize_actions
 from service.control.names import BMS_OWN
 from service.control.readings import ReadingFrame
 from service.control.report import NO_AHU, Pending, ZoneOutcome
+
+
+# The columns of a ``transitions`` row, in the order the loop has always built them.
+_ROW_KEYS = ("site_id", "zone_id", "tick_time", "next_tick_time", "state", "action", "action_raw", "reward",
+             "next_state", "done", "source", "policy_version", "ahu_id", "ahu_sat_setpoint_c", "ahu_supply_air_temp_c")
 
 
 class Transitions:
@@ -27,32 +33,47 @@ class Transitions:
         """The transitions this reading completes (rows of the ``transitions`` table)."""
         ts, col, valid = frame.ts, frame.col, frame.valid
         finite_state = np.isfinite(states).all(axis=1)
-        steps: list[tuple[int, Pending, np.ndarray]] = []
+        limit = 1.5 * self.tick_period
+        gap: dict[datetime, bool] = {}  # per pending tick time (one for nearly every zone): too old?
+        steps: list[tuple[int, Pending]] = []
+        pending = self.pending
         for i, zid in enumerate(self.zone_ids):
-            p = self.pending.pop(zid, None)
-            if p is None or not valid[i] or ts - p.tick_time > 1.5 * self.tick_period:
+            p = pending.pop(zid, None)
+            if p is None or not valid[i]:
                 continue
-            a_raw = p.action_raw
-            if a_raw is None:  # the BMS's own action: what was in force over the step
-                h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
-                a_raw = np.array([(h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]])
-            if not finite_state[i] or not all(math.isfinite(x) for x in a_raw):
-                continue  # e.g. a comfort model that did not converge: no usable transition
-            steps.append((i, p, a_raw))
+            too_old = gap.get(p.tick_time)
+            if too_old is None:
+                too_old = gap[p.tick_time] = ts - p.tick_time > limit
+            if not too_old:
+                steps.append((i, p))
         if not steps:
             return []
-        idx = np.array([i for i, _, _ in steps])
-        a_raw_all = np.array([a for _, _, a in steps])
-        prev = np.array([p.state for _, p, _ in steps])
+        idx = np.array([i for i, _ in steps], dtype=np.intp)
+        nan3 = (math.nan, math.nan, math.nan)
+        a_raw_all = np.array([p.action_raw if p.action_raw is not None else nan3 for _, p in steps], dtype=np.float64)
+        own = np.fromiter((p.action_raw is None for _, p in steps), dtype=bool, count=len(steps))
+        if own.any():  # the BMS's own action: what was in force over the step
+            h, c = col["heating_setpoint_c"][idx[own]], col["cooling_setpoint_c"][idx[own]]
+            a_raw_all[own] = np.column_stack([(h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][idx[own]]])
+        # e.g. a comfort model that did not converge: no usable transition
+        usable = finite_state[idx] & np.isfinite(a_raw_all).all(axis=1)
+        if not usable.all():
+            steps = [st for st, u in zip(steps, usable.tolist()) if u]
+            idx, a_raw_all = idx[usable], a_raw_all[usable]
+        if not steps:
+            return []
+        prev = np.array([p.state for _, p in steps])
         a_unit_all = normalize_actions(a_raw_all, prev).tolist()  # in the safe box of the state decided in
         prev_states = prev.tolist()
         next_states = states[idx].tolist()
         r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
-        return [dict(site_id=site_id, zone_id=self.zone_ids[i], tick_time=p.tick_time, next_tick_time=ts,
-                     state=prev_states[k], action=a_unit_all[k], action_raw=a_raw_list[k], reward=r_list[k],
-                     next_state=next_states[k], done=d_list[k], source=p.source, policy_version=p.policy_version,
-                     ahu_id=p.ahu[0], ahu_sat_setpoint_c=p.ahu[1], ahu_supply_air_temp_c=p.ahu[2])
-                for k, (i, p, _) in enumerate(steps)]
+        ps = [p for _, p in steps]
+        ahu = list(zip(*(p.ahu for p in ps)))  # (serving AHU, its SAT setpoint, its measured SAT) per row
+        # One dict per transition, built by C-level iteration.
+        return list(map(dict, map(zip, repeat(_ROW_KEYS), zip(
+            repeat(site_id), [self.zone_ids[i] for i in idx.tolist()], [p.tick_time for p in ps], repeat(ts),
+            prev_states, a_unit_all, a_raw_list, r_list, next_states, d_list, [p.source for p in ps],
+            [p.policy_version for p in ps], *ahu))))
 
     def remember(self, ts: datetime, outcomes: list[ZoneOutcome], valid: np.ndarray, states: np.ndarray,
                  versions: dict[str, str | None], ahu_context: dict[str, tuple] | None = None) -> None:
@@ -60,16 +81,17 @@ class Transitions:
         AHU, its SAT setpoint, its measured SAT) as read at t (service.control.ahus)."""
         ahu_context = ahu_context or {}
         finite_state = np.isfinite(states).all(axis=1)
-        for i, o in enumerate(outcomes):
-            if not valid[i]:
-                continue
+        kept = states.copy()  # one copy; each pending state is a row of it
+        nan3 = (math.nan, math.nan, math.nan)
+        written = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
+                            if o.written else nan3 for o in outcomes], dtype=np.float64).reshape(-1, 3)
+        for i in np.flatnonzero(valid & finite_state).tolist():
+            o = outcomes[i]
             if o.source in BMS_OWN:
                 a_raw = None
             elif o.written:
-                c = o.command
-                a_raw = np.array([c.zone_temp_setpoint_c, c.deadband_c, c.supply_airflow_setpoint_cfm])
+                a_raw = written[i]
             else:
                 continue  # nothing known to be in force: no transition for this step
-            if finite_state[i]:
-                self.pending[o.zone_id] = Pending(ts, states[i].copy(), a_raw, str(o.source), versions.get(o.zone_id),
-                                                  ahu_context.get(o.zone_id, NO_AHU))
+            self.pending[o.zone_id] = Pending(ts, kept[i], a_raw, str(o.source), versions.get(o.zone_id),
+                                              ahu_context.get(o.zone_id, NO_AHU))

@@ -270,7 +270,10 @@ def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[
     names = ", ".join(f'"{c.name}"' for c in cols)
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
-    return table.name, names, [_pg_type(c) for c in cols], (get, [c.name for c in cols]), json_idx
+    # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
+    # text: psycopg's bytes dumper (C) sends them as they are, with no Python call per value.
+    types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
+    return table.name, names, types, (get, [c.name for c in cols]), json_idx
 
 
 _COPY_PLANS: dict[Any, tuple] = {}
@@ -312,21 +315,6 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     return out
 
 
-def _json_bytes_dumper():
-    """A dumper that hands COPY the JSON text orjson made (json's binary wire format is its text)."""
-    from psycopg.adapt import Dumper
-    from psycopg.pq import Format
-
-    class RawJsonBinary(Dumper):
-        format = Format.BINARY
-        oid = 114  # json
-
-        def dump(self, obj):
-            return obj
-
-    return RawJsonBinary
-
-
 def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
     _, names, types, _, _ = getattr(records, "plan", None) or _COPY_PLANS[model]
     with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
@@ -347,7 +335,6 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
     prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
-        cur.adapters.register_dumper(bytes, _json_bytes_dumper())  # this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 for model, records, _ in prepared:
