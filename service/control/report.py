@@ -11,6 +11,7 @@ from datetime import datetime
 import numpy as np
 
 from adapters.base import ZoneCommand
+from service.store.columns import column
 
 
 @dataclass
@@ -81,7 +82,7 @@ def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict],
         zone_air_temp_c=frame.col["zone_air_temp_c"], power_estimate_w=a.power_w, month=int(frame.ts.month),
         tick_hours=tick_period.total_seconds() / 3600.0, hvac_electricity_kwh=r.hvac_electricity_kwh,
         hvac_gas_kwh=r.hvac_gas_kwh, outcomes=outcomes, transitions=len(transitions),
-        rewards=[t["reward"] for t in transitions], unsafe_writes=unsafe_writes, timings=dict(watch.timings),
+        rewards=list(column(transitions, "reward")), unsafe_writes=unsafe_writes, timings=dict(watch.timings),
         supply_airflow_cfm=frame.col["supply_airflow_cfm"])
 
 

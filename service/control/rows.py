@@ -6,7 +6,6 @@ from __future__ import annotations
 import logging
 import math
 from datetime import datetime
-from itertools import repeat
 from typing import Callable
 
 import numpy as np
@@ -15,7 +14,8 @@ from policies.guard import SafetyGuard
 from service.control.assess import Assessment
 from service.control.readings import REQUIRED_FIELDS, ReadingFrame
 from service.control.report import ZoneOutcome, tick_outcome
-from service.store.db import TickBatch
+from service.store.columns import ColumnRows
+from service.store.db import TickBatch, mark_decisions_written
 
 log = logging.getLogger(__name__)
 
@@ -33,38 +33,35 @@ def _column(values: np.ndarray) -> list:
     return out
 
 
-def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> list[dict]:
+def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> ColumnRows:
     r = frame.reading
-    columns = {k: _column(frame.col[k]) for k in REQUIRED_FIELDS}
+    n = len(zone_ids)
+    columns = dict(site_id=[site_id] * n, tick_time=[r.timestamp] * n,
+                   outdoor_air_temp_c=[_f(r.outdoor_air_temp_c)] * n, outdoor_rh_pct=[_f(r.outdoor_rh_pct)] * n,
+                   zone_id=list(zone_ids), valid=frame.valid.tolist(), degraded_reason=list(frame.reasons))
+    columns.update({k: _column(frame.col[k]) for k in REQUIRED_FIELDS})
     columns.update(comfort_index=_column(a.comfort_index), iso_pmv=_column(a.iso_pmv),
                    power_estimate_w=_column(a.power_w))
-    constant = dict(site_id=site_id, tick_time=r.timestamp, outdoor_air_temp_c=_f(r.outdoor_air_temp_c),
-                    outdoor_rh_pct=_f(r.outdoor_rh_pct))
-    # One dict per zone, built by C-level iteration: the constants, then the zone's columns.
-    keys = (*constant, "zone_id", "valid", "degraded_reason", *columns)
-    return list(map(dict, map(zip, repeat(keys), zip(*map(repeat, constant.values()), zone_ids, frame.valid.tolist(),
-                                                       frame.reasons, *columns.values()))))
+    return ColumnRows(columns)
 
 
-def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> list[dict]:
+def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> ColumnRows:
     nan3 = (math.nan, math.nan, math.nan)
-    proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float)
+    n = len(outcomes)
+    proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float).reshape(n, 3)
     final = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
-                      if o.command is not None else nan3 for o in outcomes], dtype=float)
-    dcols = {
+                      if o.command is not None else nan3 for o in outcomes], dtype=float).reshape(n, 3)
+    zone_ids = [o.zone_id for o in outcomes]
+    return ColumnRows({
+        "site_id": [site_id] * n, "zone_id": zone_ids, "tick_time": [ts] * n,
+        "source": [str(o.source) for o in outcomes], "policy_version": list(map(versions.get, zone_ids)),
+        "clamps": [list(o.clamps) for o in outcomes], "fallback_reason": [o.reason for o in outcomes],
+        "written": [False] * n, "write_error": [None] * n,
         "proposed_temp_setpoint_c": _column(proposed[:, 0]), "proposed_deadband_c": _column(proposed[:, 1]),
         "proposed_airflow_setpoint_cfm": _column(proposed[:, 2]), "temp_setpoint_c": _column(final[:, 0]),
         "deadband_c": _column(final[:, 1]), "airflow_setpoint_cfm": _column(final[:, 2]),
         "ood_score": _column(np.array([o.ood_score for o in outcomes], dtype=float)),
-    }
-    zone_ids = [o.zone_id for o in outcomes]
-    keys = ("site_id", "zone_id", "tick_time", "source", "policy_version", "clamps", "fallback_reason", "written",
-            "write_error", *dcols)
-    # One dict per zone, built by C-level iteration (as the observations).
-    return list(map(dict, map(zip, repeat(keys), zip(
-        repeat(site_id), zone_ids, repeat(ts), [str(o.source) for o in outcomes], map(versions.get, zone_ids),
-        [list(o.clamps) for o in outcomes], [o.reason for o in outcomes], repeat(False), repeat(None),
-        *dcols.values()))))
+    })
 
 
 def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], versions: dict,
@@ -83,10 +80,7 @@ def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], 
 
 
 def mark_written(batch: TickBatch, written: set[str], failed: dict[str, str]) -> None:
-    for d in batch.decisions:
-        d["written"] = d["zone_id"] in written
-        if d["zone_id"] in failed:
-            d["write_error"] = failed[d["zone_id"]][:300]
+    mark_decisions_written(batch.decisions, written, failed)
 
 
 def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, states: np.ndarray, valid: np.ndarray,

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import math
 from datetime import datetime, timedelta
-from itertools import repeat
 
 import numpy as np
 
@@ -13,11 +12,7 @@ from policies.features import normalize_actions
 from service.control.names import BMS_OWN
 from service.control.readings import ReadingFrame
 from service.control.report import NO_AHU, Pending, ZoneOutcome
-
-
-# The columns of a ``transitions`` row, in the order the loop has always built them.
-_ROW_KEYS = ("site_id", "zone_id", "tick_time", "next_tick_time", "state", "action", "action_raw", "reward",
-             "next_state", "done", "source", "policy_version", "ahu_id", "ahu_sat_setpoint_c", "ahu_supply_air_temp_c")
+from service.store.columns import ColumnRows
 
 
 class Transitions:
@@ -29,8 +24,8 @@ class Transitions:
         self.pending: dict[str, Pending] = {}
 
     def complete(self, frame: ReadingFrame, states: np.ndarray, rewards: np.ndarray, dones: np.ndarray,
-                 site_id: int | None) -> list[dict]:
-        """The transitions this reading completes (rows of the ``transitions`` table)."""
+                 site_id: int | None) -> ColumnRows | list:
+        """The transitions this reading completes (rows of the ``transitions`` table, as columns)."""
         ts, col, valid = frame.ts, frame.col, frame.valid
         finite_state = np.isfinite(states).all(axis=1)
         limit = 1.5 * self.tick_period
@@ -68,12 +63,14 @@ class Transitions:
         next_states = states[idx].tolist()
         r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
         ps = [p for _, p in steps]
-        ahu = list(zip(*(p.ahu for p in ps)))  # (serving AHU, its SAT setpoint, its measured SAT) per row
-        # One dict per transition, built by C-level iteration.
-        return list(map(dict, map(zip, repeat(_ROW_KEYS), zip(
-            repeat(site_id), [self.zone_ids[i] for i in idx.tolist()], [p.tick_time for p in ps], repeat(ts),
-            prev_states, a_unit_all, a_raw_list, r_list, next_states, d_list, [p.source for p in ps],
-            [p.policy_version for p in ps], *ahu))))
+        n = len(ps)
+        ahu_id, ahu_sat, ahu_measured = zip(*(p.ahu for p in ps))  # serving AHU, its SAT setpoint, its measured SAT
+        return ColumnRows({
+            "site_id": [site_id] * n, "zone_id": [self.zone_ids[i] for i in idx.tolist()],
+            "tick_time": [p.tick_time for p in ps], "next_tick_time": [ts] * n, "state": prev_states,
+            "action": a_unit_all, "action_raw": a_raw_list, "reward": r_list, "next_state": next_states,
+            "done": d_list, "source": [p.source for p in ps], "policy_version": [p.policy_version for p in ps],
+            "ahu_id": list(ahu_id), "ahu_sat_setpoint_c": list(ahu_sat), "ahu_supply_air_temp_c": list(ahu_measured)})
 
     def remember(self, ts: datetime, outcomes: list[ZoneOutcome], valid: np.ndarray, states: np.ndarray,
                  versions: dict[str, str | None], ahu_context: dict[str, tuple] | None = None) -> None:

@@ -28,6 +28,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.site import SiteConfig
 from service.store import partitions
+from service.store.columns import ColumnRows, assign, column
 from service.store.models import (
     AhuDecision,
     AhuObservation,
@@ -271,7 +272,7 @@ def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
     # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
-    # text: psycopg's bytes dumper (C) sends them as they are, with no Python call per value.
+    # text: they go as bytea (psycopg's bytes dumper, _copy_rows), the bytes as they are.
     types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
     return table.name, names, types, (get, [c.name for c in cols]), json_idx
 
@@ -285,9 +286,10 @@ class _Records(list):
     plan: tuple
 
 
-def _plan_for(model: type[Base], first: dict) -> tuple:
+def _plan_for(model: type[Base], first) -> tuple:
     """Every column of the model (the loop's rows carry them all); rows that leave columns out
-    entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL."""
+    entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL.
+    ``first``: the first row, or the columns of :class:`ColumnRows` (what it has: its keys)."""
     full = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
     names = full[3][1]
     if all(c in first for c in names):
@@ -301,18 +303,31 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     Built column by column with map/zip: C-level loops, no Python code per row."""
     import orjson
 
-    plan = _plan_for(model, rows[0])
+    kept = rows.columns if isinstance(rows, ColumnRows) else None
+    plan = _plan_for(model, kept if kept is not None else rows[0])
     col_names, json_idx = plan[3][1], set(plan[4])
-    try:
-        columns = [list(map(itemgetter(c), rows)) for c in col_names]
-    except KeyError:  # rows that leave nullable columns out
-        columns = [[r.get(c) for r in rows] for c in col_names]
+    if kept is not None:  # the loop's rows: their columns as they are
+        columns = [kept[c] for c in col_names]
+    else:
+        try:
+            columns = [list(map(itemgetter(c), rows)) for c in col_names]
+        except KeyError:  # rows that leave nullable columns out
+            columns = [[r.get(c) for r in rows] for c in col_names]
     dumps = orjson.dumps
     for j in json_idx:
         columns[j] = list(map(dumps, columns[j]))
     out = _Records(zip(*columns))
     out.plan = plan
     return out
+
+
+def _raw_bytes_dumper():
+    """psycopg's own dumper of bytes in binary (C where psycopg has its C module): the one for
+    bytea by oid, instead of the DB-API ``Binary`` wrapper's (Python, one call per value)."""
+    from psycopg import adapters
+    from psycopg.adapt import PyFormat
+
+    return adapters.get_dumper(bytes, PyFormat.BINARY)
 
 
 def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
@@ -335,6 +350,7 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
     prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
+        cur.adapters.register_dumper(None, _raw_bytes_dumper())  # bytea by oid, this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 for model, records, _ in prepared:
@@ -359,9 +375,10 @@ class TickBatch:
     """Everything one tick persists, written in one transaction."""
 
     tick: dict[str, Any]
-    observations: list[dict[str, Any]] = field(default_factory=list)
-    decisions: list[dict[str, Any]] = field(default_factory=list)
-    transitions: list[dict[str, Any]] = field(default_factory=list)
+    # The zone tables: lists of row dicts, or the loop's ColumnRows (service.store.columns).
+    observations: Sequence[dict[str, Any]] = field(default_factory=list)
+    decisions: Sequence[dict[str, Any]] = field(default_factory=list)
+    transitions: Sequence[dict[str, Any]] = field(default_factory=list)
     shadow_decisions: list[dict[str, Any]] = field(default_factory=list)
     # The site's air handlers ([[ahus]]), one row each per tick (none for a site without AHUs).
     ahu_observations: list[dict[str, Any]] = field(default_factory=list)
@@ -371,6 +388,26 @@ class TickBatch:
         """Every row list but the tick's, the site id of each to be set alike."""
         return (self.observations, self.decisions, self.transitions, self.shadow_decisions, self.ahu_observations,
                 self.ahu_decisions)
+
+
+def mark_decisions_written(decisions: Sequence[dict], written: Iterable[str], failed: dict[str, str]) -> None:
+    """The BMS write's outcome on a tick's zone decision rows (the loop's, or a spooled confirm's)."""
+    written = set(written)
+    zone_ids = column(decisions, "zone_id")
+    assign(decisions, "written", [z in written for z in zone_ids])
+    if failed:
+        errors = column(decisions, "write_error")
+        assign(decisions, "write_error", [failed[z][:300] if z in failed else e for z, e in zip(zone_ids, errors)])
+
+
+def mark_unconfirmed(decisions: Sequence[dict], not_written: frozenset, reason: str) -> None:
+    """Decision rows whose BMS write was never confirmed: nothing claims a write that may not have
+    happened (the rows of a source that writes nothing, or with an error already, stay as they are)."""
+    errors = column(decisions, "write_error", None)
+    claims = [e is None and s not in not_written for e, s in zip(errors, column(decisions, "source"))]
+    if any(claims):
+        assign(decisions, "written", [False if c else w for c, w in zip(claims, column(decisions, "written"))])
+        assign(decisions, "write_error", [reason if c else e for c, e in zip(claims, errors)])
 
 
 def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str], failed: dict[str, str]) -> None:
@@ -484,8 +521,8 @@ class Store:
         for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions, batch.ahu_observations,
                      batch.ahu_decisions):
             if rows:
-                site_ids = {r["site_id"] for r in rows}
-                times = {r["tick_time"] for r in rows}
+                site_ids = set(column(rows, "site_id"))
+                times = set(column(rows, "tick_time"))
                 for sid in site_ids:
                     months.setdefault(sid, set()).update(partitions.month_start(t) for t in times)
         for sid, ms in months.items():

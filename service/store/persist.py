@@ -17,6 +17,7 @@ from datetime import datetime
 from typing import Callable, Protocol
 
 from service.metrics import Metrics
+from service.store.columns import assign
 from service.store.spool import Spool, SpoolFull
 from service.store.db import Store, TickBatch
 
@@ -86,8 +87,7 @@ class SpoolPersister:
     def _write(self, batch: TickBatch) -> None:
         sid = self.site_id()
         for rows in batch.rows():
-            for r in rows:
-                r["site_id"] = sid
+            assign(rows, "site_id", sid, each=False)
         batch.tick["site_id"] = sid
         self.store.write_tick(batch)
         self.metrics.transitions_written.inc(len(batch.transitions))

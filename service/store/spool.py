@@ -3,7 +3,8 @@ the BMS, then drained into the store in order. While the store is unreachable th
 when it returns, the entries are replayed in order, exactly once (every insert is idempotent on
 its natural key, so a drain interrupted half-way and repeated inserts nothing twice).
 
-File format: JSON lines. ``{"k": "batch", "t": tick, "b": TickBatch}`` then, once the BMS
+File format: JSON lines. ``{"k": "batch", "t": tick, "b": TickBatch}`` (a table of the loop's as
+``{"columns": {name: [values]}}``, service.store.columns; a list of row objects otherwise) then, once the BMS
 write returned, ``{"k": "confirm", "t": tick, "written": [...], "failed": {...}}``. A batch
 with no confirm (the process died between the two) is stored with its decisions marked
 unconfirmed: nothing claims a write that may not have happened.
@@ -21,7 +22,8 @@ from typing import Callable
 import orjson
 
 from service.control.names import NOT_WRITTEN
-from service.store.db import TickBatch, mark_ahus_written
+from service.store.columns import ColumnRows
+from service.store.db import TickBatch, mark_ahus_written, mark_decisions_written, mark_unconfirmed
 
 log = logging.getLogger(__name__)
 
@@ -35,7 +37,12 @@ class SpoolFull(RuntimeError):
 DATETIME_KEYS = frozenset({"t", "tick_time", "next_tick_time", "started_at"})
 
 
-def _revive_rows(rows: list[dict]) -> list[dict]:
+def _revive_rows(rows: list[dict] | dict) -> list[dict] | ColumnRows:
+    if isinstance(rows, dict):  # a table spooled as columns (service.store.columns)
+        cols = rows["columns"]
+        for k in DATETIME_KEYS.intersection(cols):
+            cols[k] = [datetime.fromisoformat(v) if isinstance(v, str) else v for v in cols[k]]
+        return ColumnRows(cols)
     for r in rows:
         for k in DATETIME_KEYS.intersection(r):
             if isinstance(r[k], str):
@@ -43,9 +50,15 @@ def _revive_rows(rows: list[dict]) -> list[dict]:
     return rows
 
 
+def _spool_form(obj):
+    if isinstance(obj, ColumnRows):
+        return obj.spool_form()
+    raise TypeError(f"the spool cannot encode {type(obj).__name__}")
+
+
 def _encode(obj: dict) -> bytes:
     # orjson writes naive datetimes as ISO 8601; the known datetime keys are parsed back on read.
-    return orjson.dumps(obj, option=orjson.OPT_SERIALIZE_NUMPY) + b"\n"
+    return orjson.dumps(obj, default=_spool_form, option=orjson.OPT_SERIALIZE_NUMPY) + b"\n"
 
 
 class Spool:
@@ -112,19 +125,13 @@ class Spool:
                     by_tick[t] = b
                 elif rec["k"] == "confirm" and t in by_tick:
                     confirmed.add(t)
-                    written = set(rec["written"])
-                    for d in by_tick[t].decisions:
-                        d["written"] = d["zone_id"] in written
-                        if d["zone_id"] in rec["failed"]:
-                            d["write_error"] = rec["failed"][d["zone_id"]][:300]
+                    mark_decisions_written(by_tick[t].decisions, rec["written"], rec["failed"])
                     if "ahu_written" in rec:
                         mark_ahus_written(by_tick[t].ahu_decisions, rec["ahu_written"], rec["ahu_failed"])
         for b in batches:
             if b.tick["tick_time"] not in confirmed:
-                for d in (*b.decisions, *b.ahu_decisions):
-                    if d.get("write_error") is None and d["source"] not in NOT_WRITTEN:
-                        d["written"] = False
-                        d["write_error"] = UNCONFIRMED
+                mark_unconfirmed(b.decisions, NOT_WRITTEN, UNCONFIRMED)
+                mark_unconfirmed(b.ahu_decisions, NOT_WRITTEN, UNCONFIRMED)
         return batches
 
     def pending_ticks(self) -> int:

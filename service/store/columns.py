@@ -1,0 +1,95 @@
+"""One table's rows of a tick, kept column by column (:class:`ColumnRows`).
+
+The loop has its zones' values as columns already (numpy arrays, one value per zone); a list of
+one dict per zone and column costs a 10,000-zone tick more than it takes to store it (the dicts
+are built, JSON-encoded for the spool, taken apart again for COPY, then freed). A
+:class:`ColumnRows` keeps the columns - Python lists, holding the very values the dicts would
+hold - and the store, the spool and the loop read and set whole columns (:func:`column`,
+:func:`assign`). Anything else that iterates or indexes the rows gets the dicts, made once, and
+from then on the object holds those dicts (so a row changed in place stays changed).
+
+Every function here takes a plain list of row dicts as well (tests and tools build those).
+"""
+
+from __future__ import annotations
+
+from itertools import repeat
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+_MISSING = object()
+
+
+class ColumnRows(Sequence):
+    """Rows as columns of equal length (name -> list of values, in the table's key order)."""
+
+    __slots__ = ("_cols", "_rows", "_n")
+
+    def __init__(self, columns: dict[str, list]):
+        lengths = {len(v) for v in columns.values()}
+        if len(lengths) > 1:
+            raise ValueError(f"ColumnRows: columns of different lengths {sorted(lengths)}")
+        self._cols: dict[str, list] | None = {k: list(v) for k, v in columns.items()}
+        self._rows: list[dict] | None = None
+        self._n = lengths.pop() if lengths else 0
+
+    @property
+    def columns(self) -> dict[str, list] | None:
+        """The columns while the rows are still kept as columns (None once they are dicts)."""
+        return self._cols
+
+    def rows(self) -> list[dict]:
+        """The rows as dicts, made once; from then on this object holds them."""
+        if self._rows is None:
+            keys = tuple(self._cols)
+            self._rows = list(map(dict, map(zip, repeat(keys), zip(*self._cols.values())))) if keys else [
+                {} for _ in range(self._n)]
+            self._cols = None
+        return self._rows
+
+    def __len__(self) -> int:
+        return self._n if self._rows is None else len(self._rows)
+
+    def __iter__(self) -> Iterator[dict]:
+        return iter(self.rows())
+
+    def __getitem__(self, k):
+        if isinstance(k, slice) and self._cols is not None:
+            return ColumnRows({c: v[k] for c, v in self._cols.items()})
+        return self.rows()[k]
+
+    def __repr__(self) -> str:
+        kept = "columns" if self._cols is not None else "dicts"
+        return f"ColumnRows({len(self)} rows as {kept})"
+
+    def spool_form(self) -> dict | list:
+        """What the spool writes: ``{"columns": ...}``, or the dicts once there are dicts."""
+        return {"columns": self._cols} if self._cols is not None else self._rows
+
+
+def column(rows: Sequence[dict], name: str, default: Any = _MISSING) -> list:
+    """One column's values, in row order (``default`` where a row lacks it; KeyError without one)."""
+    cols = rows.columns if isinstance(rows, ColumnRows) else None
+    if cols is not None:
+        if name in cols:
+            return cols[name]
+        if default is _MISSING:
+            raise KeyError(name)
+        return [default] * len(rows)
+    if default is _MISSING:
+        return [r[name] for r in rows]
+    return [r.get(name, default) for r in rows]
+
+
+def assign(rows: Sequence[dict], name: str, values: Any, *, each: bool = True) -> None:
+    """Set one column: ``values`` a sequence (one per row), or with ``each=False`` one value for all."""
+    cols = rows.columns if isinstance(rows, ColumnRows) else None
+    if cols is not None:
+        cols[name] = list(values) if each else [values] * len(rows)
+        return
+    if each:
+        for r, v in zip(rows, values, strict=True):
+            r[name] = v
+    else:
+        for r in rows:
+            r[name] = values

@@ -1,0 +1,81 @@
+"""The loop's tables as columns (service.store.columns.ColumnRows): the same rows as the dicts
+they replace, through the spool, its confirm and the unconfirmed marking."""
+
+from __future__ import annotations
+
+import copy
+from datetime import datetime
+
+from service.control.names import NOT_WRITTEN
+from service.store.columns import ColumnRows, assign, column
+from service.store.db import TickBatch, mark_decisions_written, mark_unconfirmed
+from service.store.spool import UNCONFIRMED, Spool
+
+T0 = datetime(2017, 1, 2, 8, 0)
+
+
+def decision_rows() -> list[dict]:
+    return [dict(site_id=1, zone_id=f"z{k}", tick_time=T0, source=src, written=False, write_error=None,
+                 clamps=["temp_rate_limit"] if k == 1 else [], temp_setpoint_c=22.0 + k if src != "hold" else None)
+            for k, src in enumerate(["rbc", "policy", "hold", "rbc"])]
+
+
+def as_columns(rows: list[dict]) -> ColumnRows:
+    return ColumnRows({k: [r[k] for r in rows] for k in rows[0]})
+
+
+def test_columns_are_the_rows_and_a_row_changed_in_place_stays_changed():
+    rows = decision_rows()
+    cols = as_columns(copy.deepcopy(rows))
+    assert len(cols) == 4 and cols.columns is not None
+    assert list(cols[1:3]) == rows[1:3]  # a slice keeps columns
+    assert column(cols, "zone_id") == ["z0", "z1", "z2", "z3"]
+    assert column(cols, "absent", None) == [None] * 4
+    assign(cols, "site_id", 7, each=False)
+    assert list(cols) == [{**r, "site_id": 7} for r in rows]
+    assert cols.columns is None  # iterated: the object holds the dicts now
+    for r in cols:
+        r["written"] = True
+    assert column(cols, "written") == [True] * 4
+
+
+def test_written_and_unconfirmed_marks_are_the_same_on_columns_and_on_dicts():
+    written, failed = {"z0"}, {"z3": "outranked:" + "x" * 400}
+    dicts, cols = decision_rows(), as_columns(decision_rows())
+    mark_decisions_written(dicts, written, failed)
+    mark_decisions_written(cols, written, failed)
+    assert list(cols) == dicts
+    assert dicts[3]["write_error"] == failed["z3"][:300] and dicts[0]["written"] and not dicts[1]["written"]
+    dicts, cols = decision_rows(), as_columns(decision_rows())
+    dicts[3]["write_error"] = "write_error:timeout"
+    assign(cols, "write_error", [None, None, None, "write_error:timeout"])
+    mark_unconfirmed(dicts, NOT_WRITTEN, UNCONFIRMED)
+    mark_unconfirmed(cols, NOT_WRITTEN, UNCONFIRMED)
+    assert list(cols) == dicts
+    assert [d["write_error"] for d in dicts] == [UNCONFIRMED, UNCONFIRMED, None, "write_error:timeout"]
+
+
+def test_a_batch_spooled_as_columns_reads_back_as_the_same_rows(tmp_path):
+    t1 = datetime(2017, 1, 2, 8, 9)
+    obs = [dict(site_id=1, zone_id=f"z{k}", tick_time=t1, zone_air_temp_c=21.5 + k, valid=k != 2,
+                degraded_reason="stale" if k == 2 else None) for k in range(4)]
+    trs = [dict(site_id=1, zone_id="z0", tick_time=T0, next_tick_time=t1, state=[1.0, 2.5], action=[0.1, -0.2, 1.0],
+                reward=-1.25, done=False)]
+    decisions = decision_rows()
+    for d in decisions:
+        d["tick_time"] = t1
+    spool = Spool(tmp_path / "spool.jsonl")
+    for t, cols in ((T0, False), (t1, True)):
+        wrap = as_columns if cols else (lambda rows: rows)
+        spool.append_batch(TickBatch(tick={"site_id": 1, "tick_time": t}, observations=wrap(copy.deepcopy(obs)),
+                                     decisions=wrap(copy.deepcopy(decisions)), transitions=wrap(copy.deepcopy(trs))))
+        if cols:
+            spool.confirm(t, ["z0"], {"z3": "write_error:timeout"})
+    as_dicts, as_cols = spool.entries()
+    spool.close()
+    assert isinstance(as_cols.observations, ColumnRows) and not isinstance(as_dicts.observations, ColumnRows)
+    assert list(as_cols.observations) == obs and list(as_cols.transitions) == trs
+    assert [d["written"] for d in as_cols.decisions] == [True, False, False, False]
+    assert [d["write_error"] for d in as_cols.decisions] == [None, None, None, "write_error:timeout"]
+    # The unconfirmed tick (spooled as dicts): the same marks as before the columns existed.
+    assert [d["write_error"] for d in as_dicts.decisions] == [UNCONFIRMED, UNCONFIRMED, None, UNCONFIRMED]
