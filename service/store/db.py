@@ -370,6 +370,98 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
             cur.execute(f'TRUNCATE "{stage}"')  # a second replay in the same transaction starts empty
 
 
+class TickWrite:
+    """A tick's PostgreSQL write begun before the BMS write it waits for (:meth:`Store.begin_tick`).
+
+    The zone observations and the transitions do not change once the tick's rows are spooled;
+    the decisions do (the write's outcome). A worker thread COPYs the first two at once in a
+    transaction of their own connection, while the tick goes on (the spool's fsync, the BMS write);
+    the server's work on them - most of a large tick's persist time - overlaps the tick's instead
+    of following it. :meth:`finish` COPYs the rest into the same transaction and commits: nothing is
+    visible before the commit, which comes where it always came. A tick that is stored already (all
+    or part: a replay) or meets a missing partition is written again by :meth:`Store.write_tick`
+    (its staging and partition paths); any other failure is the caller's, as from ``write_tick``.
+    """
+
+    def __init__(self, store: "Store", batch: "TickBatch"):
+        self.store = store
+        self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
+        self._conn = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="regula-tick-copy", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._conn = self.store.engine.connect()
+            self._conn.begin()
+            dbapi = self._conn.connection.driver_connection
+            with dbapi.cursor() as cur, statement_deadline(dbapi):
+                cur.adapters.register_dumper(None, _raw_bytes_dumper())  # bytea by oid, this cursor only
+                for model, rows in self._early:
+                    if rows:
+                        _copy_rows(cur, model, model.__table__.name, _records(model, rows))
+        except BaseException as exc:  # noqa: BLE001 - handed to finish()
+            self._error = exc
+
+    def _close(self, commit: bool) -> None:
+        conn, self._conn = self._conn, None
+        if conn is None:
+            return
+        try:
+            if commit:
+                conn.commit()
+            else:
+                conn.rollback()
+        finally:
+            conn.close()
+
+    def finish(self, batch: "TickBatch") -> None:
+        """COPY the rest of the tick into the same transaction and commit (see the class)."""
+        from psycopg.errors import UniqueViolation
+
+        self._thread.join()
+        try:
+            if self._error is not None:
+                raise self._error
+            rest = [(model, rows) for model, rows, _ in _tick_parts(batch)
+                    if rows and model is not Observation and model is not Transition]
+            dbapi = self._conn.connection.driver_connection
+            with dbapi.cursor() as cur, statement_deadline(dbapi):
+                cur.adapters.register_dumper(None, _raw_bytes_dumper())
+                for model, rows in rest:
+                    _copy_rows(cur, model, model.__table__.name, _records(model, rows))
+            self._close(commit=True)
+        except Exception as exc:
+            self._close_quietly()
+            if isinstance(exc, UniqueViolation) or "no partition of relation" in str(exc):
+                self.store.write_tick(batch)  # the idempotent path (staging), or partitions created
+                return
+            raise
+
+    def _close_quietly(self) -> None:
+        try:
+            self._close(commit=False)
+        except Exception:  # noqa: BLE001 - a broken connection: the server rolls it back
+            pass
+
+    def cancel(self) -> None:
+        """Roll back what was sent (the tick is written another way, or not at all)."""
+        self._thread.join()
+        self._close_quietly()
+
+
+def _tick_parts(batch: "TickBatch") -> tuple:
+    """(model, rows, natural key) of every table of a tick, in the order they are written."""
+    return ((Tick, [batch.tick], ("site_id", "tick_time")),
+            (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
+            (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
+            (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
+            (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")),
+            (AhuObservation, batch.ahu_observations, ("site_id", "ahu_id", "tick_time")),
+            (AhuDecision, batch.ahu_decisions, ("site_id", "ahu_id", "tick_time")))
+
+
 @dataclass
 class TickBatch:
     """Everything one tick persists, written in one transaction."""
@@ -543,14 +635,17 @@ class Store:
             self._partitioned = None
             self._partitions_ready.clear()
 
+    def begin_tick(self, batch: TickBatch) -> TickWrite | None:
+        """Start writing a tick whose decisions are not final yet (PostgreSQL; None on SQLite):
+        :meth:`TickWrite.finish` with the final batch commits it, as :meth:`write_tick` would."""
+        if self.engine.dialect.name != "postgresql":
+            return None
+        if self.partitioned():
+            self._tick_partitions(batch)
+        return TickWrite(self, batch)
+
     def _write_tick(self, batch: TickBatch) -> None:
-        parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
-                 (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
-                 (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
-                 (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
-                 (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")),
-                 (AhuObservation, batch.ahu_observations, ("site_id", "ahu_id", "tick_time")),
-                 (AhuDecision, batch.ahu_decisions, ("site_id", "ahu_id", "tick_time")))
+        parts = _tick_parts(batch)
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":
                 _copy_tick(s, parts)  # one savepoint, one binary COPY per table

@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 from service.metrics import Metrics
 from service.store.columns import assign
 from service.store.spool import Spool, SpoolFull
-from service.store.db import Store, TickBatch
+from service.store.db import Store, TickBatch, TickWrite
 
 log = logging.getLogger(__name__)
 
@@ -66,10 +66,14 @@ class SpoolPersister:
         self.store_ok = True
         self.lost_ticks = 0
         self._spooled: set = set()
+        self._ahead: TickWrite | None = None  # the usual case's store write, begun at begin()
         # Anything in the spool from before this process (a crash, an outage) is drained in full.
         self._backlog = spool.size_bytes() > 0
 
     def begin(self, batch: TickBatch) -> None:
+        self._cancel_ahead()  # a tick that raised between begin and commit left its write open
+        if self.store_ok and not self._spooled and not self._backlog:
+            self._ahead = self._write_ahead(batch)
         try:
             self.spool.append_batch(batch)
             self._spooled.add(batch.tick["tick_time"])
@@ -84,6 +88,22 @@ class SpoolPersister:
         if tick_time in self._spooled:
             self.spool.confirm(tick_time, written, failed, **ahus)
 
+    def _write_ahead(self, batch: TickBatch) -> TickWrite | None:
+        """The store write of a tick begun while it is spooled and written to the BMS (the
+        usual case: the store answers, nothing is spooled before it); None when it cannot be."""
+        try:
+            if batch.tick["site_id"] is None or batch.tick["site_id"] != self.site_id():
+                return None  # the loop's rows carry another site id: _write sets it, at commit
+            return self.store.begin_tick(batch)
+        except Exception as exc:  # noqa: BLE001 - commit() writes it the usual way (and sees the store down)
+            log.debug("store write ahead not begun: %s", exc)
+            return None
+
+    def _cancel_ahead(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            ahead.cancel()
+
     def _write(self, batch: TickBatch) -> None:
         sid = self.site_id()
         for rows in batch.rows():
@@ -93,6 +113,9 @@ class SpoolPersister:
         self.metrics.transitions_written.inc(len(batch.transitions))
 
     def commit(self, batch: TickBatch) -> None:
+        if self._ahead is not None and not (self.store_ok and self._spooled == {batch.tick["tick_time"]}
+                                            and not self._backlog):
+            self._cancel_ahead()  # not the usual case after all (the spool was full): written below
         if batch.tick["tick_time"] not in self._spooled:  # spool full: try the store directly
             try:
                 self._write(batch)
@@ -103,8 +126,13 @@ class SpoolPersister:
         if self.store_ok and self._spooled == {batch.tick["tick_time"]} and not self._backlog:
             # The usual case: the spool holds just this tick, and it is in memory already.
             t0 = time.perf_counter()
+            ahead, self._ahead = self._ahead, None
             try:
-                self._write(batch)
+                if ahead is not None:
+                    ahead.finish(batch)
+                    self.metrics.transitions_written.inc(len(batch.transitions))
+                else:
+                    self._write(batch)
                 self.spool.truncate()
                 self._spooled.clear()
                 return
