@@ -6,7 +6,7 @@ for 1,000 and 10,000 zones on synthetic readings, with a policy bundle in use.
 
 Prints JSON: per zone count, per-tick latency median/p99 (s), peak traced memory and RSS, and
 the median time of each phase; plus the ratio of the policy path to the RBC-only path run in the
-same process, and of the 10,000-zone median to the 1 s goal. Writes a PNG of the phases.
+same process, and of the 10,000-zone median to the 0.5 s goal (issue #16). Writes a PNG of the phases.
 """
 
 from __future__ import annotations
@@ -35,6 +35,17 @@ from service.store.spool import Spool  # noqa: E402
 from service.store.db import Store  # noqa: E402
 
 PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+GOAL_S_AT_10000 = 0.5  # issue #16 item 2: a 10,000-zone tick <= 0.5 s (was 1 s before)
+
+
+def _git_commit() -> str | None:
+    import subprocess
+
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return None
 
 
 def tiny_bundle(out: Path, seed: int = 0) -> Path:
@@ -133,12 +144,14 @@ def main() -> None:
                 prog.advance(task)
     by = {(r["path"], r["zones"]): r for r in results}
     summary = {
+        "argv": sys.argv[1:], "git_commit": _git_commit(), "synthetic_building_seed": 0,
+        "bundle": str(args.bundle) if args.bundle else "tiny_bundle(seed=0)",
         "results": results,
         "policy_vs_rbc_ratio": {n: round(by[("policy", n)]["median_s"] / by[("rbc", n)]["median_s"], 3) for n in args.zones},
-        "goal_s_at_10000": 1.0,
+        "goal_s_at_10000": GOAL_S_AT_10000,
     }
     if ("policy", 10000) in by:
-        summary["ratio_to_goal_10000"] = round(by[("policy", 10000)]["median_s"] / 1.0, 3)
+        summary["ratio_to_goal_10000"] = round(by[("policy", 10000)]["median_s"] / GOAL_S_AT_10000, 3)
     text = json.dumps(summary, indent=2)
     print(text)
     if args.json:
@@ -157,7 +170,7 @@ def main() -> None:
         vals = np.array([r["phases_median_s"].get(phase, 0.0) for r in results])
         ax.bar(labels, vals, bottom=bottom, label=phase)
         bottom += vals
-    ax.axhline(1.0, color="red", ls="--", lw=1, label="goal (10k zones)")
+    ax.axhline(GOAL_S_AT_10000, color="red", ls="--", lw=1, label="goal (10k zones)")
     ax.set_ylabel("median seconds per tick")
     ax.set_title(f"Tick phases ({args.store})")
     ax.legend(fontsize=7)

@@ -19,7 +19,7 @@ import numpy as np
 
 from adapters.base import AdapterError, AhuAdapter, AhuCommand, BMSAdapter, SimulationFinished, SiteReading, ZoneCommand
 from policies.ahu_guard import SatGuard
-from policies.guard import SafetyGuard, SetpointsLike
+from policies.guard import SafetyGuard, Setpoints, SetpointsLike
 from service.metrics import Metrics
 from service.control.write_log import OutrankLog
 
@@ -64,10 +64,17 @@ class Actuator:
             raise
 
     def seed_from_readings(self, zone_ids: list[str], valid: np.ndarray, col: dict[str, np.ndarray]) -> None:
-        """Rate limits start from what the BMS has in force now (the first tick)."""
-        for i in np.flatnonzero(valid):
-            h, c = col["heating_setpoint_c"][i], col["cooling_setpoint_c"][i]
-            self.guard.seed_last_safe(ZoneCommand(zone_ids[i], (h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][i]))
+        """Rate limits start from what the BMS has in force now (the first tick): every valid zone's
+        pair and VAV minimum through the guard's bounds (no rate limit), in one pass."""
+        idx = np.flatnonzero(valid)
+        if not len(idx):
+            return
+        h, c = col["heating_setpoint_c"][idx], col["cooling_setpoint_c"][idx]
+        ids = [zone_ids[i] for i in idx.tolist()]
+        in_force = np.column_stack([(h + c) / 2, c - h, col["supply_airflow_setpoint_cfm"][idx]])
+        safe, _ = self.guard.check_many(ids, in_force, rate_limit=False)
+        for zid, (t, db, flow) in zip(ids, safe.tolist()):
+            self.guard.last_safe[zid] = Setpoints(zid, t, db, flow)
 
     def write(self, commands: Sequence[ZoneCommand]) -> WriteOutcome:
         """Post-check, write, remember what was written as the last safe values."""
