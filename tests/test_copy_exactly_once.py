@@ -70,27 +70,25 @@ def test_a_bulk_copy_cut_mid_stream_is_retried_from_the_spool_exactly_once(pg_ur
     assert persister.store_ok and spool.size_bytes() == 0
 
     # Tick 2: the connection is reset after half of the observations went down the COPY.
-    real_copy_rows, cuts = db._copy_rows, []
+    real_send, cuts = db._send_copy, []
 
-    # The server is cut off midway through the observations' COPY stream (rows already sent).
-    def copy_rows_cut_midway(cur, model, target, records):
-        if model is not Observation or cuts:
-            return real_copy_rows(cur, model, target, records)
-        _, names, types, _, _ = db._COPY_PLANS[model]
+    # The server is cut off midway through the observations' COPY stream (half its data sent).
+    def send_cut_midway(cur, target, names, payload):
+        if target != Observation.__table__.name or cuts:
+            return real_send(cur, target, names, payload)
         with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
-            copy.set_types(types)
-            for k, rec in enumerate(records):
-                if k == len(records) // 2:
-                    cuts.append(k)
-                    proxy.cut()
-                copy.write_row(rec)
+            half = len(payload) // 2
+            copy.write(payload[:half])
+            cuts.append(half)
+            proxy.cut()
+            copy.write(payload[half:])
 
-    monkeypatch.setattr(db, "_copy_rows", copy_rows_cut_midway)
+    monkeypatch.setattr(db, "_send_copy", send_cut_midway)
     persister.begin(batches[1])
     persister.commit(batches[1])
-    assert cuts == [N_ZONES // 2]
+    assert len(cuts) == 1
     assert not persister.store_ok and spool.pending_ticks() == 1  # kept in the spool
-    monkeypatch.setattr(db, "_copy_rows", real_copy_rows)
+    monkeypatch.setattr(db, "_send_copy", real_send)
     proxy.restore()
     time.sleep(0.3)  # past the fail-fast back-off
     with Store(pg_url).engine.connect() as c:  # nothing of the cut tick was committed

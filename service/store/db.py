@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from datetime import datetime
 import heapq
+import io
 import os
 import socket
 import threading
@@ -272,7 +273,7 @@ def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
     # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
-    # text: they go as bytea (psycopg's bytes dumper, _copy_rows), the bytes as they are.
+    # text: they go as bytea (psycopg's bytes dumper, _encoder), the bytes as they are.
     types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
     return table.name, names, types, (get, [c.name for c in cols]), json_idx
 
@@ -330,13 +331,35 @@ def _raw_bytes_dumper():
     return adapters.get_dumper(bytes, PyFormat.BINARY)
 
 
-def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
-    _, names, types, _, _ = getattr(records, "plan", None) or _COPY_PLANS[model]
-    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
-        copy.set_types(types)
+def _encoder(dbapi_conn):
+    """A cursor that never runs a statement: the adapters COPY data is formatted with (bytea by oid)."""
+    cur = dbapi_conn.cursor()
+    cur.adapters.register_dumper(None, _raw_bytes_dumper())
+    return cur
+
+
+def _copy_payload(encoder, records: "_Records") -> bytes:
+    """The binary COPY data of these row tuples (signature, rows, trailer), formatted here by
+    psycopg (a Copy on a file, no server involved) and sent later by :func:`_send_copy`."""
+    from psycopg.copy import Copy, FileWriter
+
+    buf = io.BytesIO()
+    with Copy(encoder, binary=True, writer=FileWriter(buf)) as copy:
+        copy.set_types(records.plan[2])
         write = copy.write_row
         for rec in records:
             write(rec)
+    return buf.getvalue()
+
+
+def _send_copy(cur, target: str, names: str, payload: bytes) -> None:
+    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
+        copy.write(payload)
+
+
+def _copy_rows(cur, model: type[Base], target: str, records: "_Records") -> None:
+    names = (getattr(records, "plan", None) or _COPY_PLANS[model])[1]
+    _send_copy(cur, target, names, _copy_payload(_encoder(cur.connection), records))
 
 
 def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]]) -> None:
@@ -350,7 +373,6 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
     prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
-        cur.adapters.register_dumper(None, _raw_bytes_dumper())  # bytea by oid, this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 for model, records, _ in prepared:
@@ -373,9 +395,10 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
 class TickWrite:
     """A tick's PostgreSQL write begun before the BMS write it waits for (:meth:`Store.begin_tick`).
 
-    The zone observations and the transitions do not change once the tick's rows are spooled;
-    the decisions do (the write's outcome). A worker thread COPYs the first two at once in a
-    transaction of their own connection, while the tick goes on (the spool's fsync, the BMS write);
+    The zone observations and the transitions are final once the readings are assessed; the
+    decisions are not (the write's outcome). A worker thread COPYs the first two at once in a
+    transaction of its own connection, while the tick goes on (the decision, the spool's fsync,
+    the BMS write);
     the server's work on them - most of a large tick's persist time - overlaps the tick's instead
     of following it. :meth:`finish` COPYs the rest into the same transaction and commits: nothing is
     visible before the commit, which comes where it always came. A tick that is stored already (all
@@ -385,24 +408,36 @@ class TickWrite:
 
     def __init__(self, store: "Store", batch: "TickBatch"):
         self.store = store
+        self.site_id, self.tick_time = batch.tick["site_id"], batch.tick["tick_time"]
         self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
-        self._conn = None
         self._error: BaseException | None = None
+        self._conn = store.engine.connect()
+        try:
+            self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
+            # Formatted here: the worker only sends (it waits on the socket, without the GIL the
+            # tick's own Python needs meanwhile).
+            enc = _encoder(self._conn.connection.driver_connection)
+            self._payloads = []
+            for model, rows in self._early:
+                if rows:
+                    records = _records(model, rows)
+                    self._payloads.append((model.__table__.name, records.plan[1], _copy_payload(enc, records)))
+        except BaseException:
+            self._close_quietly()
+            raise
         self._thread = threading.Thread(target=self._run, name="regula-tick-copy", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         try:
-            self._conn = self.store.engine.connect()
-            self._conn.begin()
             dbapi = self._conn.connection.driver_connection
             with dbapi.cursor() as cur, statement_deadline(dbapi):
-                cur.adapters.register_dumper(None, _raw_bytes_dumper())  # bytea by oid, this cursor only
-                for model, rows in self._early:
-                    if rows:
-                        _copy_rows(cur, model, model.__table__.name, _records(model, rows))
+                for table, names, payload in self._payloads:
+                    _send_copy(cur, table, names, payload)
         except BaseException as exc:  # noqa: BLE001 - handed to finish()
             self._error = exc
+        finally:
+            self._payloads = []
 
     def _close(self, commit: bool) -> None:
         conn, self._conn = self._conn, None
@@ -416,6 +451,11 @@ class TickWrite:
         finally:
             conn.close()
 
+    def covers(self, batch: "TickBatch") -> bool:
+        """Whether this write began on this tick's very rows (the same objects, site and time)."""
+        return (batch.tick["site_id"] == self.site_id and batch.tick["tick_time"] == self.tick_time
+                and batch.observations is self._early[0][1] and batch.transitions is self._early[1][1])
+
     def finish(self, batch: "TickBatch") -> None:
         """COPY the rest of the tick into the same transaction and commit (see the class)."""
         from psycopg.errors import UniqueViolation
@@ -428,7 +468,6 @@ class TickWrite:
                     if rows and model is not Observation and model is not Transition]
             dbapi = self._conn.connection.driver_connection
             with dbapi.cursor() as cur, statement_deadline(dbapi):
-                cur.adapters.register_dumper(None, _raw_bytes_dumper())
                 for model, rows in rest:
                     _copy_rows(cur, model, model.__table__.name, _records(model, rows))
             self._close(commit=True)
