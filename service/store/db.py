@@ -395,14 +395,13 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
 class TickWrite:
     """A tick's PostgreSQL write begun before the BMS write it waits for (:meth:`Store.begin_tick`).
 
-    The zone observations and the transitions are final once the readings are assessed; the
-    decisions are not (the write's outcome). A worker thread COPYs the first two at once in a
-    transaction of its own connection, while the tick goes on (the decision, the spool's fsync,
-    the BMS write);
+    The zone observations and the transitions do not change once the tick is spooled; the
+    decisions do (the write's outcome). A worker thread COPYs the first two at once in a
+    transaction of its own connection, while the tick goes on (the spool's fsync, the BMS write):
     the server's work on them - most of a large tick's persist time - overlaps the tick's instead
-    of following it. :meth:`finish` COPYs the rest into the same transaction and commits: nothing is
-    visible before the commit, which comes where it always came. A tick that is stored already (all
-    or part: a replay) or meets a missing partition is written again by :meth:`Store.write_tick`
+    of following it. :meth:`finish` COPYs the rest into the same transaction and commits: nothing
+    is visible before the commit, which comes where it always came. A tick that is stored already
+    (all or part: a replay) or meets a missing partition is written again by :meth:`Store.write_tick`
     (its staging and partition paths); any other failure is the caller's, as from ``write_tick``.
     """
 
@@ -411,33 +410,24 @@ class TickWrite:
         self.site_id, self.tick_time = batch.tick["site_id"], batch.tick["tick_time"]
         self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
         self._error: BaseException | None = None
-        self._conn = store.engine.connect()
-        try:
-            self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
-            # Formatted here: the worker only sends (it waits on the socket, without the GIL the
-            # tick's own Python needs meanwhile).
-            enc = _encoder(self._conn.connection.driver_connection)
-            self._payloads = []
-            for model, rows in self._early:
-                if rows:
-                    records = _records(model, rows)
-                    self._payloads.append((model.__table__.name, records.plan[1], _copy_payload(enc, records)))
-        except BaseException:
-            self._close_quietly()
-            raise
+        self._conn = None
+        # Everything in the worker, the connection too: a silent store never delays the BMS write.
         self._thread = threading.Thread(target=self._run, name="regula-tick-copy", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         try:
+            self._conn = self.store.engine.connect()
+            self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
             dbapi = self._conn.connection.driver_connection
+            enc = _encoder(dbapi)
             with dbapi.cursor() as cur, statement_deadline(dbapi):
-                for table, names, payload in self._payloads:
-                    _send_copy(cur, table, names, payload)
+                for model, rows in self._early:
+                    if rows:
+                        records = _records(model, rows)
+                        _send_copy(cur, model.__table__.name, records.plan[1], _copy_payload(enc, records))
         except BaseException as exc:  # noqa: BLE001 - handed to finish()
             self._error = exc
-        finally:
-            self._payloads = []
 
     def _close(self, commit: bool) -> None:
         conn, self._conn = self._conn, None
@@ -471,9 +461,10 @@ class TickWrite:
                 for model, rows in rest:
                     _copy_rows(cur, model, model.__table__.name, _records(model, rows))
             self._close(commit=True)
-        except Exception as exc:
+        except BaseException as exc:
             self._close_quietly()
-            if isinstance(exc, UniqueViolation) or "no partition of relation" in str(exc):
+            if isinstance(exc, UniqueViolation) or (isinstance(exc, Exception)
+                                                    and "no partition of relation" in str(exc)):
                 self.store.write_tick(batch)  # the idempotent path (staging), or partitions created
                 return
             raise

@@ -7,9 +7,9 @@
   While the store is down the spool keeps everything, and the tick goes on controlling; when
   the store returns, the backlog lands exactly once. A site row that could not be created at
   start (store down) is created at the first drain. In the usual case (the store answers,
-  nothing waits in the spool) the tick's PostgreSQL write begins before the decision, on the rows
-  no decision changes (:meth:`SpoolPersister.write_ahead`, ``Store.begin_tick``), and commits
-  where the one-shot write would: the server's work overlaps the tick instead of following it.
+  nothing waits in the spool) the tick's PostgreSQL write begins as it is spooled, on the rows
+  the BMS write does not change (``Store.begin_tick``, a worker thread), and commits where the
+  one-shot write would: the server's work overlaps the tick instead of following it.
 """
 
 from __future__ import annotations
@@ -73,18 +73,9 @@ class SpoolPersister:
         # Anything in the spool from before this process (a crash, an outage) is drained in full.
         self._backlog = spool.size_bytes() > 0
 
-    def write_ahead(self, tick_time: datetime, site_id, observations, transitions) -> None:
-        """A tick's observation and transition rows, final before its decision: the usual case's
-        store write starts on them now (Store.begin_tick); :meth:`begin` spools the whole tick."""
-        self._cancel_ahead()  # a tick that raised before its commit left its write open
-        if self.store_ok and not self._spooled and not self._backlog:
-            self._ahead = self._begin_ahead(TickBatch(tick={"site_id": site_id, "tick_time": tick_time},
-                                                      observations=observations, transitions=transitions))
-
     def begin(self, batch: TickBatch) -> None:
-        if self._ahead is not None and not self._ahead.covers(batch):
-            self._cancel_ahead()  # begun on other rows (a tick that raised before its commit)
-        if self._ahead is None and self.store_ok and not self._spooled and not self._backlog:
+        self._cancel_ahead()  # a tick that raised between begin and commit left its write open
+        if self.store_ok and not self._spooled and not self._backlog:
             self._ahead = self._begin_ahead(batch)
         try:
             self.spool.append_batch(batch)
@@ -101,8 +92,8 @@ class SpoolPersister:
             self.spool.confirm(tick_time, written, failed, **ahus)
 
     def _begin_ahead(self, batch: TickBatch) -> TickWrite | None:
-        """The store write of a tick begun before it is spooled and written to the BMS (the usual
-        case: the store answers, nothing is spooled before it); None when it cannot be."""
+        """The store write of a tick begun as it is spooled, before the BMS write (the usual case:
+        the store answers, nothing is spooled before it); None when it cannot be."""
         try:
             if batch.tick["site_id"] is None or batch.tick["site_id"] != self.site_id():
                 return None  # the loop's rows carry another site id: _write sets it, at commit
