@@ -28,7 +28,7 @@ from service.control.ports import AhuOverrideSource, Clock, OverrideSource, Poli
 from service.control.readings import ReadingValidator
 from service.control.report import Stopwatch, TickReport, build_report, observe_tick
 from service.control.resume import restore_pending
-from service.control.rows import mark_written, shadow_rows, tick_batch
+from service.control.rows import mark_written, observation_rows, shadow_rows, tick_batch
 from service.control.transitions import Transitions
 from service.control.ahus import AhuSupervisor
 from service.control.g36 import AhuOutcome, fallback_rule
@@ -127,6 +127,12 @@ class ControlLoop:
             self.actuator.seed_from_readings(self.zone_ids, frame.valid, frame.col)  # rate limits start from the BMS's
         transitions = self.transitions.complete(frame, a.states, a.rewards, a.dones, self.site_id)
         watch.lap("transitions")
+        observations = None
+        write_ahead = getattr(self.persister, "write_ahead", None)
+        if write_ahead is not None:  # rows no decision changes: the store may start on them now
+            observations = observation_rows(frame, a, self.zone_ids, self.site_id)
+            write_ahead(frame.ts, self.site_id, observations, transitions)
+            watch.lap("spool")  # the spool phase: the rows and their way to the store
         if self.g36 is not None:
             self.decider.rule_actions, self._ahu_outcomes = self.g36.decide(a.states, reading)  # a wrapper's too
         decision = self.decider.decide(frame.ts, a.states, frame.valid, frame.reasons, self.arrays.maxflow_cfm)
@@ -136,7 +142,7 @@ class ControlLoop:
         batch = None
         if self.persister is not None and decision.persist:  # spooled (fsync'd) before the BMS write
             batch = tick_batch(frame, a, outcomes, decision.versions, transitions, self.zone_ids, self.site_id,
-                               self.seq, started_at)
+                               self.seq, started_at, observations)
             batch.shadow_decisions = shadow_rows(self.shadow_snapshot, frame.ts, a.states, frame.valid, outcomes,
                                                  self.zones, self.zone_ids, self.guard, self.site_id,
                                                  base=lambda idx: self._core.rule(a.states, idx),

@@ -104,3 +104,30 @@ def test_column_rows_are_what_the_loop_persists():
     b = batches[-1]
     assert all(isinstance(r, ColumnRows) and r.columns is not None for r in (b.observations, b.decisions, b.transitions))
     assert len(b.observations) == len(b.decisions) == len(b.transitions) == 20
+
+
+def test_a_kept_connection_the_server_dropped_between_ticks_costs_nothing(pg_url, tmp_path):
+    """The write-ahead keeps its connection from tick to tick; a server that ended it meanwhile (a
+    restart, an idle timeout) is met as the pool's ping would meet it: the tick is written on a
+    fresh connection, nothing spooled, nothing lost."""
+    store = Store(pg_url)
+    store.upgrade()
+    site = synthetic_site(N_ZONES, name="dropped")
+    sid = store.ensure_site(site, controller="auto", now=datetime(2017, 1, 2))
+    spool = Spool(tmp_path / "spool.jsonl")
+    metrics = Metrics()
+    persister = SpoolPersister(store, spool, metrics, lambda: sid)
+    loop = ControlLoop(site, SyntheticBuilding(site, seed=4), store, site_id=sid, comfort=IsoPmvComfort(),
+                       controller="auto", persister=persister, metrics=metrics)
+    loop.tick()
+    loop.tick()
+    kept = store._writer.connection.driver_connection
+    with store.engine.connect() as c:
+        c.execute(text("SELECT pg_terminate_backend(:p)"), {"p": kept.info.backend_pid})
+    loop.tick()
+    loop.tick()
+    assert persister.store_ok and spool.size_bytes() == 0
+    got = rows(store, sid)
+    assert [len(got[t]) for t in TABLES] == [TICKS, TICKS * N_ZONES, TICKS * N_ZONES, (TICKS - 1) * N_ZONES]
+    spool.close()
+    store.close()

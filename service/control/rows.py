@@ -64,8 +64,15 @@ def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_i
     })
 
 
+def observation_rows(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> ColumnRows:
+    """Every zone's observation row of the tick (final once the readings are assessed)."""
+    return _observations(frame, a, zone_ids, site_id)
+
+
 def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], versions: dict,
-               transitions: list[dict], zone_ids: list[str], site_id, seq: int, started_at: datetime) -> TickBatch:
+               transitions: list[dict], zone_ids: list[str], site_id, seq: int, started_at: datetime,
+               observations: ColumnRows | None = None) -> TickBatch:
+    """The tick's rows (``observations``: made already by :func:`observation_rows`)."""
     r = frame.reading
     n_valid = int(frame.valid.sum())
     tick = dict(
@@ -75,7 +82,9 @@ def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], 
         hvac_electricity_kwh=_f(r.hvac_electricity_kwh) if r.hvac_electricity_kwh is not None else None,
         hvac_gas_kwh=_f(r.hvac_gas_kwh) if r.hvac_gas_kwh is not None else None,
     )
-    return TickBatch(tick=tick, observations=_observations(frame, a, zone_ids, site_id),
+    if observations is None:
+        observations = _observations(frame, a, zone_ids, site_id)
+    return TickBatch(tick=tick, observations=observations,
                      decisions=_decisions(r.timestamp, outcomes, versions, site_id), transitions=transitions)
 
 

@@ -405,41 +405,74 @@ class TickWrite:
     (its staging and partition paths); any other failure is the caller's, as from ``write_tick``.
     """
 
-    def __init__(self, store: "Store", batch: "TickBatch"):
+    def __init__(self, store: "Store", batch: "TickBatch", kept=None):
         self.store = store
         self.site_id, self.tick_time = batch.tick["site_id"], batch.tick["tick_time"]
         self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
         self._error: BaseException | None = None
-        self._conn = None
-        # Everything in the worker, the connection too: a silent store never delays the BMS write.
+        self._conn, self._kept, self._payloads = kept, kept is not None, None
+        if kept is not None:
+            # A connection kept from the last tick: the COPY data is formatted here (no I/O: the
+            # encoder only lends its adapters) and the worker just sends it - its waits on the
+            # socket release the GIL the tick's own Python needs meanwhile.
+            try:
+                kept.begin()
+                enc = _encoder(kept.connection.driver_connection)
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
+            except BaseException:
+                self._close_quietly()
+                raise
+        # Otherwise everything in the worker, the connection too: a silent store never delays the tick.
         self._thread = threading.Thread(target=self._run, name="regula-tick-copy", daemon=True)
         self._thread.start()
 
+    @staticmethod
+    def _payload(enc, model, rows) -> tuple[str, bytes]:
+        records = _records(model, rows)
+        return records.plan[1], _copy_payload(enc, records)
+
     def _run(self) -> None:
         try:
-            self._conn = self.store.engine.connect()
-            self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
+            if self._conn is None:
+                self._conn = self.store.engine.connect()
+                self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
             dbapi = self._conn.connection.driver_connection
-            enc = _encoder(dbapi)
+            if self._payloads is None:
+                enc = _encoder(dbapi)
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
             with dbapi.cursor() as cur, statement_deadline(dbapi):
-                for model, rows in self._early:
-                    if rows:
-                        records = _records(model, rows)
-                        _send_copy(cur, model.__table__.name, records.plan[1], _copy_payload(enc, records))
+                for table, names, payload in self._payloads:
+                    _send_copy(cur, table, names, payload)
         except BaseException as exc:  # noqa: BLE001 - handed to finish()
             self._error = exc
+        finally:
+            self._payloads = None
 
     def _close(self, commit: bool) -> None:
         conn, self._conn = self._conn, None
         if conn is None:
             return
+        if not commit:
+            try:
+                if self._broke(conn):
+                    conn.invalidate()  # gone already: no rollback to send (nor a failure to count)
+                else:
+                    conn.rollback()
+            finally:
+                conn.close()
+            return
         try:
-            if commit:
-                conn.commit()
-            else:
-                conn.rollback()
-        finally:
+            conn.commit()
+        except BaseException:
             conn.close()
+            raise
+        self.store._keep_writer(conn)  # the next tick formats its COPY data with it
+
+    @staticmethod
+    def _broke(conn) -> bool:
+        """Whether the connection itself is gone, not a statement refused."""
+        dbapi = getattr(getattr(conn, "connection", None), "driver_connection", None)
+        return dbapi is None or bool(getattr(dbapi, "broken", False) or dbapi.closed)
 
     def covers(self, batch: "TickBatch") -> bool:
         """Whether this write began on this tick's very rows (the same objects, site and time)."""
@@ -462,10 +495,13 @@ class TickWrite:
                     _copy_rows(cur, model, model.__table__.name, _records(model, rows))
             self._close(commit=True)
         except BaseException as exc:
+            stale = self._kept and self._broke(self._conn)  # e.g. the server restarted since the last tick
             self._close_quietly()
-            if isinstance(exc, UniqueViolation) or (isinstance(exc, Exception)
-                                                    and "no partition of relation" in str(exc)):
-                self.store.write_tick(batch)  # the idempotent path (staging), or partitions created
+            if isinstance(exc, UniqueViolation) or (isinstance(exc, Exception) and (
+                    stale or "no partition of relation" in str(exc))):
+                # The idempotent path (staging), a fresh connection (the pool pings it), or the
+                # partitions created: write_tick's, from the start.
+                self.store.write_tick(batch)
                 return
             raise
 
@@ -550,8 +586,15 @@ class Store:
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
         self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
+        self._writer = None  # the connection the last write-ahead committed on (TickWrite), kept
 
     def close(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:  # noqa: BLE001 - closing a broken connection
+                pass
         self.engine.dispose()
 
     # -- schema -----------------------------------------------------------------------------
@@ -665,14 +708,29 @@ class Store:
             self._partitioned = None
             self._partitions_ready.clear()
 
-    def begin_tick(self, batch: TickBatch) -> TickWrite | None:
+    def begin_tick(self, batch: TickBatch, *, formatted_here: bool = False) -> TickWrite | None:
         """Start writing a tick whose decisions are not final yet (PostgreSQL; None on SQLite):
-        :meth:`TickWrite.finish` with the final batch commits it, as :meth:`write_tick` would."""
+        :meth:`TickWrite.finish` with the final batch commits it, as :meth:`write_tick` would.
+        ``formatted_here``: only if the COPY data can be formatted in this thread now, on the
+        connection the last tick's write kept (None when there is none)."""
         if self.engine.dialect.name != "postgresql":
             return None
-        if self.partitioned():
-            self._tick_partitions(batch)
-        return TickWrite(self, batch)
+        kept, self._writer = self._writer, None
+        if kept is None and formatted_here:
+            return None
+        try:
+            if self.partitioned():
+                self._tick_partitions(batch)
+        except BaseException:
+            if kept is not None:
+                kept.close()
+            raise
+        return TickWrite(self, batch, kept)
+
+    def _keep_writer(self, conn) -> None:
+        old, self._writer = self._writer, conn
+        if old is not None:
+            old.close()
 
     def _write_tick(self, batch: TickBatch) -> None:
         parts = _tick_parts(batch)

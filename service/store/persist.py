@@ -7,9 +7,10 @@
   While the store is down the spool keeps everything, and the tick goes on controlling; when
   the store returns, the backlog lands exactly once. A site row that could not be created at
   start (store down) is created at the first drain. In the usual case (the store answers,
-  nothing waits in the spool) the tick's PostgreSQL write begins as it is spooled, on the rows
-  the BMS write does not change (``Store.begin_tick``, a worker thread), and commits where the
-  one-shot write would: the server's work overlaps the tick instead of following it.
+  nothing waits in the spool) the tick's PostgreSQL write begins early, on the rows the decision
+  and the BMS write do not change (``Store.begin_tick``, a worker thread; before the decision
+  where the last tick's write kept its connection, else as the tick is spooled), and commits
+  where the one-shot write would: the server's work overlaps the tick instead of following it.
 """
 
 from __future__ import annotations
@@ -73,9 +74,20 @@ class SpoolPersister:
         # Anything in the spool from before this process (a crash, an outage) is drained in full.
         self._backlog = spool.size_bytes() > 0
 
-    def begin(self, batch: TickBatch) -> None:
-        self._cancel_ahead()  # a tick that raised between begin and commit left its write open
+    def write_ahead(self, tick_time: datetime, site_id, observations, transitions) -> None:
+        """A tick's observation and transition rows, final before its decision: where the last
+        tick's write left a connection, this tick's starts on them now (Store.begin_tick: formatted
+        here, sent by a worker while the tick decides); :meth:`begin` spools the whole tick."""
+        self._cancel_ahead()  # a tick that raised before its commit left its write open
         if self.store_ok and not self._spooled and not self._backlog:
+            self._ahead = self._begin_ahead(TickBatch(tick={"site_id": site_id, "tick_time": tick_time},
+                                                      observations=observations, transitions=transitions),
+                                            formatted_here=True)
+
+    def begin(self, batch: TickBatch) -> None:
+        if self._ahead is not None and not self._ahead.covers(batch):
+            self._cancel_ahead()  # begun on other rows (a tick that raised before its commit)
+        if self._ahead is None and self.store_ok and not self._spooled and not self._backlog:
             self._ahead = self._begin_ahead(batch)
         try:
             self.spool.append_batch(batch)
@@ -91,13 +103,13 @@ class SpoolPersister:
         if tick_time in self._spooled:
             self.spool.confirm(tick_time, written, failed, **ahus)
 
-    def _begin_ahead(self, batch: TickBatch) -> TickWrite | None:
+    def _begin_ahead(self, batch: TickBatch, formatted_here: bool = False) -> TickWrite | None:
         """The store write of a tick begun as it is spooled, before the BMS write (the usual case:
         the store answers, nothing is spooled before it); None when it cannot be."""
         try:
             if batch.tick["site_id"] is None or batch.tick["site_id"] != self.site_id():
                 return None  # the loop's rows carry another site id: _write sets it, at commit
-            return self.store.begin_tick(batch)
+            return self.store.begin_tick(batch, formatted_here=formatted_here)
         except Exception as exc:  # noqa: BLE001 - commit() writes it the usual way (and sees the store down)
             log.debug("store write ahead not begun: %s", exc)
             return None
