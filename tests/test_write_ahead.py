@@ -102,7 +102,8 @@ def test_column_rows_are_what_the_loop_persists():
     loop.tick()
     loop.tick()
     b = batches[-1]
-    assert all(isinstance(r, ColumnRows) and r.columns is not None for r in (b.observations, b.decisions, b.transitions))
+    tables = (b.observations, b.decisions, b.transitions)
+    assert all(isinstance(r, ColumnRows) and r.columns is not None for r in tables)
     assert len(b.observations) == len(b.decisions) == len(b.transitions) == 20
 
 

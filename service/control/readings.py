@@ -125,7 +125,8 @@ class ReadingValidator:
         reasons: list[str | None] = [None] * n
         for i in np.flatnonzero(~ok):
             zid = self.zone_ids[i]
-            reason = "outdoor_invalid" if not outdoor_ok else self.check_zone(zid, got[i], ts, reading.zone_errors.get(zid))
+            reason = ("outdoor_invalid" if not outdoor_ok
+                      else self.check_zone(zid, got[i], ts, reading.zone_errors.get(zid)))
             reasons[i] = reason
             if reason is not None:
                 self.metrics.degraded.labels(reason.split(":")[0]).inc()

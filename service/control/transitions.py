@@ -80,8 +80,9 @@ class Transitions:
         finite_state = np.isfinite(states).all(axis=1)
         kept = states.copy()  # one copy; each pending state is a row of it
         nan3 = (math.nan, math.nan, math.nan)
-        written = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
-                            if o.written else nan3 for o in outcomes], dtype=np.float64).reshape(-1, 3)
+        written = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c,
+                             o.command.supply_airflow_setpoint_cfm) if o.written else nan3 for o in outcomes],
+                           dtype=np.float64).reshape(-1, 3)
         for i in np.flatnonzero(valid & finite_state).tolist():
             o = outcomes[i]
             if o.source in BMS_OWN:
