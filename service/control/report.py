@@ -4,12 +4,14 @@ phase stopwatch the loop keeps)."""
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from datetime import datetime
 
 import numpy as np
 
 from adapters.base import ZoneCommand
+from service.store.columns import column
 
 
 @dataclass
@@ -80,7 +82,7 @@ def build_report(frame, a, outcomes: list[ZoneOutcome], transitions: list[dict],
         zone_air_temp_c=frame.col["zone_air_temp_c"], power_estimate_w=a.power_w, month=int(frame.ts.month),
         tick_hours=tick_period.total_seconds() / 3600.0, hvac_electricity_kwh=r.hvac_electricity_kwh,
         hvac_gas_kwh=r.hvac_gas_kwh, outcomes=outcomes, transitions=len(transitions),
-        rewards=[t["reward"] for t in transitions], unsafe_writes=unsafe_writes, timings=dict(watch.timings),
+        rewards=list(column(transitions, "reward")), unsafe_writes=unsafe_writes, timings=dict(watch.timings),
         supply_airflow_cfm=frame.col["supply_airflow_cfm"])
 
 
@@ -113,8 +115,8 @@ def observe_tick(m, report: TickReport, col: dict[str, np.ndarray], floor_cfm: n
     m.zones_controlled.set(int(report.valid.sum()))
     m.zones_degraded.set(int((~report.valid).sum()))
     m.observe_report(report)  # occupancy, comfort violations, per-zone decisions, tick period
-    for o in report.outcomes:
-        m.decisions.labels(o.source).inc()
+    for source, count in Counter(o.source for o in report.outcomes).items():
+        m.decisions.labels(source).inc(count)
     if report.hvac_electricity_kwh:
         m.hvac_energy.labels("electricity").inc(report.hvac_electricity_kwh)
     if report.hvac_gas_kwh:

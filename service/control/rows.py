@@ -14,7 +14,8 @@ from policies.guard import SafetyGuard
 from service.control.assess import Assessment
 from service.control.readings import REQUIRED_FIELDS, ReadingFrame
 from service.control.report import ZoneOutcome, tick_outcome
-from service.store.db import TickBatch
+from service.store.columns import ColumnRows
+from service.store.db import TickBatch, mark_decisions_written
 
 log = logging.getLogger(__name__)
 
@@ -24,42 +25,54 @@ def _f(x):
 
 
 def _column(values: np.ndarray) -> list:
-    return [v if math.isfinite(v) else None for v in np.asarray(values, dtype=float).tolist()]
+    """Floats of a column, None where not finite (NULL in the store)."""
+    a = np.asarray(values, dtype=float)
+    out = a.tolist()
+    for k in np.flatnonzero(~np.isfinite(a)).tolist():
+        out[k] = None
+    return out
 
 
-def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> list[dict]:
+def _observations(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> ColumnRows:
     r = frame.reading
-    columns = {k: _column(frame.col[k]) for k in REQUIRED_FIELDS}
+    n = len(zone_ids)
+    columns = dict(site_id=[site_id] * n, tick_time=[r.timestamp] * n,
+                   outdoor_air_temp_c=[_f(r.outdoor_air_temp_c)] * n, outdoor_rh_pct=[_f(r.outdoor_rh_pct)] * n,
+                   zone_id=list(zone_ids), valid=frame.valid.tolist(), degraded_reason=list(frame.reasons))
+    columns.update({k: _column(frame.col[k]) for k in REQUIRED_FIELDS})
     columns.update(comfort_index=_column(a.comfort_index), iso_pmv=_column(a.iso_pmv),
                    power_estimate_w=_column(a.power_w))
-    constant = dict(site_id=site_id, tick_time=r.timestamp, outdoor_air_temp_c=_f(r.outdoor_air_temp_c),
-                    outdoor_rh_pct=_f(r.outdoor_rh_pct))
-    keys = list(columns)
-    valid_list = frame.valid.tolist()
-    return [dict(constant, zone_id=zid, valid=valid_list[i], degraded_reason=frame.reasons[i], **dict(zip(keys, vals)))
-            for i, (zid, vals) in enumerate(zip(zone_ids, zip(*columns.values())))]
+    return ColumnRows(columns)
 
 
-def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> list[dict]:
+def _decisions(ts: datetime, outcomes: list[ZoneOutcome], versions: dict, site_id) -> ColumnRows:
     nan3 = (math.nan, math.nan, math.nan)
-    proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float)
+    n = len(outcomes)
+    proposed = np.array([o.proposed if o.proposed is not None else nan3 for o in outcomes], dtype=float).reshape(n, 3)
     final = np.array([(o.command.zone_temp_setpoint_c, o.command.deadband_c, o.command.supply_airflow_setpoint_cfm)
-                      if o.command is not None else nan3 for o in outcomes], dtype=float)
-    dcols = {
+                      if o.command is not None else nan3 for o in outcomes], dtype=float).reshape(n, 3)
+    zone_ids = [o.zone_id for o in outcomes]
+    return ColumnRows({
+        "site_id": [site_id] * n, "zone_id": zone_ids, "tick_time": [ts] * n,
+        "source": [str(o.source) for o in outcomes], "policy_version": list(map(versions.get, zone_ids)),
+        "clamps": [list(o.clamps) for o in outcomes], "fallback_reason": [o.reason for o in outcomes],
+        "written": [False] * n, "write_error": [None] * n,
         "proposed_temp_setpoint_c": _column(proposed[:, 0]), "proposed_deadband_c": _column(proposed[:, 1]),
         "proposed_airflow_setpoint_cfm": _column(proposed[:, 2]), "temp_setpoint_c": _column(final[:, 0]),
         "deadband_c": _column(final[:, 1]), "airflow_setpoint_cfm": _column(final[:, 2]),
         "ood_score": _column(np.array([o.ood_score for o in outcomes], dtype=float)),
-    }
-    dkeys = list(dcols)
-    return [dict(site_id=site_id, zone_id=o.zone_id, tick_time=ts, source=str(o.source),
-                 policy_version=versions.get(o.zone_id), clamps=list(o.clamps), fallback_reason=o.reason,
-                 written=False, write_error=None, **dict(zip(dkeys, vals)))
-            for o, vals in zip(outcomes, zip(*dcols.values()))]
+    })
+
+
+def observation_rows(frame: ReadingFrame, a: Assessment, zone_ids: list[str], site_id) -> ColumnRows:
+    """Every zone's observation row of the tick (final once the readings are assessed)."""
+    return _observations(frame, a, zone_ids, site_id)
 
 
 def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], versions: dict,
-               transitions: list[dict], zone_ids: list[str], site_id, seq: int, started_at: datetime) -> TickBatch:
+               transitions: list[dict], zone_ids: list[str], site_id, seq: int, started_at: datetime,
+               observations: ColumnRows | None = None) -> TickBatch:
+    """The tick's rows (``observations``: made already by :func:`observation_rows`)."""
     r = frame.reading
     n_valid = int(frame.valid.sum())
     tick = dict(
@@ -69,15 +82,14 @@ def tick_batch(frame: ReadingFrame, a: Assessment, outcomes: list[ZoneOutcome], 
         hvac_electricity_kwh=_f(r.hvac_electricity_kwh) if r.hvac_electricity_kwh is not None else None,
         hvac_gas_kwh=_f(r.hvac_gas_kwh) if r.hvac_gas_kwh is not None else None,
     )
-    return TickBatch(tick=tick, observations=_observations(frame, a, zone_ids, site_id),
+    if observations is None:
+        observations = _observations(frame, a, zone_ids, site_id)
+    return TickBatch(tick=tick, observations=observations,
                      decisions=_decisions(r.timestamp, outcomes, versions, site_id), transitions=transitions)
 
 
 def mark_written(batch: TickBatch, written: set[str], failed: dict[str, str]) -> None:
-    for d in batch.decisions:
-        d["written"] = d["zone_id"] in written
-        if d["zone_id"] in failed:
-            d["write_error"] = failed[d["zone_id"]][:300]
+    mark_decisions_written(batch.decisions, written, failed)
 
 
 def shadow_rows(snapshot: Callable[[datetime], list] | None, ts: datetime, states: np.ndarray, valid: np.ndarray,

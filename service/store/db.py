@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from datetime import datetime
 import heapq
+import io
 import os
 import socket
 import threading
@@ -28,6 +29,7 @@ from sqlalchemy.orm import Session, sessionmaker
 
 from service.site import SiteConfig
 from service.store import partitions
+from service.store.columns import ColumnRows, assign, column
 from service.store.models import (
     AhuDecision,
     AhuObservation,
@@ -270,7 +272,10 @@ def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[
     names = ", ".join(f'"{c.name}"' for c in cols)
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
-    return table.name, names, [_pg_type(c) for c in cols], (get, [c.name for c in cols]), json_idx
+    # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
+    # text: they go as bytea (psycopg's bytes dumper, _encoder), the bytes as they are.
+    types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
+    return table.name, names, types, (get, [c.name for c in cols]), json_idx
 
 
 _COPY_PLANS: dict[Any, tuple] = {}
@@ -282,9 +287,10 @@ class _Records(list):
     plan: tuple
 
 
-def _plan_for(model: type[Base], first: dict) -> tuple:
+def _plan_for(model: type[Base], first) -> tuple:
     """Every column of the model (the loop's rows carry them all); rows that leave columns out
-    entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL."""
+    entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL.
+    ``first``: the first row, or the columns of :class:`ColumnRows` (what it has: its keys)."""
     full = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
     names = full[3][1]
     if all(c in first for c in names):
@@ -298,12 +304,16 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     Built column by column with map/zip: C-level loops, no Python code per row."""
     import orjson
 
-    plan = _plan_for(model, rows[0])
+    kept = rows.columns if isinstance(rows, ColumnRows) else None
+    plan = _plan_for(model, kept if kept is not None else rows[0])
     col_names, json_idx = plan[3][1], set(plan[4])
-    try:
-        columns = [list(map(itemgetter(c), rows)) for c in col_names]
-    except KeyError:  # rows that leave nullable columns out
-        columns = [[r.get(c) for r in rows] for c in col_names]
+    if kept is not None:  # the loop's rows: their columns as they are
+        columns = [kept[c] for c in col_names]
+    else:
+        try:
+            columns = [list(map(itemgetter(c), rows)) for c in col_names]
+        except KeyError:  # rows that leave nullable columns out
+            columns = [[r.get(c) for r in rows] for c in col_names]
     dumps = orjson.dumps
     for j in json_idx:
         columns[j] = list(map(dumps, columns[j]))
@@ -312,28 +322,44 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     return out
 
 
-def _json_bytes_dumper():
-    """A dumper that hands COPY the JSON text orjson made (json's binary wire format is its text)."""
-    from psycopg.adapt import Dumper
-    from psycopg.pq import Format
+def _raw_bytes_dumper():
+    """psycopg's own dumper of bytes in binary (C where psycopg has its C module): the one for
+    bytea by oid, instead of the DB-API ``Binary`` wrapper's (Python, one call per value)."""
+    from psycopg import adapters
+    from psycopg.adapt import PyFormat
 
-    class RawJsonBinary(Dumper):
-        format = Format.BINARY
-        oid = 114  # json
-
-        def dump(self, obj):
-            return obj
-
-    return RawJsonBinary
+    return adapters.get_dumper(bytes, PyFormat.BINARY)
 
 
-def _copy_rows(cur, model: type[Base], target: str, records: list) -> None:
-    _, names, types, _, _ = getattr(records, "plan", None) or _COPY_PLANS[model]
-    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
-        copy.set_types(types)
+def _encoder(dbapi_conn):
+    """A cursor that never runs a statement: the adapters COPY data is formatted with (bytea by oid)."""
+    cur = dbapi_conn.cursor()
+    cur.adapters.register_dumper(None, _raw_bytes_dumper())
+    return cur
+
+
+def _copy_payload(encoder, records: "_Records") -> bytes:
+    """The binary COPY data of these row tuples (signature, rows, trailer), formatted here by
+    psycopg (a Copy on a file, no server involved) and sent later by :func:`_send_copy`."""
+    from psycopg.copy import Copy, FileWriter
+
+    buf = io.BytesIO()
+    with Copy(encoder, binary=True, writer=FileWriter(buf)) as copy:
+        copy.set_types(records.plan[2])
         write = copy.write_row
         for rec in records:
             write(rec)
+    return buf.getvalue()
+
+
+def _send_copy(cur, target: str, names: str, payload: bytes) -> None:
+    with cur.copy(f'COPY "{target}" ({names}) FROM STDIN (FORMAT BINARY)') as copy:
+        copy.write(payload)
+
+
+def _copy_rows(cur, model: type[Base], target: str, records: "_Records") -> None:
+    names = (getattr(records, "plan", None) or _COPY_PLANS[model])[1]
+    _send_copy(cur, target, names, _copy_payload(_encoder(cur.connection), records))
 
 
 def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]]) -> None:
@@ -347,7 +373,6 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
     prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
-        cur.adapters.register_dumper(bytes, _json_bytes_dumper())  # this cursor only
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 for model, records, _ in prepared:
@@ -367,14 +392,151 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
             cur.execute(f'TRUNCATE "{stage}"')  # a second replay in the same transaction starts empty
 
 
+class TickWrite:
+    """A tick's PostgreSQL write begun before the BMS write it waits for (:meth:`Store.begin_tick`).
+
+    The zone observations and the transitions do not change once the tick is spooled; the
+    decisions do (the write's outcome). A worker thread COPYs the first two at once in a
+    transaction of its own connection, while the tick goes on (the spool's fsync, the BMS write):
+    the server's work on them - most of a large tick's persist time - overlaps the tick's instead
+    of following it. :meth:`finish` COPYs the rest into the same transaction and commits: nothing
+    is visible before the commit, which comes where it always came. A tick that is stored already
+    (all or part: a replay) or meets a missing partition is written again by :meth:`Store.write_tick`
+    (its staging and partition paths); any other failure is the caller's, as from ``write_tick``.
+    """
+
+    def __init__(self, store: "Store", batch: "TickBatch", kept=None):
+        self.store = store
+        self.site_id, self.tick_time = batch.tick["site_id"], batch.tick["tick_time"]
+        self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
+        self._error: BaseException | None = None
+        self._conn, self._kept, self._payloads = kept, kept is not None, None
+        if kept is not None:
+            # A connection kept from the last tick: the COPY data is formatted here (no I/O: the
+            # encoder only lends its adapters) and the worker just sends it - its waits on the
+            # socket release the GIL the tick's own Python needs meanwhile.
+            try:
+                kept.begin()
+                enc = _encoder(kept.connection.driver_connection)
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
+            except BaseException:
+                self._close_quietly()
+                raise
+        # Otherwise everything in the worker, the connection too: a silent store never delays the tick.
+        self._thread = threading.Thread(target=self._run, name="regula-tick-copy", daemon=True)
+        self._thread.start()
+
+    @staticmethod
+    def _payload(enc, model, rows) -> tuple[str, bytes]:
+        records = _records(model, rows)
+        return records.plan[1], _copy_payload(enc, records)
+
+    def _run(self) -> None:
+        try:
+            if self._conn is None:
+                self._conn = self.store.engine.connect()
+                self._conn.begin()  # the transaction SQLAlchemy commits in finish() (without it: a no-op)
+            dbapi = self._conn.connection.driver_connection
+            if self._payloads is None:
+                enc = _encoder(dbapi)
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
+            with dbapi.cursor() as cur, statement_deadline(dbapi):
+                for table, names, payload in self._payloads:
+                    _send_copy(cur, table, names, payload)
+        except BaseException as exc:  # noqa: BLE001 - handed to finish()
+            self._error = exc
+        finally:
+            self._payloads = None
+
+    def _close(self, commit: bool) -> None:
+        conn, self._conn = self._conn, None
+        if conn is None:
+            return
+        if not commit:
+            try:
+                if self._broke(conn):
+                    conn.invalidate()  # gone already: no rollback to send (nor a failure to count)
+                else:
+                    conn.rollback()
+            finally:
+                conn.close()
+            return
+        try:
+            conn.commit()
+        except BaseException:
+            conn.close()
+            raise
+        self.store._keep_writer(conn)  # the next tick formats its COPY data with it
+
+    @staticmethod
+    def _broke(conn) -> bool:
+        """Whether the connection itself is gone, not a statement refused."""
+        dbapi = getattr(getattr(conn, "connection", None), "driver_connection", None)
+        return dbapi is None or bool(getattr(dbapi, "broken", False) or dbapi.closed)
+
+    def covers(self, batch: "TickBatch") -> bool:
+        """Whether this write began on this tick's very rows (the same objects, site and time)."""
+        return (batch.tick["site_id"] == self.site_id and batch.tick["tick_time"] == self.tick_time
+                and batch.observations is self._early[0][1] and batch.transitions is self._early[1][1])
+
+    def finish(self, batch: "TickBatch") -> None:
+        """COPY the rest of the tick into the same transaction and commit (see the class)."""
+        from psycopg.errors import UniqueViolation
+
+        self._thread.join()
+        try:
+            if self._error is not None:
+                raise self._error
+            rest = [(model, rows) for model, rows, _ in _tick_parts(batch)
+                    if rows and model is not Observation and model is not Transition]
+            dbapi = self._conn.connection.driver_connection
+            with dbapi.cursor() as cur, statement_deadline(dbapi):
+                for model, rows in rest:
+                    _copy_rows(cur, model, model.__table__.name, _records(model, rows))
+            self._close(commit=True)
+        except BaseException as exc:
+            stale = self._kept and self._broke(self._conn)  # e.g. the server restarted since the last tick
+            self._close_quietly()
+            if isinstance(exc, UniqueViolation) or (isinstance(exc, Exception) and (
+                    stale or "no partition of relation" in str(exc))):
+                # The idempotent path (staging), a fresh connection (the pool pings it), or the
+                # partitions created: write_tick's, from the start.
+                self.store.write_tick(batch)
+                return
+            raise
+
+    def _close_quietly(self) -> None:
+        try:
+            self._close(commit=False)
+        except Exception:  # noqa: BLE001 - a broken connection: the server rolls it back
+            pass
+
+    def cancel(self) -> None:
+        """Roll back what was sent (the tick is written another way, or not at all)."""
+        self._thread.join()
+        self._close_quietly()
+
+
+def _tick_parts(batch: "TickBatch") -> tuple:
+    """(model, rows, natural key) of every table of a tick, in the order they are written."""
+    return ((Tick, [batch.tick], ("site_id", "tick_time")),
+            (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
+            (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
+            (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
+            (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")),
+            (AhuObservation, batch.ahu_observations, ("site_id", "ahu_id", "tick_time")),
+            (AhuDecision, batch.ahu_decisions, ("site_id", "ahu_id", "tick_time")))
+
+
 @dataclass
 class TickBatch:
     """Everything one tick persists, written in one transaction."""
 
     tick: dict[str, Any]
-    observations: list[dict[str, Any]] = field(default_factory=list)
-    decisions: list[dict[str, Any]] = field(default_factory=list)
-    transitions: list[dict[str, Any]] = field(default_factory=list)
+    # The zone tables: lists of row dicts, or the loop's ColumnRows (service.store.columns).
+    observations: Sequence[dict[str, Any]] = field(default_factory=list)
+    decisions: Sequence[dict[str, Any]] = field(default_factory=list)
+    transitions: Sequence[dict[str, Any]] = field(default_factory=list)
     shadow_decisions: list[dict[str, Any]] = field(default_factory=list)
     # The site's air handlers ([[ahus]]), one row each per tick (none for a site without AHUs).
     ahu_observations: list[dict[str, Any]] = field(default_factory=list)
@@ -384,6 +546,26 @@ class TickBatch:
         """Every row list but the tick's, the site id of each to be set alike."""
         return (self.observations, self.decisions, self.transitions, self.shadow_decisions, self.ahu_observations,
                 self.ahu_decisions)
+
+
+def mark_decisions_written(decisions: Sequence[dict], written: Iterable[str], failed: dict[str, str]) -> None:
+    """The BMS write's outcome on a tick's zone decision rows (the loop's, or a spooled confirm's)."""
+    written = set(written)
+    zone_ids = column(decisions, "zone_id")
+    assign(decisions, "written", [z in written for z in zone_ids])
+    if failed:
+        errors = column(decisions, "write_error")
+        assign(decisions, "write_error", [failed[z][:300] if z in failed else e for z, e in zip(zone_ids, errors)])
+
+
+def mark_unconfirmed(decisions: Sequence[dict], not_written: frozenset, reason: str) -> None:
+    """Decision rows whose BMS write was never confirmed: nothing claims a write that may not have
+    happened (the rows of a source that writes nothing, or with an error already, stay as they are)."""
+    errors = column(decisions, "write_error", None)
+    claims = [e is None and s not in not_written for e, s in zip(errors, column(decisions, "source"))]
+    if any(claims):
+        assign(decisions, "written", [False if c else w for c, w in zip(claims, column(decisions, "written"))])
+        assign(decisions, "write_error", [reason if c else e for c, e in zip(claims, errors)])
 
 
 def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str], failed: dict[str, str]) -> None:
@@ -404,8 +586,15 @@ class Store:
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
         self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
+        self._writer = None  # the connection the last write-ahead committed on (TickWrite), kept
 
     def close(self) -> None:
+        writer, self._writer = self._writer, None
+        if writer is not None:
+            try:
+                writer.close()
+            except Exception:  # noqa: BLE001 - closing a broken connection
+                pass
         self.engine.dispose()
 
     # -- schema -----------------------------------------------------------------------------
@@ -497,8 +686,8 @@ class Store:
         for rows in ([batch.tick], batch.observations, batch.decisions, batch.transitions, batch.ahu_observations,
                      batch.ahu_decisions):
             if rows:
-                site_ids = {r["site_id"] for r in rows}
-                times = {r["tick_time"] for r in rows}
+                site_ids = set(column(rows, "site_id"))
+                times = set(column(rows, "tick_time"))
                 for sid in site_ids:
                     months.setdefault(sid, set()).update(partitions.month_start(t) for t in times)
         for sid, ms in months.items():
@@ -519,14 +708,32 @@ class Store:
             self._partitioned = None
             self._partitions_ready.clear()
 
+    def begin_tick(self, batch: TickBatch, *, formatted_here: bool = False) -> TickWrite | None:
+        """Start writing a tick whose decisions are not final yet (PostgreSQL; None on SQLite):
+        :meth:`TickWrite.finish` with the final batch commits it, as :meth:`write_tick` would.
+        ``formatted_here``: only if the COPY data can be formatted in this thread now, on the
+        connection the last tick's write kept (None when there is none)."""
+        if self.engine.dialect.name != "postgresql":
+            return None
+        kept, self._writer = self._writer, None
+        if kept is None and formatted_here:
+            return None
+        try:
+            if self.partitioned():
+                self._tick_partitions(batch)
+        except BaseException:
+            if kept is not None:
+                kept.close()
+            raise
+        return TickWrite(self, batch, kept)
+
+    def _keep_writer(self, conn) -> None:
+        old, self._writer = self._writer, conn
+        if old is not None:
+            old.close()
+
     def _write_tick(self, batch: TickBatch) -> None:
-        parts = ((Tick, [batch.tick], ("site_id", "tick_time")),
-                 (Observation, batch.observations, ("site_id", "zone_id", "tick_time")),
-                 (Decision, batch.decisions, ("site_id", "zone_id", "tick_time")),
-                 (Transition, batch.transitions, ("site_id", "zone_id", "tick_time")),
-                 (ShadowDecision, batch.shadow_decisions, ("site_id", "zone_id", "tick_time", "model_id")),
-                 (AhuObservation, batch.ahu_observations, ("site_id", "ahu_id", "tick_time")),
-                 (AhuDecision, batch.ahu_decisions, ("site_id", "ahu_id", "tick_time")))
+        parts = _tick_parts(batch)
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":
                 _copy_tick(s, parts)  # one savepoint, one binary COPY per table

@@ -6,7 +6,11 @@
   the BMS write, confirms the write outcome, then drains the spool into the store in order.
   While the store is down the spool keeps everything, and the tick goes on controlling; when
   the store returns, the backlog lands exactly once. A site row that could not be created at
-  start (store down) is created at the first drain.
+  start (store down) is created at the first drain. In the usual case (the store answers,
+  nothing waits in the spool) the tick's PostgreSQL write begins early, on the rows the decision
+  and the BMS write do not change (``Store.begin_tick``, a worker thread; before the decision
+  where the last tick's write kept its connection, else as the tick is spooled), and commits
+  where the one-shot write would: the server's work overlaps the tick instead of following it.
 """
 
 from __future__ import annotations
@@ -17,8 +21,9 @@ from datetime import datetime
 from typing import Callable, Protocol
 
 from service.metrics import Metrics
+from service.store.columns import assign
 from service.store.spool import Spool, SpoolFull
-from service.store.db import Store, TickBatch
+from service.store.db import Store, TickBatch, TickWrite
 
 log = logging.getLogger(__name__)
 
@@ -65,10 +70,25 @@ class SpoolPersister:
         self.store_ok = True
         self.lost_ticks = 0
         self._spooled: set = set()
+        self._ahead: TickWrite | None = None  # the usual case's store write, begun at begin()
         # Anything in the spool from before this process (a crash, an outage) is drained in full.
         self._backlog = spool.size_bytes() > 0
 
+    def write_ahead(self, tick_time: datetime, site_id, observations, transitions) -> None:
+        """A tick's observation and transition rows, final before its decision: where the last
+        tick's write left a connection, this tick's starts on them now (Store.begin_tick: formatted
+        here, sent by a worker while the tick decides); :meth:`begin` spools the whole tick."""
+        self._cancel_ahead()  # a tick that raised before its commit left its write open
+        if self.store_ok and not self._spooled and not self._backlog:
+            self._ahead = self._begin_ahead(TickBatch(tick={"site_id": site_id, "tick_time": tick_time},
+                                                      observations=observations, transitions=transitions),
+                                            formatted_here=True)
+
     def begin(self, batch: TickBatch) -> None:
+        if self._ahead is not None and not self._ahead.covers(batch):
+            self._cancel_ahead()  # begun on other rows (a tick that raised before its commit)
+        if self._ahead is None and self.store_ok and not self._spooled and not self._backlog:
+            self._ahead = self._begin_ahead(batch)
         try:
             self.spool.append_batch(batch)
             self._spooled.add(batch.tick["tick_time"])
@@ -83,16 +103,34 @@ class SpoolPersister:
         if tick_time in self._spooled:
             self.spool.confirm(tick_time, written, failed, **ahus)
 
+    def _begin_ahead(self, batch: TickBatch, formatted_here: bool = False) -> TickWrite | None:
+        """The store write of a tick begun as it is spooled, before the BMS write (the usual case:
+        the store answers, nothing is spooled before it); None when it cannot be."""
+        try:
+            if batch.tick["site_id"] is None or batch.tick["site_id"] != self.site_id():
+                return None  # the loop's rows carry another site id: _write sets it, at commit
+            return self.store.begin_tick(batch, formatted_here=formatted_here)
+        except Exception as exc:  # noqa: BLE001 - commit() writes it the usual way (and sees the store down)
+            log.debug("store write ahead not begun: %s", exc)
+            return None
+
+    def _cancel_ahead(self) -> None:
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None:
+            ahead.cancel()
+
     def _write(self, batch: TickBatch) -> None:
         sid = self.site_id()
         for rows in batch.rows():
-            for r in rows:
-                r["site_id"] = sid
+            assign(rows, "site_id", sid, each=False)
         batch.tick["site_id"] = sid
         self.store.write_tick(batch)
         self.metrics.transitions_written.inc(len(batch.transitions))
 
     def commit(self, batch: TickBatch) -> None:
+        if self._ahead is not None and not (self.store_ok and self._spooled == {batch.tick["tick_time"]}
+                                            and not self._backlog):
+            self._cancel_ahead()  # not the usual case after all (the spool was full): written below
         if batch.tick["tick_time"] not in self._spooled:  # spool full: try the store directly
             try:
                 self._write(batch)
@@ -103,8 +141,16 @@ class SpoolPersister:
         if self.store_ok and self._spooled == {batch.tick["tick_time"]} and not self._backlog:
             # The usual case: the spool holds just this tick, and it is in memory already.
             t0 = time.perf_counter()
+            ahead, self._ahead = self._ahead, None
+            if ahead is not None and not ahead.covers(batch):
+                ahead.cancel()
+                ahead = None
             try:
-                self._write(batch)
+                if ahead is not None:
+                    ahead.finish(batch)
+                    self.metrics.transitions_written.inc(len(batch.transitions))
+                else:
+                    self._write(batch)
                 self.spool.truncate()
                 self._spooled.clear()
                 return
