@@ -237,6 +237,9 @@ def test_a_job_over_its_budget_is_killed_and_leaves_no_bundle(fleet):
     before = _models(store)
     cfg = FleetConfig(retrain=fast(), job_budget_s=4, kill_grace_s=1, poll_s=0.5)
     with store.engine.connect() as lock:
+        # The store ends a transaction idle for 60 s; this one waits on purpose for as long as the
+        # fleet job takes (longer on a loaded machine), so it lifts that limit for itself.
+        lock.execute(text("SET LOCAL idle_in_transaction_session_timeout = 0"))
         lock.execute(text("LOCK TABLE transitions IN ACCESS EXCLUSIVE MODE"))  # until this transaction ends
         t0 = time.monotonic()
         report = retrain_fleet(store, {name: site}, models, cfg, names=[name], night=NIGHT)
