@@ -16,7 +16,7 @@ otherwise 20-23.5 degC; ``service.sim.kpi`` tdis):
 
 Why: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
 colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone doubled tdis
-while raising the mean reward (docs/bench/control-year.json, issue #15). The term ties the
+while raising the mean reward (docs/bench/control-year-s0.json, issue #15). The term ties the
 learner's objective to what the site is judged on.
 """
 
