@@ -273,7 +273,12 @@ class Daemon:
         if self.registry is None:
             return None
         out = None
-        for m in self.registry.list():
+        try:
+            models = self.registry.list()
+        except Exception as exc:  # noqa: BLE001 - the store blinked: the job itself reports the outage
+            log.warning("registry unreachable while scheduling the nightly job: %s", exc)
+            return None
+        for m in models:
             metrics = m.metrics or {}
             if m.kind == "policy" and metrics.get("trained_until") and "parent_id" not in metrics:
                 t = datetime.fromisoformat(metrics["trained_until"])
