@@ -743,6 +743,13 @@ def parse_args(argv=None):
     return args
 
 
+def job_settings(args) -> dict:
+    """The settings every data and evaluation job is keyed by (and bench_site reads)."""
+    return {"site": str(args.site), "alpha": args.alpha, "beta": args.beta, "delta": args.delta,
+            "comfort_term": args.comfort_term, "comfort": args.comfort, "prime_vav_minimum": not args.no_prime,
+            "site_rule": args.site_rule}
+
+
 def main(argv=None) -> dict:
     args = parse_args(argv)
     argv_list = sys.argv[1:] if argv is None else list(argv)
@@ -752,9 +759,7 @@ def main(argv=None) -> dict:
     # Datasets and rule runs depend on the simulation code; trainings and policy runs on all of it.
     versions = {"sim": code_version(exclude=("policies/rl",)), "full": code_version()}
     _, comfort_id = _comfort(args.comfort)
-    settings = {"site": str(args.site), "alpha": args.alpha, "beta": args.beta, "delta": args.delta,
-                "comfort_term": args.comfort_term, "comfort": args.comfort, "prime_vav_minimum": not args.no_prime,
-                "site_rule": args.site_rule}
+    settings = job_settings(args)
     jobs = build_jobs(args, settings, versions, comfort_id)
     png = args.png or (Path(args.json).with_suffix(".png") if args.json != "-" else work / "control.png")
     t0 = time.perf_counter()

@@ -47,9 +47,7 @@ def build(variant: str, seed: int, control_argv: list[str]) -> tuple[dict, dict]
     args = control.parse_args([*control_argv, "--variants", variant, "--seeds", str(seed), "--periods", "summer"])
     versions = {"sim": code_version(exclude=("policies/rl",)), "full": code_version()}
     _, comfort_id = control._comfort(args.comfort)
-    settings = {"site": str(args.site), "alpha": args.alpha, "beta": args.beta, "delta": args.delta,
-                "comfort_term": args.comfort_term, "comfort": args.comfort, "prime_vav_minimum": not args.no_prime,
-                "site_rule": args.site_rule}
+    settings = control.job_settings(args)
     jobs = {j.name: j for j in control.build_jobs(args, settings, versions, comfort_id)}
     want, keep = f"train:{variant}:s{seed}", set()
     todo = [want]
