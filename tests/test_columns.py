@@ -79,3 +79,34 @@ def test_a_batch_spooled_as_columns_reads_back_as_the_same_rows(tmp_path):
     assert [d["write_error"] for d in as_cols.decisions] == [None, None, None, "write_error:timeout"]
     # The unconfirmed tick (spooled as dicts): the same marks as before the columns existed.
     assert [d["write_error"] for d in as_dicts.decisions] == [UNCONFIRMED, UNCONFIRMED, None, UNCONFIRMED]
+
+
+def test_copy_texts_of_a_vector_column_are_its_json_and_the_spool_writes_the_same_document(tmp_path):
+    """The COPY formatting encodes a ``float_vector`` column at once and keeps each row's text;
+    the spool then writes those bytes: the very document it would have encoded, read back the same."""
+    import orjson
+
+    from service.store.db import _records, _vector_texts
+    from service.store.models import Transition
+    from service.store.spool import _encode
+
+    t1 = datetime(2017, 1, 2, 8, 9)
+    trs = [dict(site_id=1, zone_id=f"z{k}", tick_time=T0, next_tick_time=t1, state=[0.1 * k, -2.5e-7, 1e300, 3.0],
+                action=[0.1, -0.2, 1.0] if k else [], action_raw=[22.0, 3.0, 120.5 + k], reward=-1.25, next_state=[1.0, k],
+                done=False, source="rbc", policy_version=None, ahu_id=None, ahu_sat_setpoint_c=None,
+                ahu_supply_air_temp_c=None) for k in range(3)]
+    cols = as_columns(copy.deepcopy(trs))
+    plain = _encode({"b": as_columns(copy.deepcopy(trs))})
+    records = _records(Transition, cols)
+    names = records.plan[3][1]
+    for name in ("state", "action", "action_raw", "next_state"):
+        texts = [r[names.index(name)] for r in records]
+        assert [orjson.loads(t) for t in texts] == [r[name] for r in trs]
+        assert cols.json_texts(name) == texts
+    assert _encode({"b": cols}) == plain  # the kept texts, as fragments: the same bytes
+    assign(cols, "state", [[9.0]] * 3)
+    assert cols.json_texts("state") is None  # the old values' texts are dropped with them
+    assert orjson.loads(_encode({"b": cols}))["b"]["columns"]["state"] == [[9.0]] * 3
+    # Not n flat lists of numbers: no cut (the caller encodes value by value).
+    assert _vector_texts([[1.0, [2.0]], 5, [3.0]]) is None and _vector_texts([[1.0], None]) is None
+    assert _vector_texts([["a],[b"], [1.0]]) is None and _vector_texts([]) is None

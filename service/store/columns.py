@@ -23,7 +23,7 @@ _MISSING = object()
 class ColumnRows(Sequence):
     """Rows as columns of equal length (name -> list of values, in the table's key order)."""
 
-    __slots__ = ("_cols", "_rows", "_n")
+    __slots__ = ("_cols", "_rows", "_n", "_json")
 
     def __init__(self, columns: dict[str, list]):
         lengths = {len(v) for v in columns.values()}
@@ -32,6 +32,9 @@ class ColumnRows(Sequence):
         self._cols: dict[str, list] | None = {k: list(v) for k, v in columns.items()}
         self._rows: list[dict] | None = None
         self._n = lengths.pop() if lengths else 0
+        # JSON columns' texts, one per row, as the store's COPY formatting made them: the spool
+        # writes those same bytes (orjson.Fragment) instead of encoding the values again.
+        self._json: dict[str, list[bytes]] = {}
 
     @property
     def columns(self) -> dict[str, list] | None:
@@ -45,6 +48,7 @@ class ColumnRows(Sequence):
             self._rows = list(map(dict, map(zip, repeat(keys), zip(*self._cols.values())))) if keys else [
                 {} for _ in range(self._n)]
             self._cols = None
+            self._json = {}
         return self._rows
 
     def __len__(self) -> int:
@@ -62,9 +66,26 @@ class ColumnRows(Sequence):
         kept = "columns" if self._cols is not None else "dicts"
         return f"ColumnRows({len(self)} rows as {kept})"
 
+    def json_texts(self, name: str) -> list[bytes] | None:
+        """The JSON texts of a column kept by :meth:`keep_json_texts` (None if none are)."""
+        return self._json.get(name) if self._cols is not None else None
+
+    def keep_json_texts(self, name: str, texts: list[bytes]) -> None:
+        """Keep each row's JSON text of column ``name`` (until the column is assigned)."""
+        if self._cols is not None:
+            self._json[name] = texts
+
     def spool_form(self) -> dict | list:
-        """What the spool writes: ``{"columns": ...}``, or the dicts once there are dicts."""
-        return {"columns": self._cols} if self._cols is not None else self._rows
+        """What the spool writes: ``{"columns": ...}`` (a column whose JSON texts are kept, as those
+        bytes: the same document), or the dicts once there are dicts."""
+        if self._cols is None:
+            return self._rows
+        if not self._json:
+            return {"columns": self._cols}
+        import orjson
+
+        return {"columns": {k: list(map(orjson.Fragment, self._json[k])) if k in self._json else v
+                            for k, v in self._cols.items()}}
 
 
 def column(rows: Sequence[dict], name: str, default: Any = _MISSING) -> list:
@@ -86,6 +107,7 @@ def assign(rows: Sequence[dict], name: str, values: Any, *, each: bool = True) -
     cols = rows.columns if isinstance(rows, ColumnRows) else None
     if cols is not None:
         cols[name] = list(values) if each else [values] * len(rows)
+        rows._json.pop(name, None)  # the kept texts were of the old values
         return
     if each:
         for r, v in zip(rows, values, strict=True):

@@ -266,16 +266,18 @@ def _pg_type(col) -> str:
     raise StoreError(f"no COPY type for column {col.name} ({t})")  # pragma: no cover - a new column type
 
 
-def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[str, str, list[str], Any, list[int]]:
+def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[str, str, list[str], Any, list[int],
+                                                                             frozenset[int]]:
     table = model.__table__
     cols = [c for c in table.columns if c.name != "id" and (only is None or c.name in only)]
     names = ", ".join(f'"{c.name}"' for c in cols)
     get = itemgetter(*(c.name for c in cols))
     json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
+    vector_idx = frozenset(k for k in json_idx if cols[k].info.get("float_vector"))
     # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
     # text: they go as bytea (psycopg's bytes dumper, _encoder), the bytes as they are.
     types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
-    return table.name, names, types, (get, [c.name for c in cols]), json_idx
+    return table.name, names, types, (get, [c.name for c in cols]), json_idx, vector_idx
 
 
 _COPY_PLANS: dict[Any, tuple] = {}
@@ -299,6 +301,25 @@ def _plan_for(model: type[Base], first) -> tuple:
     return _COPY_PLANS.get((model, only)) or _COPY_PLANS.setdefault((model, only), _copy_plan(model, only))
 
 
+def _vector_texts(values: list) -> list[bytes] | None:
+    """Each value's JSON text, for a column of flat lists of numbers (a ``float_vector`` column:
+    the transitions' states and actions), from one orjson call for the whole column cut at the
+    row boundaries: orjson's cost per call (~2 us: an output buffer each) made most of a
+    10,000-zone tick's COPY formatting, value by value. None where the column's text is not n
+    flat lists (a shape this cut cannot split): the caller encodes value by value then."""
+    import orjson
+
+    n = len(values)
+    text = orjson.dumps(values)
+    if n == 0 or not (text.startswith(b"[[") and text.endswith(b"]]")) or text.count(b"[") != n + 1 \
+            or b'"' in text or b"{" in text:
+        return None
+    parts = text[2:-2].split(b"],[")
+    if len(parts) != n:
+        return None
+    return [b"[" + p + b"]" for p in parts]
+
+
 def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY.
     Built column by column with map/zip: C-level loops, no Python code per row."""
@@ -314,9 +335,16 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
             columns = [list(map(itemgetter(c), rows)) for c in col_names]
         except KeyError:  # rows that leave nullable columns out
             columns = [[r.get(c) for r in rows] for c in col_names]
-    dumps = orjson.dumps
+    vectors = plan[5]
     for j in json_idx:
-        columns[j] = list(map(dumps, columns[j]))
+        name = col_names[j]
+        texts = rows.json_texts(name) if kept is not None else None
+        if texts is None:
+            texts = _vector_texts(columns[j]) if j in vectors else None
+            texts = texts if texts is not None else list(map(orjson.dumps, columns[j]))
+            if kept is not None:
+                rows.keep_json_texts(name, texts)  # the spool writes these bytes too
+        columns[j] = texts
     out = _Records(zip(*columns))
     out.plan = plan
     return out

@@ -9,6 +9,11 @@ from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, Stri
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
 
+# Column.info of a JSON column that always holds a flat list of numbers (service.store.db's COPY
+# formatting encodes such a column in one call). Not part of the schema: no migration.
+FLOAT_VECTOR = {"float_vector": True}
+
+
 class Base(DeclarativeBase):
     type_annotation_map = {dict[str, Any]: JSON, list[Any]: JSON}
 
@@ -113,11 +118,12 @@ class Transition(Base):
     zone_id: Mapped[str] = mapped_column(String(64))
     tick_time: Mapped[datetime] = mapped_column(DateTime)  # time of s_t
     next_tick_time: Mapped[datetime] = mapped_column(DateTime)
-    state: Mapped[list[Any]] = mapped_column(JSON)
-    action: Mapped[list[Any]] = mapped_column(JSON)  # in [-1, 1] (policies.features)
-    action_raw: Mapped[list[Any]] = mapped_column(JSON)  # physical units
+    # float_vector: a flat list of numbers, the COPY path encodes the column at once (store.db)
+    state: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)
+    action: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)  # in [-1, 1] (policies.features)
+    action_raw: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)  # physical units
     reward: Mapped[float] = mapped_column(Float)
-    next_state: Mapped[list[Any]] = mapped_column(JSON)
+    next_state: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)
     done: Mapped[bool] = mapped_column(Boolean)
     source: Mapped[str] = mapped_column(String(16))
     policy_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
