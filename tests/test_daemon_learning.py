@@ -193,3 +193,48 @@ def test_after_a_stop_no_learning_job_starts_another_training_child(tmp_path):
         allow_training()
     with pytest.raises(RetrainError, match="training failed"):  # it starts again (and fails: no data file)
         train_candidate(tmp_path / "none.npz", tmp_path / "out", RetrainConfig(algorithm="bc", steps=1))
+
+
+def test_a_shutdown_stops_a_running_training_child_and_says_so(tmp_path):
+    """The training child runs in a session of its own (a terminal's Ctrl-C reaches the daemon
+    only); stop_training kills it and the job reports the shutdown, not the child's traceback."""
+    import os
+    import threading
+    import time
+
+    from service.learning import retrain
+    from service.learning.retrain import RetrainError, allow_training, stop_training
+
+    errors: list = []
+
+    def run():
+        try:
+            retrain._run_worker([], tmp_path / "out", 60, 512)  # the child: the sleeping script below
+        except RetrainError as exc:
+            errors.append(str(exc))
+
+    real = retrain.sys.executable
+    script = tmp_path / "sleep.py"
+    script.write_text("import time\ntime.sleep(30)\n")
+    orig_popen = retrain.subprocess.Popen
+
+    def popen(cmd, **kw):  # the daemon's own arguments (session, memory limit, pipes), another program
+        return orig_popen([real, str(script)], **kw)
+
+    retrain.subprocess.Popen = popen
+    try:
+        t = threading.Thread(target=run)
+        t.start()
+        for _ in range(100):
+            with retrain._children_lock:
+                kids = list(retrain._children)
+            if kids:
+                break
+            time.sleep(0.05)
+        assert kids and os.getsid(kids[0].pid) == kids[0].pid != os.getsid(0)  # its own session
+        assert stop_training() == 1
+        t.join(timeout=10)
+    finally:
+        retrain.subprocess.Popen = orig_popen
+        allow_training()
+    assert errors == ["training stopped: the daemon is shutting down (the incumbent keeps serving)"]

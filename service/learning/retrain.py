@@ -154,8 +154,11 @@ def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_m
     with _children_lock:
         if _stopping.is_set():
             raise RetrainError("the daemon is shutting down: no training started")
+        # A session of its own: a Ctrl-C on the daemon's terminal reaches the daemon, which stops
+        # the child itself (stop_training), not the child as well (a KeyboardInterrupt traceback
+        # reported as the job's failure). It still dies with the daemon (PR_SET_PDEATHSIG).
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                             preexec_fn=_limit_memory(memory_limit_mb))
+                             preexec_fn=_limit_memory(memory_limit_mb), start_new_session=True)
         _children.add(p)
     try:
         _, stderr = p.communicate(timeout=time_budget_s)
@@ -169,6 +172,8 @@ def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_m
             _children.discard(p)
     if p.returncode != 0:
         shutil.rmtree(out, ignore_errors=True)
+        if _stopping.is_set():
+            raise RetrainError("training stopped: the daemon is shutting down (the incumbent keeps serving)")
         tail = (stderr or "").strip().splitlines()[-5:]
         raise RetrainError(f"training failed (exit {p.returncode}): {' | '.join(tail)}")
     return out
