@@ -18,7 +18,7 @@ import logging
 import platform
 import threading
 import time
-from typing import Any, Callable, Iterable
+from typing import Any, Callable, Iterable, NamedTuple
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, ProcessCollector
@@ -73,6 +73,20 @@ class _Scaled:
 
     def __getattr__(self, name: str) -> Any:  # remove(), clear(), _name ... go to the metric
         return getattr(self.metric, name)
+
+
+class ZoneSeries(NamedTuple):
+    """One zone's children of the per-zone metrics (``metric.labels(zone)``, looked up once)."""
+
+    air_temp: Any
+    heating_sp: Any
+    cooling_sp: Any
+    airflow: Any
+    airflow_sp: Any
+    safe_airflow: Any
+    comfort: Any
+    power: Any
+    occupancy: Any
 
 
 class Metrics:
@@ -158,6 +172,11 @@ class Metrics:
                                       registry=r)
         self.hvac_energy = _Scaled(Counter("regula_hvac_energy_joules_total", "Metered HVAC energy", ["carrier"],
                                            registry=r), KWH_TO_JOULES)
+        # labels() takes the metric's lock and builds its key on every call: 15 zones x 10 series a
+        # tick were 0.2 ms of a simulated tick's ~4 ms. A zone's series is never removed, so its
+        # children are looked up once (bench/sim_speed.py).
+        self._zone_series: dict[str, ZoneSeries] = {}
+        self._zone_decision_series: dict[tuple[str, str], Any] = {}
 
         # ---- per air handler (ahu label; service.control.ahus)
         al = ["ahu"]
@@ -219,13 +238,32 @@ class Metrics:
             self.occupied_zone_ticks.inc(int(occupied.sum()))
             self.comfort_violation_zone_ticks.inc(int(violated.sum()))
             if len(report.zone_ids) <= MAX_PER_ZONE_SERIES:
+                occ_values = occ.tolist()
                 for i, zid in enumerate(report.zone_ids):
                     if valid[i]:
-                        self.zone_occupancy.labels(zid).set(occ[i])
+                        self.zone_series(zid).occupancy.set(occ_values[i])
                 for o in report.outcomes:
-                    self.zone_decisions.labels(o.zone_id, o.source).inc()
+                    self.zone_decision_series(o.zone_id, o.source).inc()
         except Exception:  # noqa: BLE001
             log.exception("metrics: observe_report failed")
+
+    def zone_series(self, zone_id: str) -> ZoneSeries:
+        """The per-zone metrics' children of ``zone_id``."""
+        series = self._zone_series.get(zone_id)
+        if series is None:
+            series = self._zone_series[zone_id] = ZoneSeries(*(m.labels(zone_id) for m in (
+                self.zone_air_temp, self.zone_heating_sp, self.zone_cooling_sp, self.zone_airflow,
+                self.zone_airflow_sp, self.zone_safe_airflow, self.zone_comfort, self.zone_power,
+                self.zone_occupancy)))
+        return series
+
+    def zone_decision_series(self, zone_id: str, source: str):
+        """``zone_decisions.labels(zone_id, source)``, looked up once."""
+        key = (zone_id, source)
+        child = self._zone_decision_series.get(key)
+        if child is None:
+            child = self._zone_decision_series[key] = self.zone_decisions.labels(zone_id, source)
+        return child
 
     def observe_ahus(self, outcomes, reading) -> None:
         """Per tick, the AHU outcomes (service.control.g36.AhuOutcome) and the reading they came from.

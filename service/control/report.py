@@ -123,14 +123,19 @@ def observe_tick(m, report: TickReport, col: dict[str, np.ndarray], floor_cfm: n
         m.hvac_energy.labels("natural_gas").inc(report.hvac_gas_kwh)
     if len(report.zone_ids) > 1000:  # per-zone series only where the cardinality is sane
         return
-    for i, zid in enumerate(report.zone_ids):
-        if not report.valid[i]:
+    values = zip(col["zone_air_temp_c"].tolist(), col["heating_setpoint_c"].tolist(), col["cooling_setpoint_c"].tolist(),
+                 col["supply_airflow_cfm"].tolist(), col["supply_airflow_setpoint_cfm"].tolist(), floor_cfm.tolist(),
+                 report.comfort_index.tolist(), report.power_estimate_w.tolist())
+    for zid, ok, row in zip(report.zone_ids, report.valid.tolist(), values):
+        if not ok:
             continue
-        m.zone_air_temp.labels(zid).set(col["zone_air_temp_c"][i])
-        m.zone_heating_sp.labels(zid).set(col["heating_setpoint_c"][i])
-        m.zone_cooling_sp.labels(zid).set(col["cooling_setpoint_c"][i])
-        m.zone_airflow.labels(zid).set(col["supply_airflow_cfm"][i])
-        m.zone_airflow_sp.labels(zid).set(col["supply_airflow_setpoint_cfm"][i])
-        m.zone_safe_airflow.labels(zid).set(floor_cfm[i])
-        m.zone_comfort.labels(zid).set(report.comfort_index[i])
-        m.zone_power.labels(zid).set(report.power_estimate_w[i])
+        temp, htg, clg, flow, flow_sp, floor, ci, power = row
+        s = m.zone_series(zid)
+        s.air_temp.set(temp)
+        s.heating_sp.set(htg)
+        s.cooling_sp.set(clg)
+        s.airflow.set(flow)
+        s.airflow_sp.set(flow_sp)
+        s.safe_airflow.set(floor)
+        s.comfort.set(ci)
+        s.power.set(power)
