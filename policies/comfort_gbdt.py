@@ -32,7 +32,7 @@ import platform
 import shutil
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Literal
@@ -386,6 +386,41 @@ def _omp_limit(n_threads: int | None):
     return _THREADPOOLS.limit(limits=int(n_threads), user_api="openmp")
 
 
+class _TreeSum:
+    """A fitted HistGradientBoostingRegressor's predict without its per-call input checks.
+
+    ``model.predict`` validates its input (dtype, feature names, dataframe detection) on every
+    call: for one tick's 15 zones that was half its 0.8 ms, the 40 trees the other half
+    (bench/sim_speed.py). :meth:`GbdtComfort.predict` builds a float64, C-ordered, finite array of
+    the fitted six columns itself, so this sums the same sklearn tree predictors in the same order
+    onto the same baseline as ``_raw_predict`` does: the same floats (tests/test_comfort_gbdt.py).
+    Only for a regressor of numeric features (no categorical preprocessing), one tree per iteration.
+    """
+
+    def __init__(self, model: Any):
+        self.baseline = model._baseline_prediction
+        self.trees = [predictors[0] for predictors in model._predictors]
+        self.known_cat_bitsets, self.f_idx_map = model._bin_mapper.make_known_categories_bitsets()
+        self.inverse_link = model._loss.link.inverse
+
+    @classmethod
+    def of(cls, model: Any) -> "_TreeSum | None":
+        from sklearn.ensemble import HistGradientBoostingRegressor
+
+        if (type(model) is not HistGradientBoostingRegressor or getattr(model, "_preprocessor", True) is not None
+                or getattr(model, "n_trees_per_iteration_", None) != 1):
+            return None
+        return cls(model)
+
+    def predict(self, X: np.ndarray, n_threads: int) -> np.ndarray:
+        raw = np.zeros((X.shape[0], 1), dtype=self.baseline.dtype, order="F")
+        raw += self.baseline
+        column = raw[:, 0]
+        for tree in self.trees:
+            column += tree.predict(X, self.known_cat_bitsets, self.f_idx_map, n_threads)
+        return self.inverse_link(raw.ravel())
+
+
 @dataclass
 class GbdtComfort:
     """A trained regressor of RP-884 votes as a :class:`~policies.comfort.ComfortModel`.
@@ -400,6 +435,17 @@ class GbdtComfort:
     metadata: dict[str, Any]
     name: str = "gbdt"
     n_threads: int | None = 1
+    _trees: _TreeSum | None = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.n_threads is not None:  # an explicit thread count: no OpenMP limit to set per call
+            self._trees = _TreeSum.of(self.model)
+
+    def _predict_rows(self, X: np.ndarray) -> np.ndarray:
+        if self._trees is not None:
+            return self._trees.predict(X, int(self.n_threads))
+        with _omp_limit(self.n_threads):
+            return self.model.predict(X)
 
     def predict(self, ta_c, tr_c, vel_m_s, rh_pct, met, clo) -> np.ndarray:
         ta, tr, vel, rh, met_, clo_ = np.broadcast_arrays(
@@ -412,13 +458,12 @@ class GbdtComfort:
         if X.shape[0] == 0:
             return np.empty(shape, dtype=float)
         finite = np.isfinite(X).all(axis=1)
-        with _omp_limit(self.n_threads):
-            if finite.all():
-                out = self.model.predict(X)
-            else:
-                out = np.full(X.shape[0], np.nan)
-                if finite.any():
-                    out[finite] = self.model.predict(X[finite])
+        if finite.all():
+            out = self._predict_rows(X)
+        else:
+            out = np.full(X.shape[0], np.nan)
+            if finite.any():
+                out[finite] = self._predict_rows(X[finite])
         return np.asarray(out, dtype=float).reshape(shape)
 
     def __repr__(self) -> str:

@@ -265,6 +265,21 @@ def test_threads_do_not_change_predictions(model):
     np.testing.assert_array_equal(one, m2.predict(*x))
 
 
+def test_tree_sum_gives_sklearns_predictions(model):
+    """The per-tick path (sklearn's trees summed without its input checks) = ``model.predict``, bit for bit."""
+    assert model._trees is not None  # the shipped estimator takes it
+    rng = np.random.default_rng(2)
+    x = [rng.uniform(*GUARD[k], 2000) for k in ("ta", "tr", "vel", "rh", "met", "clo")]
+    x[0][::7] = np.nan  # rows that are not finite are left out of the trees, as before
+    X = np.column_stack([x[0], x[1], x[3], x[2], x[4], x[5]])  # FEATURE_NAMES order
+    finite = np.isfinite(X).all(axis=1)
+    expected = np.full(len(X), np.nan)
+    expected[finite] = model.model.predict(X[finite])
+    np.testing.assert_array_equal(model.predict(*x), expected)
+    for n in (1, 15):  # a tick's sizes
+        np.testing.assert_array_equal(model.predict(*(v[1:n + 1] for v in x)), expected[1:n + 1])
+
+
 # ---------------------------------------------------------------------------- CLI
 
 
