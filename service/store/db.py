@@ -245,6 +245,41 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     session.execute(stmt, list(rows))
 
 
+_SQLITE_PLANS: dict[Any, tuple[str, list[tuple[str, Any]]]] = {}
+
+
+def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str], dialect) -> tuple[str, list]:
+    """(INSERT ... ON CONFLICT DO NOTHING with ``?`` parameters, each column's SQLAlchemy bind
+    processor or None) for the columns ``names`` of ``model``."""
+    plan = _SQLITE_PLANS.get((model, names))
+    if plan is None:
+        table = model.__table__
+        cols = [table.c[n] for n in names]
+        sql = (f'INSERT INTO "{table.name}" ({", ".join(f"{chr(34)}{n}{chr(34)}" for n in names)}) '
+               f'VALUES ({", ".join("?" for _ in names)}) ON CONFLICT ({", ".join(keys)}) DO NOTHING')
+        plan = _SQLITE_PLANS[(model, names)] = (sql, [c.type._cached_bind_processor(dialect) for c in cols])
+    return plan
+
+
+def _sqlite_insert_ignore(conn, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
+    """:func:`_insert_ignore` on SQLite without the ORM: the rows' values through the same bind
+    processors SQLAlchemy applies (so the same stored text: datetimes, JSON, booleans), in one
+    DB-API ``executemany``. The ORM's bulk insert of a 15-zone tick's tables was ~2 ms of Python,
+    this a tenth of it (bench/sim_speed.py)."""
+    if not rows:
+        return
+    kept = rows.columns if isinstance(rows, ColumnRows) else None
+    first = kept if kept is not None else rows[0]
+    names = tuple(c.name for c in model.__table__.columns if c.name != "id" and c.name in first)
+    sql, processors = _sqlite_plan(model, names, keys, conn.dialect)
+    if kept is not None:
+        columns = [kept[n] for n in names]
+    else:
+        columns = [[r.get(n) for r in rows] for n in names]  # a row that leaves a column out: NULL, as Core binds it
+    columns = [values if proc is None else list(map(proc, values)) for proc, values in zip(processors, columns)]
+    conn.exec_driver_sql(sql, list(zip(*columns)))
+
+
 COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
 
 
@@ -734,6 +769,11 @@ class Store:
 
     def _write_tick(self, batch: TickBatch) -> None:
         parts = _tick_parts(batch)
+        if self.engine.dialect.name == "sqlite":
+            with self.engine.begin() as conn:
+                for model, rows, keys in parts:
+                    _sqlite_insert_ignore(conn, model, rows, keys)
+            return
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":
                 _copy_tick(s, parts)  # one savepoint, one binary COPY per table
