@@ -23,7 +23,8 @@ from typing import Any, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, create_engine, event, func, select, text
+from sqlalchemy import (JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, bindparam, create_engine, event, func,
+                        select, text)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -614,6 +615,14 @@ def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str
             d["outranked"] = reason.startswith("outranked:")
 
 
+# Asked every tick: built once (building the statement and its cache key was half of the query's
+# 0.5 ms on SQLite, bench/sim_speed.py).
+_ACTIVE_OVERRIDES = (select(Override)
+                     .where(Override.site_id == bindparam("p_site"), Override.cancelled_at.is_(None),
+                            Override.starts_at <= bindparam("p_now"), Override.expires_at > bindparam("p_now"))
+                     .order_by(Override.created_at, Override.id))
+
+
 class Store:
     def __init__(self, url: str):
         self.url = url
@@ -808,13 +817,7 @@ class Store:
     def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
         """The newest active override per zone (a later one supersedes an earlier one)."""
         with self.sessions() as s:
-            rows = s.scalars(
-                select(Override)
-                .where(Override.site_id == site_id, Override.cancelled_at.is_(None),
-                       Override.starts_at <= now, Override.expires_at > now)
-                .order_by(Override.created_at, Override.id)
-            )
-            return {o.zone_id: o for o in rows}
+            return {o.zone_id: o for o in s.scalars(_ACTIVE_OVERRIDES, {"p_site": site_id, "p_now": now})}
 
     def count(self, model: type[Base], site_id: int) -> int:
         with self.sessions() as s:

@@ -268,13 +268,17 @@ def cancel_override(store: Store, site_id: int, override_id: int, now: datetime,
 
 
 # ------------------------------------------------------------------------------------ air handlers
+# Asked every tick (as Store.active_overrides): built once.
+_ACTIVE_AHU_OVERRIDES = (select(AhuOverride)
+                         .where(AhuOverride.site_id == bindparam("p_site"), AhuOverride.cancelled_at.is_(None),
+                                AhuOverride.starts_at <= bindparam("p_now"), AhuOverride.expires_at > bindparam("p_now"))
+                         .order_by(AhuOverride.created_at, AhuOverride.id))
+
+
 def active_ahu_overrides(store: Store, site_id: int, now: datetime) -> dict[str, AhuOverride]:
     """The newest active AHU override per AHU at ``now`` (a later one supersedes an earlier one)."""
     with store.sessions() as s:
-        rows = s.scalars(select(AhuOverride).where(
-            AhuOverride.site_id == site_id, AhuOverride.cancelled_at.is_(None), AhuOverride.starts_at <= now,
-            AhuOverride.expires_at > now).order_by(AhuOverride.created_at, AhuOverride.id))
-        return {o.ahu_id: o for o in rows}
+        return {o.ahu_id: o for o in s.scalars(_ACTIVE_AHU_OVERRIDES, {"p_site": site_id, "p_now": now})}
 
 
 def ahu_rows_at(store: Store, site_id: int, tick_time: datetime) -> tuple[dict[str, AhuObservation],
