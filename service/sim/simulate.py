@@ -19,8 +19,10 @@ from service.sim.replay import resume_by_replay
 from service.control.report import TickReport
 from service.control.names import Controller as ControllerKind
 from service.loop import ControlLoop
+from service.metrics import Metrics
 from service.site import SiteConfig
 from service.store.db import Store
+from service.store.persist import BackgroundPersister
 from service.gc_pause import collector_paused
 
 log = logging.getLogger(__name__)
@@ -90,9 +92,11 @@ def run_simulation(
     if store is not None:
         site_id = store.ensure_site(site, controller=str(controller), name=run_name)
     adapter = make_adapter(site)
+    metrics = Metrics()
+    persister = BackgroundPersister(store, metrics) if store is not None else None
     try:
         loop = ControlLoop(site, adapter, store, site_id=site_id, comfort=comfort,
-                           controller=controller.kind,
+                           controller=controller.kind, persister=persister, metrics=metrics,
                            policies=policies, behaviour=behaviour)
         resumed = resume_by_replay(loop)
         if resumed:
@@ -113,6 +117,14 @@ def run_simulation(
         result = kpi.result()
         result.update({"controller": str(controller), "days": days, "resumed_ticks": resumed,
                        "comfort_model": loop.comfort.name})
+        if persister is not None:
+            persister.close()  # the last tick's write: its error is the run's
+            persister = None
         return result
     finally:
+        if persister is not None:  # the run failed already: that error, not a write's
+            try:
+                persister.close()
+            except Exception:  # noqa: BLE001
+                log.exception("the simulated run's last store write failed too")
         adapter.close()

@@ -1,7 +1,8 @@
 """Where a tick's rows go.
 
 * :class:`DirectPersister` writes each tick straight to the store after the BMS write
-  (``regula simulate``: a killed run resumes by deterministic replay instead).
+  (a killed run resumes by deterministic replay instead); :class:`BackgroundPersister`
+  (``regula simulate``) does the same on a worker thread, one tick behind at most.
 * :class:`SpoolPersister` (the daemon) appends the tick to the local spool, fsync'd, *before*
   the BMS write, confirms the write outcome, then drains the spool into the store in order.
   While the store is down the spool keeps everything, and the tick goes on controlling; when
@@ -17,6 +18,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 from datetime import datetime
 from typing import Callable, Protocol
 
@@ -59,6 +61,39 @@ class DirectPersister:
             raise
         finally:
             self.metrics.store_latency.observe(time.perf_counter() - t0)
+
+
+class BackgroundPersister(DirectPersister):
+    """:class:`DirectPersister` whose writes run on one worker thread, in tick order, at most one
+    in flight: a tick's write and its commit's fsync overlap the next tick's simulation step and
+    decision instead of following them (SQLite releases the GIL while it steps and syncs). On
+    SQLite the write was 4-6 ms of a 15-zone simulated tick's ~13 (bench/sim_speed.py).
+
+    A failed write raises from the next :meth:`commit` or from :meth:`close`, which waits for
+    the last one: the run stops one tick later than it would inline, and the stored run (what a
+    resume replays) is the same. The loop leaves a batch alone once committed.
+    """
+
+    def __init__(self, store: Store, metrics: Metrics):
+        super().__init__(store, metrics)
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tick-writer")
+        self._pending: Future | None = None
+
+    def commit(self, batch: TickBatch) -> None:
+        self.wait()
+        self._pending = self._writer.submit(super().commit, batch)
+
+    def wait(self) -> None:
+        """Until the last committed tick is in the store (its error raised here)."""
+        pending, self._pending = self._pending, None
+        if pending is not None:
+            pending.result()
+
+    def close(self) -> None:
+        try:
+            self.wait()
+        finally:
+            self._writer.shutdown(wait=True)
 
 
 class SpoolPersister:
