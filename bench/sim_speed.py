@@ -109,7 +109,7 @@ def run_once(site, controller: str, days: float, store_kind: str, comfort, workd
     ticks_wall: list[float] = []
     phases: dict[str, list[float]] = {}
     cpu_main: list[float] = []
-    marks = {"t": None, "c": None}
+    marks = {"t": None, "c": None, "p0": None, "n": 0}
     digest = hashlib.sha256()  # what the run decided and assessed: equal digests, equal behaviour
 
     def on_tick(report) -> None:
@@ -122,7 +122,10 @@ def run_once(site, controller: str, days: float, store_kind: str, comfort, workd
         if marks["t"] is not None:
             ticks_wall.append(now - marks["t"])
             cpu_main.append(c - marks["c"])
+        else:
+            marks["p0"] = time.process_time()
         marks["t"], marks["c"] = now, c
+        marks["p1"], marks["n"] = time.process_time(), marks["n"] + 1
         for k, v in report.timings.items():
             phases.setdefault(k, []).append(v)
 
@@ -157,6 +160,8 @@ def run_once(site, controller: str, days: float, store_kind: str, comfort, workd
             "eplus_thread_cpu_mean": _ms(statistics.fmean(cpu_ok)) if cpu_ok else None,
             "loop_work_mean": _ms(tick_s - wait_s),
             "main_thread_cpu_mean": _ms(statistics.fmean(cpu_main)),
+            # every thread's CPU (loop, EnergyPlus, store writer): what a busy machine's cores pay
+            "process_cpu_mean": _ms((marks["p1"] - marks["p0"]) / max(1, marks["n"] - 1)),
         },
         "loop_phases_median_ms": {k: _ms(statistics.median(v)) for k, v in phases.items()},
         "load_before": load_before, "load_after": _load(),
