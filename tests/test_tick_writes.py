@@ -104,13 +104,17 @@ def test_sqlite_rows_are_what_the_orm_insert_stored(tmp_path, monkeypatch):
 
 
 class _Failing:
+    """A store whose ``fail_at``-th tick write fails."""
+
     def __init__(self, fail_at: int):
         self.calls, self.fail_at = [], fail_at
 
-    def write_tick(self, batch):
-        self.calls.append(batch.tick["tick_time"])
-        if len(self.calls) == self.fail_at:
-            raise RuntimeError("disk full")
+    def prepare_tick(self, batch):
+        def write():
+            self.calls.append(batch.tick["tick_time"])
+            if len(self.calls) == self.fail_at:
+                raise RuntimeError("disk full")
+        return write
 
 
 def test_background_persister_stores_what_the_direct_one_does(tmp_path):

@@ -19,7 +19,7 @@ from contextlib import contextmanager
 from importlib import resources
 from operator import itemgetter
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
@@ -262,23 +262,21 @@ def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str],
     return plan
 
 
-def _sqlite_insert_ignore(conn, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> None:
-    """:func:`_insert_ignore` on SQLite without the ORM: the rows' values through the same bind
-    processors SQLAlchemy applies (so the same stored text: datetimes, JSON, booleans), in one
-    DB-API ``executemany``. The ORM's bulk insert of a 15-zone tick's tables was ~2 ms of Python,
-    this a tenth of it (bench/sim_speed.py)."""
-    if not rows:
-        return
+def _sqlite_insert(dialect, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> tuple[str, list[tuple]]:
+    """:func:`_insert_ignore` on SQLite without the ORM, as (statement, parameter tuples) for one
+    DB-API ``executemany``: the rows' values through the same bind processors SQLAlchemy applies
+    (so the same stored text: datetimes, JSON, booleans). The ORM's bulk insert of a 15-zone tick's
+    tables was ~2 ms of Python, this a tenth of it (bench/sim_speed.py)."""
     kept = rows.columns if isinstance(rows, ColumnRows) else None
     first = kept if kept is not None else rows[0]
     names = tuple(c.name for c in model.__table__.columns if c.name != "id" and c.name in first)
-    sql, processors = _sqlite_plan(model, names, keys, conn.dialect)
+    sql, processors = _sqlite_plan(model, names, keys, dialect)
     if kept is not None:
         columns = [kept[n] for n in names]
     else:
         columns = [[r.get(n) for r in rows] for n in names]  # a row that leaves a column out: NULL, as Core binds it
     columns = [values if proc is None else list(map(proc, values)) for proc, values in zip(processors, columns)]
-    conn.exec_driver_sql(sql, list(zip(*columns)))
+    return sql, list(zip(*columns))
 
 
 COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
@@ -776,12 +774,27 @@ class Store:
         if old is not None:
             old.close()
 
+    def prepare_tick(self, batch: TickBatch) -> Callable[[], None]:
+        """:meth:`write_tick` in two steps: formats the rows now (SQLite: the parameters, in the
+        caller's thread) and returns the call that writes them. A worker thread then spends its
+        time in SQLite, which releases the GIL, instead of in Python beside the loop and the
+        simulation's callbacks, which wait for it (service.store.persist.BackgroundPersister)."""
+        if self.engine.dialect.name != "sqlite":
+            return lambda: self.write_tick(batch)
+        statements = [_sqlite_insert(self.engine.dialect, model, rows, keys)
+                      for model, rows, keys in _tick_parts(batch) if rows]
+
+        def write() -> None:
+            with self.engine.begin() as conn:
+                for sql, params in statements:
+                    conn.exec_driver_sql(sql, params)
+
+        return write
+
     def _write_tick(self, batch: TickBatch) -> None:
         parts = _tick_parts(batch)
         if self.engine.dialect.name == "sqlite":
-            with self.engine.begin() as conn:
-                for model, rows, keys in parts:
-                    _sqlite_insert_ignore(conn, model, rows, keys)
+            self.prepare_tick(batch)()
             return
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":

@@ -52,10 +52,13 @@ class DirectPersister:
         pass
 
     def commit(self, batch: TickBatch) -> None:
+        self._timed(lambda: self.store.write_tick(batch), len(batch.transitions))
+
+    def _timed(self, write: Callable[[], None], n_transitions: int) -> None:
         t0 = time.perf_counter()
         try:
-            self.store.write_tick(batch)
-            self.metrics.transitions_written.inc(len(batch.transitions))
+            write()
+            self.metrics.transitions_written.inc(n_transitions)
         except Exception:
             self.metrics.store_failures.inc()
             raise
@@ -66,8 +69,10 @@ class DirectPersister:
 class BackgroundPersister(DirectPersister):
     """:class:`DirectPersister` whose writes run on one worker thread, in tick order, at most one
     in flight: a tick's write and its commit's fsync overlap the next tick's simulation step and
-    decision instead of following them (SQLite releases the GIL while it steps and syncs). On
-    SQLite the write was 4-6 ms of a 15-zone simulated tick's ~13 (bench/sim_speed.py).
+    decision instead of following them. The rows are formatted in the loop's thread
+    (:meth:`Store.prepare_tick`): the worker then waits in SQLite, which releases the GIL, and
+    does not hold it in Python while EnergyPlus' callbacks want it. On SQLite the write was 4-6 ms
+    of a 15-zone simulated tick's ~13 (bench/sim_speed.py).
 
     A failed write raises from the next :meth:`commit` or from :meth:`close`, which waits for
     the last one: the run stops one tick later than it would inline, and the stored run (what a
@@ -81,7 +86,8 @@ class BackgroundPersister(DirectPersister):
 
     def commit(self, batch: TickBatch) -> None:
         self.wait()
-        self._pending = self._writer.submit(super().commit, batch)
+        write = self.store.prepare_tick(batch)
+        self._pending = self._writer.submit(self._timed, write, len(batch.transitions))
 
     def wait(self) -> None:
         """Until the last committed tick is in the store (its error raised here)."""
