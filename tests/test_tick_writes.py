@@ -109,7 +109,7 @@ class _Failing:
     def __init__(self, fail_at: int):
         self.calls, self.fail_at = [], fail_at
 
-    def prepare_tick(self, batch):
+    def stage_tick(self, batch):
         def write():
             self.calls.append(batch.tick["tick_time"])
             if len(self.calls) == self.fail_at:

@@ -774,27 +774,37 @@ class Store:
         if old is not None:
             old.close()
 
-    def prepare_tick(self, batch: TickBatch) -> Callable[[], None]:
-        """:meth:`write_tick` in two steps: formats the rows now (SQLite: the parameters, in the
-        caller's thread) and returns the call that writes them. A worker thread then spends its
-        time in SQLite, which releases the GIL, instead of in Python beside the loop and the
-        simulation's callbacks, which wait for it (service.store.persist.BackgroundPersister)."""
+    def stage_tick(self, batch: TickBatch) -> Callable[[], None]:
+        """:meth:`write_tick` in two steps. On SQLite the rows are inserted now, in a transaction
+        left open, and the returned call commits it (the fsync; any thread may call it, once, and
+        must: until then the database's write lock is held). A worker thread committing spends its
+        time in SQLite, which releases the GIL: no Python of its own beside the loop and the
+        simulation's callbacks, which would wait for it (service.store.persist.BackgroundPersister).
+        Elsewhere the returned call does the whole write."""
         if self.engine.dialect.name != "sqlite":
             return lambda: self.write_tick(batch)
-        statements = [_sqlite_insert(self.engine.dialect, model, rows, keys)
-                      for model, rows, keys in _tick_parts(batch) if rows]
+        conn = self.engine.connect()
+        try:
+            trans = conn.begin()
+            for model, rows, keys in _tick_parts(batch):
+                if rows:
+                    conn.exec_driver_sql(*_sqlite_insert(conn.dialect, model, rows, keys))
+        except BaseException:
+            conn.close()  # rolls back
+            raise
 
-        def write() -> None:
-            with self.engine.begin() as conn:
-                for sql, params in statements:
-                    conn.exec_driver_sql(sql, params)
+        def commit() -> None:
+            try:
+                trans.commit()
+            finally:
+                conn.close()
 
-        return write
+        return commit
 
     def _write_tick(self, batch: TickBatch) -> None:
         parts = _tick_parts(batch)
         if self.engine.dialect.name == "sqlite":
-            self.prepare_tick(batch)()
+            self.stage_tick(batch)()
             return
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":

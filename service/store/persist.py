@@ -69,10 +69,11 @@ class DirectPersister:
 class BackgroundPersister(DirectPersister):
     """:class:`DirectPersister` whose writes run on one worker thread, in tick order, at most one
     in flight: a tick's write and its commit's fsync overlap the next tick's simulation step and
-    decision instead of following them. The rows are formatted in the loop's thread
-    (:meth:`Store.prepare_tick`): the worker then waits in SQLite, which releases the GIL, and
-    does not hold it in Python while EnergyPlus' callbacks want it. On SQLite the write was 4-6 ms
-    of a 15-zone simulated tick's ~13 (bench/sim_speed.py).
+    decision instead of following them. On SQLite the rows are inserted in the loop's thread and
+    only the commit (the fsync) is left to the worker (:meth:`Store.stage_tick`): it then waits in
+    SQLite, which releases the GIL, and takes no GIL for Python of its own while the loop and
+    EnergyPlus' callbacks want it. The write was 4-6 ms of a 15-zone simulated tick's ~13 on
+    SQLite, the fsync 2-3 ms of it (bench/sim_speed.py).
 
     A failed write raises from the next :meth:`commit` or from :meth:`close`, which waits for
     the last one: the run stops one tick later than it would inline, and the stored run (what a
@@ -86,7 +87,7 @@ class BackgroundPersister(DirectPersister):
 
     def commit(self, batch: TickBatch) -> None:
         self.wait()
-        write = self.store.prepare_tick(batch)
+        write = self.store.stage_tick(batch)
         self._pending = self._writer.submit(self._timed, write, len(batch.transitions))
 
     def wait(self) -> None:
