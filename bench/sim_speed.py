@@ -97,14 +97,15 @@ def _load() -> list[float]:
     return [round(v, 2) for v in os.getloadavg()]
 
 
-def run_once(site, controller: str, days: float, store_kind: str, comfort, workdir: Path) -> dict:
+def run_once(site, controller: str, days: float, store_kind: str, comfort, workdir: Path,
+             sync_commits: bool = False) -> dict:
     """One ``run_simulation`` as ``regula simulate`` calls it; per-tick timings."""
     from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
 
     store = None
-    if store_kind == "sqlite":
-        store = Store(f"sqlite:///{workdir / f'sim-{time.time_ns()}.db'}")
+    if store_kind == "sqlite":  # regula simulate's store has sync_commits=False (service/cli/main.py)
+        store = Store(f"sqlite:///{workdir / f'sim-{time.time_ns()}.db'}", sync_commits=sync_commits)
         store.upgrade()
     ticks_wall: list[float] = []
     phases: dict[str, list[float]] = {}
@@ -262,6 +263,7 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=1, help="runs per store, interleaved")
     ap.add_argument("--floor", action="store_true", help="also EnergyPlus alone (no loop, no writes)")
     ap.add_argument("--label", default="", help="a name for this code version in the JSON and PNG")
+    ap.add_argument("--sync-commits", action="store_true", help="SQLite: fsync every tick's commit (the daemon's store)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
     args = ap.parse_args()
@@ -279,7 +281,7 @@ def main() -> None:
     results = []
     for _ in range(args.repeat):
         for kind in args.stores:
-            r = run_once(site, args.controller, days, kind, comfort, work)
+            r = run_once(site, args.controller, days, kind, comfort, work, sync_commits=args.sync_commits)
             r["label"] = args.label
             results.append(r)
             print(json.dumps({k: r[k] for k in ("store", "wall_s_per_year", "per_tick_ms", "load_after")}),
@@ -287,7 +289,7 @@ def main() -> None:
     summary = {
         "argv": sys.argv[1:], "git_commit": commit_label(), "seed": args.seed, "site": str(args.site),
         "comfort_model": getattr(comfort, "name", type(comfort).__name__), "comfort_fallback_reason": why,
-        "cpus": os.cpu_count(), "label": args.label, "results": results,
+        "cpus": os.cpu_count(), "label": args.label, "sqlite_sync_commits": args.sync_commits, "results": results,
     }
     if args.floor:
         summary["floor"] = floor_runs(site, days)

@@ -154,3 +154,15 @@ def test_background_persister_raises_a_failed_write_at_the_next_commit_or_close(
     p2.commit(ticks[0])
     with pytest.raises(RuntimeError, match="disk full"):
         p2.close()
+
+
+def test_sync_commits_sets_sqlite_synchronous(tmp_path):
+    """The daemon's store fsyncs every commit; regula simulate's (sync_commits=False) does not."""
+    from sqlalchemy import text
+
+    for sync, expected in ((True, 2), (False, 1)):  # FULL, NORMAL
+        store = Store(f"sqlite:///{tmp_path / f'{sync}.db'}", sync_commits=sync)
+        with store.engine.connect() as c:
+            assert c.execute(text("PRAGMA synchronous")).scalar() == expected
+            assert c.execute(text("PRAGMA journal_mode")).scalar() == "wal"
+        store.close()

@@ -78,7 +78,7 @@ def simulate(
         fail(str(exc))
     store = None
     if not no_store:
-        store = Store(s.database_url)
+        store = Store(s.database_url, sync_commits=False)  # a broken-off run resumes by replay
         store.upgrade()
     from policies.comfort_gbdt import load_default_comfort
 

@@ -184,7 +184,10 @@ def _guard_postgres(engine: Engine) -> None:
     engine.dialect.do_ping = _ping  # type: ignore[method-assign]
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, sync_commits: bool = True) -> Engine:
+    """``sync_commits=False`` (SQLite only): ``synchronous=NORMAL``, no fsync per commit. In WAL
+    mode that stays consistent through a crash of the process or the machine; only the last
+    commits before a power loss or OS crash can be lost (see Store)."""
     kwargs: dict[str, Any] = {"future": True}
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
@@ -209,7 +212,7 @@ def make_engine(url: str) -> Engine:
         def _sqlite_pragmas(dbapi_conn, _record):  # pragma: no cover - trivial
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
-            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA synchronous=FULL" if sync_commits else "PRAGMA synchronous=NORMAL")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
 
@@ -622,9 +625,13 @@ _ACTIVE_OVERRIDES = (select(Override)
 
 
 class Store:
-    def __init__(self, url: str):
+    """``sync_commits=False``: on SQLite, commits are not fsync'd (make_engine) - for ``regula
+    simulate``, whose interrupted run resumes by replay from its last stored tick anyway; the fsync
+    of every tick was 2-3 ms of a 15-zone simulated tick (bench/sim_speed.py). PostgreSQL ignores it."""
+
+    def __init__(self, url: str, *, sync_commits: bool = True):
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, sync_commits=sync_commits)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
         self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
