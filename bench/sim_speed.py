@@ -268,6 +268,7 @@ def main() -> None:
     ap.add_argument("--png", type=Path, default=None)
     args = ap.parse_args()
     days = 3.0 if args.quick else args.days
+    commit = commit_label()  # of the code this process loaded (a year's run outlasts edits)
 
     from adapters.factory import with_adapter_options
     from policies.comfort_gbdt import load_default_comfort
@@ -287,7 +288,7 @@ def main() -> None:
             print(json.dumps({k: r[k] for k in ("store", "wall_s_per_year", "per_tick_ms", "load_after")}),
                   file=sys.stderr)
     summary = {
-        "argv": sys.argv[1:], "git_commit": commit_label(), "seed": args.seed, "site": str(args.site),
+        "argv": sys.argv[1:], "git_commit": commit, "seed": args.seed, "site": str(args.site),
         "comfort_model": getattr(comfort, "name", type(comfort).__name__), "comfort_fallback_reason": why,
         "cpus": os.cpu_count(), "label": args.label, "sqlite_sync_commits": args.sync_commits, "results": results,
     }

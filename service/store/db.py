@@ -2,7 +2,7 @@
 
 Every row a tick writes has a natural key (site, zone, tick time), and every insert is
 ``ON CONFLICT DO NOTHING`` on it: a retried or replayed tick never duplicates anything.
-One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one multi-row INSERT.
+One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one ``executemany`` per table.
 """
 
 from __future__ import annotations
@@ -249,7 +249,7 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     session.execute(stmt, list(rows))
 
 
-_SQLITE_PLANS: dict[Any, tuple[str, list[tuple[str, Any]]]] = {}
+_SQLITE_PLANS: dict[tuple, tuple[str, list]] = {}
 
 
 def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str], dialect) -> tuple[str, list]:
@@ -259,8 +259,9 @@ def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str],
     if plan is None:
         table = model.__table__
         cols = [table.c[n] for n in names]
-        sql = (f'INSERT INTO "{table.name}" ({", ".join(f"{chr(34)}{n}{chr(34)}" for n in names)}) '
-               f'VALUES ({", ".join("?" for _ in names)}) ON CONFLICT ({", ".join(keys)}) DO NOTHING')
+        quoted = ", ".join(f'"{n}"' for n in names)
+        sql = (f'INSERT INTO "{table.name}" ({quoted}) VALUES ({", ".join("?" for _ in names)}) '
+               f'ON CONFLICT ({", ".join(keys)}) DO NOTHING')
         plan = _SQLITE_PLANS[(model, names)] = (sql, [c.type._cached_bind_processor(dialect) for c in cols])
     return plan
 
@@ -268,8 +269,8 @@ def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str],
 def _sqlite_insert(dialect, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> tuple[str, list[tuple]]:
     """:func:`_insert_ignore` on SQLite without the ORM, as (statement, parameter tuples) for one
     DB-API ``executemany``: the rows' values through the same bind processors SQLAlchemy applies
-    (so the same stored text: datetimes, JSON, booleans). The ORM's bulk insert of a 15-zone tick's
-    tables was ~2 ms of Python, this a tenth of it (bench/sim_speed.py)."""
+    (so the same stored text: datetimes, JSON, booleans). For a 15-zone tick this is about a
+    quarter of the ORM bulk insert's Python (4-5 ms at load 3; bench/sim_speed.py)."""
     kept = rows.columns if isinstance(rows, ColumnRows) else None
     first = kept if kept is not None else rows[0]
     names = tuple(c.name for c in model.__table__.columns if c.name != "id" and c.name in first)

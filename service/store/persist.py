@@ -87,7 +87,11 @@ class BackgroundPersister(DirectPersister):
 
     def commit(self, batch: TickBatch) -> None:
         self.wait()
-        write = self.store.stage_tick(batch)
+        try:
+            write = self.store.stage_tick(batch)
+        except Exception:
+            self.metrics.store_failures.inc()
+            raise
         self._pending = self._writer.submit(self._timed, write, len(batch.transitions))
 
     def wait(self) -> None:
