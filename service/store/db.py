@@ -2,7 +2,7 @@
 
 Every row a tick writes has a natural key (site, zone, tick time), and every insert is
 ``ON CONFLICT DO NOTHING`` on it: a retried or replayed tick never duplicates anything.
-One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one multi-row INSERT.
+One transaction per tick: on PostgreSQL one binary COPY per table, on SQLite one ``executemany`` per table.
 """
 
 from __future__ import annotations
@@ -19,11 +19,12 @@ from contextlib import contextmanager
 from importlib import resources
 from operator import itemgetter
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, create_engine, event, func, select, text
+from sqlalchemy import (JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, bindparam, create_engine, event, func,
+                        select, text)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -183,7 +184,10 @@ def _guard_postgres(engine: Engine) -> None:
     engine.dialect.do_ping = _ping  # type: ignore[method-assign]
 
 
-def make_engine(url: str) -> Engine:
+def make_engine(url: str, *, sync_commits: bool = True) -> Engine:
+    """``sync_commits=False`` (SQLite only): ``synchronous=NORMAL``, no fsync per commit. In WAL
+    mode that stays consistent through a crash of the process or the machine; only the last
+    commits before a power loss or OS crash can be lost (see Store)."""
     kwargs: dict[str, Any] = {"future": True}
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
@@ -208,7 +212,7 @@ def make_engine(url: str) -> Engine:
         def _sqlite_pragmas(dbapi_conn, _record):  # pragma: no cover - trivial
             cur = dbapi_conn.cursor()
             cur.execute("PRAGMA journal_mode=WAL")
-            cur.execute("PRAGMA synchronous=FULL")
+            cur.execute("PRAGMA synchronous=FULL" if sync_commits else "PRAGMA synchronous=NORMAL")
             cur.execute("PRAGMA foreign_keys=ON")
             cur.close()
 
@@ -243,6 +247,40 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     else:  # pragma: no cover - only the two supported backends
         raise StoreError(f"unsupported database dialect {dialect!r}")
     session.execute(stmt, list(rows))
+
+
+_SQLITE_PLANS: dict[tuple, tuple[str, list]] = {}
+
+
+def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str], dialect) -> tuple[str, list]:
+    """(INSERT ... ON CONFLICT DO NOTHING with ``?`` parameters, each column's SQLAlchemy bind
+    processor or None) for the columns ``names`` of ``model``."""
+    plan = _SQLITE_PLANS.get((model, names))
+    if plan is None:
+        table = model.__table__
+        cols = [table.c[n] for n in names]
+        quoted = ", ".join(f'"{n}"' for n in names)
+        sql = (f'INSERT INTO "{table.name}" ({quoted}) VALUES ({", ".join("?" for _ in names)}) '
+               f'ON CONFLICT ({", ".join(keys)}) DO NOTHING')
+        plan = _SQLITE_PLANS[(model, names)] = (sql, [c.type._cached_bind_processor(dialect) for c in cols])
+    return plan
+
+
+def _sqlite_insert(dialect, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> tuple[str, list[tuple]]:
+    """:func:`_insert_ignore` on SQLite without the ORM, as (statement, parameter tuples) for one
+    DB-API ``executemany``: the rows' values through the same bind processors SQLAlchemy applies
+    (so the same stored text: datetimes, JSON, booleans). For a 15-zone tick this is about a
+    quarter of the ORM bulk insert's Python (4-5 ms at load 3; bench/sim_speed.py)."""
+    kept = rows.columns if isinstance(rows, ColumnRows) else None
+    first = kept if kept is not None else rows[0]
+    names = tuple(c.name for c in model.__table__.columns if c.name != "id" and c.name in first)
+    sql, processors = _sqlite_plan(model, names, keys, dialect)
+    if kept is not None:
+        columns = [kept[n] for n in names]
+    else:
+        columns = [[r.get(n) for r in rows] for n in names]  # a row that leaves a column out: NULL, as Core binds it
+    columns = [values if proc is None else list(map(proc, values)) for proc, values in zip(processors, columns)]
+    return sql, list(zip(*columns))
 
 
 COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
@@ -607,10 +645,22 @@ def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str
             d["outranked"] = reason.startswith("outranked:")
 
 
+# Asked every tick: built once (building the statement and its cache key was half of the query's
+# 0.5 ms on SQLite, bench/sim_speed.py).
+_ACTIVE_OVERRIDES = (select(Override)
+                     .where(Override.site_id == bindparam("p_site"), Override.cancelled_at.is_(None),
+                            Override.starts_at <= bindparam("p_now"), Override.expires_at > bindparam("p_now"))
+                     .order_by(Override.created_at, Override.id))
+
+
 class Store:
-    def __init__(self, url: str):
+    """``sync_commits=False``: on SQLite, commits are not fsync'd (make_engine) - for ``regula
+    simulate``, whose interrupted run resumes by replay from its last stored tick anyway; the fsync
+    of every tick was 2-3 ms of a 15-zone simulated tick (bench/sim_speed.py). PostgreSQL ignores it."""
+
+    def __init__(self, url: str, *, sync_commits: bool = True):
         self.url = url
-        self.engine = make_engine(url)
+        self.engine = make_engine(url, sync_commits=sync_commits)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
         self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
@@ -760,8 +810,38 @@ class Store:
         if old is not None:
             old.close()
 
+    def stage_tick(self, batch: TickBatch) -> Callable[[], None]:
+        """:meth:`write_tick` in two steps. On SQLite the rows are inserted now, in a transaction
+        left open, and the returned call commits it (the fsync; any thread may call it, once, and
+        must: until then the database's write lock is held). A worker thread committing spends its
+        time in SQLite, which releases the GIL: no Python of its own beside the loop and the
+        simulation's callbacks, which would wait for it (service.store.persist.BackgroundPersister).
+        Elsewhere the returned call does the whole write."""
+        if self.engine.dialect.name != "sqlite":
+            return lambda: self.write_tick(batch)
+        conn = self.engine.connect()
+        try:
+            trans = conn.begin()
+            for model, rows, keys in _tick_parts(batch):
+                if rows:
+                    conn.exec_driver_sql(*_sqlite_insert(conn.dialect, model, rows, keys))
+        except BaseException:
+            conn.close()  # rolls back
+            raise
+
+        def commit() -> None:
+            try:
+                trans.commit()
+            finally:
+                conn.close()
+
+        return commit
+
     def _write_tick(self, batch: TickBatch) -> None:
         parts = _tick_parts(batch)
+        if self.engine.dialect.name == "sqlite":
+            self.stage_tick(batch)()
+            return
         with self.sessions.begin() as s:
             if self.engine.dialect.name == "postgresql":
                 _copy_tick(s, parts)  # one savepoint, one binary COPY per table
@@ -796,13 +876,7 @@ class Store:
     def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
         """The newest active override per zone (a later one supersedes an earlier one)."""
         with self.sessions() as s:
-            rows = s.scalars(
-                select(Override)
-                .where(Override.site_id == site_id, Override.cancelled_at.is_(None),
-                       Override.starts_at <= now, Override.expires_at > now)
-                .order_by(Override.created_at, Override.id)
-            )
-            return {o.zone_id: o for o in rows}
+            return {o.zone_id: o for o in s.scalars(_ACTIVE_OVERRIDES, {"p_site": site_id, "p_now": now})}
 
     def count(self, model: type[Base], site_id: int) -> int:
         with self.sessions() as s:
