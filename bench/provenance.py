@@ -68,3 +68,15 @@ def comfort(kind: str = "gbdt"):
                 h.update(f.read_bytes())
         ident["artifact_sha256"] = h.hexdigest()[:16]
     return model, ident
+
+
+def emit(summary: dict, json_path: Path | None) -> str:
+    """Print a benchmark's result JSON and, with ``json_path``, write it there (folders made)."""
+    import json
+
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if json_path:
+        json_path.parent.mkdir(parents=True, exist_ok=True)
+        json_path.write_text(text + "\n")
+    return text

@@ -42,7 +42,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.provenance import commit_label  # noqa: E402
+from bench.provenance import commit_label, emit  # noqa: E402
 
 SITE_FILE = ROOT / "sites" / "medium-office-chicago.toml"
 TARGET_S = {"none": 180.0, "sqlite": 240.0}  # issue #16 item 2: a simulated year's wall time
@@ -294,11 +294,7 @@ def main() -> None:
     }
     if args.floor:
         summary["floor"] = floor_runs(site, days)
-    text = json.dumps(summary, indent=2)
-    print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    emit(summary, args.json)
     png = args.png or (args.json.with_suffix(".png") if args.json else work / "sim_speed.png")
     plot(results, png)
     print(f"wrote {png}", file=sys.stderr)

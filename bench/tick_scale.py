@@ -25,6 +25,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench.provenance import emit  # noqa: E402
 from bench.synthetic import SyntheticBuilding, synthetic_site  # noqa: E402
 from policies.comfort import IsoPmvComfort  # noqa: E402
 from service.gc_pause import collector_paused  # noqa: E402
@@ -152,11 +153,7 @@ def main() -> None:
     }
     if ("policy", 10000) in by:
         summary["ratio_to_goal_10000"] = round(by[("policy", 10000)]["median_s"] / GOAL_S_AT_10000, 3)
-    text = json.dumps(summary, indent=2)
-    print(text)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(text + "\n")
+    emit(summary, args.json)
     png = args.png or (args.json.with_suffix(".png") if args.json else work / "tick_scale.png")
     import matplotlib
 
