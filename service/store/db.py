@@ -816,8 +816,8 @@ class Store:
         must: until then the database's write lock is held). A worker thread committing spends its
         time in SQLite, which releases the GIL: no Python of its own beside the loop and the
         simulation's callbacks, which would wait for it (service.store.persist.BackgroundPersister).
-        Elsewhere the returned call does the whole write."""
-        if self.engine.dialect.name != "sqlite":
+        On PostgreSQL the returned call does the whole write."""
+        if self.engine.dialect.name == "postgresql":
             return lambda: self.write_tick(batch)
         conn = self.engine.connect()
         try:
@@ -838,16 +838,11 @@ class Store:
         return commit
 
     def _write_tick(self, batch: TickBatch) -> None:
-        parts = _tick_parts(batch)
-        if self.engine.dialect.name == "sqlite":
-            self.stage_tick(batch)()
+        if self.engine.dialect.name != "postgresql":
+            self.stage_tick(batch)()  # SQLite: one executemany per table, committed
             return
         with self.sessions.begin() as s:
-            if self.engine.dialect.name == "postgresql":
-                _copy_tick(s, parts)  # one savepoint, one binary COPY per table
-                return
-            for model, rows, keys in parts:
-                _insert_ignore(s, model, rows, keys)
+            _copy_tick(s, _tick_parts(batch))  # one savepoint, one binary COPY per table
 
     def last_tick(self, site_id: int) -> Tick | None:
         with self.sessions() as s:
