@@ -134,7 +134,8 @@ def job_dataset(spec: dict, work: str) -> dict:
     if spec["source"] == "native":
         ctl, behaviour = "native", BehaviourNoise(seed=spec["seed"], profile="native", scale=spec["noise"])
     else:  # the site's rule with commissioning exploration (regula explore)
-        ctl, behaviour = Controller.explore(), Excitation(seed=spec["seed"], hold_ticks=spec["hold_ticks"])
+        ctl, behaviour = Controller.explore(), Excitation(seed=spec["seed"], hold_ticks=spec["hold_ticks"],
+                                                          **spec.get("spans", {}))
     path, meta = simulated_dataset(site, ctl, days=days, seed=spec["seed"], start=(m, d), weather=TRAIN_WEATHER,
                                    comfort=comfort, behaviour=behaviour, spec=spec, prefix=spec["name"],
                                    run_name=f"bench control {spec['name']}", work=Path(work), kpi_keys=KPI_KEYS)
@@ -335,7 +336,8 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict) -> list[J
     for i, (m, d, n) in enumerate(args.explore_periods):
         j = Job(f"data:explore:{m:02d}{d:02d}", "dataset",
                 {**base, "name": f"explore-{m:02d}{d:02d}", "source": "explore", "period": [m, d, n],
-                 "seed": args.data_seed + 100 + i, "hold_ticks": args.hold_ticks, "code": versions["sim"]},
+                 "seed": args.data_seed + 100 + i, "hold_ticks": args.hold_ticks, "spans": args.explore_spans,
+                 "code": versions["sim"]},
                 priority=PRIORITY["explore"])
         jobs.append(j)
         data_jobs.append(j)
@@ -673,6 +675,8 @@ def parse_args(argv=None):
     ap.add_argument("--train-period", type=_period, default=None, help="native history M-D:DAYS (default 1-1:365)")
     ap.add_argument("--explore-periods", default=None, help=f"comma list of M-D:DAYS (default {EXPLORE_PERIODS})")
     ap.add_argument("--hold-ticks", type=int, default=4, help="ticks each exploration step is held")
+    ap.add_argument("--explore-span", default="1,1", metavar="SETPOINT_K,DEADBAND_K",
+                    help="largest move of the rule's centre and deadband by the exploration (K, each in (0, 3])")
     ap.add_argument("--periods", default=None, help="evaluation periods among year,summer,winter (default all)")
     ap.add_argument("--days", type=float, default=None, help="days of each fortnight loop (default 14)")
     ap.add_argument("--year-days", type=float, default=None, help="days of the 'year' loop (default 365)")
@@ -709,6 +713,11 @@ def parse_args(argv=None):
     ap.add_argument("--workdir", type=Path, default=None, help="cache (default out/bench-control[-quick])")
     args = ap.parse_args(argv)
     q = args.quick
+    try:
+        sp, db = (float(x) for x in args.explore_span.split(","))
+    except ValueError:
+        ap.error("--explore-span: two numbers, SETPOINT_K,DEADBAND_K")
+    args.explore_spans = {"setpoint_span_c": sp, "deadband_span_c": db}
     args.train_period = args.train_period or ((1, 23, 2.0) if q else (1, 1, 365.0))
     args.explore_periods = [_period(p) for p in (args.explore_periods or ("1-30:1" if q else EXPLORE_PERIODS)).split(",")
                             if p]
@@ -790,7 +799,7 @@ def main(argv=None) -> dict:
                       "exploration": [j.spec["seed"] for j in sched.jobs.values() if j.spec.get("source") == "explore"]},
             "settings": {**settings, "quick": args.quick, "jobs": args.jobs, "steps": args.steps,
                          "noise": args.noise, "episode_ends": args.episode_ends, "ood_percentile": args.ood_percentile,
-                         "ood_vae_steps": args.ood_vae_steps, "hold_ticks": args.hold_ticks,
+                         "ood_vae_steps": args.ood_vae_steps, "hold_ticks": args.hold_ticks, "explore_spans": args.explore_spans,
                          "train_weather": TRAIN_WEATHER, "eval_weather": args.eval_weather,
                          "sizing_weather": TRAIN_WEATHER,
                          "train_period": _date(args.train_period),

@@ -305,7 +305,8 @@ class Daemon:
             return None
         if first is None and promoted:
             return None  # started with a learned policy: nothing to commission
-        ex = Excitation(seed=s.explore_seed, hold_ticks=s.explore_hold_ticks)
+        ex = Excitation(seed=s.explore_seed, hold_ticks=s.explore_hold_ticks,
+                        setpoint_span_c=s.explore_setpoint_span_c, deadband_span_c=s.explore_deadband_span_c)
         if first is not None:
             ex.until = first + timedelta(days=s.explore_days)
         self._explore_days = s.explore_days

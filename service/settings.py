@@ -83,6 +83,9 @@ class Settings(BaseSettings):
     # rule's tdis (docs/bench/deployment-28d.json), so an operator opts in when commissioning.
     explore_days: float = Field(default=0.0, ge=0)
     explore_hold_ticks: int = Field(default=4, ge=1)
+    # How far the excitation moves the rule's centre and deadband (K; service.sim.explore, at most 3).
+    explore_setpoint_span_c: float = Field(default=1.0, gt=0, le=3.0)
+    explore_deadband_span_c: float = Field(default=1.0, gt=0, le=3.0)
     explore_seed: int = 0
     # Accelerated mode: a learning job holds the simulated clock (no tick while it runs: the
     # simulated night lasts as long as the job needs), as a job of minutes would on a real night.

@@ -243,6 +243,25 @@ def test_inside_an_unclipped_box_a_step_is_the_rule_s_plus_1_k_times_u():
     assert Excitation().excite(base, np.zeros((1, 3)), [zone], GuardConfig()) == pytest.approx(base)
 
 
+def test_wider_spans_scale_the_step_and_stay_inside_the_guards_range():
+    zone = ZoneConfig(id="z", floor=1, area_m2=100, height_m=3, design_occupancy_people=5,
+                      supply_airflow_max_cfm=2000)
+    guard = SafetyGuard({"z": zone}, GuardConfig(), default_deadband_c=3.0)
+    base = np.array([[22.0, 3.0, 800.0]])
+    wide = Excitation(setpoint_span_c=2.5, deadband_span_c=2.0)
+    out = wide.excite(base, np.array([[0.5, 0.5, 0.0]]), [zone], GuardConfig())
+    assert out[0, :2] == pytest.approx([23.25, 4.0])  # 2.5 K * 0.5 and 2 K * 0.5 from the rule's
+    lo, hi = Excitation.box(base, [zone], GuardConfig(), setpoint_span_c=2.5, deadband_span_c=2.0)
+    for corner in itertools.product((0, 1), repeat=3):
+        point = np.where(np.array(corner, dtype=bool), hi, lo)
+        assert guard.check_many(["z"], point, rate_limit=False)[1] == [()], (corner, point)
+    for bad in (0.0, -1.0, 3.5, float("nan")):
+        with pytest.raises(ValueError, match="span_c"):
+            Excitation(setpoint_span_c=bad)
+        with pytest.raises(ValueError, match="span_c"):
+            Excitation(deadband_span_c=bad)
+
+
 def test_a_rule_action_outside_the_guards_range_is_excited_from_its_nearest_accepted_point():
     zone = ZoneConfig(id="z", floor=1, area_m2=100, height_m=3, design_occupancy_people=5,
                       setpoint_min_c=15.5, setpoint_max_c=28.0, supply_airflow_max_cfm=2000)

@@ -20,6 +20,10 @@ def explore(
     days: float = typer.Option(..., "--days", min=0.01, max=366, help="Simulated days of exploration"),
     seed: int = typer.Option(0, help="Seed of the excitation and of the simulation"),
     hold_ticks: int = typer.Option(4, "--hold-ticks", min=1, max=1000, help="Ticks each excitation step is held"),
+    setpoint_span_c: float = typer.Option(1.0, "--setpoint-span-c", min=0.01, max=3.0,
+                                          help="Largest move of the rule's centre (K)"),
+    deadband_span_c: float = typer.Option(1.0, "--deadband-span-c", min=0.01, max=3.0,
+                                          help="Largest move of the rule's deadband (K)"),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write the KPIs here"),
     site_file: Optional[Path] = typer.Option(None, "--site"),
     weather: Optional[str] = typer.Option(None, help="EPW file (name in the EnergyPlus package, or a path)"),
@@ -54,11 +58,13 @@ def explore(
             kpis = run_simulation(site, Controller.explore(), days=days, store=store, comfort=comfort,
                                   weather=weather, start_month=start_month, start_day=start_day, seed=seed,
                                   run_name=run_name or f"{site.site.name} [explore]",
-                                  behaviour=Excitation(seed=seed, hold_ticks=hold_ticks),
+                                  behaviour=Excitation(seed=seed, hold_ticks=hold_ticks, setpoint_span_c=setpoint_span_c,
+                                                       deadband_span_c=deadband_span_c),
                                   on_tick=lambda r: prog.advance(task))
     finally:
         if store is not None:
             store.close()
     kpis.update({"controller": "explore", "explore_seed": seed, "explore_hold_ticks": hold_ticks,
+                 "explore_setpoint_span_c": setpoint_span_c, "explore_deadband_span_c": deadband_span_c,
                  "source_share": source_shares(kpis["decisions_by_source"])})
     print_json(kpis, json_out, sort_keys=True)

@@ -14,7 +14,9 @@ respond, short enough to cover many levels a day) each zone draws a new seeded s
   minimum, cooling = centre + deadband / 2 at or below its maximum), so for every deadband in it
 * airflow  = between the zone's safe floor and min(rule airflow + 20 % of the zone's max, max)
 
-That is the comfort-safe box (:meth:`Excitation.box`), built from the guard's own config and
+(1 K is the default of both spans, ``setpoint_span_c`` and ``deadband_span_c``, at most 3 K each:
+``regula explore --setpoint-span-c/--deadband-span-c``, the daemon's ``REGULA_EXPLORE_SETPOINT_SPAN_C``
+/ ``REGULA_EXPLORE_DEADBAND_SPAN_C``.) That is the comfort-safe box (:meth:`Excitation.box`), built from the guard's own config and
 zones (the ones the loop's guard checks) and its own bound functions: every point of it passes
 the guard's range checks unchanged. Within it, u in [-1, 0] moves from the rule's own value
 (brought into the box where the rule's is outside the guard's range) down towards the box's
@@ -52,8 +54,12 @@ from service.control.decide import Decider, _Work
 from service.control.names import Mode, Source
 from service.control.ports import OverrideLike
 
-SETPOINT_SPAN_C = 1.0  # the excited centre stays within this of the rule's
-DEADBAND_WIDER_C = 1.0  # the excited deadband is at most this wider (and narrower) than the rule's
+SETPOINT_SPAN_C = 1.0  # default: the excited centre stays within this of the rule's
+DEADBAND_WIDER_C = 1.0  # default: the excited deadband is at most this wider (and narrower) than the rule's
+# Largest spans a site may ask for: beyond them a commissioning week is discomfort, not information
+# (the seasonal comfort bands of algorithm 4 are 3-3.5 K wide).
+MAX_SETPOINT_SPAN_C = 3.0
+MAX_DEADBAND_SPAN_C = 3.0
 AIRFLOW_ABOVE_FRAC = 0.2  # the excited airflow is at most this fraction of the zone's max above the rule's
 
 
@@ -64,12 +70,21 @@ class Excitation:
     # Site time from which nothing is excited any more (the daemon's commissioning period,
     # REGULA_EXPLORE_DAYS); None = for as long as it wraps the tick (``regula explore``).
     until: datetime | None = None
+    # How far the excited centre and deadband may move from the rule's (K): the default 1 K keeps a
+    # commissioning week close to the rule; wider spans log actions the rule is far from (a
+    # cooling setpoint near the summer band's top), at more discomfort while it runs.
+    setpoint_span_c: float = SETPOINT_SPAN_C
+    deadband_span_c: float = DEADBAND_WIDER_C
     _steps: dict[int, np.ndarray] = field(default_factory=dict)  # zone row -> held step u in [-1, 1]^3
     _ticks: int = 0
 
     def __post_init__(self) -> None:
         if self.hold_ticks < 1:
             raise ValueError("explore: hold_ticks must be >= 1")
+        for name, v, top in (("setpoint_span_c", self.setpoint_span_c, MAX_SETPOINT_SPAN_C),
+                             ("deadband_span_c", self.deadband_span_c, MAX_DEADBAND_SPAN_C)):
+            if not (np.isfinite(v) and 0.0 < v <= top):
+                raise ValueError(f"explore: {name} must be in (0, {top:g}] K, got {v!r}")
         self.rng = np.random.default_rng(self.seed)
 
     def around(self, decider: Decider) -> "ExploringDecider":
@@ -81,8 +96,9 @@ class Excitation:
         return wrapped
 
     @staticmethod
-    def box(base: np.ndarray, zones: Sequence[ZoneLimits],
-            guard: GuardConfig) -> tuple[np.ndarray, np.ndarray]:
+    def box(base: np.ndarray, zones: Sequence[ZoneLimits], guard: GuardConfig, *,
+            setpoint_span_c: float = SETPOINT_SPAN_C,
+            deadband_span_c: float = DEADBAND_WIDER_C) -> tuple[np.ndarray, np.ndarray]:
         """The comfort-safe box (lo, hi), (N, 3) each, around the rule's actions ``base`` (N, 3) of
         ``zones``: every point of it passes ``guard``'s range checks unchanged (only its rate limits
         may act), the deadband's and centre's bounds being the guard's own functions."""
@@ -92,12 +108,12 @@ class Excitation:
         top = np.array([z.supply_airflow_max_cfm for z in zones], dtype=np.float64)
         lo, hi = np.empty_like(base, dtype=np.float64), np.empty_like(base, dtype=np.float64)
         min_db, max_db = deadband_bounds(guard, sp_min, sp_max)
-        lo[:, 1] = np.clip(base[:, 1] - DEADBAND_WIDER_C, min_db, max_db)
-        hi[:, 1] = np.clip(base[:, 1] + DEADBAND_WIDER_C, min_db, max_db)
+        lo[:, 1] = np.clip(base[:, 1] - deadband_span_c, min_db, max_db)
+        hi[:, 1] = np.clip(base[:, 1] + deadband_span_c, min_db, max_db)
         # The centre's range with the widest deadband of the box holds for every deadband in it.
         c_lo, c_hi = centre_bounds(sp_min, sp_max, hi[:, 1])
-        lo[:, 0] = np.clip(base[:, 0] - SETPOINT_SPAN_C, c_lo, c_hi)
-        hi[:, 0] = np.clip(base[:, 0] + SETPOINT_SPAN_C, c_lo, c_hi)
+        lo[:, 0] = np.clip(base[:, 0] - setpoint_span_c, c_lo, c_hi)
+        hi[:, 0] = np.clip(base[:, 0] + setpoint_span_c, c_lo, c_hi)
         lo[:, 2] = floor
         hi[:, 2] = np.clip(base[:, 2] + AIRFLOW_ABOVE_FRAC * top, floor, np.maximum(floor, top))
         return lo, hi
@@ -123,7 +139,8 @@ class Excitation:
         """The rule's actions ``base`` (N, 3) moved by the steps ``u`` (N, 3) within :meth:`box`:
         from the rule's own value (brought into the box), ``u`` in [-1, 0] moves towards the box's
         bottom, in [0, 1] towards its top; 0 = the rule's."""
-        lo, hi = self.box(base, zones, guard)
+        lo, hi = self.box(base, zones, guard, setpoint_span_c=self.setpoint_span_c,
+                          deadband_span_c=self.deadband_span_c)
         own = np.clip(base, lo, hi)
         out = np.where(u < 0, own + u * (own - lo), own + u * (hi - own))
         return np.clip(out, lo, hi)  # the last rounding never leaves the box
