@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import sys
@@ -35,7 +36,8 @@ from service.store.persist import SpoolPersister  # noqa: E402
 from service.store.spool import Spool  # noqa: E402
 from service.store.db import Store  # noqa: E402
 
-PG_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+# REGULA_BENCH_PG_URL: a database of its own (the default, `test`, is shared with whatever else runs there)
+PG_URL = os.environ.get("REGULA_BENCH_PG_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
 GOAL_S_AT_10000 = 0.5  # issue #16 item 2: a 10,000-zone tick <= 0.5 s (was 1 s before)
 
 

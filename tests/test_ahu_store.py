@@ -60,7 +60,7 @@ def test_0005_on_postgres_keeps_every_row_up_and_down_and_partitions_the_ahu_tab
     assert {t: len(r) for t, r in before.items()} == {"ticks": 8, "observations": 1012, "decisions": 1012,
                                                       "transitions": 1012}
 
-    store.upgrade()
+    store.upgrade("0005")  # (0006 changes the transitions' layout: tests/test_migration_0006.py)
     assert snapshot(store) == before  # every zone row, every value, every id
     with store.engine.connect() as c:
         kinds = {t: c.execute(text("SELECT relkind FROM pg_class WHERE relname = :t"), {"t": t}).scalar()
@@ -104,7 +104,7 @@ def test_0005_on_postgres_keeps_every_row_up_and_down_and_partitions_the_ahu_tab
                                             "'regula_drop_site_partitions'")).scalar()
     assert not cols & set(AHU_COLUMNS)
     assert snapshot(store) == after
-    store.upgrade()
+    store.upgrade("0005")
     assert snapshot(store) == after
     store.close()
 

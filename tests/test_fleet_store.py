@@ -92,7 +92,7 @@ def test_migration_partitions_a_store_with_data_in_place_and_back(pg_url, exampl
     assert counts == {"ticks": 13, "observations": 6 * 253 + 2, "decisions": 6 * 253 + 2, "transitions": 6 * 253 + 2}
     assert set(relkinds(store).values()) == {"r"}
 
-    store.upgrade()
+    store.upgrade("0005")  # the layout 0004-0005 made (0006's is tests/test_migration_0006.py's)
     assert set(relkinds(store, TABLES).values()) == {"p"}
     assert snapshot(store) == before  # every row, every value, every id
     assert misfiled(store) == []
@@ -120,7 +120,7 @@ def test_migration_partitions_a_store_with_data_in_place_and_back(pg_url, exampl
     command.downgrade(cfg, "0003")
     assert set(relkinds(store).values()) == {"r"}
     assert snapshot(store) == after
-    store.upgrade()
+    store.upgrade("0005")
     assert snapshot(store) == after
     store.close()
 
@@ -215,6 +215,10 @@ def _scanned_relations(plan: dict) -> set[str]:
     return out
 
 
+def _node_types(plan: dict) -> set[str]:
+    return {plan["Node Type"]}.union(*(_node_types(p) for p in plan.get("Plans", [])))
+
+
 def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partitions(pg_url, example_site, tmp_path):
     from service.api import ops
     from service.learning.export import export_dataset
@@ -250,6 +254,13 @@ def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partiti
     ops.decisions(store, daemon.site, sid, zone_id="z0001", source="rbc", since=None, until=None, cursor=10_000,
                   limit=50)
     export_dataset(store, tmp_path / "site.npz", site_id=sid)
+    from sqlalchemy import func, select
+
+    with store.sessions() as s:  # the retrain windows' (service.learning.retrain): min/max time per site and zones
+        s.execute(select(func.min(Transition.tick_time), func.max(Transition.tick_time))
+                  .where(Transition.site_id == sid)).one()
+        s.scalar(select(func.max(Transition.tick_time)).where(Transition.site_id == sid,
+                                                              Transition.zone_id.in_(["z0000", "z0001"])))
     event.remove(store.engine, "before_cursor_execute", _capture)
 
     checked = 0
@@ -267,10 +278,17 @@ def test_the_daemons_the_apis_and_the_exports_queries_prune_to_one_sites_partiti
             assert not other, f"{statement}\nscans other sites' partitions: {other}"
             # ... and no scan of the parents themselves (all rows live in month partitions).
             assert not (_scanned_relations(plan) & set(TABLES)), statement
+            # An index serves it (0006 dropped the id keys no query uses): with sequential scans
+            # made the last resort, none is left in the plan (these test tables are tiny, so the
+            # planner's own choice would be a sequential scan either way).
+            cur.execute("SET enable_seqscan = off")
+            cur.execute("EXPLAIN (FORMAT JSON) " + statement, params)
+            assert "Seq Scan" not in _node_types(cur.fetchone()[0][0]["Plan"]), statement
+            cur.execute("RESET enable_seqscan")
             checked += 1
     finally:
         raw.close()
-    assert checked >= 9, captured
+    assert checked >= 11, captured
     store.close()
 
 

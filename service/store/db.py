@@ -31,11 +31,13 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.site import SiteConfig
 from service.store import partitions
 from service.store.columns import ColumnRows, assign, column
+from service.store.vectors import pack_column as vectors_pack_column
 from service.store.models import (
     AhuDecision,
     AhuObservation,
     Base,
     Decision,
+    FloatVectorType,
     Observation,
     Override,
     ShadowDecision,
@@ -304,18 +306,20 @@ def _pg_type(col) -> str:
     raise StoreError(f"no COPY type for column {col.name} ({t})")  # pragma: no cover - a new column type
 
 
-def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None) -> tuple[str, str, list[str], Any, list[int],
-                                                                             frozenset[int]]:
+def _copy_plan(model: type[Base], only: tuple[str, ...] | None = None, packed: bool = False) -> tuple[
+        str, str, list[str], Any, list[int], frozenset[int], bool]:
+    """``packed``: the ``float_vector`` columns are bytea in this store (migration 0006), not json."""
     table = model.__table__
     cols = [c for c in table.columns if c.name != "id" and (only is None or c.name in only)]
     names = ", ".join(f'"{c.name}"' for c in cols)
     get = itemgetter(*(c.name for c in cols))
-    json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, JSON)]
+    json_idx = [k for k, c in enumerate(cols) if isinstance(c.type, (JSON, FloatVectorType))]
     vector_idx = frozenset(k for k in json_idx if cols[k].info.get("float_vector"))
     # A JSON column's values arrive as the text orjson made, and json's binary wire format is that
-    # text: they go as bytea (psycopg's bytes dumper, _encoder), the bytes as they are.
-    types = ["bytea" if isinstance(c.type, JSON) else _pg_type(c) for c in cols]
-    return table.name, names, types, (get, [c.name for c in cols]), json_idx, vector_idx
+    # text; a packed vector's are its bytea (service.store.vectors): either way they go as bytea
+    # (psycopg's bytes dumper, _encoder), the bytes as they are.
+    types = ["bytea" if k in json_idx else _pg_type(c) for k, c in enumerate(cols)]
+    return table.name, names, types, (get, [c.name for c in cols]), json_idx, vector_idx, packed
 
 
 _COPY_PLANS: dict[Any, tuple] = {}
@@ -327,16 +331,17 @@ class _Records(list):
     plan: tuple
 
 
-def _plan_for(model: type[Base], first) -> tuple:
+def _plan_for(model: type[Base], first, packed: bool = False) -> tuple:
     """Every column of the model (the loop's rows carry them all); rows that leave columns out
     entirely (written by a caller that predates them) COPY only theirs, the rest left to NULL.
     ``first``: the first row, or the columns of :class:`ColumnRows` (what it has: its keys)."""
-    full = _COPY_PLANS.get(model) or _COPY_PLANS.setdefault(model, _copy_plan(model))
+    full = _COPY_PLANS.get((model, packed)) or _COPY_PLANS.setdefault((model, packed), _copy_plan(model, None, packed))
     names = full[3][1]
     if all(c in first for c in names):
         return full
     only = tuple(c for c in names if c in first)
-    return _COPY_PLANS.get((model, only)) or _COPY_PLANS.setdefault((model, only), _copy_plan(model, only))
+    return _COPY_PLANS.get((model, only, packed)) or _COPY_PLANS.setdefault((model, only, packed),
+                                                                            _copy_plan(model, only, packed))
 
 
 def _vector_texts(values: list) -> list[bytes] | None:
@@ -358,13 +363,14 @@ def _vector_texts(values: list) -> list[bytes] | None:
     return [b"[" + p + b"]" for p in parts]
 
 
-def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
-    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY.
+def _records(model: type[Base], rows: Sequence[dict], packed: bool = False) -> list[tuple]:
+    """Row tuples in column order, JSON columns already encoded (orjson), for binary COPY; with
+    ``packed`` (the store at 0006) the ``float_vector`` columns as their bytea (service.store.vectors).
     Built column by column with map/zip: C-level loops, no Python code per row."""
     import orjson
 
     kept = rows.columns if isinstance(rows, ColumnRows) else None
-    plan = _plan_for(model, kept if kept is not None else rows[0])
+    plan = _plan_for(model, kept if kept is not None else rows[0], packed)
     col_names, json_idx = plan[3][1], set(plan[4])
     if kept is not None:  # the loop's rows: their columns as they are
         columns = [kept[c] for c in col_names]
@@ -376,6 +382,9 @@ def _records(model: type[Base], rows: Sequence[dict]) -> list[tuple]:
     vectors = plan[5]
     for j in json_idx:
         name = col_names[j]
+        if packed and j in vectors:
+            columns[j] = vectors_pack_column(columns[j])
+            continue
         texts = rows.json_texts(name) if kept is not None else None
         if texts is None:
             texts = _vector_texts(columns[j]) if j in vectors else None
@@ -428,27 +437,49 @@ def _copy_rows(cur, model: type[Base], target: str, records: "_Records") -> None
     _send_copy(cur, target, names, _copy_payload(_encoder(cur.connection), records))
 
 
-def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]]) -> None:
-    """Every table of one tick by binary COPY, idempotently, in the session's transaction.
+class _LayoutChanged(Exception):
+    """The vector columns became bytea (``db upgrade`` to 0006) since the COPY data was formatted as JSON."""
+
+
+_PACKED_QUERY = ("SELECT atttypid = CAST('bytea' AS regtype) FROM pg_attribute "
+                 "WHERE attrelid = CAST('transitions' AS regclass) AND attname = 'state'")
+
+
+def _packed_now(cur) -> bool:
+    """Whether the vector columns are bytea, asked in the writing transaction under a lock that
+    0006's ALTER TABLE waits for: a writer that formatted JSON for a store before 0006 (a running
+    daemon while `regula db upgrade` runs elsewhere) must not COPY it into the bytea columns,
+    which would take any bytes. The other way round (packed bytes into json) PostgreSQL refuses.
+    Only asked of a store not at 0006 (one round trip a tick, until it is upgraded)."""
+    cur.execute("LOCK TABLE ONLY transitions IN ACCESS SHARE MODE")
+    return bool(cur.execute(_PACKED_QUERY).fetchone()[0])
+
+
+def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict], Sequence[str]]],
+               packed: bool = False) -> bool:
+    """Every table of one tick by binary COPY, idempotently, in the session's transaction
+    (``packed``: the store's vector columns are bytea, see :func:`_records`; returned: whether
+    they were, as found in the transaction where the caller thought not).
 
     First COPY straight into the tables inside one savepoint (the usual case: nothing is there
     yet); if any row exists already (a retried or replayed tick), roll that back and COPY each
     table into a staging table, then INSERT ... SELECT ... ON CONFLICT DO NOTHING on its natural key."""
     from psycopg.errors import UniqueViolation
 
-    prepared = [(model, _records(model, rows), keys) for model, rows, keys in parts if rows]
     dbapi = session.connection().connection.driver_connection  # psycopg.Connection, same transaction
     with dbapi.cursor() as cur, statement_deadline(dbapi):
+        packed = packed or _packed_now(cur)
+        prepared = [(model, _records(model, rows, packed), keys) for model, rows, keys in parts if rows]
         try:
             with dbapi.transaction():  # a savepoint inside the tick's transaction
                 for model, records, _ in prepared:
                     _copy_rows(cur, model, model.__table__.name, records)
-            return
+            return packed
         except UniqueViolation:
             pass
         for model, records, keys in prepared:
             table, names = model.__table__.name, records.plan[1]
-            stage = f"_stage_{table}"
+            stage = f"_stage_{table}" + ("_packed" if packed else "")  # a session's temp table has the layout it was made with
             cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
                         f'SELECT {names} FROM "{table}" WITH NO DATA')
             _copy_rows(cur, model, stage, records)
@@ -456,6 +487,7 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
             cur.execute(f'INSERT INTO "{table}" ({names}) SELECT {names} FROM "{stage}" '
                         f"ON CONFLICT ({conflict}) DO NOTHING")
             cur.execute(f'TRUNCATE "{stage}"')  # a second replay in the same transaction starts empty
+    return packed
 
 
 class TickWrite:
@@ -477,6 +509,7 @@ class TickWrite:
         self._early = [(Observation, batch.observations), (Transition, batch.transitions)]
         self._error: BaseException | None = None
         self._conn, self._kept, self._payloads = kept, kept is not None, None
+        self._packed = store.packed_vectors()
         if kept is not None:
             # A connection kept from the last tick: the COPY data is formatted here (no I/O: the
             # encoder only lends its adapters) and the worker just sends it - its waits on the
@@ -484,7 +517,8 @@ class TickWrite:
             try:
                 kept.begin()
                 enc = _encoder(kept.connection.driver_connection)
-                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows, self._packed))
+                                  for m, rows in self._early if rows]
             except BaseException:
                 self._close_quietly()
                 raise
@@ -493,8 +527,8 @@ class TickWrite:
         self._thread.start()
 
     @staticmethod
-    def _payload(enc, model, rows) -> tuple[str, bytes]:
-        records = _records(model, rows)
+    def _payload(enc, model, rows, packed: bool) -> tuple[str, bytes]:
+        records = _records(model, rows, packed)
         return records.plan[1], _copy_payload(enc, records)
 
     def _run(self) -> None:
@@ -505,8 +539,11 @@ class TickWrite:
             dbapi = self._conn.connection.driver_connection
             if self._payloads is None:
                 enc = _encoder(dbapi)
-                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows)) for m, rows in self._early if rows]
+                self._payloads = [(m.__table__.name, *self._payload(enc, m, rows, self._packed))
+                                  for m, rows in self._early if rows]
             with dbapi.cursor() as cur, statement_deadline(dbapi):
+                if not self._packed and _packed_now(cur):
+                    raise _LayoutChanged("the store's vector columns are bytea now (migration 0006)")
                 for table, names, payload in self._payloads:
                     _send_copy(cur, table, names, payload)
         except BaseException as exc:  # noqa: BLE001 - handed to finish()
@@ -558,12 +595,13 @@ class TickWrite:
             dbapi = self._conn.connection.driver_connection
             with dbapi.cursor() as cur, statement_deadline(dbapi):
                 for model, rows in rest:
-                    _copy_rows(cur, model, model.__table__.name, _records(model, rows))
+                    _copy_rows(cur, model, model.__table__.name, _records(model, rows, self._packed))
             self._close(commit=True)
         except BaseException as exc:
+            self.store._packed_vectors = None  # the schema may have moved on (`db upgrade`): asked again
             stale = self._kept and self._broke(self._conn)  # e.g. the server restarted since the last tick
             self._close_quietly()
-            if isinstance(exc, UniqueViolation) or (isinstance(exc, Exception) and (
+            if isinstance(exc, (UniqueViolation, _LayoutChanged)) or (isinstance(exc, Exception) and (
                     stale or "no partition of relation" in str(exc))):
                 # The idempotent path (staging), a fresh connection (the pool pings it), or the
                 # partitions created: write_tick's, from the start.
@@ -663,6 +701,7 @@ class Store:
         self.engine = make_engine(url, sync_commits=sync_commits)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
         self._partitioned: bool | None = None  # PostgreSQL at revision >= 0004 (asked once)
+        self._packed_vectors: bool | None = None  # PostgreSQL at revision >= 0006 (asked once)
         self._partitions_ready: set[tuple[int, Any]] = set()  # (site id, month) known to exist
         self._writer = None  # the connection the last write-ahead committed on (TickWrite), kept
 
@@ -676,12 +715,14 @@ class Store:
         self.engine.dispose()
 
     # -- schema -----------------------------------------------------------------------------
-    def upgrade(self) -> None:
+    def upgrade(self, revision: str = "head") -> None:
+        """The schema to ``revision`` (head: this build's; an earlier one for tests and tools)."""
         with self.engine.begin() as conn:
             cfg = alembic_config(self.url)
             cfg.attributes["connection"] = conn
-            command.upgrade(cfg, "head")
+            command.upgrade(cfg, revision)
         self._partitioned = None
+        self._packed_vectors = None
         self._partitions_ready.clear()
 
     def check_schema(self) -> None:
@@ -738,6 +779,17 @@ class Store:
                 self._partitioned = partitions.is_partitioned(conn)
         return self._partitioned
 
+    def packed_vectors(self) -> bool:
+        """Whether the transitions' vector columns are bytea (PostgreSQL at revision >= 0006), as the
+        COPY path then sends them (service.store.vectors); json before it (SQLite's is not COPYed)."""
+        if self._packed_vectors is None:
+            if self.engine.dialect.name != "postgresql":
+                self._packed_vectors = False
+            else:
+                with self.engine.connect() as conn:
+                    self._packed_vectors = bool(conn.execute(text(_PACKED_QUERY)).scalar())
+        return self._packed_vectors
+
     def ensure_partitions(self, site_id: int, months: Iterable[Any]) -> list[str]:
         """Create the site's missing month partitions (own transaction); remembered per process."""
         months = {partitions.month_start(m) for m in months}
@@ -779,6 +831,7 @@ class Store:
             try:
                 return self._write_tick(batch)
             except Exception as exc:  # noqa: BLE001 - only a missing partition is retried
+                self._packed_vectors = None  # the schema may have moved on (`db upgrade`): asked again
                 if attempt or "no partition of relation" not in str(exc):
                     raise
             # A partition this process thought it had was dropped (retention), or the store was
@@ -842,7 +895,8 @@ class Store:
             self.stage_tick(batch)()  # SQLite: one executemany per table, committed
             return
         with self.sessions.begin() as s:
-            _copy_tick(s, _tick_parts(batch))  # one savepoint, one binary COPY per table
+            packed = _copy_tick(s, _tick_parts(batch), self.packed_vectors())  # one savepoint, one binary COPY per table
+        self._packed_vectors = packed
 
     def last_tick(self, site_id: int) -> Tick | None:
         with self.sessions() as s:

@@ -6,12 +6,36 @@ from datetime import datetime
 from typing import Any
 
 from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, Index
+from sqlalchemy.dialects import postgresql
+from sqlalchemy.types import TypeDecorator
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
+from service.store import vectors
 
-# Column.info of a JSON column that always holds a flat list of numbers (service.store.db's COPY
+
+# Column.info of a column that always holds a flat list of numbers (service.store.db's COPY
 # formatting encodes such a column in one call). Not part of the schema: no migration.
 FLOAT_VECTOR = {"float_vector": True}
+
+
+class FloatVectorType(TypeDecorator):
+    """Such a column's type: JSON on SQLite; on PostgreSQL from migration 0006 bytea, the numbers
+    packed as float64 (service.store.vectors). Read back as the list of floats either way (a
+    PostgreSQL store before 0006 has json there: its lists as they come)."""
+
+    impl = JSON
+    cache_ok = True
+
+    def load_dialect_impl(self, dialect):
+        if dialect.name == "postgresql":
+            return dialect.type_descriptor(postgresql.BYTEA())
+        return dialect.type_descriptor(JSON())
+
+    def process_bind_param(self, value, dialect):
+        return vectors.pack(value) if dialect.name == "postgresql" else value
+
+    def process_result_value(self, value, dialect):
+        return vectors.unpack(value) if dialect.name == "postgresql" else value
 
 
 class Base(DeclarativeBase):
@@ -118,12 +142,13 @@ class Transition(Base):
     zone_id: Mapped[str] = mapped_column(String(64))
     tick_time: Mapped[datetime] = mapped_column(DateTime)  # time of s_t
     next_tick_time: Mapped[datetime] = mapped_column(DateTime)
-    # float_vector: a flat list of numbers, the COPY path encodes the column at once (store.db)
-    state: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)
-    action: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)  # in [-1, 1] (policies.features)
-    action_raw: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)  # physical units
+    # float_vector: a flat list of numbers, the COPY path encodes the column at once (store.db);
+    # PostgreSQL keeps them as packed float64 bytes (0006, service.store.vectors), SQLite as JSON
+    state: Mapped[list[Any]] = mapped_column(FloatVectorType(), info=FLOAT_VECTOR)
+    action: Mapped[list[Any]] = mapped_column(FloatVectorType(), info=FLOAT_VECTOR)  # in [-1, 1] (policies.features)
+    action_raw: Mapped[list[Any]] = mapped_column(FloatVectorType(), info=FLOAT_VECTOR)  # physical units
     reward: Mapped[float] = mapped_column(Float)
-    next_state: Mapped[list[Any]] = mapped_column(JSON, info=FLOAT_VECTOR)
+    next_state: Mapped[list[Any]] = mapped_column(FloatVectorType(), info=FLOAT_VECTOR)
     done: Mapped[bool] = mapped_column(Boolean)
     source: Mapped[str] = mapped_column(String(16))
     policy_version: Mapped[str | None] = mapped_column(String(200), nullable=True)
