@@ -110,3 +110,38 @@ def test_copy_texts_of_a_vector_column_are_its_json_and_the_spool_writes_the_sam
     # Not n flat lists of numbers: no cut (the caller encodes value by value).
     assert _vector_texts([[1.0, [2.0]], 5, [3.0]]) is None and _vector_texts([[1.0], None]) is None
     assert _vector_texts([["a],[b"], [1.0]]) is None and _vector_texts([]) is None
+
+
+def test_packed_vectors_come_from_the_kept_array_and_equal_the_lists_packed():
+    """On a store at 0006 the COPY formatting packs a vector column from the 2-D array the loop made
+    its lists from (kept with the columns): the same bytes as packing the lists; an assigned column
+    drops its array (its lists are packed then)."""
+    import numpy as np
+
+    from service.store import vectors
+    from service.store.db import _records
+    from service.store.models import Transition
+
+    rng = np.random.default_rng(0)
+    states, acts = rng.normal(size=(4, 23)) * 30, rng.uniform(-1, 1, size=(4, 3)).astype(np.float32)
+    t1 = datetime(2017, 1, 2, 8, 9)
+    cols = ColumnRows({"site_id": [1] * 4, "zone_id": [f"z{k}" for k in range(4)], "tick_time": [T0] * 4,
+                       "next_tick_time": [t1] * 4, "state": states.tolist(), "action": acts.tolist(),
+                       "action_raw": [[22.0, 3.0, 100.0 + k] for k in range(4)], "reward": [-1.0] * 4,
+                       "next_state": (states + 1).tolist(), "done": [False] * 4, "source": ["rbc"] * 4,
+                       "policy_version": [None] * 4, "ahu_id": [None] * 4, "ahu_sat_setpoint_c": [None] * 4,
+                       "ahu_supply_air_temp_c": [None] * 4})
+    cols.keep_array("state", states)
+    cols.keep_array("action", acts)
+    assert cols.array("state") is states
+    records = _records(Transition, cols, packed=True)
+    names = records.plan[3][1]
+    for name in ("state", "action", "action_raw", "next_state"):
+        packed = [r[names.index(name)] for r in records]
+        assert packed == vectors.pack_column(column(cols, name))
+        assert [vectors.unpack(b) for b in packed] == column(cols, name)
+    assign(cols, "state", [[9.0]] * 4)
+    assert cols.array("state") is None
+    assert [r[names.index("state")] for r in _records(Transition, cols, packed=True)] == [vectors.pack([9.0])] * 4
+    cols.rows()
+    assert cols.array("action") is None  # dicts from here on: nothing kept beside them

@@ -58,19 +58,25 @@ class Transitions:
         if not steps:
             return []
         prev = np.array([p.state for _, p in steps])
-        a_unit_all = normalize_actions(a_raw_all, prev).tolist()  # in the safe box of the state decided in
+        a_unit = normalize_actions(a_raw_all, prev)  # in the safe box of the state decided in
+        a_unit_all = a_unit.tolist()
         prev_states = prev.tolist()
-        next_states = states[idx].tolist()
+        next_arr = states[idx]
+        next_states = next_arr.tolist()
         r_list, d_list, a_raw_list = rewards[idx].tolist(), dones[idx].tolist(), a_raw_all.tolist()
         ps = [p for _, p in steps]
         n = len(ps)
         ahu_id, ahu_sat, ahu_measured = zip(*(p.ahu for p in ps))  # serving AHU, its SAT setpoint, its measured SAT
-        return ColumnRows({
+        rows = ColumnRows({
             "site_id": [site_id] * n, "zone_id": [self.zone_ids[i] for i in idx.tolist()],
             "tick_time": [p.tick_time for p in ps], "next_tick_time": [ts] * n, "state": prev_states,
             "action": a_unit_all, "action_raw": a_raw_list, "reward": r_list, "next_state": next_states,
             "done": d_list, "source": [p.source for p in ps], "policy_version": [p.policy_version for p in ps],
             "ahu_id": list(ahu_id), "ahu_sat_setpoint_c": list(ahu_sat), "ahu_supply_air_temp_c": list(ahu_measured)})
+        # The arrays those lists came from: the store packs them as they are (service.store.vectors).
+        for name, arr in (("state", prev), ("action", a_unit), ("action_raw", a_raw_all), ("next_state", next_arr)):
+            rows.keep_array(name, arr)
+        return rows
 
     def remember(self, ts: datetime, outcomes: list[ZoneOutcome], valid: np.ndarray, states: np.ndarray,
                  versions: dict[str, str | None], ahu_context: dict[str, tuple] | None = None) -> None:

@@ -23,7 +23,7 @@ _MISSING = object()
 class ColumnRows(Sequence):
     """Rows as columns of equal length (name -> list of values, in the table's key order)."""
 
-    __slots__ = ("_cols", "_rows", "_n", "_json")
+    __slots__ = ("_cols", "_rows", "_n", "_json", "_arrays")
 
     def __init__(self, columns: dict[str, list]):
         lengths = {len(v) for v in columns.values()}
@@ -35,6 +35,9 @@ class ColumnRows(Sequence):
         # JSON columns' texts, one per row, as the store's COPY formatting made them: the spool
         # writes those same bytes (orjson.Fragment) instead of encoding the values again.
         self._json: dict[str, list[bytes]] = {}
+        # Columns of equal-length number lists that the loop made from a 2-D array (``tolist``):
+        # that array, for the store to pack at once (service.store.vectors) instead of reading the lists.
+        self._arrays: dict[str, Any] = {}
 
     @property
     def columns(self) -> dict[str, list] | None:
@@ -49,6 +52,7 @@ class ColumnRows(Sequence):
                 {} for _ in range(self._n)]
             self._cols = None
             self._json = {}
+            self._arrays = {}
         return self._rows
 
     def __len__(self) -> int:
@@ -74,6 +78,17 @@ class ColumnRows(Sequence):
         """Keep each row's JSON text of column ``name`` (until the column is assigned)."""
         if self._cols is not None:
             self._json[name] = texts
+
+    def array(self, name: str):
+        """The 2-D array a column's lists were made from, kept by :meth:`keep_array` (else None)."""
+        return self._arrays.get(name) if self._cols is not None else None
+
+    def keep_array(self, name: str, array) -> None:
+        """Keep the array (one row per row) whose ``tolist()`` column ``name`` is (until it is assigned)."""
+        if self._cols is not None:
+            if len(array) != self._n:
+                raise ValueError(f"ColumnRows: an array of {len(array)} rows for a column of {self._n}")
+            self._arrays[name] = array
 
     def spool_form(self) -> dict | list:
         """What the spool writes: ``{"columns": ...}`` (a column whose JSON texts are kept, as those
@@ -108,6 +123,7 @@ def assign(rows: Sequence[dict], name: str, values: Any, *, each: bool = True) -
     if cols is not None:
         cols[name] = list(values) if each else [values] * len(rows)
         rows._json.pop(name, None)  # the kept texts were of the old values
+        rows._arrays.pop(name, None)  # and so was the kept array
         return
     if each:
         for r, v in zip(rows, values, strict=True):

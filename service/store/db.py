@@ -31,7 +31,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.site import SiteConfig
 from service.store import partitions
 from service.store.columns import ColumnRows, assign, column
-from service.store.vectors import pack_column as vectors_pack_column
+from service.store import vectors
 from service.store.models import (
     AhuDecision,
     AhuObservation,
@@ -379,15 +379,16 @@ def _records(model: type[Base], rows: Sequence[dict], packed: bool = False) -> l
             columns = [list(map(itemgetter(c), rows)) for c in col_names]
         except KeyError:  # rows that leave nullable columns out
             columns = [[r.get(c) for r in rows] for c in col_names]
-    vectors = plan[5]
+    vector_idx = plan[5]
     for j in json_idx:
         name = col_names[j]
-        if packed and j in vectors:
-            columns[j] = vectors_pack_column(columns[j])
+        if packed and j in vector_idx:
+            arr = rows.array(name) if kept is not None else None  # the loop's own array of these lists
+            columns[j] = vectors.pack_array(arr) if arr is not None else vectors.pack_column(columns[j])
             continue
         texts = rows.json_texts(name) if kept is not None else None
         if texts is None:
-            texts = _vector_texts(columns[j]) if j in vectors else None
+            texts = _vector_texts(columns[j]) if j in vector_idx else None
             texts = texts if texts is not None else list(map(orjson.dumps, columns[j]))
             if kept is not None:
                 rows.keep_json_texts(name, texts)  # the spool writes these bytes too
@@ -479,7 +480,8 @@ def _copy_tick(session: Session, parts: Sequence[tuple[type[Base], Sequence[dict
             pass
         for model, records, keys in prepared:
             table, names = model.__table__.name, records.plan[1]
-            stage = f"_stage_{table}" + ("_packed" if packed else "")  # a session's temp table has the layout it was made with
+            # (a session's temp table keeps the layout it was made with)
+            stage = f"_stage_{table}" + ("_packed" if packed else "")
             cur.execute(f'CREATE TEMP TABLE IF NOT EXISTS "{stage}" ON COMMIT DELETE ROWS AS '
                         f'SELECT {names} FROM "{table}" WITH NO DATA')
             _copy_rows(cur, model, stage, records)
@@ -895,7 +897,8 @@ class Store:
             self.stage_tick(batch)()  # SQLite: one executemany per table, committed
             return
         with self.sessions.begin() as s:
-            packed = _copy_tick(s, _tick_parts(batch), self.packed_vectors())  # one savepoint, one binary COPY per table
+            # one savepoint, one binary COPY per table
+            packed = _copy_tick(s, _tick_parts(batch), self.packed_vectors())
         self._packed_vectors = packed
 
     def last_tick(self, site_id: int) -> Tick | None:

@@ -59,6 +59,17 @@ def pack_column(values: list) -> list[bytes | None]:
     return list(map(pack, values))
 
 
+def pack_array(arr) -> list[bytes]:
+    """:func:`pack` of each row of a 2-D numeric array (what the loop's number lists were made from)."""
+    import numpy as np
+
+    arr = np.asarray(arr)
+    if arr.ndim != 2 or arr.dtype.kind not in "fiu":
+        raise VectorError(f"a vector column's array must be 2-D numbers, not {arr.dtype} of shape {arr.shape}")
+    buf, w = arr.astype(">f8").tobytes(), arr.shape[1] * 8
+    return [buf[i:i + w] for i in range(0, len(buf), w)] if w else [b""] * len(arr)
+
+
 def unpack(data) -> list[float] | None:
     """The column's bytes as the list of floats (a json value from a store before 0006: as it is)."""
     if data is None or isinstance(data, list):
