@@ -1,4 +1,4 @@
-"""leaner time-series rows on PostgreSQL: the transitions' vectors packed as float64 bytes, no id key where no query uses it
+"""lean time-series rows on PostgreSQL: transitions' vectors as packed float64, no unused id keys
 
 Fleet ingest (#16 item 2): the transitions' four vector columns (``state``, ``action``,
 ``action_raw``, ``next_state``: flat lists of numbers, service.store.models.FLOAT_VECTOR) were
@@ -21,6 +21,10 @@ every query and every ON CONFLICT uses. ``id`` stays, filled by its sequence. ``
 stays (the retrain window's min/max of tick_time per site).
 
 SQLite (the embedded default) keeps its JSON columns and keys: nothing happens there.
+
+Time: the transitions table is locked while it is rewritten. Measured on this 2-core VM (another
+bench running): 260,000 rows (222 MB) up in 22 s (about 12,000 rows/s: the daemon's writes meanwhile
+wait, time out and stay in its spool), down in 660 s (the decode is SQL arithmetic per number).
 
 Revision ID: 0006
 Revises: 0005

@@ -3,10 +3,12 @@ them from migration 0006: ``bytea``, the numbers' IEEE 754 float64 one after ano
 (each element exactly what ``float8send`` writes; 8 bytes a number, no header).
 
 Why not ``json`` or ``float8[]``: the server's CPU for one transition row of the loop (23-number
-states, COPY, the table's indexes; ``docs/bench/ingest-s8``) was 9.8 us as json (the text is lexed
-and validated), 9.5 us as float8[] (array_recv calls float8recv per element, and the binary array
-is 12 bytes a number: larger than these numbers' JSON text), 7.8 us as real[] (which rounds every
-value to float32), 6.8 us as packed float64 bytes (a memcpy). The values read back bit for bit.
+states, binary COPY, 0006's indexes; ``bench/vector_layouts.py``, min (median) of 7 rounds,
+``docs/bench/ingest-s8/vector_layouts.json``) is 8.8 (10.5) us as json (the text is lexed and
+validated), 8.5 (10.3) us as float8[] (array_recv calls float8recv per element, and the binary
+array is 12 bytes a number: larger than these numbers' JSON text), 8.5 (9.0) us as real[] (which
+rounds every value to float32), 6.5 (8.3) us as packed float64 (a copy). The values read back bit
+for bit.
 
 A vector with None elements (the loop writes none: its states and actions are finite) stores NaN
 there and reads back NaN (the export, the only numeric reader, made NaN of a JSON null anyway).
