@@ -9,12 +9,20 @@ event: its kind, the tick time of the reading it hit (a write error: the tick's 
 zones it touched, and the running count per kind (:attr:`FaultInjectingAdapter.injected`). In the
 JSON log format (``REGULA_LOG_FORMAT=json``) these are the line's keys: what a drill's audit
 (bench/soak.py) derives the ticks and transitions it expects from. Logging changes no control.
+
+The building's own readings can be unusable too (EnergyPlus' uncapped reheat reports supply air
+above the validator's published range at a morning start): before drawing any fault, each raw
+reading is checked against those published ranges (service.control.readings.PLAUSIBLE, the points
+a tick needs missing or non-finite, an unusable outdoor reading) and the zones that fail are
+logged as a ``building_reading_unusable`` event (tick time, zones, the failing field per zone), so
+an audit knows them without reading the store or asking the daemon's validator.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import random
 from datetime import datetime
 from typing import Sequence
@@ -22,9 +30,36 @@ from typing import Sequence
 from pydantic import BaseModel, ConfigDict, Field
 
 from adapters.base import AdapterError, BMSAdapter, SiteReading, WriteResult, ZoneCommand
+from service.control.readings import PLAUSIBLE, REQUIRED_FIELDS
 
 log = logging.getLogger(__name__)
 FAULT_KINDS = ("read_timeout", "partial_read", "jump", "write_error")
+
+
+def building_unusable(reading: SiteReading) -> dict[str, str]:
+    """zone -> the first field of the building's own reading that no tick can use: missing
+    (the zone or one of the points a tick needs), non-finite, or outside the published plausible
+    range; every zone (field ``outdoor``) when the outdoor reading is missing or non-finite. The
+    zones whose reading passes these checks are not listed (the validator's further checks need
+    the site's configuration or the zone's history: box maxima, staleness, jumps)."""
+    zone_ids = sorted(set(reading.zones) | set(reading.zone_errors))
+    if not all(v is not None and math.isfinite(v) for v in (reading.outdoor_air_temp_c, reading.outdoor_rh_pct)):
+        return dict.fromkeys(zone_ids, "outdoor")
+    out: dict[str, str] = {}
+    for zid in zone_ids:
+        z = reading.zones.get(zid)
+        if z is None:
+            out[zid] = "missing"
+            continue
+        for f in REQUIRED_FIELDS:
+            v = getattr(z, f)
+            if v is None or not math.isfinite(v):
+                out[zid] = f
+                break
+            if f in PLAUSIBLE and not PLAUSIBLE[f][0] <= v <= PLAUSIBLE[f][1]:
+                out[zid] = f
+                break
+    return out
 
 
 class FaultInjection(BaseModel):
@@ -42,6 +77,7 @@ class FaultInjectingAdapter:
         self.config = config
         self.rng = random.Random(config.seed)
         self.injected = dict.fromkeys(FAULT_KINDS, 0)
+        self.building_unusable_ticks = 0  # raw readings with at least one unusable zone (no fault of ours)
         self._tick_time: datetime | None = None  # of the last reading: the tick a write belongs to
 
     def _injected(self, kind: str, zones: Sequence[str]) -> None:
@@ -54,6 +90,14 @@ class FaultInjectingAdapter:
     def read_zones(self) -> SiteReading:
         reading = self.inner.read_zones()  # the building moves on whether or not we hear it
         self._tick_time = reading.timestamp
+        unusable = building_unusable(reading)  # before any fault: the building's own
+        if unusable:
+            self.building_unusable_ticks += 1
+            t = reading.timestamp.isoformat()
+            fields = {"tick_time": t, "zones": sorted(unusable), "fields": unusable,
+                      "ticks_so_far": self.building_unusable_ticks}
+            log.warning("building reading unusable at %s: %s", t, ", ".join(f"{z} ({f})" for z, f in sorted(unusable.items())),
+                        extra={"event": "building_reading_unusable", "fields": fields})
         c = self.config
         if self.rng.random() < c.read_timeout_prob:
             self._injected("read_timeout", [])

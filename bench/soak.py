@@ -11,7 +11,10 @@ The audit derives what the store *should* hold without reading it (bench/soak_au
 ticks attempted are the simulated building's schedule (every reading of the run period is read,
 a fault or not, and the restart after the SIGKILL replays from the first), and the faults are
 those the fault adapter reports it injected (its ``fault_injected`` events, per tick and zone;
-the restarted run must report the killed run's faults again, up to where it was killed). From
+the restarted run must report the killed run's faults again, up to where it was killed), and the
+building's own unusable readings the same adapter reports (``building_reading_unusable``, checked
+on the raw reading before any fault; the restarted run, replaying the stored commands, must read
+the same ones). From
 them: the ticks expected (all but the read timeouts), the transitions expected per zone (valid
 at t and t+1, no write error at t), the degraded readings and rejected writes expected. Then
 the store: ticks and transitions lost, unexpected and duplicated (none allowed, the tick in flight
@@ -122,6 +125,11 @@ def audit(url: str, site, logs: list[Path]) -> dict:
     reported = [next((e["injected"] for e in reversed(run) if e.get("event") == "fault_injected"), None)
                 for run in runs]
     out["injected_faults"] = {"distinct_by_tick": faults.counts(), "reported_by_process": reported}
+    # Not injected: the building's own unusable readings (adapters.faults.building_unusable), which
+    # the expectation counts as degraded like a dropped zone.
+    out["building_unusable"] = {"ticks": len(faults.building),
+                                "zone_readings": sum(len(z) for z in faults.building.values()),
+                                "first": [[t.isoformat(), sorted(z)] for t, z in sorted(faults.building.items())[:10]]}
     out["replay"] = soak_audit.replay_agrees(runs[0], runs[1]) if len(runs) > 1 else None
     # The last process read the whole schedule (a restart replays from the first reading): its own
     # running count must be the faults of the whole run.
@@ -226,7 +234,8 @@ def main() -> None:
         c.execute(text(f'DROP DATABASE IF EXISTS "{dbname}"'))
     clean = all(result[part][k] == 0 for part in ("ticks", "transitions")
                 for k in ("lost", "unexpected", "duplicates"))
-    replay_ok = (result["replay"] is None or result["replay"]["disagreements"] == 0) \
+    rp = result["replay"]
+    replay_ok = (rp is None or rp["disagreements"] == rp["building_disagreements"] == 0) \
         and result["injected"]["adapter_faults"]["last_process_agrees"]
     result["ok"] = ok = clean and replay_ok and result["unsafe_writes"] == 0 and rc == 0
     text_out = json.dumps(result, indent=2)

@@ -8,12 +8,17 @@ What a soak run *should* have stored is derived from two sources that do not rea
   drawing a fault ("the building moves on whether or not we hear it"), so the ticks attempted are
   the schedule, in order, and a SIGKILLed run that restarts replays from the first reading.
 * the faults the adapter reports it injected (``fault_injected`` events of adapters.faults in
-  the daemon's JSON log: kind, the tick time of the reading it hit, the zones it touched).
+  the daemon's JSON log: kind, the tick time of the reading it hit, the zones it touched);
+* the building's own unusable readings, as the same adapter reports them before drawing any
+  fault (``building_reading_unusable``: the tick time and the zones whose raw reading is missing,
+  non-finite or outside the published plausible ranges, service.control.readings.PLAUSIBLE; e.g.
+  EnergyPlus' uncapped reheat at a morning start).
 
 From them, per zone and tick (the daemon's own rules, service.control.readings / transitions):
 
 * a tick is stored unless its read timed out (nothing is known of it, nothing is written);
-* a zone is valid at a stored tick unless a partial read dropped it, or an impossible jump hit
+* a zone is valid at a stored tick unless the building's own reading of it was unusable, a
+  partial read dropped it, or an impossible jump hit
   it after it had read valid once (the jump check compares with the last valid temperature; on a
   zone's first valid reading there is none, and +25 degC on a room stays inside the plausible
   range);
@@ -51,6 +56,7 @@ class Faults:
     dropped: dict[datetime, set[str]] = field(default_factory=dict)  # partial reads
     jumped: dict[datetime, set[str]] = field(default_factory=dict)
     write_error: dict[datetime, set[str]] = field(default_factory=dict)  # the zones whose write it rejected
+    building: dict[datetime, set[str]] = field(default_factory=dict)  # the building's own unusable readings
 
     def counts(self) -> dict[str, int]:
         return {"read_timeout": len(self.read_timeout), "partial_read": len(self.dropped),
@@ -63,8 +69,17 @@ def fault_keys(events: Iterable[dict]) -> set[tuple[str, datetime, tuple[str, ..
             for e in events if e.get("event") == "fault_injected"}
 
 
+def building_keys(events: Iterable[dict]) -> set[tuple[datetime, tuple[str, ...]]]:
+    """(tick time, zones) of each ``building_reading_unusable`` event."""
+    return {(datetime.fromisoformat(e["tick_time"]), tuple(e.get("zones") or ()))
+            for e in events if e.get("event") == "building_reading_unusable"}
+
+
 def faults_from_events(events: Iterable[dict]) -> Faults:
+    events = list(events)
     f = Faults()
+    for t, zones in building_keys(events):
+        f.building.setdefault(t, set()).update(zones)
     for kind, t, zones in fault_keys(events):
         if kind == "read_timeout":
             f.read_timeout.add(t)
@@ -79,20 +94,32 @@ def faults_from_events(events: Iterable[dict]) -> Faults:
     return f
 
 
+def _disagreements(a: set[tuple], b: set[tuple], last: datetime, at) -> int:
+    """Keys of one run and not the other before ``last``; at ``last``, the first run's missing from
+    the second (the killed run's last tick may have been cut short)."""
+    before = {k for k in a if at(k) < last} ^ {k for k in b if at(k) < last}
+    return len(before) + len({k for k in a if at(k) == last} - b)
+
+
 def replay_agrees(first: Iterable[dict], second: Iterable[dict]) -> dict:
-    """Whether the run restarted after the SIGKILL injected the faults the killed run did, up to
-    where the killed run got (its last reported tick may have been cut short: there, only its
-    faults must be among the restarted run's). The fault adapter is seeded and the restarted run
-    replays the same readings and writes, so the two must agree; if they did not, the audit's
-    expectation (the union) would not describe either run."""
+    """Whether the run restarted after the SIGKILL injected the faults the killed run did, and
+    read the same unusable readings from the building, up to where the killed run got (its last
+    reported tick may have been cut short: there, only its events must be among the restarted
+    run's). The fault adapter is seeded and the restarted run replays the same readings and
+    writes to a deterministic simulation, so the two must agree; if they did not, the audit's
+    expectation (the union) would not describe either run, and the replay did not reproduce the
+    building's trajectory (e.g. a stored command not re-applied)."""
+    first, second = list(first), list(second)
     a, b = fault_keys(first), fault_keys(second)
-    if not a:
-        return {"killed_run_faults": 0, "disagreements": 0}
-    last = max(t for _, t, _ in a)
-    before = {k for k in a if k[1] < last} ^ {k for k in b if k[1] < last}
-    at_last = {k for k in a if k[1] == last} - b
-    return {"killed_run_faults": len(a), "killed_run_last_fault_tick": last.isoformat(),
-            "disagreements": len(before) + len(at_last)}
+    ba, bb = building_keys(first), building_keys(second)
+    # The killed run's last tick: the newest reading it reported anything of.
+    times = [k[1] for k in a] + [k[0] for k in ba]
+    if not times:
+        return {"killed_run_faults": 0, "disagreements": 0, "building_disagreements": 0}
+    last = max(times)
+    return {"killed_run_faults": len(a), "killed_run_last_reported_tick": last.isoformat(),
+            "disagreements": _disagreements(a, b, last, lambda k: k[1]),
+            "building_disagreements": _disagreements(ba, bb, last, lambda k: k[0])}
 
 
 def expected(ticks: list[datetime], zone_ids: list[str],
@@ -104,7 +131,8 @@ def expected(ticks: list[datetime], zone_ids: list[str],
     valid: dict[datetime, set[str]] = {}
     degraded = 0
     for t in stored:
-        bad = set(faults.dropped.get(t, ())) | (faults.jumped.get(t, set()) & seen_valid)
+        bad = (set(faults.dropped.get(t, ())) | faults.building.get(t, set())
+               | (faults.jumped.get(t, set()) & seen_valid))
         degraded += len(bad)
         valid[t] = set(zone_ids) - bad
         seen_valid |= valid[t]

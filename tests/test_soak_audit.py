@@ -12,6 +12,7 @@ import pytest
 from adapters.base import AdapterError, SiteReading, WriteResult, ZoneCommand, ZoneReading
 from adapters.faults import FaultInjectingAdapter, FaultInjection
 from bench.soak_audit import compare, expected, faults_from_events, replay_agrees, schedule
+from service.control.readings import PLAUSIBLE
 from service.console_out import JsonFormatter
 
 T0 = datetime(2006, 1, 1)
@@ -60,6 +61,24 @@ def test_each_fault_removes_what_the_daemon_cannot_form():
     assert counts == {"degraded_zone_readings": 3, "write_errors": 3}
 
 
+def _unusable(k: int, zones) -> dict:
+    return {"event": "building_reading_unusable", "tick_time": _t(k).isoformat(), "zones": list(zones),
+            "fields": dict.fromkeys(zones, "supply_air_temp_c")}
+
+
+def test_the_buildings_own_unusable_reading_degrades_the_zone_like_a_dropped_one():
+    ticks = [_t(k) for k in range(6)]
+    events = [_unusable(2, ["a", "b"]), _ev("partial_read", 2, ["a"]),  # a: both at once, degraded once
+              _unusable(4, ["c"]), _unusable(4, ["c"])]  # the restarted run's replay reports it again
+    exp_ticks, exp_tr, counts = expected(ticks, ZONES, faults_from_events(events))
+    assert exp_ticks == set(ticks)  # the tick is stored: only its unusable zones are degraded
+    gone = {("a", _t(1)), ("a", _t(2)), ("b", _t(1)), ("b", _t(2)), ("c", _t(3)), ("c", _t(4))}
+    assert exp_tr == {(z, _t(k)) for z in ZONES for k in range(5)} - gone
+    assert counts == {"degraded_zone_readings": 3, "write_errors": 0}
+    # Not an injected fault: the adapter's fault counts stay the faults'.
+    assert faults_from_events(events).counts() == {"read_timeout": 0, "partial_read": 1, "jump": 0, "write_error": 0}
+
+
 def test_a_jump_on_a_zones_first_valid_reading_is_not_degraded():
     # The validator compares with the last valid temperature: on the first there is none.
     ticks = [_t(k) for k in range(3)]
@@ -88,15 +107,29 @@ def test_replay_must_report_the_killed_runs_faults_again():
     assert replay_agrees(killed, [_ev("read_timeout", 2), _ev("read_timeout", 3)])["disagreements"] == 2
 
 
-class _Building:
-    """A building that reads the same every tick (the wrapper, not the building, is under test)."""
+def test_replay_must_read_the_buildings_unusable_readings_again():
+    # A replay that reproduces the building's trajectory reads the same unusable zones at the same
+    # ticks; one that does not (a stored command not re-applied) reads others.
+    killed = [_ev("jump", 1, ["a"]), _unusable(4, ["b", "c"])]
+    same = replay_agrees(killed, killed + [_unusable(6, ["a"])])
+    assert (same["disagreements"], same["building_disagreements"]) == (0, 0)
+    assert same["killed_run_last_reported_tick"] == _t(4).isoformat()
+    other = replay_agrees(killed, [_ev("jump", 1, ["a"]), _unusable(3, ["a"]), _unusable(4, ["b"])])
+    assert (other["disagreements"], other["building_disagreements"]) == (0, 2)  # an extra at 3, c missing at 4
 
-    def __init__(self):
+
+class _Building:
+    """A building that reads the same every tick (the wrapper, not the building, is under test);
+    ``supply_air_c`` overrides a zone's supply air temperature (the building's own bad reading)."""
+
+    def __init__(self, supply_air_c: dict[str, float] | None = None):
         self.k = 0
+        self.supply_air_c = supply_air_c or {}
 
     def read_zones(self) -> SiteReading:
         self.k += 1
-        zones = {z: ZoneReading(z, 21.0, 40.0, 500.0, 14.0, 3.0, 20.0, 24.0, 300.0) for z in ZONES}
+        zones = {z: ZoneReading(z, 21.0, 40.0, 500.0, self.supply_air_c.get(z, 14.0), 3.0, 20.0, 24.0, 300.0)
+                 for z in ZONES}
         return SiteReading(_t(self.k), -5.0, 70.0, zones)
 
     def write_setpoints(self, commands) -> WriteResult:
@@ -119,3 +152,28 @@ def test_the_adapters_events_are_what_the_audit_reads(caplog):
     assert set(f.dropped) == set(f.write_error) == {_t(1), _t(2)}
     for t in (_t(1), _t(2)):  # 3 zones: one dropped (len // 5, at least 1), the other two commanded
         assert len(f.dropped[t]) == 1 and f.write_error[t] == set(ZONES) - f.dropped[t]
+
+
+def test_the_adapter_reports_the_buildings_own_unusable_readings_before_any_fault(caplog):
+    # a's supply air above the published range, b's NaN; every read partial. The report is of the
+    # raw reading: a dropped zone is still listed, a valid one never.
+    hot = PLAUSIBLE["supply_air_temp_c"][1] + 10.0
+    adapter = FaultInjectingAdapter(_Building({"a": hot, "b": float("nan")}),
+                                    FaultInjection(seed=3, partial_read_prob=1.0))
+    with caplog.at_level(logging.WARNING, logger="adapters.faults"):
+        adapter.read_zones()
+        adapter.read_zones()
+    lines = [json.loads(JsonFormatter().format(r)) for r in caplog.records]
+    unusable = [e for e in lines if e["event"] == "building_reading_unusable"]
+    assert [e["tick_time"] for e in unusable] == [_t(1).isoformat(), _t(2).isoformat()]
+    assert all(e["zones"] == ["a", "b"] and e["fields"] == {"a": "supply_air_temp_c", "b": "supply_air_temp_c"}
+               for e in unusable)
+    assert adapter.injected["partial_read"] == 2 and adapter.building_unusable_ticks == 2
+    f = faults_from_events(lines)
+    assert f.building == {_t(1): {"a", "b"}, _t(2): {"a", "b"}}
+    # Inside the range (the reference model's 100-130 degC at a low VAV minimum): nothing reported.
+    caplog.clear()
+    quiet = FaultInjectingAdapter(_Building({"a": PLAUSIBLE["supply_air_temp_c"][1] - 20.0}), FaultInjection(seed=3))
+    with caplog.at_level(logging.WARNING, logger="adapters.faults"):
+        quiet.read_zones()
+    assert not caplog.records and quiet.building_unusable_ticks == 0
