@@ -138,6 +138,8 @@ class ControlLoop:
         decision = self.decider.decide(frame.ts, a.states, frame.valid, frame.reasons, self.arrays.maxflow_cfm)
         outcomes = decision.outcomes
         ahus = self.ahus.decide(frame.ts, reading, self._ahu_outcomes if self.g36 is not None else None)
+        if decision.replayed_ahus is not None:  # a replayed tick: the stored SATs, not the rule's
+            ahus = self.ahus.replayed(ahus, decision.replayed_ahus)
         watch.lap("decide_guard")
         batch = None
         if self.persister is not None and decision.persist:  # spooled (fsync'd) before the BMS write
@@ -154,7 +156,7 @@ class ControlLoop:
         w = self.actuator.write([o.command for o in outcomes if o.command is not None and o.source not in NOT_WRITTEN])
         for o in outcomes:
             o.written = o.zone_id in w.written
-        ahu_written = self.ahus.write(self.actuator, ahus) if decision.persist else None  # not on a replayed tick
+        ahu_written = self.ahus.write(self.actuator, ahus)  # a replayed tick writes the stored SATs again
         if batch is not None:
             mark_written(batch, w.written, w.failed)
             ahu_kw = {}

@@ -105,6 +105,25 @@ class AhuSupervisor:
             out.append(o)
         return out
 
+    def replayed(self, outcomes: list[AhuOutcome], stored: dict) -> list[AhuOutcome]:
+        """A replayed tick (service.sim.replay): the stored decisions in place of this tick's, each
+        AHU's stored SAT written again where it was written (an AHU with no stored decision, or one
+        not written then, gets nothing). Validity, mode and requests stay this tick's reading's (the
+        same reading, the building replaying)."""
+        out = []
+        for o in outcomes:
+            d = stored.get(o.ahu_id)
+            o.command, o.override_id = None, None
+            if d is None:
+                o.source = Source.HOLD
+            else:
+                o.source, o.proposed_c, o.clamps, o.override_id = Source(d.source), d.proposed_sat_setpoint_c, \
+                    tuple(d.clamps), d.override_id
+                if d.written and d.sat_setpoint_c is not None:
+                    o.command = AhuCommand(o.ahu_id, d.sat_setpoint_c)
+            out.append(o)
+        return out
+
     # ---------------------------------------------------------------- the write
     def write(self, actuator, outcomes: list[AhuOutcome]) -> tuple[list[str], dict[str, str]]:
         """The guarded SAT setpoints through the actuator; what was written becomes the rate limit's

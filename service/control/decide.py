@@ -35,7 +35,7 @@ from policies.features import (
 from policies.rbc import RBCConfig, RuleTrack, rbc_actions
 from service.control.actuator import Actuator
 from service.control.names import Controller, Mode, Source
-from service.control.ports import NoOverrides, OverrideSource, Policy
+from service.control.ports import NoOverrides, OverrideSource, Policy, StoredAhuDecision
 from service.control.report import ZoneOutcome
 from service.metrics import Metrics
 from service.site import ZoneConfig
@@ -59,6 +59,8 @@ class Decision:
     outcomes: list[ZoneOutcome]
     versions: dict[str, str | None] = field(default_factory=dict)  # zone -> "algorithm:version"
     persist: bool = True  # False: a stored decision re-applied (service.sim.replay)
+    # A replayed tick: the AHUs' stored decisions, written again in place of the rule's (None: live).
+    replayed_ahus: dict[str, StoredAhuDecision] | None = None
     to_release: list[str] = field(default_factory=list)
 
 
@@ -131,12 +133,17 @@ class Decider:
         """Zones the BMS's operators take over this tick (none in service): {row: action}, [ended rows]."""
         return {}, []
 
+    def hand_back_failing(self, valid: np.ndarray) -> None:
+        """Zones invalid N ticks in a row go back to the BMS's own control (a replay does it too:
+        the building saw it)."""
+        self.actuator.relinquish_failing(self.zone_ids, valid, native=self.controller == Controller.NATIVE)
+
     # ---------------------------------------------------------------- the decision
     def decide(self, ts: datetime, states: np.ndarray, valid: np.ndarray, reasons: list[str | None],
                maxflow_cfm: np.ndarray) -> Decision:
         w = _Work(len(self.zone_ids))
         native = self.controller == Controller.NATIVE
-        self.actuator.relinquish_failing(self.zone_ids, valid, native=native)
+        self.hand_back_failing(valid)
         modes = self.modes() if self.controller == Controller.AUTO else {}
         policy_for = self.policy_source()
         w.groups = [self.zones[zid].group for zid in self.zone_ids]  # once per tick (a reload may regroup)

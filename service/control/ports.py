@@ -72,6 +72,19 @@ class StoredDecision:
 
 
 @dataclass(frozen=True)
+class StoredAhuDecision:
+    """One AHU's stored decision of one tick (``ahu_decisions``): what a replay writes again."""
+
+    source: str
+    written: bool
+    sat_setpoint_c: float | None
+    proposed_sat_setpoint_c: float | None = None
+    reason: str | None = None
+    clamps: tuple[str, ...] = ()
+    override_id: int | None = None
+
+
+@dataclass(frozen=True)
 class StoredTick:
     """The last stored tick of a site: what a restart resumes from."""
 
@@ -94,6 +107,10 @@ class ResumeSource(Protocol):
 
     def decisions_by_tick(self) -> dict[datetime, dict[str, StoredDecision]]:
         """Every stored decision of the run, by tick (the replay of a simulated run)."""
+        ...
+
+    def ahu_decisions_by_tick(self) -> dict[datetime, dict[str, StoredAhuDecision]]:
+        """Every stored AHU decision of the run, by tick (the replay writes the SATs again)."""
         ...
 
 

@@ -7,10 +7,13 @@ import logging
 from datetime import datetime
 
 from policies.features import READING_FIELDS
-from service.control.ports import StoredDecision, StoredObservation, StoredTick
+from sqlalchemy import select
+
+from service.control.ports import StoredAhuDecision, StoredDecision, StoredObservation, StoredTick
 from service.metrics import Metrics
 from service.store import queries
 from service.store.db import Store
+from service.store.models import AhuDecision
 
 log = logging.getLogger(__name__)
 
@@ -78,3 +81,13 @@ class StoreResume:
         """Every stored decision of the site, by tick (the replay of a simulated run)."""
         return {t: {d.zone_id: stored_decision(d) for d in self.store.decisions_at(self.site_id, t)}
                 for t in self.store.stored_tick_times(self.site_id)}
+
+    def ahu_decisions_by_tick(self) -> dict[datetime, dict[str, StoredAhuDecision]]:
+        """Every stored AHU decision of the site, by tick (one query)."""
+        out: dict[datetime, dict[str, StoredAhuDecision]] = {}
+        with self.store.sessions() as s:
+            for d in s.scalars(select(AhuDecision).where(AhuDecision.site_id == self.site_id)):
+                out.setdefault(d.tick_time, {})[d.ahu_id] = StoredAhuDecision(
+                    d.source, bool(d.written), d.sat_setpoint_c, d.proposed_sat_setpoint_c, d.reason,
+                    tuple(d.clamps or ()), d.override_id)
+        return out
