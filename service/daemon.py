@@ -104,6 +104,8 @@ class Daemon:
         self.last_retrain: dict | None = None
         self.last_finetune: dict | None = None
         self.last_tick_time: datetime | None = None
+        # The last stored tick a restart on the simulated building replays up to (None: no replay).
+        self.replayed_until: datetime | None = None
         self._site_jobs: SiteClockJobs | None = None
         self.last_full_retrain_at: datetime | None = None  # site time of the last retrain that trained
         self.excitation = None  # the commissioning exploration, while it may run (service.sim.explore)
@@ -241,7 +243,13 @@ class Daemon:
         off it, beside the ticks."""
         if self._site_jobs is None or self.last_tick_time is None:
             return
-        for kind in self._site_jobs.due(self.last_tick_time):
+        due = self._site_jobs.due(self.last_tick_time)
+        if self.replayed_until is not None and self.last_tick_time <= self.replayed_until:
+            # A replayed tick: the stored run ran its jobs at this site time (their candidates are in
+            # the registry); again now, they would train on the ticks stored after it, and hold the
+            # replay for a retrain's time budget.
+            return
+        for kind in due:
             if self._retrain_lock.locked():
                 continue  # one is running; this one is skipped (coalesced), as the scheduler would
             job = self.nightly_job if kind == "retrain" else self.fine_tune
@@ -387,6 +395,7 @@ class Daemon:
 
             n = resume_by_replay(self.loop)
             if n:
+                self.replayed_until = max(self.loop.decider.stored)
                 log.warning("resuming: re-applying %d stored ticks to the simulated building", n)
         else:
             n = self.loop.restore_pending()

@@ -238,3 +238,31 @@ def test_a_shutdown_stops_a_running_training_child_and_says_so(tmp_path):
         retrain.subprocess.Popen = orig_popen
         allow_training()
     assert errors == ["training stopped: the daemon is shutting down (the incumbent keeps serving)"]
+
+
+def test_a_restart_replaying_the_stored_ticks_runs_no_learning_job_on_them(tmp_path, example_site):
+    # The stored run ran its jobs at those site times already; a replayed tick starts none (it
+    # would train on ticks stored after it, and hold the replay). After the replay: as before.
+    from service.daemon import Daemon
+
+    site = _iso_site(example_site)
+
+    def run(max_ticks: int):
+        d = Daemon(Settings(data_dir=tmp_path, accelerated=True, finetune_every_hours=0.5, explore_days=0),
+                   site=site, max_ticks=max_ticks)
+        ran: list[datetime] = []
+        real = d.fine_tune
+        d.fine_tune = lambda groups=None: (ran.append(d.last_tick_time), real(groups))[1]
+        d.start()
+        try:
+            assert d.finished.wait(240)
+        finally:
+            d.stop()
+        return d, ran
+
+    first, ran_first = run(20)  # 00:00 ... 02:51
+    second, ran_second = run(30)  # the 20 stored ticks replayed, then 10 more
+    assert first.replayed_until is None and second.replayed_until == first.last_tick_time
+    t0 = datetime(2017, 1, 1)
+    assert ran_first == [t0 + timedelta(minutes=m) for m in (36, 72, 108, 144)]  # due every half site-hour
+    assert ran_second == [t0 + timedelta(minutes=m) for m in (180, 216, 252)]  # none at or before 02:51
