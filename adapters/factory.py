@@ -24,6 +24,15 @@ def with_adapter_options(site: SiteT, **options: Any) -> SiteT:
     return site.model_copy(update={"adapter": AdapterConfig(kind=site.adapter.kind, options=merged)})
 
 
+def without_fault_injection(site: SiteT) -> SiteT:
+    """A copy of the site without its ``fault_injection`` adapter options (the site itself when
+    it has none): a model's evaluation on the simulated building is not the building being drilled."""
+    if "fault_injection" not in site.adapter.options:
+        return site
+    options = {k: v for k, v in site.adapter.options.items() if k != "fault_injection"}
+    return site.model_copy(update={"adapter": AdapterConfig(kind=site.adapter.kind, options=options)})
+
+
 def make_adapter(site: AdapterSite | SupportsAdapterSite) -> BMSAdapter:
     """The adapter of ``site.adapter.kind``, wrapped in fault injection when its options ask for it."""
     spec = as_adapter_site(site)

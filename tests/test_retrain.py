@@ -191,3 +191,21 @@ def test_warm_started_retrain_continues_from_the_incumbent(history):
     assert cand.manifest["normalization"] == load_bundle(history["good"]).manifest["normalization"]
     for _ in range(2 if report["outcome"] == "promoted" else 1):
         reg.rollback(None, actor="test")  # leave the RBC serving
+
+
+def test_the_gates_simulations_run_without_a_drills_fault_injection(monkeypatch, example_site, tmp_path):
+    # A soak's site injects faults; the gate's closed-loop runs of the held-out days must not (their
+    # fault adapter logged faults of those days into the daemon's log, which the soak's audit read
+    # as the daemon's own: 00:45 "timeouts" of ticks the daemon stored).
+    import service.sim.simulate as simulate
+    from adapters.factory import with_adapter_options
+    from datetime import datetime
+
+    drilled = with_adapter_options(example_site, fault_injection={"seed": 1, "read_timeout_prob": 0.5})
+    seen = []
+    monkeypatch.setattr(simulate, "run_simulation", lambda site, ctl, **kw: seen.append(site) or {})
+    out = simulated_replay(drilled, IsoPmvComfort())(tmp_path / "cand", None, datetime(2017, 1, 8), 1.0)
+    assert set(out) == {"candidate", "rbc", "incumbent"} and len(seen) == 2
+    assert all("fault_injection" not in s.adapter.options for s in seen)
+    assert seen[0].adapter.options["model"] == example_site.adapter.options["model"]  # the rest kept
+    assert "fault_injection" in drilled.adapter.options  # the daemon's own site is not changed

@@ -497,8 +497,14 @@ def _json_safe(obj):
 
 def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | None, datetime, float], dict]:
     """Closed-loop replays of a held-out period on the simulated building (gate check (b)); "rbc"
-    is the site's own rule (its ``fallback_controller``), what runs where no policy is promoted."""
+    is the site's own rule (its ``fallback_controller``), what runs where no policy is promoted.
+    Without the site's fault injection (a chaos drill's): the gate compares models on the building,
+    and a drill's fault adapter in these runs logged faults of the held-out days into the daemon's
+    log, which a soak's audit took for the daemon's own (bench/soak_audit)."""
+    from adapters.factory import without_fault_injection
     from service.sim.simulate import Controller, run_simulation
+
+    site = without_fault_injection(site)
 
     def run(candidate: Path, incumbent: Path | None, start: datetime, days: float) -> dict:
         def one(spec: str) -> dict:
