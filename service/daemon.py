@@ -457,9 +457,29 @@ class Daemon:
                     log.error("relinquish on shutdown failed: %s", exc)
                 self.adapter.close()
                 self.adapter = None
+        self._drain_before_exit()
         self.store.close()
         if getattr(self, "spool", None) is not None:
             self.spool.close()
+
+    def _drain_before_exit(self) -> None:
+        """No tick runs any more: the ticks spooled during an outage go to the store now, retried
+        for ``shutdown_drain_s`` (else a run that ends inside an outage leaves them to the next
+        start, and the store lacks them meanwhile: the soak's end-of-run "lost" ticks)."""
+        spool, persister = getattr(self, "spool", None), getattr(self, "persister", None)
+        if spool is None or persister is None or not spool.size_bytes():
+            return
+        deadline = time.monotonic() + self.settings.shutdown_drain_s
+        while True:
+            persister.drain()
+            if not spool.size_bytes():
+                log.warning("shutdown: the spooled ticks were written to the store")
+                return
+            if time.monotonic() >= deadline:
+                log.error("shutdown: the store is unreachable; %d spooled tick(s) stay in %s for the next start",
+                          spool.pending_ticks(), spool.path)
+                return
+            time.sleep(0.5)
 
     # ---------------------------------------------------------------- ticks
     def tick_once(self) -> bool:

@@ -51,6 +51,9 @@ class Settings(BaseSettings):
     exploration_noise: float = Field(default=0.0, ge=0.0, le=1.0)
     # The local spool that keeps every tick while the store is unreachable; alarm at 80 %.
     spool_max_bytes: int = Field(default=512 * 1024 * 1024, ge=1024)
+    # At shutdown, how long to keep trying to drain spooled ticks into the store (an outage at the
+    # end of a run); what is left stays in the spool for the next start.
+    shutdown_drain_s: float = Field(default=30.0, ge=0)
     # Partitioned PostgreSQL store (`regula db maintain`): months of partitions created ahead, and
     # the months kept (older whole-month partitions are dropped); 0 = keep everything.
     store_partitions_ahead_months: int = Field(default=2, ge=0, le=24)
