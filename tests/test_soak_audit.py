@@ -3,6 +3,7 @@ from the schedule and the injected faults alone; then the comparison with what i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 from datetime import datetime, timedelta
@@ -177,3 +178,15 @@ def test_the_adapter_reports_the_buildings_own_unusable_readings_before_any_faul
     with caplog.at_level(logging.WARNING, logger="adapters.faults"):
         quiet.read_zones()
     assert not caplog.records and quiet.building_unusable_ticks == 0
+
+
+def test_an_unusable_outdoor_reading_makes_every_zone_unusable_and_a_missing_zone_is_listed():
+    from adapters.faults import building_unusable
+
+    zones = {z: ZoneReading(z, 21.0, 40.0, 500.0, 14.0, 3.0, 20.0, 24.0, 300.0) for z in ("a", "b")}
+    assert building_unusable(SiteReading(_t(0), -5.0, 70.0, zones)) == {}
+    assert building_unusable(SiteReading(_t(0), float("nan"), 70.0, zones)) == {"a": "outdoor", "b": "outdoor"}
+    lost = SiteReading(_t(0), -5.0, 70.0, {"a": zones["a"]}, zone_errors={"c": "timeout"})
+    assert building_unusable(lost) == {"c": "missing"}
+    low_rh = SiteReading(_t(0), -5.0, 70.0, {"a": dataclasses.replace(zones["a"], zone_rh_pct=-1.0)})
+    assert building_unusable(low_rh) == {"a": "zone_rh_pct"}
