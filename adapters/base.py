@@ -106,6 +106,28 @@ class SimulationFinished(AdapterError):
     """A simulated building reached the end of its run period."""
 
 
+# Physically possible ranges of a zone reading's points; outside them a sensor is broken, not the
+# room. Defined with the reading type so that adapters (the fault drill's report of the building's
+# own unusable readings, adapters.faults) and the tick's validator (service.control.readings) judge
+# by the same published numbers.
+ZONE_READING_PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "zone_air_temp_c": (-20.0, 60.0),
+    "zone_rh_pct": (0.0, 100.0),
+    # The reference model's reheat coils have no discharge-temperature cap: EnergyPlus reports up to
+    # ~80 degC at morning warm-up and 100-130 degC at a low VAV minimum. Above 150 the sensor is broken.
+    "supply_air_temp_c": (-10.0, 150.0),
+    "heating_setpoint_c": (0.0, 45.0),
+    "cooling_setpoint_c": (0.0, 50.0),
+    "occupancy_people": (0.0, 1e5),
+}
+# The points every tick needs of a zone (policies.features.READING_FIELDS, the same names: a test
+# holds them equal; adapters may not import policies).
+ZONE_READING_REQUIRED: tuple[str, ...] = (
+    "zone_air_temp_c", "zone_rh_pct", "supply_airflow_cfm", "supply_air_temp_c", "occupancy_people",
+    "heating_setpoint_c", "cooling_setpoint_c", "supply_airflow_setpoint_cfm",
+)
+
+
 @dataclass(frozen=True, slots=True)
 class ZoneReading:
     """One zone's points at one instant. Missing points are ``None``, never invented."""

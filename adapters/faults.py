@@ -12,7 +12,7 @@ JSON log format (``REGULA_LOG_FORMAT=json``) these are the line's keys: what a d
 
 The building's own readings can be unusable too (EnergyPlus' uncapped reheat reports supply air
 above the validator's published range at a morning start): before drawing any fault, each raw
-reading is checked against those published ranges (service.control.readings.PLAUSIBLE, the points
+reading is checked against those published ranges (adapters.base.ZONE_READING_PLAUSIBLE, the validator's too; the points
 a tick needs missing or non-finite, an unusable outdoor reading) and the zones that fail are
 logged as a ``building_reading_unusable`` event (tick time, zones, the failing field per zone), so
 an audit knows them without reading the store or asking the daemon's validator.
@@ -29,8 +29,15 @@ from typing import Sequence
 
 from pydantic import BaseModel, ConfigDict, Field
 
-from adapters.base import AdapterError, BMSAdapter, SiteReading, WriteResult, ZoneCommand
-from service.control.readings import PLAUSIBLE, REQUIRED_FIELDS
+from adapters.base import (
+    ZONE_READING_PLAUSIBLE as PLAUSIBLE,
+    ZONE_READING_REQUIRED as REQUIRED_FIELDS,
+    AdapterError,
+    BMSAdapter,
+    SiteReading,
+    WriteResult,
+    ZoneCommand,
+)
 
 log = logging.getLogger(__name__)
 FAULT_KINDS = ("read_timeout", "partial_read", "jump", "write_error")

@@ -117,3 +117,12 @@ def test_the_walk_sees_what_it_must():
     assert {"service.loop", "policies.guard", "adapters.base"} <= set(edges)
     assert "policies.guard" in edges["service.loop"] and "adapters.base" in edges["service.loop"]
     assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+
+
+def test_the_adapters_required_zone_points_are_the_ticks():
+    # adapters may not import policies, so the list is written twice: held equal here.
+    from adapters.base import ZONE_READING_PLAUSIBLE, ZONE_READING_REQUIRED
+    from policies.features import READING_FIELDS
+
+    assert ZONE_READING_REQUIRED == READING_FIELDS
+    assert set(ZONE_READING_PLAUSIBLE) <= set(READING_FIELDS)

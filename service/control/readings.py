@@ -15,24 +15,15 @@ from typing import Mapping
 
 import numpy as np
 
-from adapters.base import SiteReading, ZoneReading
+from adapters.base import ZONE_READING_PLAUSIBLE, SiteReading, ZoneReading
 from policies.features import READING_FIELDS
 from service.metrics import Metrics
 from service.site import ZoneConfig
 
 # The zone readings a tick needs (each one is also a state feature).
 REQUIRED_FIELDS = READING_FIELDS
-# Physically possible ranges of each reading; outside them a sensor is broken, not the room.
-PLAUSIBLE = {
-    "zone_air_temp_c": (-20.0, 60.0),
-    "zone_rh_pct": (0.0, 100.0),
-    # The reference model's reheat coils have no discharge-temperature cap: EnergyPlus reports up to
-    # ~80 degC at morning warm-up and 100-130 degC at a low VAV minimum. Above 150 the sensor is broken.
-    "supply_air_temp_c": (-10.0, 150.0),
-    "heating_setpoint_c": (0.0, 45.0),
-    "cooling_setpoint_c": (0.0, 50.0),
-    "occupancy_people": (0.0, 1e5),
-}
+# Physically possible ranges of each reading (adapters.base, with the reading type).
+PLAUSIBLE = ZONE_READING_PLAUSIBLE
 MAX_TEMP_JUMP_C_PER_TICK = 8.0
 
 
