@@ -56,8 +56,7 @@ def pack_column(values: list) -> list[bytes | None]:
         # Only plain numbers take this path: with a None element numpy makes an object array,
         # with a string a str one (as a float array it would turn them into NaN and numbers).
         if arr is not None and arr.ndim == 2 and arr.dtype.kind in "fiu":
-            buf, w = arr.astype(">f8").tobytes(), arr.shape[1] * 8
-            return [buf[i:i + w] for i in range(0, n * w, w)] if w else [b""] * n
+            return pack_array(arr)
     return list(map(pack, values))
 
 
