@@ -1,8 +1,8 @@
 """The observation and action spec shared by the tick, the replay store, export and the RL code.
 
-Spec ``regula-state/2`` (:data:`SPEC_NAME`). Bundles and datasets record the spec they were built
-with and are refused when it differs (``regula-state/1`` is the spec before this one: its policy
-input held the setpoints in force, see below).
+Spec ``regula-state/3`` (:data:`SPEC_NAME`). Bundles and datasets record the spec they were built
+with and are refused when it differs (``regula-state/2`` had no comfort band in the policy input;
+``regula-state/1`` held the setpoints in force in it, see below).
 
 State
 -----
@@ -10,8 +10,8 @@ A state is one zone at one tick, as raw physical values (units in the names). It
 
 * the **policy input** (:data:`INPUT_NAMES`): what a controller legitimately knows before it
   decides - the zone's readings, their recent trend, the occupancy the zone reports and how long
-  it has been occupied, the weather and its trend, the calendar, and the zone's fixed airflow
-  limits. The RL code sees these columns only (:func:`policy_inputs`), normalized with
+  it has been occupied, the weather and its trend, the calendar, the seasonal comfort band the site
+  is judged on at this tick, and the zone's fixed airflow limits. The RL code sees these columns only (:func:`policy_inputs`), normalized with
   statistics saved in the policy bundle.
 * the **context** (:data:`CONTEXT_NAMES`): the setpoints in force and the zone's safe action box.
   No network ever reads them. The setpoints in force are the command decided one tick earlier:
@@ -35,6 +35,15 @@ History features come from :class:`StateBuilder`, the one stateful piece (one pe
 * ``occupied_hours``: hours since the zone's reported occupancy last went from 0 to > 0
   (0 while unoccupied). The next occupied period is not a feature: for a building's weekly
   schedule the calendar columns carry it.
+
+The seasonal band (``comfort_band_low_c`` / ``comfort_band_high_c``, :func:`seasonal_band_c`: summer
+23-26 degC in the site's ``summer_months``, otherwise 20-23.5 degC - algorithm 4's band, the one the
+band reward term and the KPIs' tdis use) is a function of the month and the site file, so it is no
+echo of any decision. It is in the input because the reward changes with it as a step on the
+switch dates: from the month alone a network must learn that step from the few days around each
+switch, and on unseen weather an offline policy trained on the raw month carried July's
+band-top cooling into May and October (issue #15, docs/bench/control-wide-year-s0.json: warm tdis
+187 K.h/zone in Apr-Jun against the rule's 28).
 
 With no history (the first tick of a run, or after a restart whose stored history is shorter
 than the window) a trend is 0.0 and ``occupied_hours`` counts from the first occupied tick it has
@@ -82,7 +91,7 @@ from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 
-SPEC_NAME = "regula-state/2"
+SPEC_NAME = "regula-state/3"
 
 INPUT_FEATURES: tuple[tuple[str, str], ...] = (
     ("zone_air_temp_c", "degC"),
@@ -97,6 +106,8 @@ INPUT_FEATURES: tuple[tuple[str, str], ...] = (
     ("hour", "h"),  # 0..24, fractional
     ("weekday", "0=Mon..6=Sun"),
     ("month", "1..12"),
+    ("comfort_band_low_c", "degC"),  # the seasonal band in force (seasonal_band_c)
+    ("comfort_band_high_c", "degC"),
     ("hour_sin", "1"),
     ("hour_cos", "1"),
     ("safe_airflow_floor_cfm", "cfm"),
@@ -127,6 +138,22 @@ ACTION_FEATURES: tuple[tuple[str, str], ...] = (
 )
 ACTION_NAMES: tuple[str, ...] = tuple(n for n, _ in ACTION_FEATURES)
 ACTION_DIM = len(ACTION_NAMES)
+
+# Algorithm 4's seasonal comfort band (the rule, the reward's band term and the KPIs' tdis).
+SUMMER_BAND_C = (23.0, 26.0)
+WINTER_BAND_C = (20.0, 23.5)
+DEFAULT_SUMMER_MONTHS: tuple[int, ...] = (6, 7, 8, 9)  # June 1 - September 30 (service.site's default)
+
+
+def seasonal_band_c(month, summer_months: Sequence[int] = DEFAULT_SUMMER_MONTHS) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) degC of the seasonal band for each month (1..12; a non-finite month gives NaN)."""
+    m = np.asarray(month, dtype=np.float64)
+    finite = np.isfinite(m)
+    summer = np.isin(np.where(finite, np.rint(m), 0).astype(int), np.asarray(summer_months, dtype=int))
+    lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
+    hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+    return np.where(finite, lo, np.nan), np.where(finite, hi, np.nan)
+
 
 ZONE_TREND_MINUTES = 27.0  # three 9-minute ticks
 OUTDOOR_TREND_MINUTES = 60.0
@@ -353,10 +380,12 @@ STATE_READING_FIELDS: tuple[str, ...] = (
 class StateBuilder:
     """Builds every zone's state at one tick and keeps the short history the trends need.
 
-    Call :meth:`build` once per tick, in time order (also to rebuild after a restart)."""
+    Call :meth:`build` once per tick, in time order (also to rebuild after a restart).
+    ``summer_months``: the site's (service.site ``[site] summer_months``), for the seasonal band."""
 
-    def __init__(self, statics: ZoneStatics):
+    def __init__(self, statics: ZoneStatics, summer_months: Sequence[int] = DEFAULT_SUMMER_MONTHS):
         self.statics = statics
+        self.summer_months = tuple(int(m) for m in summer_months)
         self.n = len(statics.safe_airflow_floor_cfm)
         keep = max(ZONE_TREND_MINUTES, OUTDOOR_TREND_MINUTES)
         self._keep = timedelta(minutes=keep + 1.0)
@@ -421,6 +450,9 @@ class StateBuilder:
         states[:, STATE_INDEX["hour"]] = hour
         states[:, STATE_INDEX["weekday"]] = weekday
         states[:, STATE_INDEX["month"]] = month
+        band_lo, band_hi = seasonal_band_c(month, self.summer_months)
+        states[:, STATE_INDEX["comfort_band_low_c"]] = band_lo
+        states[:, STATE_INDEX["comfort_band_high_c"]] = band_hi
         states[:, STATE_INDEX["hour_sin"]] = hsin
         states[:, STATE_INDEX["hour_cos"]] = hcos
         states[:, STATE_INDEX["safe_airflow_floor_cfm"]] = st.safe_airflow_floor_cfm

@@ -21,10 +21,9 @@ from typing import Literal
 
 import numpy as np
 
-from policies.features import STATE_INDEX, normalize_actions
+from policies.features import (DEFAULT_SUMMER_MONTHS, STATE_INDEX, SUMMER_BAND_C, WINTER_BAND_C,  # noqa: F401
+                               normalize_actions, seasonal_band_c)
 
-SUMMER_BAND_C = (23.0, 26.0)
-WINTER_BAND_C = (20.0, 23.5)
 SETBACK_PAIR_C = (18.33, 23.33)
 NUDGE_C = 1.0
 
@@ -33,7 +32,7 @@ NUDGE_C = 1.0
 class RBCConfig:
     min_deadband_c: float = 3.0  # the model's own 21/24 degC split
     airflow_mode: Literal["hold", "safe_floor"] = "hold"
-    summer_months: tuple[int, ...] = (6, 7, 8, 9)
+    summer_months: tuple[int, ...] = DEFAULT_SUMMER_MONTHS
 
 
 def is_setback_time(hour: np.ndarray, weekday: np.ndarray) -> np.ndarray:
@@ -54,9 +53,7 @@ def rbc_actions(states_raw: np.ndarray, config: RBCConfig = RBCConfig()) -> np.n
     weekday = s[:, STATE_INDEX["weekday"]]
     month = s[:, STATE_INDEX["month"]]
 
-    summer = np.isin(month.astype(int), config.summer_months)
-    band_lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
-    band_hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+    band_lo, band_hi = seasonal_band_c(month, config.summer_months)
 
     too_warm = iat >= band_hi
     too_cold = iat < band_lo

@@ -27,7 +27,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.rbc import SUMMER_BAND_C, WINTER_BAND_C
+from policies.features import SUMMER_BAND_C, WINTER_BAND_C
 
 
 class RewardConfig(BaseModel):

@@ -82,7 +82,7 @@ class ControlLoop:
             rule_name=self.rule, tick_s=self.tick_period.total_seconds())
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
-        self.states = StateBuilder(zone_statics(site))  # policies.features: the state and its history
+        self.states = StateBuilder(zone_statics(site), site.site.summer_months)  # policies.features: the state and its history
         self._ahu_outcomes: list[AhuOutcome] = []
         # Every AHU of the site, whatever decides the zones: rows, operator overrides, the SAT guard.
         self.ahus = AhuSupervisor(site, self.controller, self.rule, self.g36, ahu_overrides or (

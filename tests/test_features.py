@@ -126,6 +126,11 @@ def test_data_and_bundles_of_another_spec_are_refused(tmp_path):
     d = dict(observations=np.zeros((n, 18), np.float32), actions=np.zeros((n, 3), np.float32),
              rewards=np.zeros(n, np.float32), next_observations=np.zeros((n, 18), np.float32),
              terminals=np.zeros(n, np.float32), spec=np.asarray(json.dumps(old_spec)))
-    with pytest.raises(DatasetError, match=r"regula-state/1.*regula-state/2"):
+    with pytest.raises(DatasetError, match=r"regula-state/1.*regula-state/3"):
         load_dataset(d)
     assert issubclass(DatasetError, SpecError)
+    # The spec before the seasonal band joined the policy input is named in the refusal.
+    v2 = {**FeatureSpec().to_dict(), "name": "regula-state/2"}
+    d["spec"] = np.asarray(json.dumps(v2))
+    with pytest.raises(DatasetError, match=r"'regula-state/2'.*'regula-state/3'"):
+        load_dataset(d)
