@@ -8,6 +8,11 @@ rules, closed loop on a year of weather it never saw.
    service's own path (closed loop -> replay store -> export, as ``regula dataset generate``). The
    reward is computed at tick time with the benchmark's weights. The JSON reports each source's
    share of the training transitions.
+   ``--validate-periods`` (default none) are held out: their transitions are dropped from the
+   training arrays, and every variant and the site's rule run closed loop on them (Chicago weather,
+   the building's own) - the *validation* the variants are chosen on (``selection``: per
+   algorithm, the variant with the lowest validation energy among those whose validation tdis is
+   no worse than the site rule's), never the evaluation below.
 2. Training: each learned variant (``--variants``; a variant is an algorithm with its training
    keyword arguments, ``--variant NAME=ALGO[:JSON]`` adds one, e.g. a residual mode) for each of
    ``--seeds``, on the concatenated arrays as a continuing task (terminals off).
@@ -156,6 +161,11 @@ def job_merge(spec: dict, work: str, inputs: list[dict]) -> dict:
             parts.append({k: z[k] for k in z.files})
     spec_json = parts[0]["spec"]
     d = {k: np.concatenate([p[k] for p in parts]) for k in parts[0] if k != "spec"}
+    held_out = 0
+    if spec.get("holdout"):  # the validation periods: never trained on
+        keep = ~in_periods(d["tick_times"], spec["holdout"])
+        held_out = int((~keep).sum())
+        d = {k: v[keep] for k, v in d.items()}
     terminal_share = float(d["terminals"].mean()) if len(d["terminals"]) else 0.0
     if spec["episode_ends"] == "none":
         d["terminals"] = np.zeros_like(d["terminals"])
@@ -167,11 +177,24 @@ def job_merge(spec: dict, work: str, inputs: list[dict]) -> dict:
         os.replace(tmp, out)
     src, n = np.unique(d["sources"], return_counts=True)
     total = int(n.sum())
-    return {"path": str(out), "transitions": total, "terminal_share_in_export": round(terminal_share, 4),
+    return {"path": str(out), "transitions": total, "held_out_transitions": held_out,
+            "held_out_periods": [_date(p) for p in spec.get("holdout", [])],
+            "terminal_share_in_export": round(terminal_share, 4),
             "episode_ends": spec["episode_ends"],
             "transitions_by_source": {str(a): int(b) for a, b in zip(src, n)},
             "source_share": {str(a): round(int(b) / total, 5) for a, b in zip(src, n)} if total else {},
             "summary": dataset_summary(d)}
+
+
+def in_periods(tick_times: np.ndarray, periods: list) -> np.ndarray:
+    """Rows whose tick time (ISO text, the simulation year) falls in any ``[M, D, DAYS]`` period."""
+    t = np.array([str(x).replace(" ", "T") for x in tick_times], dtype="datetime64[s]")
+    out = np.zeros(len(t), dtype=bool)
+    for year in np.unique(t.astype("datetime64[Y]")).astype(int) + 1970:
+        for m, d, n in periods:
+            start = np.datetime64(f"{year:04d}-{m:02d}-{d:02d}T00:00:00", "s")
+            out |= (t >= start) & (t < start + np.timedelta64(int(round(float(n) * 86400)), "s"))
+    return out
 
 
 def dataset_summary(d: dict) -> dict:
@@ -297,13 +320,14 @@ class Job:
 # the first comparison), then the native year and the product's first seed on the fortnights and the
 # year; the baselines and the other seeds after (so a partial run says the most).
 PRIORITY = {"explore": 0, "rule_fortnight": 1, "native": 2, "merge": 2, "rule_year": 5}
+VALIDATION = "validation"  # the held-out Chicago periods, combined (tables(); period names val1, val2, ...)
 
 
 def _prio(what: str, variant: str, seed_index: int) -> int:
     product = variant in PRODUCT or variant.split("_")[0] in PRODUCT
     if product and seed_index == 0:
-        return {"train": 3, "fortnight": 4, "year": 6}[what]
-    return (7 if seed_index == 0 else 10) + {"train": 0, "fortnight": 1, "year": 2}[what]
+        return {"train": 3, "val": 3, "fortnight": 4, "year": 6}[what]
+    return (7 if seed_index == 0 else 10) + {"train": 0, "val": 0, "fortnight": 1, "year": 2}[what]
 
 
 def chunks(m: int, d: int, days: float, chunk_days: float) -> list[tuple[int, int, float]]:
@@ -321,7 +345,9 @@ def chunks(m: int, d: int, days: float, chunk_days: float) -> list[tuple[int, in
     return out
 
 
-def build_jobs(args, settings: dict, versions: dict, comfort_id: dict) -> list[Job]:
+def build_jobs(args, settings: dict, versions: dict, comfort_id: dict, selected: list[str] | None = None) -> list[Job]:
+    """The job graph. ``selected``: with ``--year-for selected``, the variants the validation chose
+    (:func:`chosen_from_checkpoints`); the others run no year."""
     jobs: list[Job] = []
     base = {"settings": settings, "comfort": comfort_id, "v": 2}
     data_jobs = []
@@ -342,20 +368,26 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict) -> list[J
         jobs.append(j)
         data_jobs.append(j)
     merge_spec = {"inputs": [x.key for x in data_jobs], "episode_ends": args.episode_ends, "v": 2}
+    if args.validate_periods:  # keyed only when set: runs without a hold-out keep their cache
+        merge_spec["holdout"] = [list(p) for p in args.validate_periods]
     merge_spec["key"] = cache_key(merge_spec)
     merge = Job("data:train", "merge", merge_spec, deps=[x.name for x in data_jobs], priority=PRIORITY["merge"])
     jobs.append(merge)
-    for pname in args.periods:
-        m, d, n = PERIODS[pname] if pname != "year" or args.year_days is None else (1, 1, args.year_days)
-        n = args.days if (pname != "year" and args.days is not None) else n
-        ev = {**base, "weather": args.eval_weather, "seed_sim": args.data_seed, "threads": args.threads}
+    periods = [(p, PERIODS[p] if p != "year" or args.year_days is None else (1, 1, args.year_days), args.eval_weather)
+               for p in args.periods]
+    # The validation periods run on the training weather (Chicago), with the site's rule and native only.
+    periods += [(f"val{i + 1}", per, TRAIN_WEATHER) for i, per in enumerate(args.validate_periods)]
+    for pname, (m, d, n), weather in periods:
+        val = pname.startswith("val")
+        n = args.days if (pname != "year" and not val and args.days is not None) else n
+        ev = {**base, "weather": weather, "seed_sim": args.data_seed, "threads": args.threads}
         long = n > 60
         parts = chunks(m, d, n, args.chunk_days)
 
         def suffix(k: int, parts=parts) -> str:
             return "" if len(parts) == 1 else f":c{k + 1}of{len(parts)}"
 
-        for rule in args.rules:
+        for rule in (validation_rules(args) if val else args.rules):
             for k, per in enumerate(parts):
                 jobs.append(Job(f"eval:{pname}:{rule}{suffix(k)}", "eval",
                                 {**ev, "period": list(per), "controller": rule, "code": versions["sim"]},
@@ -371,12 +403,27 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict) -> list[J
                     tspec["key"] = cache_key(tspec)
                     jobs.append(Job(tname, "train", tspec, deps=[merge.name], priority=_prio("train", v, si)))
                 tj = next(x for x in jobs if x.name == tname)
+                if pname == "year" and args.year_for == "selected" and v not in (selected or ()):
+                    continue  # only the variants chosen on the validation periods run the year
                 for k, per in enumerate(parts):
                     jobs.append(Job(f"eval:{pname}:{v}:s{seed}{suffix(k)}", "eval",
                                     {**ev, "period": list(per), "controller": f"policy:{v}:s{seed}", "bundle": tj.key,
                                      "code": versions["full"]},
-                                    deps=[tname], priority=_prio("year" if long else "fortnight", v, si)))
+                                    deps=[tname], priority=_prio("val" if val else "year" if long else "fortnight", v, si)))
     return jobs
+
+
+def chosen_from_checkpoints(args, jobs: list[Job], work: Path) -> list[str]:
+    """The variants :func:`selection` picks from the validation runs already checkpointed ([] before)."""
+    by_name = {j.name: j for j in jobs}
+    results = {n: json.loads(j.checkpoint(work).read_text())["result"] for n, j in by_name.items()
+               if n.startswith("eval:val") and j.checkpoint(work).is_file()}
+    picked = selection(tables(results, args, by_name), args)
+    return [s["picked"] for s in picked.values() if s.get("picked")]
+
+
+def validation_rules(args) -> list[str]:
+    return ["native", *([args.site_rule] if args.site_rule != "native" else [])]
 
 
 class Scheduler:
@@ -492,15 +539,16 @@ def tables(results: dict[str, dict], args, jobs: dict[str, Job]) -> dict[str, di
             return None
         return results[names[0]] if names == [stem] else combine([results[n] for n in names])
 
-    for pname in [*args.periods, "both_fortnights"]:
+    vals = [f"val{i + 1}" for i in range(len(args.validate_periods))]
+    for pname in [*args.periods, "both_fortnights", *([VALIDATION] if vals else [])]:
         tab: dict[str, dict] = {}
-        for c in [*args.rules, *args.variants]:
+        for c in [*(validation_rules(args) if pname == VALIDATION else args.rules), *args.variants]:
             runs: dict[str, dict] = {}
             for seed in (["-"] if c in RULES else [f"s{s}" for s in args.seeds]):
-                if pname == "both_fortnights":
-                    a, b = run("summer", c, seed), run("winter", c, seed)
-                    if a is not None and b is not None:
-                        runs[seed] = combine([a, b])
+                if pname in ("both_fortnights", VALIDATION):
+                    got = [run(p, c, seed) for p in (("summer", "winter") if pname == "both_fortnights" else vals)]
+                    if all(r is not None for r in got):
+                        runs[seed] = combine(got)
                 elif (r := run(pname, c, seed)) is not None:
                     runs[seed] = r
             if runs:
@@ -551,8 +599,9 @@ def score_table(tab: dict[str, dict], rules_expected: list[str]) -> dict:
             "rules_missing": [r for r in rules_expected if r not in tab], "controllers": scores}
 
 
-def targets(tab: dict[str, dict], sc: dict, variants: list[str]) -> dict:
-    """The issue's offline targets on one period, for each product variant and for the best of them."""
+def targets(tab: dict[str, dict], sc: dict, variants: list[str], chosen: list[str] | None = None) -> dict:
+    """The issue's offline targets on one period, for each product variant and for the best of them
+    (with a validation hold-out: the best of the variants it chose, ``chosen``)."""
     best = sc["best_rule"]
     out: dict[str, dict] = {}
     if not best or "native" not in tab:
@@ -573,17 +622,50 @@ def targets(tab: dict[str, dict], sc: dict, variants: list[str]) -> dict:
         out[v] = {**{k: bool(x) for k, x in checks.items()}, "met": bool(all(checks.values())),
                   "seeds": len(runs), "energy_vs_best_rule_pct": sc["controllers"][v].get("energy_change_vs_best_rule_pct")}
     product = [v for v in out if v in PRODUCT or v.split("_")[0] in PRODUCT]
+    if chosen is not None:  # chosen on the validation periods: the evaluation only reports them
+        product = [v for v in product if v in chosen]
     if product:
         pick = min(product, key=lambda v: (not out[v]["met"], tab[v]["mean"]["energy_kwh"]))
-        out["best_of_bcm_rubicon"] = {"variant": pick, "met": out[pick]["met"]}
+        out["best_of_bcm_rubicon"] = {"variant": pick, "met": out[pick]["met"],
+                                      "chosen_on": "validation" if chosen is not None else "this period"}
     return {"evaluable": True, "best_rule": best, **out}
+
+
+def _algo(v: str, args) -> str:
+    return args.variant_specs[v][0]
+
+
+def selection(tabs: dict, args) -> dict:
+    """Per product algorithm, the variant chosen on the validation periods (never on the evaluation):
+    the lowest validation energy among its variants whose validation tdis is no worse than the site
+    rule's; when none is, the lowest validation tdis. Means over seeds."""
+    tab = tabs.get(VALIDATION, {})
+    rule = tab.get(args.site_rule, {}).get("mean")
+    out: dict = {}
+    for algo in PRODUCT:
+        cands = [v for v in args.variants if _algo(v, args) == algo]
+        if not cands:
+            continue
+        if rule is None or not all(v in tab for v in cands):
+            out[algo] = {"picked": None, "why": "validation runs missing", "candidates": cands}
+            continue
+        ok = [v for v in cands if tab[v]["mean"]["tdis_kh_per_zone"] <= rule["tdis_kh_per_zone"] + 1e-9]
+        pick = (min(ok, key=lambda v: tab[v]["mean"]["energy_kwh"]) if ok
+                else min(cands, key=lambda v: tab[v]["mean"]["tdis_kh_per_zone"]))
+        out[algo] = {"picked": pick, "by": "lowest energy at tdis <= the site rule's" if ok else
+                     "none at the site rule's tdis: the lowest tdis", "candidates": cands,
+                     "site_rule": args.site_rule, "site_rule_validation": {k: rule[k] for k in ("energy_kwh", "tdis_kh_per_zone")},
+                     "validation": {v: {k: tab[v]["mean"][k] for k in ("energy_kwh", "tdis_kh_per_zone")} for v in cands}}
+    return out
 
 
 def summarize(results: dict[str, dict], args, jobs: dict[str, Job]) -> dict:
     tabs = tables(results, args, jobs)
-    scores = {p: score_table(t, args.rules) for p, t in tabs.items()}
-    tgt = {p: targets(tabs[p], scores[p], args.variants) for p in tabs}
-    return {"results": tabs, "scores": scores, "targets": tgt}
+    scores = {p: score_table(t, args.rules) for p, t in tabs.items() if p != VALIDATION}
+    picked = selection(tabs, args) if args.validate_periods else {}
+    chosen = [s["picked"] for s in picked.values() if s.get("picked")] or None
+    tgt = {p: targets(tabs[p], scores[p], args.variants, chosen) for p in tabs if p != VALIDATION}
+    return {"results": tabs, "scores": scores, "selection": picked, "targets": tgt}
 
 
 # ---------------------------------------------------------------------------- plot
@@ -595,7 +677,7 @@ def plot(summary: dict, path: Path) -> str:
     import matplotlib.pyplot as plt
 
     tabs = summary["results"]
-    names = [p for p in ("year", "summer", "winter", "both_fortnights") if p in tabs] or ["none"]
+    names = [p for p in ("year", "summer", "winter", "both_fortnights", VALIDATION) if p in tabs] or ["none"]
     fig, axes = plt.subplots(1, len(names), figsize=(5.2 * len(names), 4.4), squeeze=False)
     for ax, p in zip(axes.flat, names):
         for c, row in tabs.get(p, {}).items():
@@ -610,7 +692,8 @@ def plot(summary: dict, path: Path) -> str:
         best = summary["scores"].get(p, {}).get("best_rule")
         ax.set_xlabel("HVAC electricity + gas [MWh]")
         ax.set_ylabel("tdis [K.h / zone]")
-        ax.set_title(f"{p} (Champaign, unseen){' - best rule ' + best if best else ''}", fontsize=9)
+        where = "Chicago, held out of training" if p == VALIDATION else "Champaign, unseen"
+        ax.set_title(f"{p} ({where}){' - best rule ' + best if best else ''}", fontsize=9)
         ax.grid(alpha=0.3)
     fig.suptitle("offline protocol: trained on Chicago (native year + exploration weeks); squares = rules, "
                  "circles = learned (mean ± std over seeds)", fontsize=9)
@@ -677,6 +760,10 @@ def parse_args(argv=None):
     ap.add_argument("--hold-ticks", type=int, default=4, help="ticks each exploration step is held")
     ap.add_argument("--explore-span", default="1,1", metavar="SETPOINT_K,DEADBAND_K",
                     help="largest move of the rule's centre and deadband by the exploration (K, each in (0, 3])")
+    ap.add_argument("--validate-periods", default="",
+                    help="comma list of M-D:DAYS on Chicago held out of training; variants are chosen on them")
+    ap.add_argument("--year-for", choices=("all", "selected"), default="all",
+                    help="selected: the 'year' period only for the variants chosen on --validate-periods (run after them)")
     ap.add_argument("--periods", default=None, help="evaluation periods among year,summer,winter (default all)")
     ap.add_argument("--days", type=float, default=None, help="days of each fortnight loop (default 14)")
     ap.add_argument("--year-days", type=float, default=None, help="days of the 'year' loop (default 365)")
@@ -721,6 +808,9 @@ def parse_args(argv=None):
     args.train_period = args.train_period or ((1, 23, 2.0) if q else (1, 1, 365.0))
     args.explore_periods = [_period(p) for p in (args.explore_periods or ("1-30:1" if q else EXPLORE_PERIODS)).split(",")
                             if p]
+    args.validate_periods = [_period(p) for p in args.validate_periods.split(",") if p]
+    if args.year_for == "selected" and not args.validate_periods:
+        ap.error("--year-for selected needs --validate-periods")
     args.periods = [p for p in (args.periods or ("summer,winter" if q else "year,summer,winter")).split(",") if p]
     args.days = args.days if args.days is not None else (1.0 if q else None)
     args.steps = args.steps if args.steps is not None else (300 if q else 20_000)
@@ -770,6 +860,10 @@ def main(argv=None) -> dict:
     _, comfort_id = _comfort(args.comfort)
     settings = job_settings(args)
     jobs = build_jobs(args, settings, versions, comfort_id)
+    selected: list[str] = []
+    if args.year_for == "selected":
+        selected = chosen_from_checkpoints(args, jobs, work)
+        jobs = build_jobs(args, settings, versions, comfort_id, selected)
     png = args.png or (Path(args.json).with_suffix(".png") if args.json != "-" else work / "control.png")
     t0 = time.perf_counter()
     state: dict = {}
@@ -806,6 +900,8 @@ def main(argv=None) -> dict:
                          "train_chunks": [_date(j.spec["period"]) for j in sched.jobs.values()
                                           if j.spec.get("source") == "native"],
                          "explore_periods": [_date(p) for p in args.explore_periods],
+                         "validate_periods": [_date(p) for p in args.validate_periods],
+                         "year_for": args.year_for,
                          "eval_periods": {p: [_date(j.spec["period"]) for j in sched.jobs.values()
                                               if j.name.startswith(f"eval:{p}:native")] for p in args.periods},
                          "chunk_days": args.chunk_days,
@@ -831,8 +927,18 @@ def main(argv=None) -> dict:
         state["out"] = out
         return out
 
-    sched = Scheduler(jobs, work, args.jobs, report, log=lambda s: print(s, file=sys.stderr, flush=True))
+    log = lambda s: print(s, file=sys.stderr, flush=True)  # noqa: E731
+    sched = Scheduler(jobs, work, args.jobs, report, log=log)
     sched.run()
+    while args.year_for == "selected":  # pass 2: the year for the variants the validation chose
+        now = chosen_from_checkpoints(args, jobs, work)
+        if now == selected:
+            break
+        selected = now
+        log(f"[{time.strftime('%H:%M:%S')}] chosen on validation: {selected}; their year runs next")
+        jobs = build_jobs(args, settings, versions, comfort_id, selected)
+        sched = Scheduler(jobs, work, args.jobs, report, log=log)
+        sched.run()
     out = report(sched)
     print(json.dumps(out, indent=2, default=str))
     return out

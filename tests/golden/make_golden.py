@@ -52,6 +52,10 @@ OVERRIDE = dict(zone_id="perim_bot_1", zone_temp_setpoint_c=24.0, deadband_c=Non
                 created_at=datetime(2017, 1, 1, 0, 0), reason="golden run: operator override", created_by="golden")
 BUNDLE_SEED = 0
 BUNDLE_STEPS = 300
+# The bundle's OOD threshold: this percentile of its training states' scores. The policy runs on
+# the days it was trained on, so at the product's 99th percentile no state of the 2 days need be
+# out of distribution; at the 95th some are, and the fixture holds the fallback path too.
+BUNDLE_OOD_PERCENTILE = 95.0
 
 # Columns that are wall-clock or row ids, not behaviour.
 SKIP = {"id", "site_id", "started_at", "duration_s", "created_at"}
@@ -143,6 +147,7 @@ def train_bundle(workdir: Path) -> None:
 
     import torch
 
+    from policies.rl import train as train_mod
     from policies.rl.train import train
     from service.learning.export import export_dataset
     from service.store.db import Store
@@ -154,8 +159,12 @@ def train_bundle(workdir: Path) -> None:
     export_dataset(store, workdir / "rbc.npz")
     store.close()
     out = workdir / "bundle"
-    train("bcq", workdir / "rbc.npz", steps=BUNDLE_STEPS, seed=BUNDLE_SEED, out_dir=out, progress=False,
-          hparams={"hidden": (32, 32), "vae_hidden": (32, 32)})
+    train_mod.OOD_PERCENTILE, product = BUNDLE_OOD_PERCENTILE, train_mod.OOD_PERCENTILE
+    try:
+        train("bcq", workdir / "rbc.npz", steps=BUNDLE_STEPS, seed=BUNDLE_SEED, out_dir=out, progress=False,
+              hparams={"hidden": (32, 32), "vae_hidden": (32, 32)})
+    finally:
+        train_mod.OOD_PERCENTILE = product
     if BUNDLE_DIR.exists():
         shutil.rmtree(BUNDLE_DIR)
     BUNDLE_DIR.mkdir()
