@@ -53,7 +53,44 @@ def test_best_rule_score_and_targets_are_computed():
     # bcm: 222 <= 0.9 * 260, tdis 42 <= 90, dominates every rule (rbc_min_airflow: 270 / 50), 222 <= 0.75 * 300
     assert t["bcm"]["met"] is True and t["bcm"]["pareto_dominates_every_rule"] is True
     assert t["rubicon"]["zero_safe_airflow_violations"] is False and t["rubicon"]["met"] is False
-    assert t["best_of_bcm_rubicon"] == {"variant": "bcm", "met": True}
+    assert t["best_of_bcm_rubicon"] == {"variant": "bcm", "met": True, "chosen_on": "this period"}
+
+
+def test_variants_are_chosen_on_the_held_out_validation_not_on_the_evaluation():
+    import numpy as np
+
+    # Held-out periods: a transition at the period's first tick is dropped, the tick before it kept.
+    t = np.array(["2017-02-12 23:51:00", "2017-02-13 00:00:00", "2017-02-19 23:51:00", "2017-02-20 00:00:00",
+                  "2017-05-15 09:00:00", "2017-08-14 09:00:00"])
+    assert control.in_periods(t, [(2, 13, 7), (5, 15, 7)]).tolist() == [False, True, True, False, True, False]
+    args = control.parse_args(["--periods", "year", "--seeds", "0", "--validate-periods", "2-13:7,8-14:7",
+                               "--variants", "rubicon_a,rubicon_b,bcm",
+                               "--variant", 'rubicon_a=rubicon:{"band_weight_per_k": 0.5}',
+                               "--variant", 'rubicon_b=rubicon:{"band_weight_per_k": 2.0}'])
+    res = {"eval:year:native": _r(300, 100.0), "eval:year:rbc_min_airflow": _r(270, 50.0),
+           "eval:year:rubicon_a:s0": _r(200, 40.0),  # the better of the two on the evaluation year ...
+           "eval:year:rubicon_b:s0": _r(240, 45.0), "eval:year:bcm:s0": _r(260, 60.0)}
+    for p in ("val1", "val2"):  # ... but on the validation a's comfort is worse than the site rule's
+        res |= {f"eval:{p}:native": _r(30, 10.0), f"eval:{p}:rbc_min_airflow": _r(27, 5.0),
+                f"eval:{p}:rubicon_a:s0": _r(20, 8.0), f"eval:{p}:rubicon_b:s0": _r(24, 4.0),
+                f"eval:{p}:bcm:s0": _r(25, 6.0)}
+    s = control.summarize(res, args, {n: None for n in res})
+    assert s["results"]["validation"]["rubicon_b"]["mean"]["energy_kwh"] == 48.0  # both periods summed
+    assert s["selection"]["rubicon"]["picked"] == "rubicon_b"
+    assert s["selection"]["bcm"]["picked"] == "bcm" and "lowest tdis" in s["selection"]["bcm"]["by"]
+    t = s["targets"]["year"]
+    assert t["best_of_bcm_rubicon"]["variant"] == "rubicon_b"  # a is never reported as the product's
+    assert t["best_of_bcm_rubicon"]["chosen_on"] == "validation"
+    assert "validation" not in s["scores"]
+    # --year-for selected: only the chosen variants get year jobs (none before the validation ran)
+    args.year_for = "selected"
+    settings, versions = control.job_settings(args), {"sim": "x", "full": "y"}
+    names = [j.name for j in control.build_jobs(args, settings, versions, {}, selected=["rubicon_b"])]
+    assert any(n.startswith("eval:year:rubicon_b:") for n in names)
+    assert not any(n.startswith(("eval:year:rubicon_a:", "eval:year:bcm:")) for n in names)
+    assert any(n == "eval:val2:rubicon_a:s0" for n in names) and "eval:val1:rbc_min_airflow" in names
+    merge = next(j for j in control.build_jobs(args, settings, versions, {}) if j.name == "data:train")
+    assert merge.spec["holdout"] == [[2, 13, 7.0], [8, 14, 7.0]]
 
 
 def test_no_rule_qualifies_no_score_and_targets_not_evaluable():
