@@ -110,23 +110,33 @@ def pmv_ppd(ta, tr, vel, rh, met, clo, wme=0.0) -> tuple[np.ndarray, np.ndarray]
     xn = tcla / 100.0
     xf = tcla / 50.0
     hc = hcf.copy()
-    active = valid.copy()
+    # The iteration runs on the still-active elements only, packed into arrays of their own: the
+    # constants are gathered again only when some element stops, not at every step (at a tick's
+    # 15 zones each numpy call's fixed cost is the price, and all converge within a few steps of
+    # each other). Every element sees the same operations, in the same order, on arrays of the
+    # same length and order as an element-by-element masked update would: the same floats.
+    idx = np.flatnonzero(valid)
+    xf_a, xn_a = xf[idx], xn[idx]
+    taa_a, hcf_a, p2_a, p3_a, p4_a, p5_a = taa[idx], hcf[idx], p2[idx], p3[idx], p4[idx], p5[idx]
+    hc_a = hcf_a
     with np.errstate(all="ignore"):
         for _ in range(_MAX_ITER):
-            idx = np.flatnonzero(active)
             if idx.size == 0:
                 break
-            xf_i = (xf[idx] + xn[idx]) / 2.0
-            hcn = 2.38 * np.abs(100.0 * xf_i - taa[idx]) ** 0.25  # natural convection
-            hc_i = np.maximum(hcf[idx], hcn)
-            xn_i = (p5[idx] + p4[idx] * hc_i - p2[idx] * xf_i**4) / (100.0 + p3[idx] * hc_i)
-            xf[idx] = xf_i
-            xn[idx] = xn_i
-            hc[idx] = hc_i
-            done = np.abs(xn_i - xf_i) <= _EPS
-            active[idx[done]] = False
-            bad = ~np.isfinite(xn_i)
-            active[idx[bad]] = False
+            xf_a = (xf_a + xn_a) / 2.0
+            hcn = 2.38 * np.abs(100.0 * xf_a - taa_a) ** 0.25  # natural convection
+            hc_a = np.maximum(hcf_a, hcn)
+            xn_a = (p5_a + p4_a * hc_a - p2_a * xf_a**4) / (100.0 + p3_a * hc_a)
+            stop = (np.abs(xn_a - xf_a) <= _EPS) | ~np.isfinite(xn_a)  # converged, or diverged
+            if stop.any():
+                xf[idx], xn[idx], hc[idx] = xf_a, xn_a, hc_a
+                keep = ~stop
+                idx, xf_a, xn_a, hc_a = idx[keep], xf_a[keep], xn_a[keep], hc_a[keep]
+                taa_a, hcf_a, p2_a, p3_a, p4_a, p5_a = (taa_a[keep], hcf_a[keep], p2_a[keep], p3_a[keep],
+                                                        p4_a[keep], p5_a[keep])
+        xf[idx], xn[idx], hc[idx] = xf_a, xn_a, hc_a  # not converged within _MAX_ITER: NaN below
+        active = np.zeros(valid.shape, dtype=bool)
+        active[idx] = True
         converged = valid & ~active & np.isfinite(xn)
 
         tcl = 100.0 * xn - 273.0
