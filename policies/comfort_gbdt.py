@@ -387,38 +387,81 @@ def _omp_limit(n_threads: int | None):
 
 
 class _TreeSum:
-    """A fitted HistGradientBoostingRegressor's predict without its per-call input checks.
+    """A fitted HistGradientBoostingRegressor's predict without its per-call input checks, its
+    trees walked in one native call.
 
     ``model.predict`` validates its input (dtype, feature names, dataframe detection) on every
     call: for one tick's 15 zones that was half its 0.8 ms, the 40 trees the other half
-    (bench/sim_speed.py). :meth:`GbdtComfort.predict` builds a float64, C-ordered, finite array of
-    the fitted six columns itself, so this sums the same sklearn tree predictors in the same order
-    onto the same baseline as ``_raw_predict`` does: the same floats (tests/test_comfort_gbdt.py).
-    Only for a regressor of numeric features (no categorical preprocessing), one tree per iteration.
+    (bench/sim_speed.py), and of the trees' half nearly all was the fixed cost of 40 calls into
+    sklearn's tree walker (~7 us each, for 15 rows). So the trees are joined into one node table
+    behind a small routing tree that sends row ``t * n + i`` to tree ``t``'s root by a split on an
+    extra column holding ``t`` (thresholds ``t - 0.5``, exact in binary): one call of the same
+    walker (sklearn's ``_predict_from_raw_data``) over the rows repeated once per tree gives every
+    tree's leaf value for every row, and these are summed onto the baseline in the trees' order
+    (``np.add.accumulate`` down the tree axis: ``((0 + baseline) + tree_0) + tree_1 ...``), as
+    ``_raw_predict`` sums them: the same floats (tests/test_comfort_gbdt.py). The caller passes a
+    float64, C-ordered, finite array of the fitted columns. Only for a regressor of numeric
+    features (no categorical preprocessing or splits), one tree per iteration.
     """
 
     def __init__(self, model: Any):
+        from sklearn.ensemble._hist_gradient_boosting.common import PREDICTOR_RECORD_DTYPE
+
         self.baseline = model._baseline_prediction
-        self.trees = [predictors[0] for predictors in model._predictors]
+        trees = [predictors[0] for predictors in model._predictors]
+        self.n_trees, self.n_features = len(trees), int(model.n_features_in_)
         self.known_cat_bitsets, self.f_idx_map = model._bin_mapper.make_known_categories_bitsets()
+        self.f_idx_map = np.append(self.f_idx_map, np.uint32(0))  # the routing column (never categorical)
+        self.left_cat_bitsets = trees[0].raw_left_cat_bitsets  # read by categorical splits only: none here
         self.inverse_link = model._loss.link.inverse
+        n_route = self.n_trees - 1  # internal nodes of a binary tree with one leaf per tree
+        offsets = np.cumsum([n_route] + [len(t.nodes) for t in trees])
+        nodes = np.zeros(offsets[-1], dtype=PREDICTOR_RECORD_DTYPE)
+        for tree, offset in zip(trees, offsets):
+            part = tree.nodes.copy()
+            inner = part["is_leaf"] == 0
+            part["left"][inner] += np.uint32(offset)
+            part["right"][inner] += np.uint32(offset)
+            nodes[offset:offset + len(part)] = part
+        route = iter(range(n_route))
+
+        def build(lo: int, hi: int) -> int:  # the node sending tree ids lo..hi-1 to their roots
+            if hi - lo == 1:
+                return int(offsets[lo])
+            k, mid = next(route), (lo + hi) // 2
+            nodes["feature_idx"][k], nodes["num_threshold"][k] = self.n_features, mid - 0.5
+            nodes["left"][k], nodes["right"][k] = build(lo, mid), build(mid, hi)
+            return k
+
+        build(0, self.n_trees)  # its root is node 0, where the walker starts
+        self.nodes = nodes
+        self.tree_ids = np.arange(self.n_trees, dtype=float)[:, None]
 
     @classmethod
     def of(cls, model: Any) -> "_TreeSum | None":
         from sklearn.ensemble import HistGradientBoostingRegressor
 
         if (type(model) is not HistGradientBoostingRegressor or getattr(model, "_preprocessor", True) is not None
-                or getattr(model, "n_trees_per_iteration_", None) != 1):
+                or getattr(model, "n_trees_per_iteration_", None) != 1 or not getattr(model, "_predictors", None)
+                or any(p[0].nodes["is_categorical"].any() for p in model._predictors)):
             return None
         return cls(model)
 
     def predict(self, X: np.ndarray, n_threads: int) -> np.ndarray:
-        raw = np.zeros((X.shape[0], 1), dtype=self.baseline.dtype, order="F")
-        raw += self.baseline
-        column = raw[:, 0]
-        for tree in self.trees:
-            column += tree.predict(X, self.known_cat_bitsets, self.f_idx_map, n_threads)
-        return self.inverse_link(raw.ravel())
+        from sklearn.ensemble._hist_gradient_boosting._predictor import _predict_from_raw_data
+
+        n, n_trees = X.shape[0], self.n_trees
+        rows = np.empty((n_trees, n, self.n_features + 1))  # row t * n + i: row i for tree t
+        rows[:, :, :-1] = X
+        rows[:, :, -1] = self.tree_ids
+        leaves = np.empty(n_trees * n)
+        _predict_from_raw_data(self.nodes, rows.reshape(n_trees * n, -1), self.left_cat_bitsets,
+                               self.known_cat_bitsets, self.f_idx_map, n_threads, leaves)
+        terms = np.empty((n_trees + 1, n), dtype=self.baseline.dtype)
+        terms[0] = 0.0
+        terms[:1] += self.baseline  # _raw_predict: zeros, += baseline, += each tree in order
+        terms[1:] = leaves.reshape(n_trees, n)
+        return self.inverse_link(np.add.accumulate(terms, axis=0)[-1])
 
 
 @dataclass

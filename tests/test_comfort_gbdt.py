@@ -280,6 +280,35 @@ def test_tree_sum_gives_sklearns_predictions(model):
         np.testing.assert_array_equal(model.predict(*(v[1:n + 1] for v in x)), expected[1:n + 1])
 
 
+@pytest.mark.parametrize("n_trees, max_leaf_nodes", [(1, 2), (2, 5), (7, 31), (40, 63)])
+def test_joined_trees_give_sklearns_predictions_on_random_models(n_trees, max_leaf_nodes):
+    """The trees joined behind the routing tree (one walker call) = ``model.predict``, bit for bit,
+    for tree counts that are and are not powers of two, on random inputs of many sizes."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    rng = np.random.default_rng(n_trees)
+    X = rng.normal(size=(3000, 6)) * [5, 5, 20, 0.3, 0.5, 0.4] + [22, 22, 50, 0.2, 1.2, 0.7]
+    y = np.sin(X[:, 0]) + X[:, 2] / 30 - X[:, 5] + rng.normal(scale=0.3, size=len(X))
+    est = HistGradientBoostingRegressor(max_iter=n_trees, max_leaf_nodes=max_leaf_nodes, early_stopping=False,
+                                        random_state=0).fit(X, y)
+    trees = cg._TreeSum.of(est)
+    assert trees is not None and trees.n_trees == n_trees
+    for n in (1, 2, 15, 16, 257):
+        Xq = np.ascontiguousarray(rng.normal(size=(n, 6)) * [8, 8, 30, 0.5, 0.8, 0.6] + [22, 22, 50, 0.2, 1.2, 0.7])
+        Xq[::3, 1] = Xq[::3, 0]  # ties with the training rows' thresholds are as likely as any value
+        np.testing.assert_array_equal(trees.predict(Xq, 1), est.predict(Xq))
+
+
+def test_tree_sum_refuses_categorical_models():
+    """Categorical splits read per-tree bitsets the joined table does not carry: sklearn's own predict."""
+    from sklearn.ensemble import HistGradientBoostingRegressor
+
+    rng = np.random.default_rng(0)
+    X = np.column_stack([rng.integers(0, 4, 500).astype(float), rng.normal(size=500)])
+    est = HistGradientBoostingRegressor(max_iter=3, categorical_features=[0], random_state=0).fit(X, X[:, 0] + X[:, 1])
+    assert cg._TreeSum.of(est) is None
+
+
 # ---------------------------------------------------------------------------- CLI
 
 
