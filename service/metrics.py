@@ -18,10 +18,11 @@ import logging
 import platform
 import threading
 import time
-from typing import Any, Callable, Iterable, NamedTuple
+from typing import Any, Callable, Iterable
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, Info, ProcessCollector
+from prometheus_client.core import GaugeMetricFamily
 
 from service import __version__
 from service.control.names import Source
@@ -75,18 +76,55 @@ class _Scaled:
         return getattr(self.metric, name)
 
 
-class ZoneSeries(NamedTuple):
-    """One zone's children of the per-zone metrics (``metric.labels(zone)``, looked up once)."""
+# The per-zone gauges (zone label): name, help, the factor from the site unit the loop feeds (cfm)
+# to the base unit exposed, in the order of ZoneGauges.update's columns and of /metrics.
+ZONE_GAUGES: tuple[tuple[str, str, float | None], ...] = (
+    ("regula_zone_air_temperature_celsius", "Zone air temperature", None),
+    ("regula_zone_heating_setpoint_celsius", "Heating setpoint in force", None),
+    ("regula_zone_cooling_setpoint_celsius", "Cooling setpoint in force", None),
+    ("regula_zone_supply_airflow_cubic_meters_per_second", "Zone supply airflow", CFM_TO_M3_PER_S),
+    ("regula_zone_supply_airflow_setpoint_cubic_meters_per_second", "VAV minimum airflow setpoint", CFM_TO_M3_PER_S),
+    ("regula_zone_safe_airflow_floor_cubic_meters_per_second", "Safe airflow floor (10 L/s per design occupant)",
+     CFM_TO_M3_PER_S),
+    ("regula_zone_comfort_index", "Predicted comfort index (PMV scale)", None),
+    ("regula_zone_hvac_power_watts", "Zone HVAC power, heat-transfer estimate", None),
+    ("regula_zone_occupancy_people", "Zone occupants in the last reading", None),
+)
 
-    air_temp: Any
-    heating_sp: Any
-    cooling_sp: Any
-    airflow: Any
-    airflow_sp: Any
-    safe_airflow: Any
-    comfort: Any
-    power: Any
-    occupancy: Any
+
+class ZoneGauges:
+    """The per-zone gauges as one collector: each zone's values of its last valid reading, turned
+    into gauge families when scraped.
+
+    Nine Gauge children set per zone and tick (each set takes its child's lock) were ~0.2 ms of
+    a 15-zone simulated tick (bench/sim_speed.py); a tick now stores one row per valid zone. The
+    exposition is the one those Gauges gave: a zone's series appear from its first valid reading
+    (in that order), keep the values of its last valid one, and the site-unit columns are
+    converted as ``float(value) * factor``.
+    """
+
+    def __init__(self, registry: CollectorRegistry):
+        self._rows: dict[str, tuple] = {}  # zone -> its last valid row, in first-valid order
+        self._lock = threading.Lock()
+        registry.register(self)
+
+    def update(self, zone_ids, valid, columns) -> None:
+        """``columns``: one sequence per ZONE_GAUGES entry (site units), in ``zone_ids`` order."""
+        rows = zip(zone_ids, valid, zip(*columns))
+        with self._lock:
+            self._rows.update((zid, row) for zid, ok, row in rows if ok)
+
+    def describe(self):
+        return [GaugeMetricFamily(name, doc, labels=["zone"]) for name, doc, _ in ZONE_GAUGES]
+
+    def collect(self):
+        with self._lock:
+            rows = list(self._rows.items())
+        for k, (name, doc, factor) in enumerate(ZONE_GAUGES):
+            family = GaugeMetricFamily(name, doc, labels=["zone"])
+            for zid, row in rows:
+                family.add_metric([zid], float(row[k]) if factor is None else float(row[k]) * factor)
+            yield family
 
 
 class Metrics:
@@ -155,19 +193,7 @@ class Metrics:
 
         # ---- per zone (zone label)
         zl = ["zone"]
-        self.zone_air_temp = Gauge("regula_zone_air_temperature_celsius", "Zone air temperature", zl, registry=r)
-        self.zone_heating_sp = Gauge("regula_zone_heating_setpoint_celsius", "Heating setpoint in force", zl, registry=r)
-        self.zone_cooling_sp = Gauge("regula_zone_cooling_setpoint_celsius", "Cooling setpoint in force", zl, registry=r)
-        self.zone_airflow = _Scaled(Gauge("regula_zone_supply_airflow_cubic_meters_per_second",
-                                          "Zone supply airflow", zl, registry=r), CFM_TO_M3_PER_S)
-        self.zone_airflow_sp = _Scaled(Gauge("regula_zone_supply_airflow_setpoint_cubic_meters_per_second",
-                                             "VAV minimum airflow setpoint", zl, registry=r), CFM_TO_M3_PER_S)
-        self.zone_safe_airflow = _Scaled(Gauge("regula_zone_safe_airflow_floor_cubic_meters_per_second",
-                                               "Safe airflow floor (10 L/s per design occupant)", zl, registry=r),
-                                         CFM_TO_M3_PER_S)
-        self.zone_comfort = Gauge("regula_zone_comfort_index", "Predicted comfort index (PMV scale)", zl, registry=r)
-        self.zone_power = Gauge("regula_zone_hvac_power_watts", "Zone HVAC power, heat-transfer estimate", zl, registry=r)
-        self.zone_occupancy = Gauge("regula_zone_occupancy_people", "Zone occupants in the last reading", zl, registry=r)
+        self.zones = ZoneGauges(r)  # the per-zone gauges (ZONE_GAUGES)
         self.zone_decisions = Counter("regula_zone_decisions_total", "Decisions per zone by source", ["zone", "source"],
                                       registry=r)
         self.hvac_energy = _Scaled(Counter("regula_hvac_energy_joules_total", "Metered HVAC energy", ["carrier"],
@@ -175,7 +201,6 @@ class Metrics:
         # labels() takes the metric's lock and builds its key on every call: 15 zones x 10 series a
         # tick were 0.2 ms of a simulated tick's ~4 ms. A zone's series is never removed, so its
         # children are looked up once (bench/sim_speed.py).
-        self._zone_series: dict[str, ZoneSeries] = {}
         self._zone_decision_series: dict[tuple[str, str], Any] = {}
 
         # ---- per air handler (ahu label; service.control.ahus)
@@ -223,8 +248,9 @@ class Metrics:
 
     # ------------------------------------------------------------------ fed by the loop
     def observe_report(self, report) -> None:
-        """Per tick, from the loop's TickReport: occupancy, comfort violations, per-zone decisions,
-        the tick period. Never raises (metrics must not stop a tick)."""
+        """Per tick, from the loop's TickReport: occupied and comfort-violated zones, per-zone
+        decisions, the tick period (the per-zone gauges: ``zones.update``). Never raises (metrics
+        must not stop a tick)."""
         try:
             self.tick_period.set(float(report.tick_hours) * 3600.0)
             valid = np.asarray(report.valid, dtype=bool)
@@ -238,24 +264,10 @@ class Metrics:
             self.occupied_zone_ticks.inc(int(occupied.sum()))
             self.comfort_violation_zone_ticks.inc(int(violated.sum()))
             if len(report.zone_ids) <= MAX_PER_ZONE_SERIES:
-                occ_values = occ.tolist()
-                for i, zid in enumerate(report.zone_ids):
-                    if valid[i]:
-                        self.zone_series(zid).occupancy.set(occ_values[i])
                 for o in report.outcomes:
                     self.zone_decision_series(o.zone_id, o.source).inc()
         except Exception:  # noqa: BLE001
             log.exception("metrics: observe_report failed")
-
-    def zone_series(self, zone_id: str) -> ZoneSeries:
-        """The per-zone metrics' children of ``zone_id``."""
-        series = self._zone_series.get(zone_id)
-        if series is None:
-            series = self._zone_series[zone_id] = ZoneSeries(*(m.labels(zone_id) for m in (
-                self.zone_air_temp, self.zone_heating_sp, self.zone_cooling_sp, self.zone_airflow,
-                self.zone_airflow_sp, self.zone_safe_airflow, self.zone_comfort, self.zone_power,
-                self.zone_occupancy)))
-        return series
 
     def zone_decision_series(self, zone_id: str, source: str):
         """``zone_decisions.labels(zone_id, source)``, looked up once."""

@@ -123,19 +123,8 @@ def observe_tick(m, report: TickReport, col: dict[str, np.ndarray], floor_cfm: n
         m.hvac_energy.labels("natural_gas").inc(report.hvac_gas_kwh)
     if len(report.zone_ids) > 1000:  # per-zone series only where the cardinality is sane
         return
-    values = zip(col["zone_air_temp_c"].tolist(), col["heating_setpoint_c"].tolist(), col["cooling_setpoint_c"].tolist(),
-                 col["supply_airflow_cfm"].tolist(), col["supply_airflow_setpoint_cfm"].tolist(), floor_cfm.tolist(),
-                 report.comfort_index.tolist(), report.power_estimate_w.tolist())
-    for zid, ok, row in zip(report.zone_ids, report.valid.tolist(), values):
-        if not ok:
-            continue
-        temp, htg, clg, flow, flow_sp, floor, ci, power = row
-        s = m.zone_series(zid)
-        s.air_temp.set(temp)
-        s.heating_sp.set(htg)
-        s.cooling_sp.set(clg)
-        s.airflow.set(flow)
-        s.airflow_sp.set(flow_sp)
-        s.safe_airflow.set(floor)
-        s.comfort.set(ci)
-        s.power.set(power)
+    m.zones.update(report.zone_ids, report.valid.tolist(), (
+        col["zone_air_temp_c"].tolist(), col["heating_setpoint_c"].tolist(), col["cooling_setpoint_c"].tolist(),
+        col["supply_airflow_cfm"].tolist(), col["supply_airflow_setpoint_cfm"].tolist(), floor_cfm.tolist(),
+        report.comfort_index.tolist(), report.power_estimate_w.tolist(),
+        np.nan_to_num(np.asarray(report.occupancy_people, dtype=float)).tolist()))
