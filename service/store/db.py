@@ -24,7 +24,7 @@ from typing import Any, Callable, Iterable, Sequence
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import (JSON, Boolean, DateTime, Engine, Float, Integer, String, Text, bindparam, create_engine, event, func,
-                        select, text)
+                        literal, select, text)
 from sqlalchemy.dialects import postgresql, sqlite
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -687,10 +687,22 @@ def mark_ahus_written(ahu_decisions: list[dict[str, Any]], written: Iterable[str
 
 # Asked every tick: built once (building the statement and its cache key was half of the query's
 # 0.5 ms on SQLite, bench/sim_speed.py).
-_ACTIVE_OVERRIDES = (select(Override)
-                     .where(Override.site_id == bindparam("p_site"), Override.cancelled_at.is_(None),
-                            Override.starts_at <= bindparam("p_now"), Override.expires_at > bindparam("p_now"))
-                     .order_by(Override.created_at, Override.id))
+_ACTIVE_OVERRIDE = (Override.site_id == bindparam("p_site"), Override.cancelled_at.is_(None),
+                    Override.starts_at <= bindparam("p_now"), Override.expires_at > bindparam("p_now"))
+_ACTIVE_OVERRIDES = select(Override).where(*_ACTIVE_OVERRIDE).order_by(Override.created_at, Override.id)
+_ANY_ACTIVE_OVERRIDE = select(literal(1)).where(*_ACTIVE_OVERRIDE).limit(1)
+
+
+def any_row(engine: Engine, probe, params: dict) -> bool:
+    """Whether ``probe`` (a ``SELECT 1 ... LIMIT 1``) finds a row: through Core, no ORM session.
+
+    The loop asks for the overrides in force every tick, and nearly every tick there are none: an
+    ORM session and query was ~0.25 ms (idle) to 0.8 ms (beside the tick writes) of a simulated
+    tick's main thread, this check about a third of that (bench/sim_speed.py). Where it finds a
+    row, the ORM query runs as before (both read one committed snapshot each: as if the query had
+    run at the check)."""
+    with engine.connect() as conn:
+        return conn.execute(probe, params).first() is not None
 
 
 class Store:
@@ -927,8 +939,11 @@ class Store:
 
     def active_overrides(self, site_id: int, now: datetime) -> dict[str, Override]:
         """The newest active override per zone (a later one supersedes an earlier one)."""
+        params = {"p_site": site_id, "p_now": now}
+        if not any_row(self.engine, _ANY_ACTIVE_OVERRIDE, params):
+            return {}
         with self.sessions() as s:
-            return {o.zone_id: o for o in s.scalars(_ACTIVE_OVERRIDES, {"p_site": site_id, "p_now": now})}
+            return {o.zone_id: o for o in s.scalars(_ACTIVE_OVERRIDES, params)}
 
     def count(self, model: type[Base], site_id: int) -> int:
         with self.sessions() as s:

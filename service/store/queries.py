@@ -7,10 +7,10 @@ from datetime import datetime
 from types import SimpleNamespace
 from typing import Callable
 
-from sqlalchemy import bindparam, func, insert, select, update
+from sqlalchemy import bindparam, func, insert, literal, select, update
 
 from service.store.auth_models import ApiToken
-from service.store.db import Store, statement_deadline
+from service.store.db import Store, any_row, statement_deadline
 from service.store.models import (AhuDecision, AhuObservation, AhuOverride, AuditRecord, ControlMode, Decision,
                                   ModelRecord, Observation, Override, Site, Tick)
 
@@ -268,17 +268,21 @@ def cancel_override(store: Store, site_id: int, override_id: int, now: datetime,
 
 
 # ------------------------------------------------------------------------------------ air handlers
-# Asked every tick (as Store.active_overrides): built once.
-_ACTIVE_AHU_OVERRIDES = (select(AhuOverride)
-                         .where(AhuOverride.site_id == bindparam("p_site"), AhuOverride.cancelled_at.is_(None),
-                                AhuOverride.starts_at <= bindparam("p_now"), AhuOverride.expires_at > bindparam("p_now"))
+# Asked every tick (as Store.active_overrides): built once, and checked for a row first (db.any_row).
+_ACTIVE_AHU_OVERRIDE = (AhuOverride.site_id == bindparam("p_site"), AhuOverride.cancelled_at.is_(None),
+                        AhuOverride.starts_at <= bindparam("p_now"), AhuOverride.expires_at > bindparam("p_now"))
+_ACTIVE_AHU_OVERRIDES = (select(AhuOverride).where(*_ACTIVE_AHU_OVERRIDE)
                          .order_by(AhuOverride.created_at, AhuOverride.id))
+_ANY_ACTIVE_AHU_OVERRIDE = select(literal(1)).where(*_ACTIVE_AHU_OVERRIDE).limit(1)
 
 
 def active_ahu_overrides(store: Store, site_id: int, now: datetime) -> dict[str, AhuOverride]:
     """The newest active AHU override per AHU at ``now`` (a later one supersedes an earlier one)."""
+    params = {"p_site": site_id, "p_now": now}
+    if not any_row(store.engine, _ANY_ACTIVE_AHU_OVERRIDE, params):
+        return {}
     with store.sessions() as s:
-        return {o.ahu_id: o for o in s.scalars(_ACTIVE_AHU_OVERRIDES, {"p_site": site_id, "p_now": now})}
+        return {o.ahu_id: o for o in s.scalars(_ACTIVE_AHU_OVERRIDES, params)}
 
 
 def ahu_rows_at(store: Store, site_id: int, tick_time: datetime) -> tuple[dict[str, AhuObservation],
