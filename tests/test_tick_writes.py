@@ -103,6 +103,44 @@ def test_sqlite_rows_are_what_the_orm_insert_stored(tmp_path, monkeypatch):
     assert got == want
 
 
+def test_vector_columns_cut_from_one_json_text_are_each_values_json(tmp_path):
+    """The transitions' vector columns, encoded by one json.dumps per column and cut at the rows,
+    are the texts SQLAlchemy's bind processor gives value by value, on random columns (NaN, inf,
+    -0.0, ints, extremes, empty lists) and on those the cut must refuse (a NULL, a nested list)."""
+    from service.store.models import Transition
+
+    store = Store(f"sqlite:///{tmp_path / 'v.db'}")
+    dialect = store.engine.dialect
+    rng = np.random.default_rng(0)
+    specials = [np.nan, np.inf, -np.inf, -0.0, 0.0, 1e308, 5e-324, 1e16, 123456789.0, 3]
+
+    def vector():
+        v = (rng.normal(size=int(rng.integers(0, 9))) * 10.0 ** rng.integers(-8, 9)).tolist()
+        for k in range(len(v)):
+            if rng.random() < 0.2:
+                v[k] = specials[int(rng.integers(len(specials)))]
+        return v
+
+    names = ("state", "action", "action_raw", "next_state")
+    sql, processors, vectors_ = store_db._sqlite_plan(Transition, names, ("site_id", "zone_id", "tick_time"), dialect)
+    assert vectors_ == [True] * 4
+    cut = 0
+    for trial in range(300):
+        n = int(rng.integers(1, 40))
+        cols = {c: [vector() for _ in range(n)] for c in names}
+        if trial % 10 == 1:
+            cols["state"][int(rng.integers(n))] = None
+        if trial % 10 == 2:
+            cols["action"][0] = [[1.0, 2.0], 3.0]
+        cut += sum(store_db._json_vector_texts(v) is not None for v in cols.values())
+        rows = [dict(zip(names, vals)) for vals in zip(*cols.values())]
+        _, got = store_db._sqlite_insert(dialect, Transition, rows, ("site_id", "zone_id", "tick_time"))
+        want = list(zip(*(list(map(p, cols[c])) for p, c in zip(processors, names))))
+        assert got == want, trial
+    assert cut > 1000  # the one-call path did the work
+    store.close()
+
+
 class _Failing:
     """A store whose ``fail_at``-th tick write fails."""
 

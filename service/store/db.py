@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from datetime import datetime
 import heapq
 import io
+import json
 import os
 import socket
 import threading
@@ -251,12 +252,13 @@ def _insert_ignore(session: Session, model: type[Base], rows: Sequence[dict], ke
     session.execute(stmt, list(rows))
 
 
-_SQLITE_PLANS: dict[tuple, tuple[str, list]] = {}
+_SQLITE_PLANS: dict[tuple, tuple[str, list, list]] = {}
 
 
-def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str], dialect) -> tuple[str, list]:
+def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str], dialect) -> tuple[str, list, list]:
     """(INSERT ... ON CONFLICT DO NOTHING with ``?`` parameters, each column's SQLAlchemy bind
-    processor or None) for the columns ``names`` of ``model``."""
+    processor or None, whether each is a ``float_vector`` column stored as json.dumps' text) for
+    the columns ``names`` of ``model``."""
     plan = _SQLITE_PLANS.get((model, names))
     if plan is None:
         table = model.__table__
@@ -264,8 +266,31 @@ def _sqlite_plan(model: type[Base], names: tuple[str, ...], keys: Sequence[str],
         quoted = ", ".join(f'"{n}"' for n in names)
         sql = (f'INSERT INTO "{table.name}" ({quoted}) VALUES ({", ".join("?" for _ in names)}) '
                f'ON CONFLICT ({", ".join(keys)}) DO NOTHING')
-        plan = _SQLITE_PLANS[(model, names)] = (sql, [c.type._cached_bind_processor(dialect) for c in cols])
+        # FloatVectorType on SQLite: JSON's processor, json.dumps unless the engine was given a serializer
+        stdlib_json = getattr(dialect, "_json_serializer", None) in (None, json.dumps)
+        vectors_ = [stdlib_json and bool(c.info.get("float_vector")) and isinstance(c.type, FloatVectorType)
+                    for c in cols]
+        plan = _SQLITE_PLANS[(model, names)] = (sql, [c.type._cached_bind_processor(dialect) for c in cols],
+                                                vectors_)
     return plan
+
+
+def _json_vector_texts(values: list) -> list[str] | None:
+    """json.dumps of each value, for a column of flat lists of numbers (a ``float_vector`` column:
+    the transitions' states and actions), from one json.dumps of the whole column cut at the row
+    boundaries (the list separator is ``", "`` at every depth, and a number's text holds no
+    bracket): 4 calls a tick instead of 60, json.dumps' fixed cost per call being most of a
+    15-zone tick's (bench/sim_speed.py). None where the text is not n flat lists (a NULL, a
+    nested value): the caller encodes value by value then. :func:`_vector_texts` for orjson."""
+    n = len(values)
+    text = json.dumps(values)
+    if n == 0 or not (text.startswith("[[") and text.endswith("]]")) or text.count("[") != n + 1 \
+            or '"' in text or "{" in text:
+        return None
+    parts = text[2:-2].split("], [")
+    if len(parts) != n:
+        return None
+    return [f"[{p}]" for p in parts]
 
 
 def _sqlite_insert(dialect, model: type[Base], rows: Sequence[dict], keys: Sequence[str]) -> tuple[str, list[tuple]]:
@@ -276,13 +301,16 @@ def _sqlite_insert(dialect, model: type[Base], rows: Sequence[dict], keys: Seque
     kept = rows.columns if isinstance(rows, ColumnRows) else None
     first = kept if kept is not None else rows[0]
     names = tuple(c.name for c in model.__table__.columns if c.name != "id" and c.name in first)
-    sql, processors = _sqlite_plan(model, names, keys, dialect)
+    sql, processors, vector_cols = _sqlite_plan(model, names, keys, dialect)
     if kept is not None:
         columns = [kept[n] for n in names]
     else:
         columns = [[r.get(n) for r in rows] for n in names]  # a row that leaves a column out: NULL, as Core binds it
-    columns = [values if proc is None else list(map(proc, values)) for proc, values in zip(processors, columns)]
-    return sql, list(zip(*columns))
+    out = []
+    for proc, vector, values in zip(processors, vector_cols, columns):
+        texts = _json_vector_texts(values) if vector else None
+        out.append(values if proc is None else texts if texts is not None else list(map(proc, values)))
+    return sql, list(zip(*out))
 
 
 COPY_THRESHOLD_ROWS = 200  # the bulk path's size in the SQLite-era design; PostgreSQL now COPYs every tick
