@@ -254,11 +254,10 @@ class Metrics:
         try:
             self.tick_period.set(float(report.tick_hours) * 3600.0)
             valid = np.asarray(report.valid, dtype=bool)
-            occ = np.nan_to_num(np.asarray(report.occupancy_people, dtype=float))
-            ci = np.asarray(report.comfort_index, dtype=float)
-            occupied = valid & (occ > 0)
+            # NaN compares false: what nan_to_num's 0 (and its finite stand-ins for inf) gave, without its cost
+            occupied = valid & (np.asarray(report.occupancy_people, dtype=float) > 0)
             with np.errstate(invalid="ignore"):
-                violated = occupied & (np.abs(np.nan_to_num(ci)) > COMFORT_VIOLATION_PMV)
+                violated = occupied & (np.abs(np.asarray(report.comfort_index, dtype=float)) > COMFORT_VIOLATION_PMV)
             self.zones_occupied.set(int(occupied.sum()))
             self.zones_comfort_violated.set(int(violated.sum()))
             self.occupied_zone_ticks.inc(int(occupied.sum()))
@@ -308,6 +307,8 @@ class Metrics:
                 else:
                     rows.add(("policy", g, str(getattr(p, "algorithm", "unknown")), str(getattr(p, "version", "unknown"))))
             with self._lock:
+                if rows == self._model_rows:  # asked every tick: the rows in force are the series already
+                    return
                 for stale in self._model_rows - rows:
                     try:
                         self.model_info.remove(*stale)

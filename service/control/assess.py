@@ -62,7 +62,7 @@ def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfo
                                  frame.reheat_w)
     states = builder.build(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts)
     # reward eq. 2.1/A.1 on the outcome of the previous step
-    occupied = np.nan_to_num(col["occupancy_people"]) > 0
+    occupied = col["occupancy_people"] > 0  # NaN compares false (as nan_to_num's 0 did)
     rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg,
                      zone_air_temp_c=col["zone_air_temp_c"], summer=month in summer_months)
     dones = episode_done(comfort_index, occupied, reward_cfg)

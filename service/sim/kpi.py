@@ -78,7 +78,7 @@ class KpiAccumulator:
         v = r.valid
         self.degraded_zone_ticks += int((~v).sum())
         self.estimate_kwh += float(np.nansum(r.power_estimate_w[v])) * r.tick_hours / 1000.0
-        occ = v & (np.nan_to_num(r.occupancy_people) > 0)
+        occ = v & (np.asarray(r.occupancy_people) > 0)  # NaN compares false (as nan_to_num's 0 did)
         self.occupied_zone_ticks += int(occ.sum())
         ci = np.abs(r.comfort_index[occ])
         iso = np.abs(r.iso_pmv[occ])
