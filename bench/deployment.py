@@ -8,7 +8,7 @@ the Chicago design, as bench/control.py and bench/rules_year.py) and the site's 
 
 * ``deployment``: starts with no learned policy and the product's default learning settings
   (service/settings.py): commissioning exploration for ``explore_days``, the weekly full retrain
-  (BCM), the nightly warm-started fine-tune, the promotion gate; learning jobs hold the simulated
+  (RUBICON by default), the nightly warm-started fine-tune, the promotion gate; learning jobs hold the simulated
   clock (a night lasts as long as its job);
 * ``rule_alone``: the same period under the rule alone (retrain and exploration off).
 
@@ -17,9 +17,16 @@ metered HVAC energy (electricity + gas), tdis (K.h per zone outside the seasonal
 occupied, as service.sim.kpi), the share of zone-ticks decided by the policy / explored / by the
 rule, the promotions and the rejections with their failing checks (at the site time they
 happened), unsafe writes (written commands outside the guard's box, and the actuator's post-check
-counter) and lost transitions (formed by the loop, regula_transitions_formed_total, against the
-rows stored). Writes the JSON (arguments, git commit, comfort model, seeds, per-day cost and the
-year it extrapolates to) and a PNG.
+counter), lost transitions (formed by the loop against the rows stored, both over the whole run:
+the formed count is the daemon's own once it stopped ticking, its ``stop`` event, as a /metrics
+scrape while it ticks can fall between a tick's write and its counter), and delivered airflow as
+service.sim.kpi counts it: ``safe_airflow_violations`` (occupied zone-ticks whose measured supply
+airflow was above 0 but below the safe floor) apart from ``occupied_no_supply_air_zone_ticks`` (no
+air at all: the building's fan schedule off, 22:00-01:00, while its occupancy schedule still holds
+people - outside a supervisor's authority; what the old ``delivered_below_floor_occupied`` counted).
+Writes the JSON (arguments, git commit, comfort model, seeds, per-day wall and CPU cost, the load,
+where the learning jobs' time went from their ``learning_job`` events, and the year it
+extrapolates to) and a PNG.
 
     nice -n 10 python bench/deployment.py --days 28 --json docs/bench/deployment-28d.json
     python bench/deployment.py --json docs/bench/deployment.json          # a year
@@ -114,7 +121,7 @@ class Daemon:
         self.expected_ticks = int(round(args.days * 24 * 60 / 9.0))
         env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", "REGULA_DATA_DIR": str(self.data_dir),
                "REGULA_SITE_FILE": str(self.site_file), "REGULA_API_PORT": str(self.port),
-               "REGULA_ACCELERATED": "true", **env_extra}
+               "REGULA_ACCELERATED": "true", "REGULA_LOG_FORMAT": "json", **env_extra}
         self.env_extra = env_extra
         self.log = open(self.data_dir / "daemon.log", "w")
         self.t0 = time.perf_counter()
@@ -122,6 +129,9 @@ class Daemon:
                                      stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True)
         self.metrics: dict[str, float] = {}
         self.wall_s: float | None = None
+        self.final: dict | None = None  # the daemon's own counts once it stopped ticking (its "stop" event)
+        self.cpu_s: float | None = None  # the daemon's CPU and its reaped children's (training), at the end
+        self.jobs: list[dict] = []  # its learning_job events
 
     def scrape(self) -> dict[str, float] | None:
         try:
@@ -152,9 +162,19 @@ class Daemon:
             return True
         return False
 
+    def process_cpu_s(self) -> float | None:
+        """User + system CPU of the daemon and of its children it has reaped (the training
+        processes), from /proc (Linux); None elsewhere or once it has exited."""
+        try:
+            fields = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return sum(int(x) for x in fields[11:15]) / os.sysconf("SC_CLK_TCK")  # utime stime cutime cstime
+
     def stop(self) -> None:
         if self.proc.poll() is None:
             self.scrape()
+            self.cpu_s = self.process_cpu_s()
             os.killpg(self.proc.pid, signal.SIGTERM)  # its own session: the daemon and its training child
             try:
                 self.proc.wait(120)
@@ -162,6 +182,38 @@ class Daemon:
                 os.killpg(self.proc.pid, signal.SIGKILL)
                 self.proc.wait()
         self.log.close()
+        self.final = stop_event(Path(self.log.name))
+
+
+def stop_event(log_path: Path) -> dict | None:
+    """The fields of the daemon's last ``stop`` event (service.daemon.Daemon.final_counts: its
+    counters once no tick runs any more), from its JSON log; None if it never logged one."""
+    out = None
+    for line in log_path.read_text(errors="replace").splitlines():
+        if '"event": "stop"' not in line:
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        if rec.get("event") == "stop":
+            out = {k: v for k, v in rec.items() if k not in ("ts", "level", "logger", "event", "message")}
+    return out
+
+
+def learning_job_events(log_path: Path) -> list[dict]:
+    """Every learning job the daemon logged (its ``learning_job`` events: kind, outcome, duration,
+    and per group the phases' timings), skipped and failed ones included."""
+    out = []
+    for line in log_path.read_text(errors="replace").splitlines():
+        if '"event": "learning_job"' not in line:
+            continue
+        try:
+            rec = json.loads(line)
+        except ValueError:
+            continue
+        out.append({k: rec.get(k) for k in ("ts", "kind", "outcome", "duration_s", "groups", "error", "reason")})
+    return out
 
 
 # ---------------------------------------------------------------------------- reading a store back
@@ -194,6 +246,7 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
     from sqlalchemy import select
 
     from policies.rbc import SUMMER_BAND_C, WINTER_BAND_C
+    from service.sim.kpi import AIRFLOW_TOL_REL
     from service.site import load_site
     from service.store.db import Store
     from service.store.models import AuditRecord, Decision, ModelRecord, Observation, Tick, Transition
@@ -206,6 +259,7 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
     periods: dict[str, dict] = defaultdict(lambda: {"energy_kwh": 0.0, "electricity_kwh": 0.0, "gas_kwh": 0.0,
                                                     "tdis_kh": 0.0, "ticks": 0, "sources": Counter(),
                                                     "unsafe_written": 0, "delivered_below_floor": 0,
+                                                    "no_supply_air": 0,
                                                     "promotions": [], "rejections": [], "transitions_stored": 0})
     wall_to_site: list[tuple[datetime, datetime]] = []
     end = until or datetime.max
@@ -225,8 +279,13 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
             lo, hi = SUMMER_BAND_C if o.tick_time.month in site.site.summer_months else WINTER_BAND_C
             p = periods[_period_key(o.tick_time, start, by)]
             p["tdis_kh"] += (max(lo - o.zone_air_temp_c, 0.0) + max(o.zone_air_temp_c - hi, 0.0)) * tick_h
-            if o.supply_airflow_cfm is not None and o.supply_airflow_cfm < zones[o.zone_id].safe_airflow_floor_cfm - 1.0:
-                p["delivered_below_floor"] += 1
+            # as service.sim.kpi: delivered air below the floor while the zone got air at all; no
+            # air (the building's fan schedule off while its occupancy schedule holds people) apart
+            if o.supply_airflow_cfm is not None:
+                if o.supply_airflow_cfm <= 0.0:
+                    p["no_supply_air"] += 1
+                elif o.supply_airflow_cfm < zones[o.zone_id].safe_airflow_floor_cfm * (1.0 - AIRFLOW_TOL_REL):
+                    p["delivered_below_floor"] += 1
         g = site.guard
         for d in s.execute(select(Decision.tick_time, Decision.zone_id, Decision.source, Decision.written,
                                   Decision.temp_setpoint_c, Decision.deadband_c, Decision.airflow_setpoint_cfm)
@@ -265,7 +324,8 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
         ev = {"model_id": m.id, "kind": kind, "algorithm": m.algorithm, "zone_group": m.zone_group,
               "site_time": at.isoformat(), "promoted": f"model:{m.id}" in promoted_ids,
               "failed_checks": gate.get("failed_checks", []), "decision_share":
-              (gate.get("checks", {}).get("simulation") or {}).get("decision_share")}
+              (gate.get("checks", {}).get("simulation") or {}).get("decision_share"),
+              "timings_s": (m.metrics or {}).get("timings_s"), "training": (m.metrics or {}).get("training")}
         events.append(ev)
         p = periods[_period_key(at, start, by)]
         (p["promotions"] if ev["promoted"] else p["rejections"]).append(
@@ -283,7 +343,8 @@ def read_store(daemon: Daemon, args, by: str, until: datetime | None = None) -> 
                      "explore_share": round(src["explore"] / decided, 5) if decided else 0.0,
                      "rule_share": round(src["rbc"] / decided, 5) if decided else 0.0,
                      "decisions_by_source": dict(src), "promotions": p["promotions"], "rejections": p["rejections"],
-                     "unsafe_writes": p["unsafe_written"], "delivered_below_floor_occupied": p["delivered_below_floor"],
+                     "unsafe_writes": p["unsafe_written"], "safe_airflow_violations": p["delivered_below_floor"],
+                     "occupied_no_supply_air_zone_ticks": p["no_supply_air"],
                      "transitions_stored": p["transitions_stored"]}
     return {"periods": rows, "learning_events": events, "transitions_stored_all": stored_all}
 
@@ -293,7 +354,7 @@ def _metric(metrics: dict[str, float], name: str, **labels) -> float:
     return sum(v for k, v in metrics.items() if k.split("{")[0] == name and (not want or want in k))
 
 
-def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float) -> dict:
+def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float, load: dict | None = None) -> dict:
     out = {"by_period": {}}
     for key, p in dep["periods"].items():
         q = rule["periods"].get(key)
@@ -313,16 +374,24 @@ def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float) ->
                       "tdis_kh_per_zone": round(sum(p["tdis_kh_per_zone"] for p in ps), 3),
                       "source_shares": {k: round(v / decided, 5) for k, v in sorted(src.items())} if decided else {},
                       "unsafe_writes_stored": sum(p["unsafe_writes"] for p in ps),
-                      "delivered_below_floor_occupied": sum(p["delivered_below_floor_occupied"] for p in ps),
+                      "safe_airflow_violations": sum(p["safe_airflow_violations"] for p in ps),
+                      "occupied_no_supply_air_zone_ticks": sum(p["occupied_no_supply_air_zone_ticks"] for p in ps),
                       "transitions_stored": sum(p["transitions_stored"] for p in ps)}
     for label, dm in (("deployment", d), ("rule_alone", r)):
         m = dm.metrics
-        formed = _metric(m, "regula_transitions_formed_total")
+        # The daemon's own counts once it stopped ticking (its "stop" event): a scrape while it ticks
+        # can fall between a tick's store write and its counter (the last 28-day run's -15), and the
+        # store holds every row of the whole run, the rule-alone run's ticks past the deployment's too.
+        final = dm.final or {}
+        formed = final.get("transitions_formed", _metric(m, "regula_transitions_formed_total"))
         stored_all = (dep if label == "deployment" else rule)["transitions_stored_all"]
-        tot[label].update(transitions_formed=int(formed), transitions_stored_whole_run=stored_all,
-                          lost_transitions=int(formed - stored_all),
-                          unsafe_writes_post_check=int(_metric(m, "regula_unsafe_writes_total")),
-                          wall_s=round(dm.wall_s or 0.0, 1), ticks=dm.ticks())
+        tot[label].update(transitions_formed=int(formed), transitions_written=final.get("transitions_written"),
+                          transitions_stored_whole_run=stored_all, lost_transitions=int(formed - stored_all),
+                          counts_from="stop event" if dm.final else "last /metrics scrape (no stop event logged)",
+                          unsafe_writes_post_check=int(final.get("unsafe_writes",
+                                                                 _metric(m, "regula_unsafe_writes_total"))),
+                          wall_s=round(dm.wall_s or 0.0, 1), ticks=int(final.get("ticks", dm.ticks())),
+                          cpu_s=round(dm.cpu_s, 1) if dm.cpu_s is not None else None)
     ev = dep["learning_events"]
     tot["deployment"]["promotions"] = sum(e["promoted"] for e in ev)
     tot["deployment"]["rejections"] = sum(not e["promoted"] for e in ev)
@@ -334,6 +403,18 @@ def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float) ->
         jobs[kind] = {"runs": int(n), "wall_s": round(_metric(m, "regula_retrain_duration_seconds_sum", kind=kind), 1),
                       "by_outcome": {o: int(_metric(m, "regula_retrain_runs_total", kind=kind, outcome=o))
                                      for o in ("promoted", "rejected", "skipped", "failed")}}
+    phases: dict[str, dict[str, float]] = {}
+    for job in d.jobs:
+        for g in job.get("groups") or []:
+            for name, sec in (g.get("timings_s") or {}).items():
+                phases.setdefault(job["kind"], {}).setdefault(name, 0.0)
+                phases[job["kind"]][name] += sec
+            for name, sec in ((g.get("training") or {}).items()):
+                if name in ("update_s", "ood_s"):
+                    phases.setdefault(job["kind"], {}).setdefault(f"train_{name}", 0.0)
+                    phases[job["kind"]][f"train_{name}"] += sec
+    for kind in jobs:
+        jobs[kind]["phases_wall_s"] = {k: round(v, 1) for k, v in sorted(phases.get(kind, {}).items())}
     tot["deployment"]["learning_jobs"] = jobs
     if tot["rule_alone"]["energy_kwh"]:
         tot["energy_vs_rule_pct"] = round(100.0 * (tot["deployment"]["energy_kwh"] / tot["rule_alone"]["energy_kwh"]
@@ -343,14 +424,21 @@ def summarize(dep: dict, rule: dict, d: Daemon, r: Daemon, args, days: float) ->
     per_day_ticks = (r.wall_s or 0.0) / max(r.ticks() * 9.0 / 1440, 1e-9)
     per_retrain = jobs["retrain"]["wall_s"] / max(jobs["retrain"]["runs"], 1)
     per_ft = jobs["finetune"]["wall_s"] / max(jobs["finetune"]["runs"], 1)
+    rule_days = max(r.ticks() * 9.0 / 1440, 1e-9)
     tot["cost"] = {"deployment_wall_s_per_day": round((d.wall_s or 0.0) / days, 1),
                    "rule_alone_wall_s_per_day": round(per_day_ticks, 1),
+                   "deployment_cpu_s_per_day": round(d.cpu_s / days, 1) if d.cpu_s is not None else None,
+                   "rule_alone_cpu_s_per_day": round(r.cpu_s / rule_days, 1) if r.cpu_s is not None else None,
+                   "year_estimate_cpu_h": round(365 * d.cpu_s / days / 3600.0, 2) if d.cpu_s is not None else None,
+                   "load_avg_1min": load,
                    "wall_s_per_retrain": round(per_retrain, 1), "wall_s_per_finetune": round(per_ft, 1),
                    "year_estimate_h": round((365 * (d.wall_s or 0.0) / days) / 3600.0, 2),
                    "year_estimate_h_by_parts": round((365 * per_day_ticks + 52 * per_retrain + 313 * per_ft) / 3600.0, 2),
                    "note": "year_estimate_h scales this run's wall time per day; by_parts = 365 days of ticks "
                            "(rule-alone wall time per day) + 52 weekly retrains + 313 nightly fine-tunes at this "
-                           "run's mean job times (later retrains train on more data, with the same steps)"}
+                           "run's mean job times (later retrains train on more data, with the same steps); cpu = "
+                           "the daemon's user + system CPU with its training children's, per simulated day; "
+                           "load_avg_1min: the machine's 1-minute load average sampled every minute of the run"}
     out["totals"] = tot
     return out
 
@@ -428,7 +516,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     defaults = Settings()
     learning = {k: getattr(defaults, k) for k in (
-        "retrain_algorithm", "retrain_steps", "retrain_every_days", "retrain_hour", "retrain_holdout_days",
+        "retrain_algorithm", "retrain_steps", "retrain_ood_warm_start", "retrain_every_days", "retrain_hour", "retrain_holdout_days",
         "retrain_short_history_days", "retrain_short_holdout_days", "retrain_time_budget_s", "finetune_steps",
         "finetune_holdout_days", "finetune_max_window_days", "finetune_every_hours", "explore_days",
         "explore_hold_ticks", "explore_seed", "accelerated_jobs_hold_clock", "exploration_noise")}
@@ -440,6 +528,7 @@ def main(argv: list[str] | None = None) -> dict:
     try:
         last = 0.0
         stopped_early = False
+        loads: list[float] = []
         while not (dep.done() & rule.done()):
             if args.max_wall_s is not None and time.perf_counter() - t0 > args.max_wall_s:
                 stopped_early = True
@@ -448,6 +537,7 @@ def main(argv: list[str] | None = None) -> dict:
                 break
             if time.perf_counter() - last > 60:
                 last = time.perf_counter()
+                loads.append(os.getloadavg()[0])
                 print(f"[{time.perf_counter() - t0:7.0f} s] deployment {dep.ticks()}/{dep.expected_ticks} ticks, "
                       f"rule alone {rule.ticks()}/{rule.expected_ticks}", file=sys.stderr, flush=True)
             time.sleep(5)
@@ -457,7 +547,10 @@ def main(argv: list[str] | None = None) -> dict:
     dep_until = last_tick_time(dep)
     res_dep, res_rule = read_store(dep, args, by), read_store(rule, args, by, until=dep_until)
     done_days = round(dep.ticks() * 9.0 / (24 * 60), 3)
-    summary = summarize(res_dep, res_rule, dep, rule, args, done_days)
+    dep.jobs = learning_job_events(Path(dep.log.name))
+    load = {"mean": round(sum(loads) / len(loads), 2), "min": round(min(loads), 2), "max": round(max(loads), 2),
+            "samples": len(loads)} if loads else None
+    summary = summarize(res_dep, res_rule, dep, rule, args, done_days, load)
     png = Path(args.png) if args.png else (Path(args.json).with_suffix(".png") if args.json else work / "deployment.png")
     out = {
         "benchmark": "bench/deployment.py",
@@ -474,6 +567,7 @@ def main(argv: list[str] | None = None) -> dict:
                      "comfort_model": comfort_info},
         **summary,
         "learning_events": res_dep["learning_events"],
+        "learning_jobs_log": dep.jobs,
         "png": plot(summary, png, by),
         "wall_s": round(time.perf_counter() - t0, 1),
     }

@@ -176,6 +176,7 @@ class Daemon:
         s = self.settings
         cfg = RetrainConfig(algorithm=s.retrain_algorithm, steps=s.retrain_steps, time_budget_s=s.retrain_time_budget_s,
                             memory_limit_mb=s.retrain_memory_mb, warm_start=s.retrain_warm_start,
+                            ood_warm_start=s.retrain_ood_warm_start,
                             holdout_days=s.retrain_holdout_days, short_history_days=s.retrain_short_history_days,
                             short_holdout_days=s.retrain_short_holdout_days)
         if groups is None and s.retrain_scope == "site":
@@ -458,9 +459,34 @@ class Daemon:
                 self.adapter.close()
                 self.adapter = None
         self._drain_before_exit()
+        self._announce_stop()
         self.store.close()
         if getattr(self, "spool", None) is not None:
             self.spool.close()
+
+    def final_counts(self) -> dict[str, int]:
+        """The run's accounting once no tick runs any more (:meth:`stop`): a scrape of /metrics
+        while ticking can fall between a tick's store write and its counters, so a bench comparing
+        the counters with the store's rows reads these (the ``stop`` event) instead."""
+        r = self.metrics.registry
+
+        def value(name: str, **labels) -> int:
+            return int(r.get_sample_value(name, labels) or 0)
+
+        return {"ticks": self.ticks_done, "transitions_formed": value("regula_transitions_formed_total"),
+                "transitions_written": value("regula_transitions_written_total"),
+                "unsafe_writes": value("regula_unsafe_writes_total"),
+                "spooled_ticks_left": self.spool.pending_ticks() if getattr(self, "spool", None) is not None else 0}
+
+    def _announce_stop(self) -> None:
+        from service.console_out import event
+
+        try:
+            counts = self.final_counts()
+        except Exception:  # noqa: BLE001 - telling never blocks the shutdown
+            log.exception("final counts failed")
+            return
+        event("stop", "stopped: " + ", ".join(f"{k} {v}" for k, v in counts.items()), **counts)
 
     def _drain_before_exit(self) -> None:
         """No tick runs any more: the ticks spooled during an outage go to the store now, retried

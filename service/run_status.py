@@ -89,7 +89,7 @@ def _group_summary(r: dict) -> dict:
     gate = r.get("gate") or {}
     if gate:
         out["failed_checks"] = gate.get("failed_checks", [])
-    for k in ("reason", "error"):
+    for k in ("reason", "error", "timings_s", "training"):
         if r.get(k):
             out[k] = r[k]
     return out

@@ -122,3 +122,42 @@ def test_wall_clock_scheduler_runs_one_tick_at_a_time(tmp_path, example_site):
         assert d.readiness()["ticks"]["ok"]
     finally:
         d.stop()
+
+
+def test_the_stop_event_counts_what_the_store_holds(tmp_path, caplog):
+    """At shutdown the daemon logs its counters once no tick runs any more (``stop`` event): the
+    transitions it formed equal the rows stored, which a /metrics scrape while it ticks cannot
+    promise (bench/deployment.py's lost transitions)."""
+    import logging
+
+    from sqlalchemy import func, select
+
+    from service.console_out import EVENTS
+    from service.site import load_site
+    from service.store.db import Store
+    from service.store.models import Transition
+
+    site = short_site(load_site(EXAMPLE_SITE), days=1)
+    site = site.model_copy(update={"site": site.site.model_copy(update={"comfort_model": "iso"})})
+    d = Daemon(Settings(data_dir=tmp_path, accelerated=True, retrain_enabled=False, explore_days=0), site=site,
+               max_ticks=12)
+    caplog.set_level(logging.INFO, logger=EVENTS)
+    d.start()
+    try:
+        assert d.finished.wait(180)
+    finally:
+        d.stop()
+    stops = [r for r in caplog.records if getattr(r, "event", None) == "stop"]
+    assert len(stops) == 1
+    counts = stops[0].fields
+    assert counts == d.final_counts()
+    store = Store(d.settings.database_url)  # the daemon's closed at stop
+    try:
+        with store.sessions() as s:
+            stored = s.scalar(select(func.count()).select_from(Transition))
+    finally:
+        store.close()
+    assert counts["ticks"] == 12
+    # the first tick forms nothing (no previous state); each later one a transition per zone
+    assert counts["transitions_formed"] == counts["transitions_written"] == stored == 11 * len(site.zones)
+    assert counts["unsafe_writes"] == 0 and counts["spooled_ticks_left"] == 0
