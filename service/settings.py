@@ -38,6 +38,10 @@ class Settings(BaseSettings):
     retrain_time_budget_s: float = Field(default=3600.0, gt=0)
     retrain_memory_mb: int = Field(default=8192, ge=256)
     retrain_warm_start: bool = Field(default=False, description="Start from the incumbent's networks (same algorithm)")
+    # The full retrain's policy starts from scratch; its separate OOD VAE (RUBICON, TD3+BC) continues
+    # the same-algorithm incumbent's for a quarter of retrain_steps (a warm-started fine-tune continues
+    # it too): fitted from scratch, 20k VAE steps were ~40 % of a retrain's training (docs/bench/deployment.md).
+    retrain_ood_warm_start: bool = Field(default=True, description="Continue the incumbent's OOD VAE in a full retrain")
     # Extra fine-tunes on a wall-clock (site-clock when accelerated) interval, beside the nightly
     # one (retrain_every_days below), e.g. WISMAQ's online phase every few hours. 0 h = off.
     finetune_every_hours: float = Field(default=0.0, ge=0, le=24 * 7)

@@ -226,6 +226,43 @@ def test_warm_start_continues_from_the_incumbents_networks(live, tmp_path):
               hparams={"hidden": [16, 16]})
 
 
+def test_a_warm_start_continues_the_incumbents_ood_vae_and_a_full_retrain_can_too(live, tmp_path):
+    """TD3+BC / RUBICON bundles keep their separate OOD VAE's weights (weights.pt); a warm start,
+    and a from-scratch policy with ``ood_warm_start`` (the weekly full retrain), continue it for a
+    quarter of the policy's steps (at least OOD_WARM_VAE_MIN_STEPS) instead of fitting a new one."""
+    import io
+
+    import torch
+
+    from policies.rl.train import OOD_WARM_VAE_MIN_STEPS, WEIGHTS_FILE, train
+
+    def vae_of(bundle):
+        ck = torch.load(io.BytesIO((bundle / WEIGHTS_FILE).read_bytes()), weights_only=True)
+        return ck["ood_vae"]
+
+    data = live["history"]
+    a = train("td3bc", data, steps=50, seed=0, out_dir=tmp_path / "a", progress=False, ood_vae_steps=300)
+    warm = train("td3bc", data, steps=2, seed=1, out_dir=tmp_path / "w", progress=False, ood_vae_steps=1, warm_start=a)
+    full = train("td3bc", data, steps=2, seed=1, out_dir=tmp_path / "f", progress=False, ood_vae_steps=1,
+                 ood_warm_start=a)
+    cold = train("td3bc", data, steps=2, seed=1, out_dir=tmp_path / "c", progress=False, ood_vae_steps=1)
+    ref = vae_of(a)
+
+    def dist(b):
+        return max(float((vae_of(b)[k] - ref[k]).abs().max()) for k in ref)
+
+    assert dist(warm) < 0.01 and dist(full) < 0.01 < dist(cold), (dist(warm), dist(full), dist(cold))
+    assert load_bundle(full).manifest["ood"]["vae_warm_start"] and not load_bundle(cold).manifest["ood"]["vae_warm_start"]
+    assert load_bundle(full).manifest["training"]["ood_warm_start"] == str(a)
+    # ... the policy itself from scratch: its actor is not the incumbent's
+    s = np.load(data)["observations"][:256]
+    assert np.abs(load_bundle(full).act(s)[0] - load_bundle(a).act(s)[0]).mean() > \
+        5 * np.abs(load_bundle(warm).act(s)[0] - load_bundle(a).act(s)[0]).mean()
+    # the default: a quarter of the policy's steps, at least the minimum
+    short = train("td3bc", data, steps=8, seed=1, out_dir=tmp_path / "s", progress=False, warm_start=a)
+    assert load_bundle(short).manifest["ood"]["vae_steps"] == OOD_WARM_VAE_MIN_STEPS
+
+
 def test_site_clock_jobs_fall_due_once_per_crossing():
     from service.daemon import SiteClockJobs
 

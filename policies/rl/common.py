@@ -536,12 +536,15 @@ def optimize(opt: torch.optim.Optimizer, loss: torch.Tensor) -> None:
 
 def fit_vae(buf: ReplayBuffer, steps: int, batch_size: int = 256, hidden: tuple[int, ...] = (256, 256),
             lr: float = 1e-3, generator: torch.Generator | None = None,
-            indices: torch.Tensor | None = None) -> VAE:
+            indices: torch.Tensor | None = None, init_state: Mapping[str, torch.Tensor] | None = None) -> VAE:
     """A small (s, a) VAE fitted on the data (``indices``: the rows to fit on, default all):
-    the OOD scorer of TD3+BC / RUBICON bundles."""
+    the OOD scorer of TD3+BC / RUBICON bundles. ``init_state``: start from these weights (a warm
+    start's, :func:`policies.rl.train.train`) instead of a fresh initialisation."""
     g = generator if generator is not None else buf.g
     act_dim = buf.act.shape[1]
     vae = VAE(buf.obs.shape[1], act_dim, 2 * act_dim, hidden)
+    if init_state is not None:
+        vae.load_state_dict(init_state)
     opt = make_adam(vae.parameters(), lr)
     pool = indices if indices is not None else torch.arange(buf.n)
     for _ in range(steps):

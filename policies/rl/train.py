@@ -50,6 +50,9 @@ from policies.rl.registry import ALGORITHMS, algorithm  # noqa: F401 - ALGORITHM
 
 OOD_PERCENTILE = 99.0
 OOD_CALIBRATION_PAIRS = 20_000
+OOD_VAE_HIDDEN = (256, 256)  # the separate (s, a) VAE of TD3+BC / RUBICON bundles
+OOD_VAE_MAX_STEPS = 20_000
+OOD_WARM_VAE_MIN_STEPS = 500  # a warm-started VAE: a quarter of the policy's steps, at least this
 WEIGHTS_FILE = "weights.pt"  # every network of the agent (targets, VAE), for a warm start
 WEIGHTS_FORMAT = "regula-weights/1"
 
@@ -170,6 +173,12 @@ def load_weights(bundle_dir: "str | Path", algo: str, residual_base: str | None 
     return ck
 
 
+def _warm_vae_state(warm_start: "str | Path", algo: str, residual_base: str | None) -> dict | None:
+    """The separate OOD VAE's weights in the warm-start bundle's ``weights.pt`` (None when it has
+    none: written before they were kept, or an algorithm whose scorer is its own VAE)."""
+    return load_weights(warm_start, algo, residual_base).get("ood_vae") or None
+
+
 def _policy_fn(agent: Algorithm, buf: ReplayBuffer, eval_gen: torch.Generator) -> Callable[[np.ndarray], np.ndarray]:
     pol = agent.export_policy(eval_gen)  # any draws it fixes (BCQ's latents) come from a generator of its own
     mean, std = torch.from_numpy(buf.mean), torch.from_numpy(buf.std)
@@ -195,7 +204,8 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
           hparams: Mapping[str, Any] | None = None, eval_fn: EvalFn | None = None, *,
           eval_every: int = 5_000, log_every: int | None = None, progress: bool = True,
           ood_vae_steps: int | None = None, warm_start: "str | Path | None" = None,
-          sources: "tuple[str, ...] | list[str] | None" = None, residual_base: str | None = None) -> Path:
+          sources: "tuple[str, ...] | list[str] | None" = None, residual_base: str | None = None,
+          ood_warm_start: "str | Path | None" = None) -> Path:
     """Train ``algo`` for ``steps`` updates and save a bundle in ``out_dir``; return its path.
 
     ``eval_fn(act)`` - ``act(states_raw (N, STATE_DIM)) -> actions in [-1, 1]`` - is called every
@@ -206,6 +216,9 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     deciders logged (e.g. ``("native",)``: the building's own control, without operator episodes).
     ``residual_base``: learn a bounded correction to this rule (the site's fallback) instead of the
     command (module docstring); ``eval_fn``'s ``act`` then returns the corrections.
+    ``ood_warm_start``: a bundle of the same algorithm whose separate OOD VAE (TD3+BC / RUBICON) the
+    new one continues, the policy itself trained from scratch (a weekly full retrain); a
+    ``warm_start`` continues its bundle's VAE anyway.
     """
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
@@ -267,6 +280,8 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     train_wall = time.perf_counter() - t_train
 
     # ---- OOD scorer and its threshold
+    t_ood = time.perf_counter()
+    ood_vae_state = None  # the separate VAE's weights (TD3+BC / RUBICON), kept for a warm start
     ood_gen = torch.Generator().manual_seed(seed + 2)
     perm = torch.randperm(buf.n, generator=ood_gen)
     scorer = agent.export_scorer()
@@ -280,11 +295,25 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
         # calibrate on the held-out 10% (a VAE's score on its own training pairs is optimistic).
         n_hold = max(1, min(OOD_CALIBRATION_PAIRS, buf.n // 10))
         calib, fit_idx = perm[:n_hold], perm[n_hold:]
-        n_vae = ood_vae_steps if ood_vae_steps is not None else min(20_000, max(1_000, steps))
-        vae = fit_vae(buf, n_vae, batch_size=256, hidden=(256, 256), generator=ood_gen, indices=fit_idx)
+        # A warm start continues the warm-start bundle's VAE too (it modelled the same building's
+        # (s, a) pairs, a few days fewer) for a quarter of the policy's steps: fitted from scratch
+        # it took ~40 % of a fine-tune's training child (docs/bench/deployment.md).
+        vae_from = warm_start if warm_start is not None else ood_warm_start
+        vae_init = _warm_vae_state(vae_from, algo, residual_base) if vae_from is not None else None
+        if ood_vae_steps is not None:
+            n_vae = ood_vae_steps
+        elif vae_init is not None:
+            n_vae = min(OOD_VAE_MAX_STEPS, max(OOD_WARM_VAE_MIN_STEPS, steps // 4))
+        else:
+            n_vae = min(OOD_VAE_MAX_STEPS, max(1_000, steps))
+        vae = fit_vae(buf, n_vae, batch_size=256, hidden=OOD_VAE_HIDDEN, generator=ood_gen, indices=fit_idx,
+                      init_state=vae_init)
+        ood_vae_state = vae.state_dict()
         scorer = VAEScore(vae)
-        ood_info = {"method": "vae_negative_elbo", "model": f"separate (s, a) VAE 256-256, {n_vae} steps",
-                    "score": score_desc, "calibration_set": "held-out 10% of the (s, a) pairs"}
+        ood_info = {"method": "vae_negative_elbo", "model": f"separate (s, a) VAE 256-256, {n_vae} steps"
+                    + (" from the warm-start bundle's" if vae_init is not None else ""),
+                    "score": score_desc, "calibration_set": "held-out 10% of the (s, a) pairs",
+                    "vae_steps": n_vae, "vae_warm_start": vae_init is not None}
     policy = agent.export_policy(ood_gen)
     with torch.no_grad():
         s, a = buf.obs[calib], buf.act[calib]
@@ -305,19 +334,24 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
                      "calibrated_on": calibration, "percentile": OOD_PERCENTILE,
                      "data_pairs_threshold": float(np.percentile(data_scores, OOD_PERCENTILE)),
                      "policy_ood_rate_on_calibration_states": float((pol_scores > threshold).mean())})
+    ood_s = time.perf_counter() - t_ood
 
     # ---- learning curves
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     write_curves(rows, out / "curves.csv", out / "curves.png", title=f"{algo} seed {seed}")
     torch.save({"format": WEIGHTS_FORMAT, "algorithm": algo, "config": cfg.to_dict(), "modules": agent.module_states(),
-                "mean": torch.from_numpy(buf.mean), "std": torch.from_numpy(buf.std)}, out / WEIGHTS_FILE)
+                "mean": torch.from_numpy(buf.mean), "std": torch.from_numpy(buf.std),
+                **({"ood_vae": ood_vae_state} if ood_vae_state is not None else {})}, out / WEIGHTS_FILE)
     final = {k: v for k, v in last_log.items() if k != "step"}
     training = {"steps": steps, "seed": seed, "batch_size": bs, "wall_s": round(time.perf_counter() - t0, 2),
-                "steps_per_s": round(steps / max(train_wall, 1e-9), 2), "final_metrics": final,
+                "steps_per_s": round(steps / max(train_wall, 1e-9), 2), "update_s": round(train_wall, 2),
+                "ood_s": round(ood_s, 2), "final_metrics": final,
                 "torch_threads": torch.get_num_threads()}
     if warm_start is not None:
         training["warm_start"] = str(warm_start)
+    if ood_warm_start is not None and warm_start is None:
+        training["ood_warm_start"] = str(ood_warm_start)
     if eval_fn is not None:
         evals = [r for r in rows if any(k.startswith("eval_") for k in r)]
         if evals:

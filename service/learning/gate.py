@@ -18,6 +18,7 @@ A candidate passes only if every check holds:
 
 from __future__ import annotations
 
+import time
 from dataclasses import asdict, dataclass, field
 from typing import Callable, Mapping
 
@@ -26,7 +27,7 @@ import numpy as np
 from policies.features import denormalize_actions
 from policies.guard import SafetyGuard
 from policies.rbc import BASE_RULES, RBCConfig, base_rule_config, rbc_actions, rbc_actions_normalized
-from policies.rl.fqe import FQEConfig, fqe_value
+from policies.rl.fqe import FQEConfig, fqe_values
 from service.control.names import Source
 from service.site import SiteConfig
 
@@ -104,8 +105,8 @@ def rbc_policy(site: SiteConfig) -> PolicyFn:
 
 def fqe_check(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, incumbent: PolicyFn, cfg: GateConfig,
               seed: int = 0) -> dict:
-    cand = fqe_value(holdout, candidate, cfg.fqe, seed)
-    inc = fqe_value(holdout, incumbent, cfg.fqe, seed)
+    values = fqe_values(holdout, {"candidate": candidate, "incumbent": incumbent}, cfg.fqe, seed)  # fitted together
+    cand, inc = values["candidate"], values["incumbent"]
     return {"passed": cand["mean"] > inc["mean"] + cfg.fqe_margin, "candidate": cand, "incumbent": inc,
             "margin": cfg.fqe_margin, "transitions": int(len(holdout["rewards"]))}
 
@@ -172,7 +173,8 @@ def simulation_check(kpis: Mapping[str, Mapping[str, float]], cfg: GateConfig) -
         verdicts[ref] = {"energy_ok": energy_ok, "tdis_ok": tdis_ok}
     share = decision_share(cand)
     controlled = share >= cfg.min_decision_share
-    summary = {k: {m: v[m] for m in ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct")} for k, v in kpis.items()}
+    summary = {k: {m: v[m] for m in ("energy_kwh", "tdis_kh_per_zone", "comfort_violation_pct", "days", "wall_s")
+                   if m in v} for k, v in kpis.items()}
     out = {"passed": controlled and all(v["energy_ok"] and v["tdis_ok"] for v in verdicts.values()),
            "versus": verdicts, "kpis": summary, "decision_share": round(share, 5),
            "min_decision_share": cfg.min_decision_share, "energy_tolerance_pct": cfg.energy_tolerance_pct,
@@ -186,12 +188,21 @@ def simulation_check(kpis: Mapping[str, Mapping[str, float]], cfg: GateConfig) -
 def evaluate(holdout: Mapping[str, np.ndarray], candidate: PolicyFn, incumbent: PolicyFn, site: SiteConfig,
              cfg: GateConfig, simulate: Callable[[], Mapping[str, Mapping[str, float]]] | None = None,
              seed: int = 0) -> dict:
+    timings: dict[str, float] = {}
+
+    def timed(name: str, run: Callable[[], dict]) -> dict:
+        t0 = time.perf_counter()
+        try:
+            return run()
+        finally:
+            timings[name] = round(time.perf_counter() - t0, 3)
+
     checks = {
-        "safety": safety_check(holdout, candidate, site, np.asarray(holdout["zone_ids"]), cfg),
-        "fqe": fqe_check(holdout, candidate, incumbent, cfg, seed),
+        "safety": timed("safety", lambda: safety_check(holdout, candidate, site, np.asarray(holdout["zone_ids"]), cfg)),
+        "fqe": timed("fqe", lambda: fqe_check(holdout, candidate, incumbent, cfg, seed)),
     }
     if simulate is not None:
-        checks["simulation"] = simulation_check(simulate(), cfg)
+        checks["simulation"] = timed("simulation", lambda: simulation_check(simulate(), cfg))
     failed = [name for name, c in checks.items() if not c["passed"]]
-    return {"passed": not failed, "failed_checks": failed, "checks": checks,
+    return {"passed": not failed, "failed_checks": failed, "checks": checks, "timings_s": timings,
             "config": {k: (asdict(v) if hasattr(v, "__dataclass_fields__") else v) for k, v in asdict(cfg).items()}}

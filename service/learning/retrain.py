@@ -18,6 +18,7 @@ nightly fine-tune) is in :mod:`service.daemon`.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import resource
@@ -66,6 +67,10 @@ class RetrainConfig:
     min_transitions: int = 500
     keep_bundles: int = 5
     warm_start: bool = False  # continue from the incumbent's networks when it is the same algorithm
+    # The policy trains from scratch, its separate OOD VAE (RUBICON, TD3+BC) continues the same-algorithm
+    # incumbent's for a quarter of the steps (policies.rl.train): the VAE models the building's
+    # logged (s, a) pairs, which a week changes little; from scratch it was ~40 % of the retrain.
+    ood_warm_start: bool = True
     hparams: dict = field(default_factory=dict)
     gate: GateConfig = field(default_factory=GateConfig)
     # While the store holds less than ``short_history_days`` of transitions, only the newest
@@ -125,6 +130,23 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
 
+@contextlib.contextmanager
+def _phase(report: dict, name: str):
+    """Record the wall time of a job's phase (and the CPU of the training children it reaped) in
+    ``report["timings_s"]``: what an operator (and bench/deployment.py) reads to see where a night went."""
+    t0 = time.perf_counter()
+    c0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    try:
+        yield
+    finally:
+        c1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        timings = report.setdefault("timings_s", {})
+        timings[name] = round(timings.get(name, 0.0) + time.perf_counter() - t0, 3)
+        child = (c1.ru_utime + c1.ru_stime) - (c0.ru_utime + c0.ru_stime)
+        if child > 0:
+            timings[f"{name}_child_cpu"] = round(timings.get(f"{name}_child_cpu", 0.0) + child, 3)
+
+
 _children: set[subprocess.Popen] = set()
 _children_lock = threading.Lock()
 _stopping = threading.Event()  # set at shutdown: no job starts another training child after it
@@ -180,7 +202,7 @@ def _run_worker(args: list[str], out: Path, time_budget_s: float, memory_limit_m
 
 
 def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path | None = None,
-                    fallback_rule: str | None = None) -> Path:
+                    fallback_rule: str | None = None, ood_warm_start: Path | None = None) -> Path:
     """Train in a child process; raise RetrainError on overrun, crash or memory exhaustion.
     ``fallback_rule``: the site's fallback - RUBICON's pi_rbc, and the base of a residual policy."""
     hp = dict(cfg.hparams)
@@ -190,6 +212,8 @@ def train_candidate(data: Path, out: Path, cfg: RetrainConfig, warm_start: Path 
             "--hp", json.dumps(hp)]
     if warm_start is not None:
         args += ["--warm-start", str(warm_start)]
+    elif ood_warm_start is not None:
+        args += ["--ood-warm-start", str(ood_warm_start)]
     if cfg.residual:
         if fallback_rule is None:
             raise RetrainError("a residual retrain needs the site's fallback rule")
@@ -240,10 +264,11 @@ def _gate_and_decide(store: Store, site: SiteConfig, registry: PolicyRegistry, g
     from policies.rl.bundle import load_bundle
 
     fallback = site.site.fallback_controller  # a residual bundle must correct this rule
-    cand = load_bundle(candidate, fallback_rule=fallback)
-    holdout = dict(np.load(holdout_npz))
-    incumbent = policy_fn(load_bundle(inc_rec.path, fallback_rule=fallback), site, holdout) if inc_rec \
-        else rbc_policy(site)
+    with _phase(report, "gate_load"):
+        cand = load_bundle(candidate, fallback_rule=fallback)
+        holdout = dict(np.load(holdout_npz))
+        incumbent = policy_fn(load_bundle(inc_rec.path, fallback_rule=fallback), site, holdout) if inc_rec \
+            else rbc_policy(site)
     report["incumbent"] = {"id": inc_rec.id, "version": inc_rec.version} if inc_rec else {"rbc": True}
     sim = None
     if simulate is not None:
@@ -251,9 +276,13 @@ def _gate_and_decide(store: Store, site: SiteConfig, registry: PolicyRegistry, g
         sim = lambda: simulate(Path(candidate), Path(inc_rec.path) if inc_rec else None, holdout_start, days)  # noqa: E731
     gate = evaluate(holdout, policy_fn(cand, site, holdout), incumbent, site, gate_cfg, simulate=sim, seed=seed)
     report["gate"] = gate
+    timings = report.setdefault("timings_s", {})
+    for name, wall_s in gate.get("timings_s", {}).items():
+        timings[f"gate_{name}"] = wall_s
     zone_group = None if group == ALL_GROUPS else group
     rec = registry.register(candidate, actor=actor, zone_group=zone_group,
-                            metrics={"gate": _json_safe(gate), **_json_safe(extra_metrics or {})})
+                            metrics={"gate": _json_safe(gate), **_json_safe(extra_metrics or {}),
+                                     "timings_s": dict(timings), "training": report.get("training")})
     report["candidate"] = {"id": rec.id, "version": rec.version, "path": str(candidate)}
     if gate["passed"]:
         registry.promote(rec.id, actor=actor, zone_group=zone_group)
@@ -289,10 +318,11 @@ def _export_split(store: Store, work: Path, site_id: int, zone_ids: set[str], si
     """The window's transitions -> ``work/train.npz`` (before ``holdout_start``) and
     ``work/holdout.npz`` (from it); the counts go in ``report["data"]``. NotEnoughData when the
     held-out part is empty or the training part has fewer than ``min_train`` (None: no minimum)."""
-    train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
-                                zone_ids=zone_ids, site=site)
-    hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
-                               zone_ids=zone_ids, site=site)
+    with _phase(report, "export"):
+        train_info = export_dataset(store, work / "train.npz", site_id=site_id, since=since, until=holdout_start,
+                                    zone_ids=zone_ids, site=site)
+        hold_info = export_dataset(store, work / "holdout.npz", site_id=site_id, since=holdout_start, until=until,
+                                   zone_ids=zone_ids, site=site)
     report.setdefault("data", {}).update(train=train_info, holdout=hold_info, since=since.isoformat(),
                                          holdout_start=holdout_start.isoformat())
     if min_train is not None and train_info["transitions"] < min_train:
@@ -335,11 +365,17 @@ def retrain_group(
                       cfg.min_transitions if candidate is None else None, site=site)
         inc_rec = _incumbent(registry, group)
         if candidate is None:
-            warm = Path(inc_rec.path) if cfg.warm_start and inc_rec and inc_rec.algorithm == cfg.algorithm else None
+            same = inc_rec is not None and inc_rec.algorithm == cfg.algorithm
+            warm = Path(inc_rec.path) if cfg.warm_start and same else None
+            ood_warm = Path(inc_rec.path) if cfg.ood_warm_start and same and warm is None else None
             report["warm_start"] = {"id": inc_rec.id, "version": inc_rec.version} if warm else None
+            report["ood_warm_start"] = {"id": inc_rec.id, "version": inc_rec.version} if ood_warm else None
             report["residual_base"] = site.site.fallback_controller if cfg.residual else None
-            candidate = train_candidate(work / "train.npz", _new_bundle_dir(model_dir, group, cfg.algorithm), cfg,
-                                        warm_start=warm, fallback_rule=site.site.fallback_controller)
+            with _phase(report, "train"):
+                candidate = train_candidate(work / "train.npz", _new_bundle_dir(model_dir, group, cfg.algorithm),
+                                            cfg, warm_start=warm, fallback_rule=site.site.fallback_controller,
+                                            ood_warm_start=ood_warm)
+            report["training"] = _training_summary(Path(candidate))
         _gate_and_decide(store, site, registry, group, Path(candidate), inc_rec, work / "holdout.npz", holdout_start,
                          holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
                          extra_metrics={**(extra_metrics or {}), "trained_until": holdout_start.isoformat()})
@@ -461,13 +497,15 @@ def finetune_group(
         report["data"] = {"since_anchor": anchor}
         train_info = _export_split(store, work, site_id, zone_ids, since, holdout_start, until, report,
                                    cfg.min_transitions)
-        if online:
-            out = fine_tune_candidate(Path(inc_rec.path), work / "train.npz",
-                                      _new_bundle_dir(model_dir, group, "wismaq-ft"), cfg)
-        else:
-            report["steps"] = cfg.steps
-            out = warm_finetune_candidate(Path(inc_rec.path), inc_rec.algorithm, work / "train.npz",
-                                          _new_bundle_dir(model_dir, group, f"{inc_rec.algorithm}-ft"), cfg)
+        with _phase(report, "train"):
+            if online:
+                out = fine_tune_candidate(Path(inc_rec.path), work / "train.npz",
+                                          _new_bundle_dir(model_dir, group, "wismaq-ft"), cfg)
+            else:
+                report["steps"] = cfg.steps
+                out = warm_finetune_candidate(Path(inc_rec.path), inc_rec.algorithm, work / "train.npz",
+                                              _new_bundle_dir(model_dir, group, f"{inc_rec.algorithm}-ft"), cfg)
+        report["training"] = _training_summary(Path(out))
         _gate_and_decide(store, site, registry, group, out, inc_rec, work / "holdout.npz", holdout_start,
                          cfg.holdout_days, cfg.gate, cfg.seed, simulate, actor, report,
                          extra_metrics={"trained_until": holdout_start.isoformat(), "parent_id": inc_rec.id,
@@ -475,6 +513,16 @@ def finetune_group(
         _prune(registry, group, cfg.keep_bundles)
 
     return _guarded(report, group, "fine-tune", work, t0, body)
+
+
+def _training_summary(bundle: Path) -> dict:
+    """Where the training child's time went (its bundle manifest): the updates, the OOD scorer."""
+    try:
+        tr = json.loads((bundle / "manifest.json").read_text()).get("training") or {}
+    except (OSError, ValueError):
+        return {}
+    return {k: tr[k] for k in ("steps", "wall_s", "update_s", "ood_s", "steps_per_s", "warm_start",
+                               "ood_warm_start") if k in tr}
 
 
 def _prune(registry: PolicyRegistry, group: str, keep: int) -> None:
@@ -508,8 +556,10 @@ def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | N
 
     def run(candidate: Path, incumbent: Path | None, start: datetime, days: float) -> dict:
         def one(spec: str) -> dict:
-            return run_simulation(site, Controller.parse(spec), days=days, store=None, start_month=start.month,
+            t0 = time.perf_counter()
+            kpis = run_simulation(site, Controller.parse(spec), days=days, store=None, start_month=start.month,
                                   start_day=start.day, comfort=comfort)
+            return {**kpis, "wall_s": round(time.perf_counter() - t0, 3)}
 
         out = {"candidate": one(f"policy:{candidate}"), "rbc": one(site.site.fallback_controller)}
         out["incumbent"] = one(f"policy:{incumbent}") if incumbent else out["rbc"]

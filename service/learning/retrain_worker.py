@@ -24,6 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--hp", default="{}", help="JSON hyper-parameter overrides")
     ap.add_argument("--warm-start", default=None, help="continue from this bundle's networks (same algorithm)")
+    ap.add_argument("--ood-warm-start", default=None,
+                    help="continue this bundle's OOD VAE (same algorithm); the policy trains from scratch")
     ap.add_argument("--fine-tune", default=None, help="a WISMAQ bundle to fine-tune on the logged transitions")
     ap.add_argument("--updates-per-transition", type=float, default=1.0)
     ap.add_argument("--max-updates", type=int, default=None)
@@ -57,7 +59,8 @@ def main(argv: list[str] | None = None) -> int:
         from policies.rl.train import train
 
         path = train(args.algo, args.data, steps=args.steps, seed=args.seed, out_dir=args.out, hparams=hp,
-                     progress=False, warm_start=args.warm_start, residual_base=args.residual_base)
+                     progress=False, warm_start=args.warm_start, residual_base=args.residual_base,
+                     ood_warm_start=args.ood_warm_start)
     print(json.dumps({"bundle": str(path)}))
     return 0
 
