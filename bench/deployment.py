@@ -185,35 +185,33 @@ class Daemon:
         self.final = stop_event(Path(self.log.name))
 
 
-def stop_event(log_path: Path) -> dict | None:
-    """The fields of the daemon's last ``stop`` event (service.daemon.Daemon.final_counts: its
-    counters once no tick runs any more), from its JSON log; None if it never logged one."""
-    out = None
+def log_events(log_path: Path, name: str) -> list[dict]:
+    """The daemon's ``name`` events (one JSON object per line, REGULA_LOG_FORMAT=json), in order."""
+    out = []
     for line in log_path.read_text(errors="replace").splitlines():
-        if '"event": "stop"' not in line:
+        if f'"event": "{name}"' not in line:
             continue
         try:
             rec = json.loads(line)
         except ValueError:
             continue
-        if rec.get("event") == "stop":
-            out = {k: v for k, v in rec.items() if k not in ("ts", "level", "logger", "event", "message")}
+        if rec.get("event") == name:
+            out.append({k: v for k, v in rec.items() if k not in ("level", "logger", "event", "message")})
     return out
+
+
+def stop_event(log_path: Path) -> dict | None:
+    """The daemon's counts once no tick ran any more (its last ``stop`` event:
+    service.daemon.Daemon.final_counts); None if it never logged one."""
+    stops = log_events(log_path, "stop")
+    return {k: v for k, v in stops[-1].items() if k != "ts"} if stops else None
 
 
 def learning_job_events(log_path: Path) -> list[dict]:
-    """Every learning job the daemon logged (its ``learning_job`` events: kind, outcome, duration,
-    and per group the phases' timings), skipped and failed ones included."""
-    out = []
-    for line in log_path.read_text(errors="replace").splitlines():
-        if '"event": "learning_job"' not in line:
-            continue
-        try:
-            rec = json.loads(line)
-        except ValueError:
-            continue
-        out.append({k: rec.get(k) for k in ("ts", "kind", "outcome", "duration_s", "groups", "error", "reason")})
-    return out
+    """Every learning job the daemon logged (``learning_job``: kind, outcome, duration and, per group,
+    the phases' timings), skipped and failed ones included."""
+    return [{k: e.get(k) for k in ("ts", "kind", "outcome", "duration_s", "groups", "error", "reason")}
+            for e in log_events(log_path, "learning_job")]
 
 
 # ---------------------------------------------------------------------------- reading a store back

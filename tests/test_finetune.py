@@ -258,6 +258,12 @@ def test_a_warm_start_continues_the_incumbents_ood_vae_and_a_full_retrain_can_to
     s = np.load(data)["observations"][:256]
     assert np.abs(load_bundle(full).act(s)[0] - load_bundle(a).act(s)[0]).mean() > \
         5 * np.abs(load_bundle(warm).act(s)[0] - load_bundle(a).act(s)[0]).mean()
+    # a bundle that cannot seed it (another algorithm: a full retrain after the operator changed it)
+    # leaves the VAE to be fitted from scratch, not the retrain failed
+    other = train("rubicon", data, steps=2, seed=1, out_dir=tmp_path / "o", progress=False, ood_vae_steps=1,
+                  ood_warm_start=a)
+    assert not load_bundle(other).manifest["ood"]["vae_warm_start"]
+    assert "ood_warm_start" not in load_bundle(other).manifest["training"]
     # the default: a quarter of the policy's steps, at least the minimum
     short = train("td3bc", data, steps=8, seed=1, out_dir=tmp_path / "s", progress=False, warm_start=a)
     assert load_bundle(short).manifest["ood"]["vae_steps"] == OOD_WARM_VAE_MIN_STEPS

@@ -76,6 +76,13 @@ def test_worse_candidate_is_rejected_with_the_failed_check_named(history):
         assert s.scalars(select(AuditRecord).where(AuditRecord.action == "model.reject")).first() is not None
     assert reg.promoted() == {}  # the RBC keeps serving
     json.dumps(report, default=str)  # the report is JSON
+    # where the job's time went, in the report and the registry row (bench/deployment.py sums them)
+    timings = report["timings_s"]
+    assert {"export", "gate_load", "gate_safety", "gate_fqe", "gate_simulation"} <= set(timings)
+    assert all(v >= 0 for v in timings.values()) and timings["gate_simulation"] > 0
+    assert sim["kpis"]["candidate"]["wall_s"] > 0 and sim["kpis"]["rbc"]["days"] == 1
+    with store.sessions() as s:
+        assert s.get(ModelRecord, report["candidate"]["id"]).metrics["timings_s"]["gate_fqe"] == timings["gate_fqe"]
 
 
 def test_better_candidate_is_promoted_at_a_tick_boundary_and_rolled_back(history):

@@ -173,10 +173,18 @@ def load_weights(bundle_dir: "str | Path", algo: str, residual_base: str | None 
     return ck
 
 
-def _warm_vae_state(warm_start: "str | Path", algo: str, residual_base: str | None) -> dict | None:
+def _warm_vae_state(warm_start: "str | Path", algo: str, residual_base: str | None,
+                    strict: bool = True) -> dict | None:
     """The separate OOD VAE's weights in the warm-start bundle's ``weights.pt`` (None when it has
-    none: written before they were kept, or an algorithm whose scorer is its own VAE)."""
-    return load_weights(warm_start, algo, residual_base).get("ood_vae") or None
+    none: written before they were kept, or an algorithm whose scorer is its own VAE). Not
+    ``strict``: None also for a bundle that cannot seed it (another algorithm or action mode: its
+    VAE modelled other actions), and the VAE is fitted from scratch."""
+    try:
+        return load_weights(warm_start, algo, residual_base).get("ood_vae") or None
+    except ValueError:
+        if strict:
+            raise
+        return None
 
 
 def _policy_fn(agent: Algorithm, buf: ReplayBuffer, eval_gen: torch.Generator) -> Callable[[np.ndarray], np.ndarray]:
@@ -282,6 +290,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
     # ---- OOD scorer and its threshold
     t_ood = time.perf_counter()
     ood_vae_state = None  # the separate VAE's weights (TD3+BC / RUBICON), kept for a warm start
+    vae_init = None
     ood_gen = torch.Generator().manual_seed(seed + 2)
     perm = torch.randperm(buf.n, generator=ood_gen)
     scorer = agent.export_scorer()
@@ -295,11 +304,13 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
         # calibrate on the held-out 10% (a VAE's score on its own training pairs is optimistic).
         n_hold = max(1, min(OOD_CALIBRATION_PAIRS, buf.n // 10))
         calib, fit_idx = perm[:n_hold], perm[n_hold:]
-        # A warm start continues the warm-start bundle's VAE too (it modelled the same building's
-        # (s, a) pairs, a few days fewer) for a quarter of the policy's steps: fitted from scratch
-        # it took ~40 % of a fine-tune's training child (docs/bench/deployment.md).
-        vae_from = warm_start if warm_start is not None else ood_warm_start
-        vae_init = _warm_vae_state(vae_from, algo, residual_base) if vae_from is not None else None
+        # A warm start (or ood_warm_start) continues that bundle's VAE (it modelled the same
+        # building's (s, a) pairs, some days fewer) for a quarter of the policy's steps: fitted
+        # from scratch, 20k steps were ~40 % of a retrain's training child (docs/bench/deployment.md).
+        if warm_start is not None:
+            vae_init = _warm_vae_state(warm_start, algo, residual_base)
+        elif ood_warm_start is not None:
+            vae_init = _warm_vae_state(ood_warm_start, algo, residual_base, strict=False)
         if ood_vae_steps is not None:
             n_vae = ood_vae_steps
         elif vae_init is not None:
@@ -350,7 +361,7 @@ def train(algo: str, dataset: "str | Path | Mapping | Dataset", steps: int, seed
                 "torch_threads": torch.get_num_threads()}
     if warm_start is not None:
         training["warm_start"] = str(warm_start)
-    if ood_warm_start is not None and warm_start is None:
+    if ood_warm_start is not None and warm_start is None and vae_init is not None:
         training["ood_warm_start"] = str(ood_warm_start)
     if eval_fn is not None:
         evals = [r for r in rows if any(k.startswith("eval_") for k in r)]
