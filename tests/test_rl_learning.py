@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import torch
 
-from policies.features import STATE_DIM, STATE_INDEX, policy_inputs
+from policies.features import STATE_DIM, STATE_INDEX, policy_inputs, seasonal_band_c
 from policies.rbc import base_rule_config, rbc_actions_normalized
 from policies.rl.common import load_dataset
 from policies.rl.train import build, train
@@ -108,6 +108,7 @@ def regula_states(n: int, rng: np.random.Generator) -> np.ndarray:
     s[:, col["hour"]] = hour
     s[:, col["weekday"]] = rng.integers(0, 7, n)
     s[:, col["month"]] = rng.integers(1, 13, n)
+    s[:, col["comfort_band_low_c"]], s[:, col["comfort_band_high_c"]] = seasonal_band_c(s[:, col["month"]])
     s[:, col["hour_sin"]] = np.sin(2 * np.pi * hour / 24)
     s[:, col["hour_cos"]] = np.cos(2 * np.pi * hour / 24)
     s[:, col["safe_airflow_floor_cfm"]] = rng.uniform(50, 150, n)
@@ -124,7 +125,9 @@ def test_rubicon_regularizes_toward_better_rbc(tmp_path):
     act = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
     rew = (1 - ((act - rbc) ** 2).sum(1)).astype(np.float32)
     d = dict(observations=obs, actions=act, rewards=rew, next_observations=obs, terminals=np.ones(n, np.float32))
-    out = train("rubicon", d, steps=1500, seed=0, out_dir=tmp_path / "b", hparams={"hidden": (64, 64)},
+    # 3000 steps: at 1500 the fit was marginal (reward 0.79 / 0.79 / 0.61 for seeds 0-2 before the band
+    # joined the input, ~0.60 after); at 3000 it is 0.92-0.94 for each of them.
+    out = train("rubicon", d, steps=3000, seed=0, out_dir=tmp_path / "b", hparams={"hidden": (64, 64)},
                 progress=False, ood_vae_steps=50, log_every=100)
     with open(out / "curves.csv") as f:
         rows = list(csv.DictReader(f))
