@@ -50,39 +50,55 @@ YEAR_DAYS = 365
 
 
 class _StepClock:
-    """Wraps ``_Simulation.step`` for the process: seconds the caller waited, and the EnergyPlus
-    thread's CPU seconds over the same calls (its POSIX thread CPU clock)."""
+    """Wraps ``_Simulation.send`` / ``receive`` (``step`` is the two in a row) for the process: the
+    seconds the caller spent in them (waiting for EnergyPlus), and the EnergyPlus thread's CPU
+    seconds from a tick's send to its observation (its POSIX thread CPU clock). With the adapter's
+    ``step_ahead`` the loop's post-write work runs between the two: the wait is then what
+    EnergyPlus took beyond that work."""
 
     def __init__(self) -> None:
         from adapters.energyplus import simulation
 
         self.cls = simulation._Simulation
-        self.original = self.cls.step
+        self.original = (self.cls.send, self.cls.receive)
         self.waits: list[float] = []
         self.cpu: list[float] = []
 
     def __enter__(self) -> "_StepClock":
-        original, waits, cpu = self.original, self.waits, self.cpu
+        send, receive = self.original
+        waits, cpu = self.waits, self.cpu
+        sent: dict[int, tuple[float, float, object]] = {}  # id(sim) -> (seconds in send, thread CPU at send, clock)
 
-        def timed_step(sim, actions):
+        def _thread_cpu(sim):
             thread = sim._thread
             clock = time.pthread_getcpuclockid(thread.ident) if thread is not None and thread.is_alive() else None
-            c0 = time.clock_gettime(clock) if clock is not None else 0.0
+            return clock, (time.clock_gettime(clock) if clock is not None else 0.0)
+
+        def timed_send(sim, actions):
+            clock, c0 = _thread_cpu(sim)
             t0 = time.perf_counter()
             try:
-                return original(sim, actions)
+                return send(sim, actions)
             finally:
-                waits.append(time.perf_counter() - t0)
+                sent[id(sim)] = (time.perf_counter() - t0, c0, clock)
+
+        def timed_receive(sim):
+            in_send, c0, clock = sent.pop(id(sim), (0.0, 0.0, None))
+            t0 = time.perf_counter()
+            try:
+                return receive(sim)
+            finally:
+                waits.append(in_send + time.perf_counter() - t0)
                 try:
                     cpu.append(time.clock_gettime(clock) - c0 if clock is not None else float("nan"))
                 except OSError:  # the thread ended inside the call (the run period's end)
                     cpu.append(float("nan"))
 
-        self.cls.step = timed_step
+        self.cls.send, self.cls.receive = timed_send, timed_receive
         return self
 
     def __exit__(self, *exc) -> None:
-        self.cls.step = self.original
+        self.cls.send, self.cls.receive = self.original
 
     def reset(self) -> None:
         self.waits.clear()
@@ -98,7 +114,7 @@ def _load() -> list[float]:
 
 
 def run_once(site, controller: str, days: float, store_kind: str, comfort, workdir: Path,
-             sync_commits: bool = False) -> dict:
+             sync_commits: bool = False, step_ahead: bool = True) -> dict:
     """One ``run_simulation`` as ``regula simulate`` calls it; per-tick timings."""
     from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
@@ -134,7 +150,8 @@ def run_once(site, controller: str, days: float, store_kind: str, comfort, workd
     t0 = time.perf_counter()
     with _StepClock() as clock:
         kpis = run_simulation(site, Controller.parse(controller), days=days, store=store, comfort=comfort,
-                              run_name=f"sim-speed {controller} {time.time_ns()}", on_tick=on_tick)
+                              run_name=f"sim-speed {controller} {time.time_ns()}", on_tick=on_tick,
+                              step_ahead=step_ahead)
         total_s = time.perf_counter() - t0
         waits, eplus_cpu = list(clock.waits), list(clock.cpu)
     if store is not None:
@@ -235,7 +252,7 @@ def plot(results: list[dict], png: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(8, 4))
-    labels = [f"{r['store']}\n{r.get('label', '')}" for r in results]
+    labels = [f"{r['store']}{' ahead' if r.get('step_ahead') else ''}\n{r.get('label', '')}" for r in results]
     wait = [r["per_tick_ms"]["eplus_wait_mean"] for r in results]
     cpu = [min(r["per_tick_ms"]["eplus_thread_cpu_mean"] or 0.0, w) for r, w in zip(results, wait)]
     loop = [r["per_tick_ms"]["loop_work_mean"] for r in results]
@@ -264,6 +281,8 @@ def main() -> None:
     ap.add_argument("--floor", action="store_true", help="also EnergyPlus alone (no loop, no writes)")
     ap.add_argument("--label", default="", help="a name for this code version in the JSON and PNG")
     ap.add_argument("--sync-commits", action="store_true", help="SQLite: fsync every tick's commit (the daemon's store)")
+    ap.add_argument("--step-ahead", nargs="+", choices=["on", "off"], default=["on"],
+                    help="the EnergyPlus adapter's step_ahead (regula simulate: on); both: an A/B in this process")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
     args = ap.parse_args()
@@ -282,11 +301,14 @@ def main() -> None:
     results = []
     for _ in range(args.repeat):
         for kind in args.stores:
-            r = run_once(site, args.controller, days, kind, comfort, work, sync_commits=args.sync_commits)
-            r["label"] = args.label
-            results.append(r)
-            print(json.dumps({k: r[k] for k in ("store", "wall_s_per_year", "per_tick_ms", "load_after")}),
-                  file=sys.stderr)
+            for ahead in args.step_ahead:
+                r = run_once(site, args.controller, days, kind, comfort, work, sync_commits=args.sync_commits,
+                             step_ahead=ahead == "on")
+                r["label"] = args.label
+                r["step_ahead"] = ahead == "on"
+                results.append(r)
+                print(json.dumps({k: r[k] for k in ("store", "step_ahead", "wall_s_per_year", "per_tick_ms",
+                                                    "load_after")}), file=sys.stderr)
     summary = {
         "argv": sys.argv[1:], "git_commit": commit, "seed": args.seed, "site": str(args.site),
         "comfort_model": getattr(comfort, "name", type(comfort).__name__), "comfort_fallback_reason": why,

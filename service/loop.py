@@ -157,6 +157,7 @@ class ControlLoop:
         for o in outcomes:
             o.written = o.zone_id in w.written
         ahu_written = self.ahus.write(self.actuator, ahus)  # a replayed tick writes the stored SATs again
+        self.actuator.advance()  # a simulated building may run the next tick while this one is stored
         if batch is not None:
             mark_written(batch, w.written, w.failed)
             ahu_kw = {}

@@ -203,3 +203,41 @@ def test_example_site_writer_round_trips():
     assert tomllib.loads(to_toml(data)) == data
     assert data["adapter"]["kind"] == "energyplus"
     assert {z["id"] for z in data["zones"]} >= {"core_bot", "core_mid", "core_top", "perim_mid_2"}
+
+
+def _commands(b: EnergyPlusBuilding, k: int) -> list[ZoneCommand]:
+    """Commands that change every tick (so a command applied a tick late would show)."""
+    max_core = b.terminal_max_airflow_cfm["core_bot"]
+    return [ZoneCommand("core_bot", 21.0 + 0.05 * (k % 20), 2.0 + 0.1 * (k % 7), (0.3 + 0.02 * (k % 25)) * max_core),
+            ZoneCommand("perim_bot_2", 22.0 - 0.04 * (k % 15), 3.0, 300.0 + 5.0 * (k % 11))]
+
+
+def test_step_ahead_runs_the_same_day_and_a_late_write_waits_a_tick():
+    """``step_ahead``: ``advance()`` after a tick's writes starts the next tick in EnergyPlus' thread
+    while the caller goes on; the readings are those of the plain adapter, tick for tick, to the
+    run period's end. Off, ``advance()`` does nothing. A write after ``advance()`` goes with the
+    tick after the one already running."""
+    runs = {}
+    for ahead in (False, True):
+        with EnergyPlusBuilding(_site(step_ahead=ahead)) as b:
+            readings = []
+            with pytest.raises(SimulationFinished):
+                for k in range(1000):
+                    readings.append(b.read_zones())
+                    if k >= WRITE_TICK - 5:
+                        b.write_setpoints(_commands(b, k))
+                    if k == WRITE_TICK + 10:
+                        b.relinquish(["perim_bot_2"])
+                    b.advance()
+            runs[ahead] = readings
+    assert len(runs[True]) == len(runs[False]) == 161
+    assert runs[True] == runs[False]
+
+    with EnergyPlusBuilding(_site(step_ahead=True)) as b:
+        for _ in range(WRITE_TICK):
+            b.read_zones()
+            b.advance()
+        b.write_setpoints([ZoneCommand("perim_bot_2", 22.5, 2.0, 400.0)])  # after the running tick's start
+        assert b.read_zones().zones["perim_bot_2"].heating_setpoint_c == pytest.approx(21.0)  # not yet
+        b.advance()
+        assert b.read_zones().zones["perim_bot_2"].heating_setpoint_c == pytest.approx(21.5)

@@ -130,6 +130,7 @@ class EnergyPlusBuilding:
         self._first: dict[str, Any] | None = sim.first_observation
         self._pending: dict[tuple[str, str], float | None] = {}
         self._pending_ahu: dict[str, float | None] = {}
+        self._in_flight = False  # advance() sent this tick's commands; read_zones() receives
         self.ticks = 0  # ticks advanced so far (the first reading is tick 0)
         self._closed = False
 
@@ -149,11 +150,27 @@ class EnergyPlusBuilding:
             raise AdapterError("the EnergyPlus building is closed")
         if self._first is not None:
             obs, self._first = self._first, None
+        elif self._in_flight:  # started by advance(): its actions are applied already
+            self._in_flight = False
+            obs = self._sim.receive()
+            self.ticks += 1
         else:
             actions = self._take_actions()
             obs = self._sim.step(actions)
             self.ticks += 1
         return self._reading(obs)
+
+    def advance(self) -> None:
+        """The tick's writes are done: with ``step_ahead`` on, hand EnergyPlus the pending
+        commands now and let it run the next tick's timesteps while the caller finishes this tick
+        (the next :meth:`read_zones` returns their end). Off (the default), or when a step is in
+        flight already, nothing happens: the commands go with the next read, as always."""
+        if self._closed:
+            raise AdapterError("the EnergyPlus building is closed")
+        if not self.options.step_ahead or self._in_flight or self._first is not None:
+            return
+        self._sim.send(self._take_actions())
+        self._in_flight = True
 
     def write_setpoints(self, commands: Sequence[ZoneCommand]) -> WriteResult:
         if self._closed:

@@ -55,6 +55,12 @@ class EnergyPlusOptions(BaseModel):
     # warmup timesteps of the run period run with the minimum actuated to 0 (night, fans off),
     # then the actuator is released, so every later command down to 0 takes effect.
     prime_vav_minimum: bool = True  # without it, VAV-minimum commands below 0.3 do nothing
+    # True: the loop's end of writes (``advance``) starts the next tick's timesteps at once, so
+    # EnergyPlus computes them while the loop stores, counts and reports this tick (the same
+    # actions at the same timesteps: only the wall time changes). A write after ``advance`` waits
+    # for the tick after, so only a caller that writes nothing between ticks (``regula simulate``,
+    # the benches: no API applying an override at once) turns it on.
+    step_ahead: bool = False
 
     @field_validator("timesteps_per_hour")
     @classmethod

@@ -463,6 +463,12 @@ class _Simulation:
     _error: str | None = None
 
     def step(self, actions: list[tuple[int, float | None]]) -> dict[str, Any]:
+        self.send(actions)
+        return self.receive()
+
+    def send(self, actions: list[tuple[int, float | None]]) -> None:
+        """Hand EnergyPlus the next tick's actions: it runs that tick's timesteps from here on, in
+        its own thread, while the caller goes on (:meth:`receive` waits for the observation)."""
         if self._closed:
             raise AdapterError("the simulation is closed")
         if self._finished:
@@ -473,6 +479,11 @@ class _Simulation:
             self._act_q.put(actions, timeout=self.opts.step_timeout_s)
         except queue.Full:
             raise AdapterError("the EnergyPlus thread is not taking actions") from None
+
+    def receive(self) -> dict[str, Any]:
+        """The observation at the end of the tick the last :meth:`send` started."""
+        if self._closed:
+            raise AdapterError("the simulation is closed")
         return self._get()
 
     def close(self) -> None:

@@ -136,6 +136,18 @@ class Actuator:
                 self.metrics.bms_errors.labels("relinquish").inc()
                 log.error("relinquish of AHUs %s failed: %s", ahu_ids, exc)
 
+    def advance(self) -> None:
+        """The tick's writes are done: an adapter that can (a simulated building with
+        ``step_ahead``) starts computing the next tick now. A failure here is only logged: the
+        next read meets it again, where a failed read is handled (nothing of this tick is lost)."""
+        advance = getattr(self.adapter, "advance", None)
+        if advance is None:
+            return
+        try:
+            advance()
+        except AdapterError as exc:  # SimulationFinished included: the read says so next
+            log.debug("the adapter could not start the next tick early: %s", exc)
+
     def relinquish(self, zone_ids: list[str], *, failing: bool = False) -> None:
         """Hand zones back to the BMS's own control (once); a failure is counted and logged."""
         if not zone_ids:

@@ -74,13 +74,18 @@ def run_simulation(
     on_tick: Callable[[TickReport], None] | None = None,
     stop_after_ticks: int | None = None,
     behaviour=None,
+    step_ahead: bool = True,
 ) -> dict:
-    """Run ``days`` of closed-loop control; returns the KPI dict."""
+    """Run ``days`` of closed-loop control; returns the KPI dict. ``step_ahead`` (the EnergyPlus
+    adapter's option): the building computes the next tick while this one is stored and counted;
+    the same run either way, only faster."""
     import math
 
     n_days = max(1, math.ceil(days))
+    # step_ahead: EnergyPlus computes the next tick while the loop stores this one (nothing here
+    # writes between ticks: no API applies an override at once)
     site = with_adapter_options(site, days=n_days, weather=weather, start_month=start_month,
-                                start_day=start_day, seed=seed)
+                                start_day=start_day, seed=seed, step_ahead=step_ahead)
     policies = None
     if controller.kind == ControllerKind.POLICY:
         from policies.rl.bundle import load_bundle
