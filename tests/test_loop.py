@@ -142,3 +142,42 @@ def test_restart_rebuilds_the_state_history_exactly(example_site, sqlite_store):
         assert (states[:, STATE_INDEX["zone_air_temp_trend_c_per_h"]] != 0).all()
     finally:
         fresh.adapter.close()
+
+
+def test_groups_one_policy_serves_are_decided_in_one_batch_with_the_same_commands(tmp_path):
+    """Three floors (zone groups) served by one bundle: one ``act`` call a tick on all their rows,
+    and the same sources and guarded commands as when each group has a policy object of its own
+    (one call each)."""
+    from bench.synthetic import SyntheticBuilding, synthetic_site
+    from bench.tick_scale import tiny_bundle
+    from policies.rl.bundle import load_bundle
+
+    bundle = load_bundle(tiny_bundle(tmp_path / "bundle"))
+
+    class Counting:  # the bundle, counting its calls and rows; never out of distribution here
+        def __init__(self):
+            self.algorithm, self.version, self.ood_threshold = bundle.algorithm, bundle.version, float("inf")
+            self.calls: list[int] = []
+
+        def act(self, states):
+            self.calls.append(len(states))
+            return bundle.act(states)
+
+    site = synthetic_site(300)  # floors 1-3: 100 zones each
+    assert len({z.group for z in site.zones}) == 3
+
+    def run(policy_for) -> list[tuple]:
+        loop = ControlLoop(site, SyntheticBuilding(site, seed=3), None, comfort=IsoPmvComfort(), controller="auto",
+                           policies=policy_for)
+        out = []
+        for _ in range(4):
+            out += [(o.zone_id, o.source, o.command) for o in loop.tick().outcomes]
+        return out
+
+    shared = Counting()
+    own = {g: Counting() for g in ("floor-1", "floor-2", "floor-3")}
+    batched, by_group = run(lambda g: shared), run(lambda g: own[g])
+    assert shared.calls == [300] * 4
+    assert all(p.calls == [100] * 4 for p in own.values())
+    assert batched == by_group
+    assert sum(1 for _, source, _ in batched if source == "policy") == 1200

@@ -221,12 +221,15 @@ class Decider:
 
     def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
                   states: np.ndarray, ts: datetime | None = None) -> None:
-        """Each group's policy where it is sure; the reason where it is not (RBC then)."""
+        """Each group's policy where it is sure; the reason where it is not (RBC then). Groups that
+        one policy serves (one bundle for the site, a shipped bundle) go through it in one batch:
+        its rows are independent, the numbers the same as group by group, at one call's cost."""
         groups: dict[str, list[int]] = {}
         group_mode = self._group_modes(w, modes)
         for i in live:
             if group_mode(i) == Mode.AUTO:
                 groups.setdefault(w.groups[i], []).append(i)
+        served: dict[int, tuple[object, list[str], list[int]]] = {}  # id(policy) -> (policy, groups, rows)
         for group, idx in groups.items():
             policy = policy_for(group)
             if policy is None:
@@ -242,11 +245,15 @@ class Decider:
                 for i in idx:
                     w.fallback[i] = "base_rule_mismatch"
                 continue
+            entry = served.setdefault(id(policy), (policy, [], []))
+            entry[1].append(group)
+            entry[2].extend(idx)
+        for policy, group_names, idx in served.values():
             try:
                 a_unit, score = policy.act(states[idx])
                 a_raw = policy_commands(policy, a_unit, states[idx], lambda idx=idx: Decider.residual_base(self, ts, states, idx))
             except Exception as exc:  # noqa: BLE001 - a broken policy must never stop the tick
-                log.exception("policy %s failed for group %s", getattr(policy, "version", "?"), group)
+                log.exception("policy %s failed for group(s) %s", getattr(policy, "version", "?"), ", ".join(group_names))
                 for i in idx:
                     w.fallback[i] = f"policy_error:{type(exc).__name__}"
                 continue
