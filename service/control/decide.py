@@ -188,36 +188,34 @@ class Decider:
         """Relinquished / native and held zones are decided here; the rest stay live."""
         native = self.controller == Controller.NATIVE
         live, native_idx, to_release = [], [], []
-        group_mode = self._group_modes(w, modes)
-        for i in (i for i in range(w.n) if w.outcomes[i] is None):
-            mode = group_mode(i)
+        mode_of = self._modes_by_group(w, modes)
+        outcomes, groups = w.outcomes, w.groups
+        for i in range(w.n):
+            if outcomes[i] is not None:
+                continue
+            mode = mode_of[groups[i]]
             if native or mode == Mode.RELINQUISH:
                 zone = self.zones[self.zone_ids[i]]
                 if not native and zone.id not in self.actuator.relinquished:
                     to_release.append(zone.id)
-                w.outcomes[i] = ZoneOutcome(zone.id, True, None, Source.NATIVE if native else Source.RELINQUISH, None)
+                outcomes[i] = ZoneOutcome(zone.id, True, None, Source.NATIVE if native else Source.RELINQUISH, None)
                 native_idx.append(i)
                 continue
             if mode == Mode.HOLD:
-                w.outcomes[i] = ZoneOutcome(self.zone_ids[i], True, None, Source.HOLD, None)
+                outcomes[i] = ZoneOutcome(self.zone_ids[i], True, None, Source.HOLD, None)
                 continue
             live.append(i)
         if self.actuator.relinquished:  # a live zone is no longer handed back
             self.actuator.relinquished.difference_update(self.zone_ids[i] for i in live)
         return live, native_idx, to_release
 
-    def _group_modes(self, w: _Work, modes: dict[str, str]) -> Callable[[int], str]:
-        """Row -> its zone's mode; :meth:`mode` depends on the zone's group only: asked once per group."""
-        by_group: dict[str, str] = {}
-
-        def mode_of(i: int) -> str:
-            g = w.groups[i]
-            m = by_group.get(g)
-            if m is None:
-                m = by_group[g] = self.mode(self.zones[self.zone_ids[i]], modes)
-            return m
-
-        return mode_of
+    def _modes_by_group(self, w: _Work, modes: dict[str, str]) -> dict[str, str]:
+        """Group -> its zones' mode: :meth:`mode` depends on the zone's group only, so it is asked
+        once per group (a 10,000-zone tick has 100 groups, not 10,000 questions)."""
+        first: dict[str, int] = {}
+        for i, g in enumerate(w.groups):
+            first.setdefault(g, i)
+        return {g: self.mode(self.zones[self.zone_ids[i]], modes) for g, i in first.items()}
 
     def _policies(self, w: _Work, live: list[int], modes: dict[str, str], policy_for: PolicyFor,
                   states: np.ndarray, ts: datetime | None = None) -> None:
@@ -225,10 +223,11 @@ class Decider:
         one policy serves (one bundle for the site, a shipped bundle) go through it in one batch:
         its rows are independent, the numbers the same as group by group, at one call's cost."""
         groups: dict[str, list[int]] = {}
-        group_mode = self._group_modes(w, modes)
+        mode_of = self._modes_by_group(w, modes)
         for i in live:
-            if group_mode(i) == Mode.AUTO:
-                groups.setdefault(w.groups[i], []).append(i)
+            g = w.groups[i]
+            if mode_of[g] == Mode.AUTO:
+                groups.setdefault(g, []).append(i)
         served: dict[int, tuple[object, list[str], list[int]]] = {}  # id(policy) -> (policy, groups, rows)
         for group, idx in groups.items():
             policy = policy_for(group)
