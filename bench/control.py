@@ -224,9 +224,9 @@ def job_train(spec: dict, work: str, data: dict) -> dict:
     kw = dict(spec["kwargs"])
     steps = int(kw.pop("steps", spec["steps"]))
     path = data["path"]
-    if kw.get("band_weight_per_k"):  # the reward with the band term (policies.reward), relabelled
-        path = band_relabelled(path, float(kw.pop("band_weight_per_k")), Path(work) / "data" / f"band-{spec['key']}.npz")
-    kw.pop("band_weight_per_k", None)
+    band = {k: kw.pop(k) for k in BAND_KWARGS if k in kw}
+    if band:  # the reward with the band term (policies.reward), relabelled
+        path = band_relabelled(path, band, Path(work) / "data" / f"band-{spec['key']}.npz")
     t0 = time.perf_counter()
     train_mod.train(spec["algo"], path, steps=steps, seed=spec["seed"], out_dir=bdir,
                     eval_every=max(steps, 1), progress=False,
@@ -239,8 +239,13 @@ def job_train(spec: dict, work: str, data: dict) -> dict:
             "ood_threshold": float(b.ood_threshold), "final_metrics": training.get("final_metrics")}
 
 
-def band_relabelled(path: str, weight: float, out: Path) -> str:
-    """The training arrays with the reward's band term (``RewardConfig.band_weight_per_k``) added:
+# A variant's reward band weights (policies.reward.RewardConfig): its training rewards are relabelled.
+BAND_KWARGS = ("band_weight_per_k", "band_cold_weight_per_k", "band_warm_weight_per_k")
+
+
+def band_relabelled(path: str, weights: dict | float, out: Path) -> str:
+    """The training arrays with the reward's band term (``RewardConfig``'s ``band_weight_per_k``,
+    ``band_cold_weight_per_k``, ``band_warm_weight_per_k``: ``weights``, or one symmetric weight) added:
     the term the daemon computes at tick time, here from each transition's next state (its zone
     air temperature, occupancy and month), as the tick that measured it would have."""
     from policies.features import STATE_INDEX as I
@@ -253,7 +258,8 @@ def band_relabelled(path: str, weight: float, out: Path) -> str:
     nxt = d["next_observations"].astype(np.float64)
     summer = np.isin(np.rint(nxt[:, I["month"]]).astype(int), summer_months)
     occupied = np.nan_to_num(nxt[:, I["occupancy_people"]]) > 0
-    term = band_term(nxt[:, I["zone_air_temp_c"]], summer, occupied, RewardConfig(band_weight_per_k=weight))
+    cfg = RewardConfig(**(weights if isinstance(weights, dict) else {"band_weight_per_k": float(weights)}))
+    term = band_term(nxt[:, I["zone_air_temp_c"]], summer, occupied, cfg)
     d["rewards"] = (d["rewards"].astype(np.float64) + term).astype(d["rewards"].dtype)
     tmp = out.with_name(out.name + f".{os.getpid()}.tmp.npz")
     with open(tmp, "wb") as fh:
@@ -737,15 +743,15 @@ def _variant(text: str) -> tuple[str, tuple[str, dict]]:
 
 def _train_kwargs() -> set[str]:
     """The keyword arguments of policies.rl.train.train a variant may set (e.g. ``residual_base`` where
-    that build has it), plus ``steps`` and ``band_weight_per_k`` (the reward's band term,
-    :func:`band_relabelled`); the benchmark sets the rest (data, seed, output, evaluation)."""
+    that build has it), plus ``steps`` and the band weights (``BAND_KWARGS``: the reward's band
+    term, :func:`band_relabelled`); the benchmark sets the rest (data, seed, output, evaluation)."""
     import inspect
 
     from policies.rl import train as train_mod
 
     params = set(inspect.signature(train_mod.train).parameters)
     return ((params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"})
-            | {"steps", "band_weight_per_k"})  # band_weight_per_k: job_train relabels the rewards
+            | {"steps", *BAND_KWARGS})  # the band weights: job_train relabels the rewards
 
 
 def parse_args(argv=None):

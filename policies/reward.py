@@ -12,7 +12,12 @@ Optionally (``band_weight_per_k`` > 0, not in the dissertation) an occupied zone
 kelvin its air is outside the seasonal band the KPIs judge (algorithm 4's band: summer 23-26 degC,
 otherwise 20-23.5 degC; ``service.sim.kpi`` tdis):
 
-    R_t += -w_band * occupied * (ReLU(T_lo - T_zone) + ReLU(T_zone - T_hi))
+    R_t += -occupied * (w_cold * ReLU(T_lo - T_zone) + w_warm * ReLU(T_zone - T_hi))
+
+with w_cold = w_warm = ``band_weight_per_k`` unless ``band_cold_weight_per_k`` /
+``band_warm_weight_per_k`` set one side apart. Why two: one weight strong enough to keep May's
+mornings inside the band's top made February's policy buy comfort with heating (+9.4 % energy at
+a third of the rule's tdis on the validation week, bench/README "Session 9").
 
 Why: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
 colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone doubled tdis
@@ -42,6 +47,15 @@ class RewardConfig(BaseModel):
     comfort_term: Literal["abs", "band"] = "band"
     # Penalty per kelvin of occupied zone air outside the seasonal band (0 = eq. A.1 alone).
     band_weight_per_k: float = Field(default=0.0, ge=0)
+    # The same below the band's low end / above its high end, where set (None: band_weight_per_k).
+    band_cold_weight_per_k: float | None = Field(default=None, ge=0)
+    band_warm_weight_per_k: float | None = Field(default=None, ge=0)
+
+    @property
+    def band_weights_per_k(self) -> tuple[float, float]:
+        """(cold side, warm side) penalty per kelvin outside the band."""
+        cold, warm = self.band_cold_weight_per_k, self.band_warm_weight_per_k
+        return (self.band_weight_per_k if cold is None else cold, self.band_weight_per_k if warm is None else warm)
 
 
 def comfort_penalty(comfort_index: np.ndarray, cfg: RewardConfig) -> np.ndarray:
@@ -51,20 +65,29 @@ def comfort_penalty(comfort_index: np.ndarray, cfg: RewardConfig) -> np.ndarray:
     return tc
 
 
-def band_excess_k(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool) -> np.ndarray:
-    """Kelvin of zone air outside the seasonal band (0 inside it; NaN readings give 0)."""
+def band_deviation_k(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool) -> tuple[np.ndarray, np.ndarray]:
+    """(kelvin below the seasonal band's low end, kelvin above its high end); 0 inside it, and
+    for NaN readings."""
     t = np.asarray(zone_air_temp_c, dtype=np.float64)
     lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
     hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
-    return np.nan_to_num(np.maximum(lo - t, 0.0) + np.maximum(t - hi, 0.0))
+    return np.nan_to_num(np.maximum(lo - t, 0.0)), np.nan_to_num(np.maximum(t - hi, 0.0))
+
+
+def band_excess_k(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool) -> np.ndarray:
+    """Kelvin of zone air outside the seasonal band (0 inside it; NaN readings give 0)."""
+    cold, warm = band_deviation_k(zone_air_temp_c, summer)
+    return cold + warm
 
 
 def band_term(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool, occupied: np.ndarray,
               cfg: RewardConfig) -> np.ndarray:
-    """The (negative) band part of the reward: -w_band * occupied * band_excess_k."""
-    if cfg.band_weight_per_k == 0.0:
+    """The (negative) band part of the reward: -occupied * (w_cold * below + w_warm * above)."""
+    w_cold, w_warm = cfg.band_weights_per_k
+    if w_cold == 0.0 and w_warm == 0.0:
         return np.zeros(np.shape(zone_air_temp_c))
-    return -cfg.band_weight_per_k * band_excess_k(zone_air_temp_c, summer) * np.asarray(occupied, dtype=np.float64)
+    cold, warm = band_deviation_k(zone_air_temp_c, summer)
+    return -(w_cold * cold + w_warm * warm) * np.asarray(occupied, dtype=np.float64)
 
 
 def reward(
@@ -81,9 +104,9 @@ def reward(
     energy = np.asarray(power_w, dtype=np.float64) / 1000.0
     shortfall = np.maximum(np.asarray(safe_airflow_floor_cfm) - np.asarray(supply_airflow_cfm), 0.0)
     r = -cfg.alpha * comfort - cfg.beta_per_kw * energy - cfg.delta_per_cfm * shortfall * np.asarray(occupied, dtype=np.float64)
-    if cfg.band_weight_per_k:
+    if any(cfg.band_weights_per_k):
         if zone_air_temp_c is None:
-            raise ValueError("band_weight_per_k > 0 needs the zone air temperature")
+            raise ValueError("a band weight > 0 needs the zone air temperature")
         r = r + band_term(zone_air_temp_c, summer, occupied, cfg)
     return r
 

@@ -144,3 +144,31 @@ def test_tiny_protocol_end_to_end_in_workers_and_resumed(tmp_path):
     again = control.main(argv)
     assert again["results"] == saved["results"]
     assert set(again["timings_s"]["jobs_this_call"]) == {"train:broken:s0"}
+
+
+def test_band_relabelling_charges_each_side_of_the_band_with_its_own_weight(tmp_path):
+    """A variant's band weights relabel the training rewards from each transition's next state, as
+    the tick that measured it would have charged them (policies.reward.band_term)."""
+    import numpy as np
+
+    from policies.features import STATE_DIM, STATE_INDEX as I
+    from policies.rbc import WINTER_BAND_C
+
+    n = 4
+    nxt = np.zeros((n, STATE_DIM), dtype=np.float32)
+    nxt[:, I["month"]] = 2  # February: the winter band
+    nxt[:, I["occupancy_people"]] = [5, 5, 5, 0]
+    lo, hi = WINTER_BAND_C
+    nxt[:, I["zone_air_temp_c"]] = [lo - 2.0, (lo + hi) / 2, hi + 1.0, lo - 3.0]  # cold, inside, warm, cold but empty
+    src = tmp_path / "data.npz"
+    np.savez(src, observations=nxt, next_observations=nxt, rewards=np.full(n, -1.0, np.float32),
+             actions=np.zeros((n, 3), np.float32), terminals=np.zeros(n, bool))
+    out = control.band_relabelled(str(src), {"band_cold_weight_per_k": 0.5, "band_warm_weight_per_k": 2.0},
+                                  tmp_path / "band.npz")
+    with np.load(out) as z:
+        np.testing.assert_allclose(z["rewards"], [-2.0, -1.0, -3.0, -1.0])
+        assert z["actions"].shape == (n, 3)  # the rest as it was
+    sym = control.band_relabelled(str(src), 1.5, tmp_path / "sym.npz")
+    with np.load(sym) as z:
+        np.testing.assert_allclose(z["rewards"], [-4.0, -1.0, -2.5, -1.0])
+    assert {"band_cold_weight_per_k", "band_warm_weight_per_k", "band_weight_per_k"} <= control._train_kwargs()

@@ -38,3 +38,21 @@ def test_band_weight_needs_the_zone_temperature():
         reward(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1, bool), RewardConfig(band_weight_per_k=1.0))
     with pytest.raises(ValueError):
         RewardConfig(band_weight_per_k=-1.0)
+
+
+def test_cold_and_warm_sides_of_the_band_can_be_weighted_apart():
+    temps = [18.0, 21.0, 25.0, 15.0]  # winter: 2 K cold, inside, 1.5 K warm, cold but empty
+    base = _r(RewardConfig(), temps)
+    apart = _r(RewardConfig(band_cold_weight_per_k=0.5, band_warm_weight_per_k=2.0), temps)
+    np.testing.assert_allclose(apart - base, [-1.0, 0.0, -3.0, 0.0])
+    # one side set: the other keeps band_weight_per_k
+    one = _r(RewardConfig(band_weight_per_k=1.5, band_warm_weight_per_k=0.0), temps)
+    np.testing.assert_allclose(one - base, [-3.0, 0.0, 0.0, 0.0])
+    assert RewardConfig(band_weight_per_k=1.5, band_cold_weight_per_k=0.25).band_weights_per_k == (0.25, 1.5)
+    # weights equal on both sides: the symmetric term, to the last bit
+    np.testing.assert_array_equal(_r(RewardConfig(band_cold_weight_per_k=1.5, band_warm_weight_per_k=1.5), temps),
+                                  _r(RewardConfig(band_weight_per_k=1.5), temps))
+    with pytest.raises(ValueError, match="zone air temperature"):
+        reward(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1, bool), RewardConfig(band_warm_weight_per_k=1.0))
+    with pytest.raises(ValueError):
+        RewardConfig(band_cold_weight_per_k=-0.1)
