@@ -181,3 +181,29 @@ def test_groups_one_policy_serves_are_decided_in_one_batch_with_the_same_command
     assert all(p.calls == [100] * 4 for p in own.values())
     assert batched == by_group
     assert sum(1 for _, source, _ in batched if source == "policy") == 1200
+
+
+def test_a_reloaded_site_that_moves_zones_to_another_floor_regroups_them(tmp_path):
+    """The decider keeps each zone's group between ticks; a reload (apply_site) that puts a zone
+    on another floor moves it to that group's policy from the next tick."""
+    from bench.synthetic import SyntheticBuilding, synthetic_site
+    from service.site import parse_site
+
+    site = synthetic_site(6, zones_per_floor=3)
+    asked: list[str] = []
+
+    def policy_for(group):
+        asked.append(group)
+        return None  # no policy: the rule decides; what matters is which groups are asked for
+
+    loop = ControlLoop(site, SyntheticBuilding(site, seed=1), None, comfort=IsoPmvComfort(), controller="auto",
+                       policies=policy_for)
+    loop.tick()
+    assert set(asked) == {"floor-1", "floor-2"}
+    data = site.model_dump(mode="python")
+    for z in data["zones"]:
+        z["floor"] = 7
+    loop.apply_site(parse_site(data))
+    asked.clear()
+    loop.tick()
+    assert set(asked) == {"floor-7"}

@@ -106,6 +106,8 @@ class Decider:
         # The rule deciding where no policy does (a residual policy's base must be this one).
         self.rule_name = str(rule_name) if rule_name is not None else None
         self._mismatch_logged: set[str] = set()
+        self._groups_key: tuple = ()  # see _zone_groups
+        self._groups: list[str] = []
         self.tick_s = float(tick_s)
         self._track: RuleTrack | None = None  # algorithm 4 from its own last command (residual base)
 
@@ -146,7 +148,7 @@ class Decider:
         self.hand_back_failing(valid)
         modes = self.modes() if self.controller == Controller.AUTO else {}
         policy_for = self.policy_source()
-        w.groups = [self.zones[zid].group for zid in self.zone_ids]  # once per tick (a reload may regroup)
+        w.groups = self._zone_groups()
         self.metrics.observe_models(self.comfort, policy_for, set(w.groups))
         for i in np.flatnonzero(~np.asarray(valid, dtype=bool)).tolist():
             w.outcomes[i] = ZoneOutcome(self.zone_ids[i], False, reasons[i], Source.HOLD, None)
@@ -177,6 +179,16 @@ class Decider:
         self._overrides(w, ts)
         self._guard(w, live)
         return Decision(w.outcomes, w.versions)
+
+    def _zone_groups(self) -> list[str]:
+        """Each zone's group, in row order: made again only when a reload put other zone objects
+        in place (their identities, read at C speed, are the key; a 10,000-zone tick made 10,000
+        group names every tick)."""
+        zones = self.zones
+        key = tuple(map(id, map(zones.__getitem__, self.zone_ids)))
+        if key != self._groups_key:
+            self._groups_key, self._groups = key, [zones[zid].group for zid in self.zone_ids]
+        return self._groups
 
     def mode(self, zone: ZoneConfig, modes: dict[str, str]) -> str:
         mode = modes.get(zone.group) or modes.get("site") or Mode.AUTO
