@@ -233,7 +233,8 @@ class Decider:
                   states: np.ndarray, ts: datetime | None = None) -> None:
         """Each group's policy where it is sure; the reason where it is not (RBC then). Groups that
         one policy serves (one bundle for the site, a shipped bundle) go through it in one batch:
-        its rows are independent, the numbers the same as group by group, at one call's cost."""
+        its rows are independent: the same actions as group by group (the OOD scores to float32
+        rounding: a batch of a few rows takes other kernels), at one call's cost."""
         groups: dict[str, list[int]] = {}
         mode_of = self._modes_by_group(w, modes)
         for i in live:
