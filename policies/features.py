@@ -149,7 +149,11 @@ def seasonal_band_c(month, summer_months: Sequence[int] = DEFAULT_SUMMER_MONTHS)
     """(low, high) degC of the seasonal band for each month (1..12; a non-finite month gives NaN)."""
     m = np.asarray(month, dtype=np.float64)
     finite = np.isfinite(m)
-    summer = np.isin(np.where(finite, np.rint(m), 0).astype(int), np.asarray(summer_months, dtype=int))
+    mi = np.where(finite, np.rint(m), 0).astype(int)
+    # a month -> summer table (index 0: not a month) instead of np.isin: the same answer, a gather
+    table = np.zeros(13, dtype=bool)
+    table[[k for k in summer_months if 1 <= int(k) <= 12]] = True
+    summer = table[np.where((mi >= 1) & (mi <= 12), mi, 0)]
     lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
     hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
     return np.where(finite, lo, np.nan), np.where(finite, hi, np.nan)
