@@ -3,13 +3,15 @@ through the store's real write path (``Store.write_tick``: one transaction per t
 CONFLICT below 200 rows a table, COPY above), on the partitioned schema (migration 0004).
 
     python bench/fleet_ingest.py [--writers 1 4 16 64] [--ticks 30] [--zones-min 15 --zones-max 500]
-        [--seed 0] [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
+        [--seed 0] [--rows columns|dicts] [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
 
 Rows are the control loop's own: one tick of a synthetic 500-zone building run through
 ``ControlLoop`` (RBC, ISO PMV) gives the observation, decision and transition rows; each writer takes
 a site of its own with a zone count drawn log-uniformly in [zones-min, zones-max] (seeded) and
-writes ``--ticks`` consecutive ticks of it. Batches are built before a start barrier; the clock
-runs from the barrier to the last writer's last commit. Every K runs in a fresh database.
+writes ``--ticks`` consecutive ticks of it, each tick's tables as the loop hands them to the store:
+``ColumnRows`` (service.store.columns), the vector columns with the loop's arrays (``--rows dicts``:
+one dict per row instead, the store's other path and this bench's before session 10). Batches are
+built before a start barrier; the clock runs from the barrier to the last writer's last commit. Every K runs in a fresh database.
 
 Prints JSON: per K, rows/s (all four tables), ticks/s, p50/p99 tick persist time, the CPU seconds
 of the writers and of their PostgreSQL backends (where the server is local: /proc) and rows per
@@ -35,6 +37,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.provenance import commit_label  # noqa: E402
+from service.store.columns import ColumnRows, column  # noqa: E402
 from service.store.db import Store, TickBatch  # noqa: E402
 
 ADMIN_URL = os.environ.get("REGULA_BENCH_PG_ADMIN_URL", "postgresql+psycopg://postgres@127.0.0.1:5432/test")
@@ -77,11 +80,39 @@ def template_rows(n_zones: int, seed: int) -> TickBatch:
     return batch
 
 
-def site_batches(template: TickBatch, site_id: int, n_zones: int, ticks: int) -> list[TickBatch]:
+def _zone_columns(rows: ColumnRows, n_zones: int, **set_to) -> ColumnRows:
+    """The first ``n_zones`` rows of one of the template's tables as the loop makes them: a
+    ColumnRows of their columns (the ``set_to`` columns one value for every row), with the 2-D arrays
+    the loop keeps for the vector columns (``keep_array``) cut to those rows too. New lists and
+    arrays: a tick's rows are objects of their own (the store keeps JSON texts in them)."""
+    cols = {c: [set_to[c]] * n_zones if c in set_to else v[:n_zones] for c, v in rows.columns.items()}
+    out = ColumnRows(cols)
+    for name in cols:
+        arr = rows.array(name)
+        if arr is not None:
+            out.keep_array(name, arr[:n_zones].copy())
+    return out
+
+
+def site_batches(template: TickBatch, site_id: int, n_zones: int, ticks: int,
+                 rows: str = "columns") -> list[TickBatch]:
+    """``ticks`` consecutive ticks of a site with the template's first ``n_zones`` zones.
+    ``rows="columns"``: each table as the daemon's ControlLoop hands it to the store (ColumnRows,
+    read column by column, the vectors packed from the loop's arrays); ``"dicts"``: a list of one
+    dict per row (the store's path for rows from tests and tools; this bench before session 10)."""
     out = []
     for k in range(ticks):
         t = T0 + k * TICK
         tick = {**template.tick, "site_id": site_id, "tick_time": t, "seq": k, "started_at": t}
+        if rows == "columns":
+            out.append(TickBatch(
+                tick=tick,
+                observations=_zone_columns(template.observations, n_zones, site_id=site_id, tick_time=t),
+                decisions=_zone_columns(template.decisions, n_zones, site_id=site_id, tick_time=t),
+                transitions=_zone_columns(template.transitions, n_zones, site_id=site_id, tick_time=t - TICK,
+                                          next_tick_time=t),
+            ))
+            continue
         out.append(TickBatch(
             tick=tick,
             observations=[{**r, "site_id": site_id, "tick_time": t} for r in template.observations[:n_zones]],
@@ -109,8 +140,9 @@ def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) 
     from sqlalchemy import text
 
     store = Store(url)
-    store.ensure_partitions(site_id, {b.tick["tick_time"] for b in batches} | {b.transitions[0]["tick_time"]
-                                                                                 for b in batches if b.transitions})
+    # (column(), not transitions[0]: indexing a ColumnRows turns it into dicts for good)
+    store.ensure_partitions(site_id, {b.tick["tick_time"] for b in batches}
+                            | {t for b in batches if b.transitions for t in column(b.transitions, "tick_time")})
     store.write_tick(batches[0])  # warm: connection, prepared plans, partition cache
     with store.engine.connect() as c:  # the pool's one connection: the backend every write uses
         pid = c.execute(text("SELECT pg_backend_pid()")).scalar()
@@ -123,6 +155,10 @@ def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) 
         durations.append(time.perf_counter() - t0)
     end = time.monotonic()
     srv1 = _backend_cpu_s(pid)
+    # The store read the loop's rows column-wise: none of them was turned into dicts on the way.
+    if any(isinstance(rows, ColumnRows) and rows.columns is None
+           for b in batches for rows in (b.observations, b.decisions, b.transitions)):
+        raise RuntimeError("the store turned a tick's ColumnRows into dicts: not the daemon's write path")
     with store.engine.connect() as c:
         same_backend = pid == c.execute(text("SELECT pg_backend_pid()")).scalar()
     results.put({"site_id": site_id, "durations": durations, "rows": sum(rows_of(b) for b in batches[1:]),
@@ -131,7 +167,7 @@ def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) 
     store.close()
 
 
-def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site) -> dict:
+def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site, rows: str = "columns") -> dict:
     from sqlalchemy import create_engine, text
 
     admin = create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
@@ -148,7 +184,7 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
         barrier, results = ctx.Barrier(k + 1), ctx.Queue()
         procs = []
         for i, sid in enumerate(site_ids):
-            batches = site_batches(template, sid, zones[i], ticks + 1)
+            batches = site_batches(template, sid, zones[i], ticks + 1, rows)
             p = ctx.Process(target=_writer, args=(url, sid, batches, barrier, results))
             p.start()
             procs.append(p)
@@ -199,6 +235,9 @@ def main() -> None:
     ap.add_argument("--zones-min", type=int, default=15)
     ap.add_argument("--zones-max", type=int, default=500)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rows", choices=("columns", "dicts"), default="columns",
+                    help="columns: the loop's ColumnRows (the daemon's write path); dicts: one dict per row "
+                         "(the store's path for other callers, and this bench before session 10)")
     ap.add_argument("--quick", action="store_true", help="A fresh clone's smoke run: writers 1 4, 5 ticks")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
@@ -223,7 +262,7 @@ def main() -> None:
     with Progress(transient=True) as prog:
         task = prog.add_task("fleet ingest", total=len(args.writers))
         for k in args.writers:
-            results.append(run_k(k, template, args.ticks, zones, example_site))
+            results.append(run_k(k, template, args.ticks, zones, example_site, args.rows))
             prog.advance(task)
     base = next(r for r in results if r["writers"] == 1)["rows_per_s"]
     for r in results:
