@@ -3,7 +3,8 @@ through the store's real write path (``Store.write_tick``: one transaction per t
 CONFLICT below 200 rows a table, COPY above), on the partitioned schema (migration 0004).
 
     python bench/fleet_ingest.py [--writers 1 4 16 64] [--ticks 30] [--zones-min 15 --zones-max 500]
-        [--seed 0] [--rows columns|dicts] [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
+        [--seed 0] [--rows columns|dicts] [--revision head]
+        [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
 
 Rows are the control loop's own: one tick of a synthetic 500-zone building run through
 ``ControlLoop`` (RBC, ISO PMV) gives the observation, decision and transition rows; each writer takes
@@ -167,7 +168,8 @@ def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) 
     store.close()
 
 
-def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site, rows: str = "columns") -> dict:
+def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site, rows: str = "columns",
+          revision: str = "head") -> dict:
     from sqlalchemy import create_engine, text
 
     admin = create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
@@ -177,7 +179,7 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
     url = ADMIN_URL.rsplit("/", 1)[0] + f"/{name}"
     try:
         store = Store(url)
-        store.upgrade()
+        store.upgrade(revision)
         site_ids = [store.ensure_site(example_site, controller="auto", name=f"site-{i}") for i in range(k)]
         store.close()
         ctx = mp.get_context("fork")
@@ -238,6 +240,8 @@ def main() -> None:
     ap.add_argument("--rows", choices=("columns", "dicts"), default="columns",
                     help="columns: the loop's ColumnRows (the daemon's write path); dicts: one dict per row "
                          "(the store's path for other callers, and this bench before session 10)")
+    ap.add_argument("--revision", default="head",
+                    help="the schema revision of the databases (e.g. 0006: the indexes before 0007)")
     ap.add_argument("--quick", action="store_true", help="A fresh clone's smoke run: writers 1 4, 5 ticks")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
@@ -262,7 +266,7 @@ def main() -> None:
     with Progress(transient=True) as prog:
         task = prog.add_task("fleet ingest", total=len(args.writers))
         for k in args.writers:
-            results.append(run_k(k, template, args.ticks, zones, example_site, args.rows))
+            results.append(run_k(k, template, args.ticks, zones, example_site, args.rows, args.revision))
             prog.advance(task)
     base = next(r for r in results if r["writers"] == 1)["rows_per_s"]
     for r in results:
