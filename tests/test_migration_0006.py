@@ -106,7 +106,7 @@ def test_0006_converts_a_store_with_data_in_place_bit_for_bit_and_back(pg_url, e
     assert json_before[(sids[0], "z0007", t0 + TICK - TICK)]["action_raw"] == [22.5, None, 100.0]
     assert {"observations_pkey", "transitions_pkey", "decisions_pkey"} <= _constraints(store)
 
-    store.upgrade()
+    store.upgrade("0006")  # (0007's keys: tests/test_migration_0007.py)
     assert _vector_types(store) == {"bytea"}
     with store.engine.connect() as c:
         assert c.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0006"
@@ -145,7 +145,7 @@ def test_0006_converts_a_store_with_data_in_place_bit_for_bit_and_back(pg_url, e
         for v in VECTORS:
             assert json_down[key][v] == [None if math.isnan(x) else x for x in cols[v]], (key, v)
     assert _other_columns(store) == others_after
-    store.upgrade()
+    store.upgrade("0006")
     _assert_same_numbers(_orm_vectors(store), after)
     assert _other_columns(store) == others_after
     store.close()
@@ -187,7 +187,7 @@ def test_0006_leaves_sqlite_json(tmp_path, example_site):
     batch = tick_batch(sid, datetime(2026, 3, 1), 3)
     store.write_tick(batch)
     with store.engine.connect() as c:
-        assert c.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0006"
+        assert c.execute(text("SELECT version_num FROM alembic_version")).scalar() == "0007"  # head
         kinds = set(c.execute(text("SELECT typeof(state) || ':' || substr(state, 1, 1) FROM transitions")).scalars())
     assert kinds == {"text:["}
     assert [t.state for t in store.transitions(site_id=sid)] == [tr["state"] for tr in batch.transitions]

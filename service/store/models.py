@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint, Index
+from sqlalchemy import JSON, Boolean, DateTime, Float, ForeignKey, Integer, String, Text, UniqueConstraint
 from sqlalchemy.dialects import postgresql
 from sqlalchemy.types import TypeDecorator
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
@@ -36,6 +36,14 @@ class FloatVectorType(TypeDecorator):
 
     def process_result_value(self, value, dialect):
         return vectors.unpack(value) if dialect.name == "postgresql" else value
+
+
+# The unique natural key of a zone's row at a tick (observations, decisions, transitions), in the
+# column order of PostgreSQL's index from migration 0007: time before zone, so that a tick's rows
+# append at the end of the index instead of going to one place per zone; its (site_id, tick_time)
+# prefix serves what ix_tr_site_time did. SQLite keeps 0001's (site_id, zone_id, tick_time) and
+# ix_tr_site_time (0007 leaves it alone). ON CONFLICT names the columns in any order.
+ZONE_ROW_KEY = ("site_id", "tick_time", "zone_id")
 
 
 class Base(DeclarativeBase):
@@ -86,7 +94,7 @@ class Tick(Base):
 
 class Observation(Base):
     __tablename__ = "observations"
-    __table_args__ = (UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_obs_site_zone_time"),)
+    __table_args__ = (UniqueConstraint(*ZONE_ROW_KEY, name="uq_obs_site_zone_time"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
     zone_id: Mapped[str] = mapped_column(String(64))
@@ -110,7 +118,7 @@ class Observation(Base):
 
 class Decision(Base):
     __tablename__ = "decisions"
-    __table_args__ = (UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_dec_site_zone_time"),)
+    __table_args__ = (UniqueConstraint(*ZONE_ROW_KEY, name="uq_dec_site_zone_time"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
     zone_id: Mapped[str] = mapped_column(String(64))
@@ -134,8 +142,7 @@ class Decision(Base):
 class Transition(Base):
     __tablename__ = "transitions"
     __table_args__ = (
-        UniqueConstraint("site_id", "zone_id", "tick_time", name="uq_tr_site_zone_time"),
-        Index("ix_tr_site_time", "site_id", "tick_time"),
+        UniqueConstraint(*ZONE_ROW_KEY, name="uq_tr_site_zone_time"),
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
