@@ -96,13 +96,14 @@ def _zone_columns(rows: ColumnRows, n_zones: int, **set_to) -> ColumnRows:
 
 
 def site_batches(template: TickBatch, site_id: int, n_zones: int, ticks: int,
-                 rows: str = "columns") -> list[TickBatch]:
-    """``ticks`` consecutive ticks of a site with the template's first ``n_zones`` zones.
+                 rows: str = "columns", first: int = 0) -> list[TickBatch]:
+    """``ticks`` consecutive ticks of a site with the template's first ``n_zones`` zones, from the
+    ``first``-th tick after T0.
     ``rows="columns"``: each table as the daemon's ControlLoop hands it to the store (ColumnRows,
     read column by column, the vectors packed from the loop's arrays); ``"dicts"``: a list of one
     dict per row (the store's path for rows from tests and tools; this bench before session 10)."""
     out = []
-    for k in range(ticks):
+    for k in range(first, first + ticks):
         t = T0 + k * TICK
         tick = {**template.tick, "site_id": site_id, "tick_time": t, "seq": k, "started_at": t}
         if rows == "columns":

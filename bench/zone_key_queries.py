@@ -1,6 +1,7 @@
 """The store's read queries on time-first vs zone-first natural keys (migration 0007 vs 0006).
 
-    python bench/zone_key_queries.py [--ticks 3000] [--zones 100] [--repeats 5] [--json out.json]
+    python bench/zone_key_queries.py [--ticks 3000] [--zones 100] [--repeats 5] [--insert-ticks 200]
+        [--insert-rounds 2] [--json out.json]
 
 One PostgreSQL database (fresh, dropped after): a site of ``--zones`` zones with ``--ticks``
 consecutive 9-minute ticks of the control loop's rows (bench/fleet_ingest.py's template, written
@@ -8,8 +9,10 @@ through ``Store.write_tick``), beside a small second site, at revision
 0006. Every query the daemon, the API (a zone's history, the decision pages), the export and the
 retrain windows make is captured as SQLAlchemy sends it and timed by ``EXPLAIN (ANALYZE)``
 (server execution time, median of ``--repeats``, warm cache) with the indexes its plan reads;
-then the store is upgraded to 0007 (timed) and the same statements are timed again; then
-downgraded (timed). Prints JSON.
+then the store is upgraded to 0007 (timed) and the same statements are timed again. The write
+cost on that history: ``--insert-ticks`` more ticks of the big site on one connection, its
+backend's CPU seconds per row (and the writer's), at 0006 and at 0007, alternated
+``--insert-rounds`` times (downgrade and upgrade timed). Prints JSON.
 """
 
 from __future__ import annotations
@@ -26,7 +29,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bench.fleet_ingest import ADMIN_URL, T0, TICK, site_batches, template_rows  # noqa: E402
+from bench.fleet_ingest import ADMIN_URL, T0, TICK, _backend_cpu_s, rows_of, site_batches, template_rows  # noqa: E402
 from bench.provenance import commit_label  # noqa: E402
 
 
@@ -53,6 +56,8 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=3000)
     ap.add_argument("--zones", type=int, default=100)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--insert-ticks", type=int, default=200, help="Ticks a phase of the insert cost")
+    ap.add_argument("--insert-rounds", type=int, default=2, help="Insert phases at each revision (alternated)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     from sqlalchemy import create_engine, event, func, select, text
@@ -80,7 +85,7 @@ def main() -> None:
         t_write = time.perf_counter()
         # Ticks 0..ticks in chunks (a whole history's batches at once would be large).
         for start in range(0, args.ticks + 1, 250):
-            for b in site_batches(template, sid, args.zones, min(args.ticks + 1, start + 250))[start:]:
+            for b in site_batches(template, sid, args.zones, min(250, args.ticks + 1 - start), first=start):
                 store.write_tick(b)
         for b in site_batches(template, small, 5, 20):  # another site: its partitions must not be read
             store.write_tick(b)
@@ -167,18 +172,53 @@ def main() -> None:
                 raw.close()
             return res
 
-        out["zone_first_0006"] = measure()
-        t = time.perf_counter()
-        store.upgrade("0007")
-        out["upgrade_s"] = round(time.perf_counter() - t, 2)
-        out["time_first_0007"] = measure()
+        next_tick = [args.ticks + 1]
+
+        def insert_cost() -> dict:
+            """The CPU seconds per row of ``--insert-ticks`` more ticks of the big site, written on
+            one connection (its backend's CPU from /proc, as bench/fleet_ingest.py reads it)."""
+            store.engine.dispose()  # one connection from here: the pool hands back the same one
+            batches = site_batches(template, sid, args.zones, args.insert_ticks, first=next_tick[0])
+            next_tick[0] += args.insert_ticks
+            store.write_tick(batches[0])  # warm: connection, partition cache
+            with store.engine.connect() as c:
+                pid = c.execute(text("SELECT pg_backend_pid()")).scalar()
+            cpu0, srv0 = time.process_time(), _backend_cpu_s(pid)
+            for b in batches[1:]:
+                store.write_tick(b)
+            cpu1, srv1 = time.process_time(), _backend_cpu_s(pid)
+            with store.engine.connect() as c:
+                if c.execute(text("SELECT pg_backend_pid()")).scalar() != pid:
+                    raise RuntimeError("the writes changed connections: the backend's CPU is not theirs")
+            rows = sum(rows_of(b) for b in batches[1:])
+            return {"rows": rows, "server_cpu_us_per_row": round(1e6 * (srv1 - srv0) / rows, 3),
+                    "client_cpu_us_per_row": round(1e6 * (cpu1 - cpu0) / rows, 3)}
+
         from alembic import command
 
         from service.store.db import alembic_config
 
-        t = time.perf_counter()
-        command.downgrade(alembic_config(url), "0006")
-        out["downgrade_s"] = round(time.perf_counter() - t, 2)
+        def migrate(revision: str, key: str) -> None:
+            t = time.perf_counter()
+            if revision == "0007":
+                store.upgrade("0007")
+            else:
+                command.downgrade(alembic_config(url), revision)
+            out.setdefault(key, []).append(round(time.perf_counter() - t, 2))
+
+        # Queries, then inserts at 0006; the same at 0007; the inserts once more each way (alternated:
+        # the history grows by --insert-ticks a phase).
+        out["zone_first_0006"] = measure()
+        inserts = out["insert_cost"] = {"0006": [insert_cost()]}
+        migrate("0007", "upgrade_s")
+        out["time_first_0007"] = measure()
+        inserts["0007"] = [insert_cost()]
+        for _ in range(args.insert_rounds - 1):
+            migrate("0006", "downgrade_s")
+            inserts["0006"].append(insert_cost())
+            migrate("0007", "upgrade_s")
+            inserts["0007"].append(insert_cost())
+        migrate("0006", "downgrade_s")
         out["load_average_1m_after"] = round(os.getloadavg()[0], 2)
         store.close()
     finally:
