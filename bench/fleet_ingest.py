@@ -3,7 +3,7 @@ through the store's real write path (``Store.write_tick``: one transaction per t
 CONFLICT below 200 rows a table, COPY above), on the partitioned schema (migration 0004).
 
     python bench/fleet_ingest.py [--writers 1 4 16 64] [--ticks 30] [--zones-min 15 --zones-max 500]
-        [--seed 0] [--rows columns|dicts] [--revision head]
+        [--seed 0] [--rows columns|dicts] [--revision head] [--history-ticks 0]
         [--json docs/bench/fleet_ingest.json] [--png ...] [--quick]
 
 Rows are the control loop's own: one tick of a synthetic 500-zone building run through
@@ -12,7 +12,9 @@ a site of its own with a zone count drawn log-uniformly in [zones-min, zones-max
 writes ``--ticks`` consecutive ticks of it, each tick's tables as the loop hands them to the store:
 ``ColumnRows`` (service.store.columns), the vector columns with the loop's arrays (``--rows dicts``:
 one dict per row instead, the store's other path and this bench's before session 10). Batches are
-built before a start barrier; the clock runs from the barrier to the last writer's last commit. Every K runs in a fresh database.
+built before a start barrier; the clock runs from the barrier to the last writer's last commit.
+Every K runs in a fresh database; ``--history-ticks`` ticks of each site go in first, untimed (a
+running store's indexes hold months of rows: what an insert costs depends on them).
 
 Prints JSON: per K, rows/s (all four tables), ticks/s, p50/p99 tick persist time, the CPU seconds
 of the writers and of their PostgreSQL backends (where the server is local: /proc) and rows per
@@ -138,13 +140,17 @@ def _backend_cpu_s(pid: int) -> float | None:
         return None
 
 
-def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) -> None:
+def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results, history: int = 0) -> None:
     from sqlalchemy import text
 
     store = Store(url)
     # (column(), not transitions[0]: indexing a ColumnRows turns it into dicts for good)
     store.ensure_partitions(site_id, {b.tick["tick_time"] for b in batches}
                             | {t for b in batches if b.transitions for t in column(b.transitions, "tick_time")})
+    # The site's history (untimed): the indexes a running store's ticks go into are not empty.
+    for b in batches[:history]:
+        store.write_tick(b)
+    batches = batches[history:]
     store.write_tick(batches[0])  # warm: connection, prepared plans, partition cache
     with store.engine.connect() as c:  # the pool's one connection: the backend every write uses
         pid = c.execute(text("SELECT pg_backend_pid()")).scalar()
@@ -170,7 +176,7 @@ def _writer(url: str, site_id: int, batches: list[TickBatch], barrier, results) 
 
 
 def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_site, rows: str = "columns",
-          revision: str = "head") -> dict:
+          revision: str = "head", history: int = 0) -> dict:
     from sqlalchemy import create_engine, text
 
     admin = create_engine(ADMIN_URL, isolation_level="AUTOCOMMIT")
@@ -187,8 +193,8 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
         barrier, results = ctx.Barrier(k + 1), ctx.Queue()
         procs = []
         for i, sid in enumerate(site_ids):
-            batches = site_batches(template, sid, zones[i], ticks + 1, rows)
-            p = ctx.Process(target=_writer, args=(url, sid, batches, barrier, results))
+            batches = site_batches(template, sid, zones[i], history + ticks + 1, rows)
+            p = ctx.Process(target=_writer, args=(url, sid, batches, barrier, results, history))
             p.start()
             procs.append(p)
         barrier.wait(timeout=600)
@@ -207,7 +213,7 @@ def run_k(k: int, template: TickBatch, ticks: int, zones: list[int], example_sit
         with create_engine(url).connect() as c:
             stored = sum(c.execute(text(f"SELECT count(*) FROM {t}")).scalar()
                          for t in ("ticks", "observations", "decisions", "transitions"))
-        expected = rows + sum(1 + 3 * z for z in zones[:k])  # + each writer's warm-up tick
+        expected = rows + (history + 1) * sum(1 + 3 * z for z in zones[:k])  # + history, warm-up tick
         if stored != expected:
             raise RuntimeError(f"{stored} rows stored, {expected} written")
         return {
@@ -241,6 +247,8 @@ def main() -> None:
     ap.add_argument("--rows", choices=("columns", "dicts"), default="columns",
                     help="columns: the loop's ColumnRows (the daemon's write path); dicts: one dict per row "
                          "(the store's path for other callers, and this bench before session 10)")
+    ap.add_argument("--history-ticks", type=int, default=0,
+                    help="Ticks each writer writes first, untimed (a store with history: indexes not empty)")
     ap.add_argument("--revision", default="head",
                     help="the schema revision of the databases (e.g. 0006: the indexes before 0007)")
     ap.add_argument("--quick", action="store_true", help="A fresh clone's smoke run: writers 1 4, 5 ticks")
@@ -267,7 +275,8 @@ def main() -> None:
     with Progress(transient=True) as prog:
         task = prog.add_task("fleet ingest", total=len(args.writers))
         for k in args.writers:
-            results.append(run_k(k, template, args.ticks, zones, example_site, args.rows, args.revision))
+            results.append(run_k(k, template, args.ticks, zones, example_site, args.rows, args.revision,
+                                 args.history_ticks))
             prog.advance(task)
     base = next(r for r in results if r["writers"] == 1)["rows_per_s"]
     for r in results:
