@@ -20,7 +20,8 @@ measurements are in docs/bench/fleet_ingest.md (session 10).
 
 Converted in place, in the migration's transaction: a constraint on a partitioned parent is every
 partition's, so dropping it drops theirs and adding it builds each partition's index (the tables
-are locked meanwhile: the daemon's writes wait and stay in its spool). The downgrade restores
+are locked meanwhile: the daemon's writes wait and stay in its spool; 300,000 rows a table took
+2.6-4.0 s up, 3.5-6.4 s down on the loaded 2-core VM). The downgrade restores
 0006's layout (zone-first keys, ``ix_tr_site_time``). Every row is kept either way.
 
 SQLite (the embedded default) keeps 0001's keys: nothing happens there.
