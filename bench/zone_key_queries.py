@@ -1,4 +1,5 @@
-"""The store's read queries on time-first vs zone-first natural keys (migration 0007 vs 0006).
+"""The store's read queries and write cost on the transitions' time-first natural key (migration 0007)
+vs the zone-first one (0006).
 
     python bench/zone_key_queries.py [--ticks 3000] [--zones 100] [--repeats 5] [--insert-ticks 200]
         [--insert-rounds 2] [--json out.json]
@@ -12,8 +13,9 @@ retrain windows make is captured as SQLAlchemy sends it and timed by ``EXPLAIN (
 then the store is upgraded to 0007 (timed) and the same statements are timed again. The write
 cost on that history: ``--insert-ticks`` more ticks of the big site on one connection, its
 backend's CPU seconds per row (and the writer's), at 0006 and at 0007, alternated
-``--insert-rounds`` times (downgrade and upgrade timed); then 0007 with a zone-first index (not
-unique) on observations and decisions (queries and inserts), alternated with 0007 alone. Prints JSON.
+``--insert-rounds`` times (downgrade and upgrade timed). Prints JSON. (The JSONs of session 10 in
+docs/bench/ingest-s10/ from 195a105 measured a 0007 that rekeyed observations and decisions too,
+and that 0007 with a zone-first index added on those two: why 0007 now leaves them zone-first.)
 """
 
 from __future__ import annotations
@@ -32,9 +34,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench.fleet_ingest import ADMIN_URL, T0, TICK, _backend_cpu_s, rows_of, site_batches, template_rows  # noqa: E402
 from bench.provenance import commit_label  # noqa: E402
-
-
-ZONE_INDEXES = {"observations": "ix_obs_site_zone_time", "decisions": "ix_dec_site_zone_time"}
 
 
 def _indexes(plan: dict) -> list[str]:
@@ -221,22 +220,6 @@ def main() -> None:
             migrate("0006", "downgrade_s")
             inserts["0006"].append(insert_cost())
             migrate("0007", "upgrade_s")
-            inserts["0007"].append(insert_cost())
-        # The compromise: 0007's keys plus a zone-first index (not unique) on the two tables the API
-        # reads by zone (observations: a zone's history; decisions: its decision page), alternated
-        # with 0007 alone.
-        inserts["0007+zone_ix"] = []
-        for k in range(args.insert_rounds):
-            with store.engine.begin() as c:
-                for table, ix in ZONE_INDEXES.items():
-                    c.execute(text(f'CREATE INDEX "{ix}" ON "{table}" (site_id, zone_id, tick_time)'))
-                    c.execute(text(f'ANALYZE "{table}"'))
-            if k == 0:
-                out["time_first_0007_zone_ix"] = measure()
-            inserts["0007+zone_ix"].append(insert_cost())
-            with store.engine.begin() as c:
-                for ix in ZONE_INDEXES.values():
-                    c.execute(text(f'DROP INDEX "{ix}"'))
             inserts["0007"].append(insert_cost())
         migrate("0006", "downgrade_s")
         out["load_average_1m_after"] = round(os.getloadavg()[0], 2)

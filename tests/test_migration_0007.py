@@ -1,6 +1,7 @@
-"""Migration 0007 (time-first natural keys) on a real PostgreSQL, on a store with data: the unique
-keys of observations, decisions and transitions become (site_id, tick_time, zone_id) on the
-parents and every partition (those made later too), ix_tr_site_time goes, every row is kept; the
+"""Migration 0007 (a time-first natural key for transitions) on a real PostgreSQL, on a store with
+data: the unique key of transitions becomes (site_id, tick_time, zone_id) on the parent and every
+partition (those made later too), ix_tr_site_time goes, observations and decisions keep their
+zone-first keys (the API reads them by zone), every row is kept; the
 write path's ON CONFLICT (site_id, zone_id, tick_time) still finds its arbiter (the replay of a
 tick duplicates nothing, a duplicate is still refused); the downgrade restores 0006's layout;
 SQLite keeps 0001's keys."""
@@ -40,11 +41,12 @@ def _indexes(store: Store) -> dict[str, dict[tuple[str, ...], bool]]:
 
 
 def _assert_keys(store: Store, key: tuple[str, ...], site_time_index: bool) -> None:
+    """``key``: the transitions' natural key (observations and decisions keep the zone-first one)."""
     indexes = _indexes(store)
     assert {t for t in KEYED} <= indexes.keys()
     for rel, idx in indexes.items():
         natural = {cols for cols, unique in idx.items() if unique and "zone_id" in cols}
-        assert natural == {key}, (rel, idx)
+        assert natural == {key if rel.startswith("transitions") else ZONE_FIRST}, (rel, idx)
         assert (("site_id", "tick_time") in idx) == (site_time_index and rel.startswith("transitions")), (rel, idx)
         if rel.startswith("decisions"):  # the API pages decisions by id: their key stays
             assert idx.get(("id", "site_id", "tick_time")) is True, (rel, idx)
@@ -87,7 +89,8 @@ def test_0007_rekeys_a_store_with_data_in_place_and_back(pg_url, example_site):
     assert snapshot(store) == before
     for table in KEYED:
         assert _insert_copy_of_first(store, table, on_conflict=True) == 0
-        with pytest.raises(IntegrityError, match=r"Key \(site_id, tick_time, zone_id\)"):  # ... a duplicate is refused
+        order = r"site_id, tick_time, zone_id" if table == "transitions" else r"site_id, zone_id, tick_time"
+        with pytest.raises(IntegrityError, match=rf"Key \({order}\)"):  # ... a duplicate is refused
             _insert_copy_of_first(store, table, on_conflict=False)
     # New ticks, one in a month whose partitions are made now: they get the time-first key too.
     store.write_tick(tick_batch(sids[0], t0 + 4 * TICK, 250))

@@ -38,12 +38,13 @@ class FloatVectorType(TypeDecorator):
         return vectors.unpack(value) if dialect.name == "postgresql" else value
 
 
-# The unique natural key of a zone's row at a tick (observations, decisions, transitions), in the
-# column order of PostgreSQL's index from migration 0007: time before zone, so that a tick's rows
-# append at the end of the index instead of going to one place per zone; its (site_id, tick_time)
-# prefix serves what ix_tr_site_time did. SQLite keeps 0001's (site_id, zone_id, tick_time) and
-# ix_tr_site_time (0007 leaves it alone). ON CONFLICT names the columns in any order.
-ZONE_ROW_KEY = ("site_id", "tick_time", "zone_id")
+# The unique natural key of a zone's row at a tick. Observations and decisions: zone first (the
+# API reads them by zone). Transitions on PostgreSQL from migration 0007: time before zone, so that
+# a tick's rows append at the end of the index instead of going to one place per zone, its
+# (site_id, tick_time) prefix serving what ix_tr_site_time did. SQLite keeps 0001's zone-first keys
+# and ix_tr_site_time (0007 leaves it alone). ON CONFLICT names the columns in any order.
+ZONE_ROW_KEY = ("site_id", "zone_id", "tick_time")
+TRANSITION_KEY = ("site_id", "tick_time", "zone_id")
 
 
 class Base(DeclarativeBase):
@@ -142,7 +143,7 @@ class Decision(Base):
 class Transition(Base):
     __tablename__ = "transitions"
     __table_args__ = (
-        UniqueConstraint(*ZONE_ROW_KEY, name="uq_tr_site_zone_time"),
+        UniqueConstraint(*TRANSITION_KEY, name="uq_tr_site_zone_time"),
     )
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     site_id: Mapped[int] = mapped_column(ForeignKey("sites.id", ondelete="CASCADE"))
