@@ -281,8 +281,9 @@ def main() -> None:
     ap.add_argument("--floor", action="store_true", help="also EnergyPlus alone (no loop, no writes)")
     ap.add_argument("--label", default="", help="a name for this code version in the JSON and PNG")
     ap.add_argument("--sync-commits", action="store_true", help="SQLite: fsync every tick's commit (the daemon's store)")
-    ap.add_argument("--step-ahead", nargs="+", choices=["on", "off"], default=["on"],
-                    help="the EnergyPlus adapter's step_ahead (regula simulate: on); both: an A/B in this process")
+    ap.add_argument("--step-ahead", nargs="+", choices=["auto", "on", "off"], default=["auto"],
+                    help="the EnergyPlus adapter's step_ahead (auto, as regula simulate: on with a store); "
+                         "several: an A/B in this process")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--png", type=Path, default=None)
     args = ap.parse_args()
@@ -302,10 +303,11 @@ def main() -> None:
     for _ in range(args.repeat):
         for kind in args.stores:
             for ahead in args.step_ahead:
+                on = kind != "none" if ahead == "auto" else ahead == "on"
                 r = run_once(site, args.controller, days, kind, comfort, work, sync_commits=args.sync_commits,
-                             step_ahead=ahead == "on")
+                             step_ahead=on)
                 r["label"] = args.label
-                r["step_ahead"] = ahead == "on"
+                r["step_ahead"] = on
                 results.append(r)
                 print(json.dumps({k: r[k] for k in ("store", "step_ahead", "wall_s_per_year", "per_tick_ms",
                                                     "load_after")}), file=sys.stderr)

@@ -74,16 +74,19 @@ def run_simulation(
     on_tick: Callable[[TickReport], None] | None = None,
     stop_after_ticks: int | None = None,
     behaviour=None,
-    step_ahead: bool = True,
+    step_ahead: bool | None = None,
 ) -> dict:
     """Run ``days`` of closed-loop control; returns the KPI dict. ``step_ahead`` (the EnergyPlus
     adapter's option): the building computes the next tick while this one is stored and counted;
-    the same run either way, only faster."""
+    the same run either way. None: on with a store only. Both threads then run Python at once and
+    pay for it in GIL hand-offs, which only the store's write is long enough to repay (quiet
+    host, 3 days: SQLite 516-616 -> 428-483 s a year; no store 252-292 -> 306-312 s)."""
     import math
 
     n_days = max(1, math.ceil(days))
     # step_ahead: EnergyPlus computes the next tick while the loop stores this one (nothing here
     # writes between ticks: no API applies an override at once)
+    step_ahead = store is not None if step_ahead is None else step_ahead
     site = with_adapter_options(site, days=n_days, weather=weather, start_month=start_month,
                                 start_day=start_day, seed=seed, step_ahead=step_ahead)
     policies = None
