@@ -12,6 +12,15 @@ the replay buffer, clipped to [-1, 1]); Qbar is Q_theta1 averaged over the batch
 Offline (table B.9): alpha 2.5, xi = 1. Online (``online=True``): alpha 1, the regularization
 target is pi_rbc and xi = 0 if Qbar(s, pi_b) >= Qbar(s, pi_rbc) else 1 (plain TD3 step or
 RBC-regularized). ``rbc_chosen`` (1 when pi_rbc was the target) is logged per actor step.
+
+``qmax_reduce = "state"`` (a variant, not the dissertation's; default ``"batch"``, eq. 4.4 as
+written) takes the argmax of eq. 4.4 per state, Q_theta1(s, pi_b(s)) against Q_theta1(s, pi_rbc(s)),
+instead of once per mini-batch. Why: a building's history mixes controllers (its own schedules,
+operators, commissioning weeks of the rule) whose actions differ in the same kind of state; with
+one target per batch the actor's squared error pulls it to the mean of those modes, e.g. a cooling
+setpoint between the native 24 degC and the rule's 23.3 degC, and a VAV minimum between the native
+minimum and the safe floor (issue #15: October on unseen weather, warm tdis 14 K.h/zone against
+the rule's 0.1, at +5 % energy). ``rbc_chosen`` is then the share of states whose target was pi_rbc.
 """
 
 from __future__ import annotations
@@ -33,6 +42,14 @@ class RUBICONConfig(TD3BCConfig):
     # bundle's hyper-parameters. The dissertation's pi_rbc is algorithm 4; the site's fallback here
     # keeps the VAV minimum at the safe floor.
     base_rule: str = "rbc_min_airflow"
+    # eq. 4.4's argmax over mini-batch means ("batch", the dissertation) or per state ("state", see
+    # the module docstring); offline only (online keeps eq. 4.4's batch switch of xi)
+    qmax_reduce: str = "batch"
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.qmax_reduce not in ("batch", "state"):
+            raise ValueError(f"qmax_reduce must be batch or state, got {self.qmax_reduce!r}")
 
 
 class RUBICON(TD3BC):
@@ -46,7 +63,8 @@ class RUBICON(TD3BC):
         s, a_b, a_rbc = batch["obs"], batch["act"], batch["rbc"]
         with torch.no_grad():  # eq. 4.4: mean Q_theta1 over the mini-batch for both reference policies
             q_ref = self.critic.member(torch.cat([torch.cat([s, a_b], -1), torch.cat([s, a_rbc], -1)], 0), 0)
-            q_b, q_rbc = q_ref.float().view(2, -1).mean(1)
+            q_ref = q_ref.float().view(2, -1)
+            q_b, q_rbc = q_ref.mean(1)
             rbc_better = q_rbc > q_b  # 0-d bool tensor, no host sync
         pi = self.actor(s)
         q = self.critic.member(torch.cat([s, pi], -1), 0, detach=True).float()
@@ -55,9 +73,13 @@ class RUBICON(TD3BC):
         if c.online:
             target = a_rbc
             xi = rbc_better.to(q.dtype)  # 0 if Qbar(pi_b) >= Qbar(pi_rbc) else 1
+        elif c.qmax_reduce == "state":
+            rbc_better = (q_ref[1] > q_ref[0]).unsqueeze(1)  # (B, 1): pi_Qmax per state
+            target = torch.where(rbc_better, a_rbc, a_b)
+            xi = torch.as_tensor(c.xi, dtype=q.dtype)
         else:
             target = torch.where(rbc_better, a_rbc, a_b)  # pi_Qmax(s), eq. 4.4
             xi = torch.as_tensor(c.xi, dtype=q.dtype)
         loss = -lmbda * q.mean() + xi * (pi.float() - target).pow(2).mean()  # eq. 4.3 (negated)
-        return loss, {"bc_lambda": lmbda.detach(), "rbc_chosen": rbc_better.to(torch.float32),
+        return loss, {"bc_lambda": lmbda.detach(), "rbc_chosen": rbc_better.to(torch.float32).mean(),
                       "q_buffer": q_b, "q_rbc": q_rbc}
