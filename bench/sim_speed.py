@@ -114,7 +114,7 @@ def _load() -> list[float]:
 
 
 def run_once(site, controller: str, days: float, store_kind: str, comfort, workdir: Path,
-             sync_commits: bool = False, step_ahead: bool = True) -> dict:
+             sync_commits: bool = False, step_ahead: bool | None = None) -> dict:
     """One ``run_simulation`` as ``regula simulate`` calls it; per-tick timings."""
     from service.sim.simulate import Controller, run_simulation, ticks_per_day
     from service.store.db import Store
@@ -169,6 +169,7 @@ def run_once(site, controller: str, days: float, store_kind: str, comfort, workd
     per_year = setup_s + tick_s * per_year_ticks
     return {
         "store": store_kind, "controller": controller, "days": days, "ticks": kpis["ticks"],
+        "step_ahead": kpis["step_ahead"],  # as run_simulation decided it (None: on with a store)
         "scaled": days < YEAR_DAYS, "wall_s": round(total_s, 2), "setup_s": round(setup_s, 2),
         "wall_s_per_year": round(per_year, 1), "ratio_to_target": round(per_year / TARGET_S[store_kind], 3),
         "target_s_per_year": TARGET_S[store_kind],
@@ -303,11 +304,9 @@ def main() -> None:
     for _ in range(args.repeat):
         for kind in args.stores:
             for ahead in args.step_ahead:
-                on = kind != "none" if ahead == "auto" else ahead == "on"
                 r = run_once(site, args.controller, days, kind, comfort, work, sync_commits=args.sync_commits,
-                             step_ahead=on)
+                             step_ahead=None if ahead == "auto" else ahead == "on")
                 r["label"] = args.label
-                r["step_ahead"] = on
                 results.append(r)
                 print(json.dumps({k: r[k] for k in ("store", "step_ahead", "wall_s_per_year", "per_tick_ms",
                                                     "load_after")}), file=sys.stderr)

@@ -154,9 +154,13 @@ def seasonal_band_c(month, summer_months: Sequence[int] = DEFAULT_SUMMER_MONTHS)
     table = np.zeros(13, dtype=bool)
     table[[k for k in summer_months if 1 <= int(k) <= 12]] = True
     summer = table[np.where((mi >= 1) & (mi <= 12), mi, 0)]
-    lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
-    hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+    lo, hi = band_limits_c(summer)
     return np.where(finite, lo, np.nan), np.where(finite, hi, np.nan)
+
+
+def band_limits_c(summer) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) degC of the band in force where ``summer`` (a bool or array of them) holds."""
+    return np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0]), np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
 
 
 ZONE_TREND_MINUTES = 27.0  # three 9-minute ticks

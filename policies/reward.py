@@ -32,7 +32,7 @@ from typing import Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from policies.features import SUMMER_BAND_C, WINTER_BAND_C
+from policies.features import band_limits_c
 
 
 class RewardConfig(BaseModel):
@@ -69,8 +69,7 @@ def band_deviation_k(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool) -> 
     """(kelvin below the seasonal band's low end, kelvin above its high end); 0 inside it, and
     for NaN readings."""
     t = np.asarray(zone_air_temp_c, dtype=np.float64)
-    lo = np.where(summer, SUMMER_BAND_C[0], WINTER_BAND_C[0])
-    hi = np.where(summer, SUMMER_BAND_C[1], WINTER_BAND_C[1])
+    lo, hi = band_limits_c(summer)
     return np.nan_to_num(np.maximum(lo - t, 0.0)), np.nan_to_num(np.maximum(t - hi, 0.0))
 
 

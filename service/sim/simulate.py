@@ -123,7 +123,7 @@ def run_simulation(
             if on_tick:
                 on_tick(report)
         result = kpi.result()
-        result.update({"controller": str(controller), "days": days, "resumed_ticks": resumed,
+        result.update({"controller": str(controller), "days": days, "resumed_ticks": resumed, "step_ahead": step_ahead,
                        "comfort_model": loop.comfort.name})
         if persister is not None:
             persister.close()  # the last tick's write: its error is the run's
