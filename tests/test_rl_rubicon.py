@@ -32,27 +32,27 @@ def _agent_with_known_q(qmax_reduce: str, b: int):
     return agent, {"obs": s, "act": a_b, "rbc": a_rbc}, best, rbc_half
 
 
+def _eq_4_3_loss(agent, batch, target):
+    """-lambda Q(s, pi(s)) + (pi(s) - target)^2 over the batch, lambda = alpha / mean|Q| (eq. 4.2-4.3)."""
+    pi = agent.actor(batch["obs"])
+    q = agent.critic.member(torch.cat([batch["obs"], pi], -1))
+    return -agent.cfg.alpha / q.abs().mean() * q.mean() + (pi - target).pow(2).mean()
+
+
 def test_state_reduce_regularizes_each_state_toward_its_better_reference():
     agent, batch, best, rbc_half = _agent_with_known_q("state", 64)
     loss, info = agent.actor_loss(batch)
-    pi = agent.actor(batch["obs"])
-    q = agent.critic.member(torch.cat([batch["obs"], pi], -1))
-    lmbda = agent.cfg.alpha / q.abs().mean()
-    expected = -lmbda * q.mean() + (pi - best).pow(2).mean()
-    torch.testing.assert_close(loss, expected)
+    torch.testing.assert_close(loss, _eq_4_3_loss(agent, batch, best))
     assert float(info["rbc_chosen"]) == pytest.approx(rbc_half.float().mean().item())
 
 
 def test_batch_reduce_is_eq_4_4_one_reference_for_the_whole_batch():
     agent, batch, best, _ = _agent_with_known_q("batch", 64)
     loss, info = agent.actor_loss(batch)
-    pi = agent.actor(batch["obs"])
-    q = agent.critic.member(torch.cat([batch["obs"], pi], -1))
-    lmbda = agent.cfg.alpha / q.abs().mean()
     q_b = agent.critic.member(torch.cat([batch["obs"], batch["act"]], -1)).mean()
     q_rbc = agent.critic.member(torch.cat([batch["obs"], batch["rbc"]], -1)).mean()
     target = batch["rbc"] if q_rbc > q_b else batch["act"]
-    torch.testing.assert_close(loss, -lmbda * q.mean() + (pi - target).pow(2).mean())
+    torch.testing.assert_close(loss, _eq_4_3_loss(agent, batch, target))
     assert float(info["rbc_chosen"]) in (0.0, 1.0)
 
 
