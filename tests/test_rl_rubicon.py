@@ -59,3 +59,5 @@ def test_batch_reduce_is_eq_4_4_one_reference_for_the_whole_batch():
 def test_unknown_reduce_is_refused():
     with pytest.raises(ValueError, match="qmax_reduce"):
         RUBICONConfig(qmax_reduce="mean")
+    with pytest.raises(ValueError, match="offline"):
+        RUBICONConfig(qmax_reduce="state", online=True)

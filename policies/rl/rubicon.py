@@ -43,13 +43,15 @@ class RUBICONConfig(TD3BCConfig):
     # keeps the VAV minimum at the safe floor.
     base_rule: str = "rbc_min_airflow"
     # eq. 4.4's argmax over mini-batch means ("batch", the dissertation) or per state ("state", see
-    # the module docstring); offline only (online keeps eq. 4.4's batch switch of xi)
+    # the module docstring); offline only (refused with online=True)
     qmax_reduce: str = "batch"
 
     def __post_init__(self):
         super().__post_init__()
         if self.qmax_reduce not in ("batch", "state"):
             raise ValueError(f"qmax_reduce must be batch or state, got {self.qmax_reduce!r}")
+        if self.online and self.qmax_reduce != "batch":
+            raise ValueError("qmax_reduce='state' is an offline variant: the online step keeps eq. 4.4's batch switch")
 
 
 class RUBICON(TD3BC):
@@ -73,11 +75,9 @@ class RUBICON(TD3BC):
         if c.online:
             target = a_rbc
             xi = rbc_better.to(q.dtype)  # 0 if Qbar(pi_b) >= Qbar(pi_rbc) else 1
-        elif c.qmax_reduce == "state":
-            rbc_better = (q_ref[1] > q_ref[0]).unsqueeze(1)  # (B, 1): pi_Qmax per state
-            target = torch.where(rbc_better, a_rbc, a_b)
-            xi = torch.as_tensor(c.xi, dtype=q.dtype)
         else:
+            if c.qmax_reduce == "state":
+                rbc_better = (q_ref[1] > q_ref[0]).unsqueeze(1)  # (B, 1): pi_Qmax per state
             target = torch.where(rbc_better, a_rbc, a_b)  # pi_Qmax(s), eq. 4.4
             xi = torch.as_tensor(c.xi, dtype=q.dtype)
         loss = -lmbda * q.mean() + xi * (pi.float() - target).pow(2).mean()  # eq. 4.3 (negated)
