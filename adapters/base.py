@@ -180,8 +180,9 @@ class SiteReading:
     outdoor_air_temp_c: float | None
     outdoor_rh_pct: float | None
     zones: dict[str, ZoneReading]
-    # Metered HVAC energy over the interval that ended at ``timestamp`` (evaluation only:
-    # never fed to a policy). ``None`` where the BMS has no meter.
+    # Metered HVAC energy over the interval that ended at ``timestamp``: the KPIs, and the reward's
+    # energy charge where the site asks for it (RewardConfig.energy_charge); never a policy input.
+    # ``None`` where the BMS has no meter.
     hvac_electricity_kwh: float | None = None
     hvac_gas_kwh: float | None = None
     # zone id -> why it could not be read (timeouts, unknown object, ...).

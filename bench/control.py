@@ -97,7 +97,8 @@ def bench_site(s: dict):
     # At tick time the reward is eq. A.1 (band term 0): a variant's band_weight_per_k relabels its
     # training arrays (band_relabelled), so one dataset serves every weight.
     reward = RewardConfig(**{**site.reward.model_dump(), "alpha": s["alpha"], "beta_per_kw": s["beta"],
-                             "delta_per_cfm": s["delta"], "comfort_term": s["comfort_term"], "band_weight_per_k": 0.0})
+                             "delta_per_cfm": s["delta"], "comfort_term": s["comfort_term"], "band_weight_per_k": 0.0,
+                             "energy_charge": s.get("energy_charge", "estimate")})
     # prime_vav_minimum: without it EnergyPlus keeps the model's 0.3 VAV minimum as a floor and a
     # lower airflow command has no effect (EnergyPlusOptions.prime_vav_minimum).
     site = with_adapter_options(site, prime_vav_minimum=s["prime_vav_minimum"])
@@ -785,6 +786,9 @@ def parse_args(argv=None):
     ap.add_argument("--beta", type=float, default=0.1, help="reward: energy weight per kW")
     ap.add_argument("--delta", type=float, default=0.01, help="reward: safe-airflow shortfall weight per cfm")
     ap.add_argument("--comfort-term", choices=("band", "abs"), default="band")
+    ap.add_argument("--energy-charge", choices=("estimate", "metered_share"), default="estimate",
+                    help="reward: P_t is the zones' estimate (eq. 2.1) or the metered HVAC power shared by it "
+                         "(policies.reward.RewardConfig.energy_charge)")
     ap.add_argument("--comfort", choices=("gbdt", "iso"), default="gbdt", help="comfort model (state and reward)")
     ap.add_argument("--episode-ends", choices=("none", "comfort"), default="none",
                     help="none: continuing task (terminals off); comfort: the export's comfort terminals")
@@ -852,7 +856,9 @@ def job_settings(args) -> dict:
     """The settings every data and evaluation job is keyed by (and bench_site reads)."""
     return {"site": str(args.site), "alpha": args.alpha, "beta": args.beta, "delta": args.delta,
             "comfort_term": args.comfort_term, "comfort": args.comfort, "prime_vav_minimum": not args.no_prime,
-            "site_rule": args.site_rule}
+            "site_rule": args.site_rule,
+            # only where set: the estimate's jobs keep the keys they had
+            **({} if args.energy_charge == "estimate" else {"energy_charge": args.energy_charge})}
 
 
 def main(argv=None) -> dict:

@@ -19,7 +19,23 @@ with w_cold = w_warm = ``band_weight_per_k`` unless ``band_cold_weight_per_k`` /
 mornings inside the band's top made February's policy buy comfort with heating (+9.4 % energy at
 a third of the rule's tdis on the validation week, bench/README "Session 9").
 
-Why: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
+Energy charged (``energy_charge``). ``"estimate"`` (the default, eq. 2.1 as written): P_t is the
+zone's heat-transfer estimate (policies.power). ``"metered_share"``: the site's metered HVAC power
+over the tick (electricity + gas, the meter the KPIs read) shared among the zones in proportion to
+their estimates,
+
+    P_t,i = P_est,i * (E_meter / dt) / sum_j P_est,j
+
+so the zones' charges sum to what the building used. Why: the estimate sees each terminal, not the
+air handler. On Champaign's last January week it charged native 12,002 kWh and rbc_min_airflow
+8,531 (the rule 29 % cheaper) while the meters read 13,923 and 13,456 (3.4 %): the rule's low
+airflow raises the AHU's outdoor-air heating (gas, 6,414 kWh in occupied hours against native's
+4,776), which no zone estimate holds (correlation of the tick's estimate with the metered total
+0.24 under the rule; bench/README "Session 12"). A learner ranks actions by the reward, so there
+it ranked by a cost the site does not pay. A tick without a meter reading, or with no positive
+estimate to share by, is charged the estimate.
+
+Why the band term: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
 colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone doubled tdis
 while raising the mean reward (docs/bench/control-year-s0.json, issue #15). The term ties the
 learner's objective to what the site is judged on.
@@ -50,6 +66,8 @@ class RewardConfig(BaseModel):
     # The same below the band's low end / above its high end, where set (None: band_weight_per_k).
     band_cold_weight_per_k: float | None = Field(default=None, ge=0)
     band_warm_weight_per_k: float | None = Field(default=None, ge=0)
+    # What P_t charges: the zone's estimate (eq. 2.1) or the metered HVAC power shared by it.
+    energy_charge: Literal["estimate", "metered_share"] = "estimate"
 
     @property
     def band_weights_per_k(self) -> tuple[float, float]:
@@ -87,6 +105,22 @@ def band_term(zone_air_temp_c: np.ndarray, summer: np.ndarray | bool, occupied: 
         return np.zeros(np.shape(zone_air_temp_c))
     cold, warm = band_deviation_k(zone_air_temp_c, summer)
     return -(w_cold * cold + w_warm * warm) * np.asarray(occupied, dtype=np.float64)
+
+
+def charged_power_w(power_w: np.ndarray, metered_kwh: float | None, tick_hours: float,
+                    cfg: RewardConfig) -> np.ndarray:
+    """P_t per zone (W) as ``cfg.energy_charge`` says: the estimate, or the tick's metered HVAC
+    energy (kWh over ``tick_hours``) shared in proportion to the finite, non-negative estimates
+    (a zone without an estimate is charged nothing of it, as with the estimate alone)."""
+    est = np.asarray(power_w, dtype=np.float64)
+    if cfg.energy_charge == "estimate" or metered_kwh is None or not np.isfinite(metered_kwh) or tick_hours <= 0:
+        return est
+    share_by = np.where(np.isfinite(est), np.maximum(est, 0.0), 0.0)
+    total = float(share_by.sum())
+    if total <= 0.0 or metered_kwh < 0:
+        return est
+    metered_w = float(metered_kwh) * 1000.0 / float(tick_hours)
+    return np.where(np.isfinite(est), share_by * (metered_w / total), est)
 
 
 def reward(

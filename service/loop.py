@@ -121,7 +121,7 @@ class ControlLoop:
         frame = self.validator.frame(reading)
         watch.lap("validate")
         a = assess(frame, self.arrays, self.states, self.comfort, self.iso, self.power, self.site.site.summer_months,
-                   self.site.reward)
+                   self.site.reward, self.tick_period.total_seconds() / 3600.0)
         watch.lap("comfort")
         if self.seq == 0:
             self.actuator.seed_from_readings(self.zone_ids, frame.valid, frame.col)  # rate limits start from the BMS's

@@ -207,3 +207,32 @@ def test_a_reloaded_site_that_moves_zones_to_another_floor_regroups_them(tmp_pat
     asked.clear()
     loop.tick()
     assert set(asked) == {"floor-7"}
+
+
+def test_metered_share_charges_the_ticks_meter_instead_of_the_estimate(example_site):
+    """RewardConfig.energy_charge = "metered_share": on the same run (the rule's actions do not
+    depend on the reward), each tick's rewards differ from eq. 2.1's by beta x (metered HVAC power
+    - the summed estimates), and the meter is what EnergyPlus read for that tick."""
+    base = short_site(example_site, days=1)
+    metered = base.model_copy(update={"reward": base.reward.model_copy(update={"energy_charge": "metered_share"})})
+    runs = []
+    for site in (base, metered):
+        adapter = make_adapter(site)
+        loop = ControlLoop(site, adapter, None, comfort=IsoPmvComfort(), controller="rbc")
+        try:
+            runs.append([loop.tick() for _ in range(6)])
+        finally:
+            adapter.close()
+    beta, tick_h = base.reward.beta_per_kw, base.site.tick_minutes / 60.0
+    checked = 0
+    for est, met in zip(*runs):
+        assert est.tick_time == met.tick_time and est.hvac_electricity_kwh == met.hvac_electricity_kwh
+        if not est.rewards:  # the first tick completes no transition
+            continue
+        assert len(est.rewards) == len(met.rewards) == 15
+        meter_kw = ((est.hvac_electricity_kwh or 0.0) + (est.hvac_gas_kwh or 0.0)) / tick_h
+        estimate_kw = float(np.nansum(est.power_estimate_w)) / 1000.0
+        assert sum(est.rewards) - sum(met.rewards) == pytest.approx(beta * (meter_kw - estimate_kw), rel=1e-6, abs=1e-9)
+        checked += 1
+    assert checked == 5
+    assert any(abs(sum(e.rewards) - sum(m.rewards)) > 1e-3 for e, m in zip(*runs))  # the charge did change

@@ -56,3 +56,31 @@ def test_cold_and_warm_sides_of_the_band_can_be_weighted_apart():
         reward(np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.ones(1, bool), RewardConfig(band_warm_weight_per_k=1.0))
     with pytest.raises(ValueError):
         RewardConfig(band_cold_weight_per_k=-0.1)
+
+
+def test_estimate_charge_is_eq_2_1_and_metered_share_sums_to_the_meter():
+    from policies.reward import charged_power_w
+
+    est = np.array([1000.0, 3000.0, np.nan, 0.0])
+    assert np.array_equal(charged_power_w(est, 1.2, 0.15, RewardConfig()), est, equal_nan=True)
+    cfg = RewardConfig(energy_charge="metered_share")
+    got = charged_power_w(est, 1.2, 0.15, cfg)  # 1.2 kWh in 9 min = 8 kW, shared 1:3
+    assert got[:2] == pytest.approx([2000.0, 6000.0])
+    assert np.isnan(got[2]) and got[3] == 0.0  # no estimate: no share (as the estimate alone)
+    assert np.nansum(got) == pytest.approx(8000.0)
+    # no meter, a bad reading, or nothing to share by: the estimate
+    for metered, e in ((None, est), (float("nan"), est), (-1.0, est), (1.2, np.array([0.0, np.nan]))):
+        assert np.array_equal(charged_power_w(e, metered, 0.15, cfg), e, equal_nan=True)
+
+
+def test_metered_share_changes_only_the_energy_term_of_the_reward():
+    from policies.reward import charged_power_w
+
+    est = np.array([1000.0, 3000.0])
+    args = (np.array([0.2, 1.5]),)  # comfort index: one zone uncomfortable
+    rest = (np.array([300.0, 100.0]), np.array([200.0, 200.0]), np.array([True, True]))
+    cfg = RewardConfig(energy_charge="metered_share", beta_per_kw=0.1)
+    r_est = reward(*args, est, *rest, cfg)
+    r_met = reward(*args, charged_power_w(est, 1.2, 0.15, cfg), *rest, cfg)
+    # beta * (charged - estimate) in kW, zone by zone: 0.1 * (1, 3)
+    assert r_est - r_met == pytest.approx([0.1, 0.3])

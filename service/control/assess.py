@@ -10,7 +10,7 @@ import numpy as np
 from policies.comfort import ComfortModel, comfort_inputs
 from policies.features import StateBuilder, ZoneStatics
 from policies.power import PowerModel
-from policies.reward import RewardConfig, episode_done, reward
+from policies.reward import RewardConfig, charged_power_w, episode_done, reward
 from service.control.readings import ReadingFrame
 
 
@@ -36,6 +36,15 @@ def zone_statics(site) -> ZoneStatics:
     return ZoneStatics.from_zones(list(site.zones), site.guard.min_deadband_c, site.guard.max_deadband_c)
 
 
+def metered_hvac_kwh(reading) -> float | None:
+    """The tick's metered HVAC energy (electricity + gas, kWh; the meters present), None without a
+    meter or with a non-finite or negative reading (a meter reset is not a negative load)."""
+    vals = [v for v in (reading.hvac_electricity_kwh, reading.hvac_gas_kwh) if v is not None]
+    if not vals or not all(np.isfinite(v) and v >= 0 for v in vals):
+        return None
+    return float(sum(vals))
+
+
 @dataclass
 class Assessment:
     comfort_index: np.ndarray  # NaN where the reading is unusable
@@ -47,7 +56,7 @@ class Assessment:
 
 
 def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfort: ComfortModel, iso: ComfortModel,
-           power: PowerModel, summer_months, reward_cfg: RewardConfig) -> Assessment:
+           power: PowerModel, summer_months, reward_cfg: RewardConfig, tick_hours: float) -> Assessment:
     n = len(frame.valid)
     col, v = frame.col, frame.valid
     month = frame.ts.month
@@ -63,7 +72,9 @@ def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfo
     states = builder.build(col, frame.outdoor_air_temp_c, frame.outdoor_rh_pct, comfort_index, frame.ts)
     # reward eq. 2.1/A.1 on the outcome of the previous step
     occupied = col["occupancy_people"] > 0  # NaN compares false (as nan_to_num's 0 did)
-    rewards = reward(comfort_index, power_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg,
+    # P_t: the estimate, or the tick's metered HVAC energy shared by it (RewardConfig.energy_charge)
+    charged_w = charged_power_w(power_w, metered_hvac_kwh(frame.reading), tick_hours, reward_cfg)
+    rewards = reward(comfort_index, charged_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg,
                      zone_air_temp_c=col["zone_air_temp_c"], summer=month in summer_months)
     dones = episode_done(comfort_index, occupied, reward_cfg)
     return Assessment(comfort_index, iso_pmv, power_w, states, rewards, dones)
