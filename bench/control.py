@@ -278,6 +278,8 @@ def job_eval(spec: dict, work: str, bundle: dict | None = None) -> dict:
     torch.set_num_threads(spec["threads"])
     s = spec["settings"]
     site = with_adapter_options(bench_site(s), weather=spec["weather"], sizing_weather=TRAIN_WEATHER)
+    if spec.get("policy_months"):  # a variant's serving months (EVAL_KWARGS)
+        site = site.model_copy(update={"site": site.site.model_copy(update={"policy_months": tuple(spec["policy_months"])})})
     comfort, _ = _comfort(s["comfort"])
     ctl = spec["controller"] if bundle is None else f"policy:{bundle['bundle']}"
     m, d, days = spec["period"]
@@ -400,11 +402,14 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict, selected:
                                 {**ev, "period": list(per), "controller": rule, "code": versions["sim"]},
                                 priority=PRIORITY["rule_year" if long else "rule_fortnight"]))
         for v in args.variants:
-            algo, kw = args.variant_specs[v]
+            tv = training_variant(args, v)
+            algo, kw = args.variant_specs[tv]
+            kw = {k: x for k, x in kw.items() if k not in EVAL_KWARGS}
+            serving = {k: x for k, x in args.variant_specs[v][1].items() if k in EVAL_KWARGS}
             for si, seed in enumerate(args.seeds):
-                tname = f"train:{v}:s{seed}"
+                tname = f"train:{tv}:s{seed}"
                 if not any(x.name == tname for x in jobs):
-                    tspec = {"variant": v, "algo": algo, "kwargs": kw, "seed": seed, "steps": args.steps,
+                    tspec = {"variant": tv, "algo": algo, "kwargs": kw, "seed": seed, "steps": args.steps,
                              "ood_percentile": args.ood_percentile, "ood_vae_steps": args.ood_vae_steps,
                              "data": merge.key, "threads": args.threads, "code": versions["full"], "v": 2}
                     tspec["key"] = cache_key(tspec)
@@ -415,7 +420,7 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict, selected:
                 for k, per in enumerate(parts):
                     jobs.append(Job(f"eval:{pname}:{v}:s{seed}{suffix(k)}", "eval",
                                     {**ev, "period": list(per), "controller": f"policy:{v}:s{seed}", "bundle": tj.key,
-                                     "code": versions["full"]},
+                                     "code": versions["full"], **serving},
                                     deps=[tname], priority=_prio("val" if val else "year" if long else "fortnight", v, si)))
     return jobs
 
@@ -739,6 +744,13 @@ def _variant(text: str) -> tuple[str, tuple[str, dict]]:
     allowed = _train_kwargs()
     if not name or not isinstance(kwargs, dict) or set(kwargs) - allowed:
         raise argparse.ArgumentTypeError(f"--variant {text!r}: kwargs are among {sorted(allowed)}")
+    if "policy_months" in kwargs:
+        from service.site import SiteSection
+
+        try:
+            SiteSection(name="-", policy_months=kwargs["policy_months"])
+        except ValueError as e:
+            raise argparse.ArgumentTypeError(f"--variant {text!r}: {e}") from None
     return name, (algo, kwargs)
 
 
@@ -752,7 +764,24 @@ def _train_kwargs() -> set[str]:
 
     params = set(inspect.signature(train_mod.train).parameters)
     return ((params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"})
-            | {"steps", *BAND_KWARGS})  # the band weights: job_train relabels the rewards
+            | {"steps", *BAND_KWARGS, *EVAL_KWARGS})  # the band weights: job_train relabels the rewards
+
+
+# A variant's serving settings (not training's): ``policy_months`` = service.site's [site] policy_months
+# in its runs. A variant that differs from another only by these runs that one's trained bundles.
+EVAL_KWARGS = ("policy_months",)
+
+
+def training_variant(args, v: str) -> str:
+    """The variant whose training ``v`` serves: the first of ``--variants`` with the same algorithm
+    and training keyword arguments (``v`` itself unless it differs from one only in EVAL_KWARGS)."""
+    algo, kw = args.variant_specs[v]
+    own = {k: x for k, x in kw.items() if k not in EVAL_KWARGS}
+    for u in args.variants:
+        a, k2 = args.variant_specs[u]
+        if a == algo and {k: x for k, x in k2.items() if k not in EVAL_KWARGS} == own:
+            return u
+    return v
 
 
 def parse_args(argv=None):

@@ -79,7 +79,7 @@ class ControlLoop:
             rbc_config or rbc_config_for(site, "safe_floor" if self.rule == Controller.RBC_MIN_AIRFLOW else "hold"),
             policy_source=policy_source, modes=modes or (lambda: {}), comfort=self.comfort,
             overrides=overrides or (StoreOverrides(store, site_id, self.metrics) if on_store else None),
-            rule_name=self.rule, tick_s=self.tick_period.total_seconds())
+            rule_name=self.rule, tick_s=self.tick_period.total_seconds(), policy_months=site.site.policy_months)
         self.decider = behaviour.around(self._core) if behaviour is not None else self._core
         self.arrays = ZoneArrays.of(self.zones, self.zone_ids)
         self.states = StateBuilder(zone_statics(site), site.site.summer_months)  # policies.features: the state and its history
@@ -104,6 +104,7 @@ class ControlLoop:
         self.actuator.guard = guard
         # The deciding part in use (a simulation wrapper holds its own copy of the core's attributes).
         self._core.rbc_config = self.decider.rbc_config = rbc_config_for(site, self._core.rbc_config.airflow_mode)
+        self._core.policy_months = self.decider.policy_months = site.site.policy_months
         if self.g36 is not None:  # new SAT bounds and rate limit; the controller's state carries on
             self.g36 = self.g36.reseated(site)
         self.ahus.reseat(site, self.g36)

@@ -113,6 +113,19 @@ class SiteSection(_Strict):
     # above) from its first tick. "shipped:NAME" (policies/bundles) or a bundle directory, relative
     # to the site file. Resolved to an absolute path at load.
     initial_policy: str | None = Field(default=None, min_length=1, max_length=4096)
+    # Months a learned policy decides in (None: every month); in the others its zones run the
+    # fallback rule (fallback reason "outside_policy_months"). Why: a policy validated better than
+    # the rule in one season only (bench/README "Session 12": the cooling season) serves there.
+    policy_months: tuple[int, ...] | None = Field(default=None, min_length=1, max_length=12)
+
+    @field_validator("policy_months")
+    @classmethod
+    def _months(cls, v: tuple[int, ...] | None) -> tuple[int, ...] | None:
+        if v is None:
+            return v
+        if any(not 1 <= m <= 12 for m in v) or len(set(v)) != len(v):
+            raise ValueError(f"policy_months must be distinct months 1-12, got {list(v)}")
+        return tuple(sorted(v))
 
     @field_validator("timezone")
     @classmethod

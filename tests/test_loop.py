@@ -236,3 +236,29 @@ def test_metered_share_charges_the_ticks_meter_instead_of_the_estimate(example_s
         checked += 1
     assert checked == 5
     assert any(abs(sum(e.rewards) - sum(m.rewards)) > 1e-3 for e, m in zip(*runs))  # the charge did change
+
+
+def test_policy_months_hand_the_other_months_to_the_rule(example_site, tmp_path):
+    """[site] policy_months: outside them a zone with a policy runs the fallback rule, with the
+    reason "outside_policy_months"; inside them the policy decides. A bad month list is refused."""
+    from policies.rl.bundle import load_bundle
+    from service.site import SiteSection
+    from tests.test_api import make_bundle
+
+    bundle = load_bundle(make_bundle(tmp_path / "b"))
+    sources = {}
+    for months in ((6, 7, 8, 9), (1,)):  # the run starts on January 1
+        base = short_site(example_site, days=1)
+        site = base.model_copy(update={"site": base.site.model_copy(update={"policy_months": months})})
+        adapter = make_adapter(site)
+        loop = ControlLoop(site, adapter, None, comfort=IsoPmvComfort(), controller="policy", policies=lambda g: bundle)
+        try:
+            outcomes = [o for _ in range(3) for o in loop.tick().outcomes]
+        finally:
+            adapter.close()
+        sources[months] = {(str(o.source), o.reason) for o in outcomes}
+    assert sources[(6, 7, 8, 9)] == {("rbc", "outside_policy_months")}
+    assert sources[(1,)] == {("policy", None)}
+    for bad in ((0,), (13,), (6, 6), ()):
+        with pytest.raises(ValueError, match="policy_months"):
+            SiteSection(name="x", policy_months=bad)

@@ -90,7 +90,7 @@ class Decider:
                  actuator: Actuator, metrics: Metrics, rbc_config: RBCConfig, *,
                  policy_source: Callable[[], PolicyFor], modes: Callable[[], dict[str, str]],
                  overrides: OverrideSource | None = None, comfort=None, rule_name: str | None = None,
-                 tick_s: float = 540.0):
+                 tick_s: float = 540.0, policy_months: tuple[int, ...] | None = None):
         self.zones, self.zone_ids = zones, zone_ids
         self.index = {z: i for i, z in enumerate(zone_ids)}
         self.controller = controller
@@ -110,6 +110,7 @@ class Decider:
         self._groups: list[str] = []
         self.tick_s = float(tick_s)
         self._track: RuleTrack | None = None  # algorithm 4 from its own last command (residual base)
+        self.policy_months = policy_months  # months a policy decides in (None: all; site.policy_months)
 
     # ---------------------------------------------------------------- hooks (wrapped by sim)
     def rule(self, states: np.ndarray, idx: list[int]) -> np.ndarray:
@@ -241,6 +242,12 @@ class Decider:
             g = w.groups[i]
             if mode_of[g] == Mode.AUTO:
                 groups.setdefault(g, []).append(i)
+        if self.policy_months is not None and ts is not None and ts.month not in self.policy_months:
+            for group, idx in groups.items():
+                if policy_for(group) is not None:  # a zone without a policy is no fallback
+                    for i in idx:
+                        w.fallback[i] = "outside_policy_months"
+            return
         served: dict[int, tuple[object, list[str], list[int]]] = {}  # id(policy) -> (policy, groups, rows)
         for group, idx in groups.items():
             policy = policy_for(group)
