@@ -43,13 +43,14 @@ groups:
   - name: regula.control
     rules:
       # Share of the zone decisions where the policy was asked but Regula fell back to the RBC/hold.
+      # Months outside [site] policy_months are the rule's by design, not a fault: left out.
       - alert: RegulaFallbackShareHigh
         expr: |
-          sum by (job, instance) (rate(regula_fallbacks_total[30m]))
+          sum by (job, instance) (rate(regula_fallbacks_total{reason!="outside_policy_months"}[30m]))
           /
           (
             sum by (job, instance) (rate(regula_decisions_total{source="policy"}[30m]))
-            + sum by (job, instance) (rate(regula_fallbacks_total[30m]))
+            + sum by (job, instance) (rate(regula_fallbacks_total{reason!="outside_policy_months"}[30m]))
           )
           > 0.25
         for: 30m

@@ -118,6 +118,20 @@ tests:
                 controller for 30 minutes (out of distribution, non-finite actions or policy errors; see
                 regula_fallbacks_total by reason). The building stays safe; the policy may be stale.
 
+  - name: a month outside policy_months (the rule's by design) does not alert
+    interval: 1m
+    input_series:
+      - series: 'regula_decisions_total{job="regula", instance="regula:8080", source="policy"}'
+        values: '0x120'
+      - series: 'regula_fallbacks_total{job="regula", instance="regula:8080", reason="outside_policy_months"}'
+        values: '0+15x120'
+      - series: 'regula_fallbacks_total{job="regula", instance="regula:8080", reason="out_of_distribution"}'
+        values: '0x120'
+    alert_rule_test:
+      - eval_time: 100m
+        alertname: RegulaFallbackShareHigh
+        exp_alerts: []
+
   - name: no policy loaded (all RBC, no fallbacks) does not alert
     interval: 1m
     input_series:
