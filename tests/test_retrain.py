@@ -209,10 +209,13 @@ def test_the_gates_simulations_run_without_a_drills_fault_injection(monkeypatch,
     from datetime import datetime
 
     drilled = with_adapter_options(example_site, fault_injection={"seed": 1, "read_timeout_prob": 0.5})
+    # ... nor with the site's serving months: a January replay would let a June-September policy decide nothing
+    drilled = drilled.model_copy(update={"site": drilled.site.model_copy(update={"policy_months": (6, 7, 8, 9)})})
     seen = []
     monkeypatch.setattr(simulate, "run_simulation", lambda site, ctl, **kw: seen.append(site) or {})
     out = simulated_replay(drilled, IsoPmvComfort())(tmp_path / "cand", None, datetime(2017, 1, 8), 1.0)
     assert set(out) == {"candidate", "rbc", "incumbent"} and len(seen) == 2
     assert all("fault_injection" not in s.adapter.options for s in seen)
+    assert all(s.site.policy_months is None for s in seen) and drilled.site.policy_months == (6, 7, 8, 9)
     assert seen[0].adapter.options["model"] == example_site.adapter.options["model"]  # the rest kept
     assert "fault_injection" in drilled.adapter.options  # the daemon's own site is not changed

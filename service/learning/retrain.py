@@ -553,6 +553,9 @@ def simulated_replay(site: SiteConfig, comfort=None) -> Callable[[Path, Path | N
     from service.sim.simulate import Controller, run_simulation
 
     site = without_fault_injection(site)
+    # The gate judges the candidate as a controller: [site] policy_months is a serving choice, and a
+    # replay in a month outside it would never let the candidate decide (nor judge it).
+    site = site.model_copy(update={"site": site.site.model_copy(update={"policy_months": None})})
 
     def run(candidate: Path, incumbent: Path | None, start: datetime, days: float) -> dict:
         def one(spec: str) -> dict:
