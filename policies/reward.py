@@ -35,10 +35,10 @@ airflow raises the AHU's outdoor-air heating (gas, 6,414 kWh in occupied hours a
 it ranked by a cost the site does not pay. A tick without a meter reading, or with no positive
 estimate to share by, is charged the estimate.
 
-Why the band term: the comfort index is a prediction of votes, and a policy can satisfy it while the air is
-colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone doubled tdis
-while raising the mean reward (docs/bench/control-year-s0.json, issue #15). The term ties the
-learner's objective to what the site is judged on.
+Why the band term: the comfort index is a prediction of votes, and a policy can satisfy it while
+the air is colder than the band: on unseen January weather a RUBICON trained on eq. A.1 alone
+doubled tdis while raising the mean reward (docs/bench/control-year-s0.json, issue #15). The term
+ties the learner's objective to what the site is judged on.
 """
 
 from __future__ import annotations
