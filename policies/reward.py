@@ -28,9 +28,9 @@ their estimates,
 
 so the zones' charges sum to what the building used. Why: the estimate sees each terminal, not the
 air handler. On Champaign's last January week it charged native 12,002 kWh and rbc_min_airflow
-8,531 (the rule 29 % cheaper) while the meters read 13,923 and 13,456 (3.4 %): the rule's low
-airflow raises the AHU's outdoor-air heating (gas, 6,414 kWh in occupied hours against native's
-4,776), which no zone estimate holds (correlation of the tick's estimate with the metered total
+8,531 (the rule 29 % cheaper) while the meters read 13,923 and 13,456 (3.4 %): under the rule's
+low airflow the AHU burns more gas (6,414 kWh in occupied hours against native's 4,776), which no
+zone estimate holds (correlation of the tick's estimate with the metered total
 0.24 under the rule; bench/README "Session 12"). A learner ranks actions by the reward, so there
 it ranked by a cost the site does not pay. A tick without a meter reading, or with no positive
 estimate to share by, is charged the estimate.
