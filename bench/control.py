@@ -403,9 +403,8 @@ def build_jobs(args, settings: dict, versions: dict, comfort_id: dict, selected:
                                 priority=PRIORITY["rule_year" if long else "rule_fortnight"]))
         for v in args.variants:
             tv = training_variant(args, v)
-            algo, kw = args.variant_specs[tv]
-            kw = {k: x for k, x in kw.items() if k not in EVAL_KWARGS}
-            serving = {k: x for k, x in args.variant_specs[v][1].items() if k in EVAL_KWARGS}
+            algo, kw = args.variant_specs[tv][0], split_serving(args.variant_specs[tv][1])[0]
+            serving = split_serving(args.variant_specs[v][1])[1]
             for si, seed in enumerate(args.seeds):
                 tname = f"train:{tv}:s{seed}"
                 if not any(x.name == tname for x in jobs):
@@ -764,7 +763,7 @@ def _train_kwargs() -> set[str]:
 
     params = set(inspect.signature(train_mod.train).parameters)
     return ((params - {"algo", "dataset", "seed", "out_dir", "eval_fn", "eval_every", "log_every", "progress"})
-            | {"steps", *BAND_KWARGS, *EVAL_KWARGS})  # the band weights: job_train relabels the rewards
+            | {"steps", *BAND_KWARGS, *EVAL_KWARGS})  # band weights: job_train relabels; EVAL_KWARGS: the runs
 
 
 # A variant's serving settings (not training's): ``policy_months`` = service.site's [site] policy_months
@@ -772,16 +771,18 @@ def _train_kwargs() -> set[str]:
 EVAL_KWARGS = ("policy_months",)
 
 
+def split_serving(kw: dict) -> tuple[dict, dict]:
+    """A variant's keyword arguments as (training's, serving's: EVAL_KWARGS)."""
+    return ({k: x for k, x in kw.items() if k not in EVAL_KWARGS}, {k: x for k, x in kw.items() if k in EVAL_KWARGS})
+
+
 def training_variant(args, v: str) -> str:
     """The variant whose training ``v`` serves: the first of ``--variants`` with the same algorithm
     and training keyword arguments (``v`` itself unless it differs from one only in EVAL_KWARGS)."""
     algo, kw = args.variant_specs[v]
-    own = {k: x for k, x in kw.items() if k not in EVAL_KWARGS}
-    for u in args.variants:
-        a, k2 = args.variant_specs[u]
-        if a == algo and {k: x for k, x in k2.items() if k not in EVAL_KWARGS} == own:
-            return u
-    return v
+    own = split_serving(kw)[0]
+    return next((u for u in args.variants
+                 if args.variant_specs[u][0] == algo and split_serving(args.variant_specs[u][1])[0] == own), v)
 
 
 def parse_args(argv=None):

@@ -113,11 +113,12 @@ def charged_power_w(power_w: np.ndarray, metered_kwh: float | None, tick_hours: 
     energy (kWh over ``tick_hours``) shared in proportion to the finite, non-negative estimates
     (a zone without an estimate is charged nothing of it, as with the estimate alone)."""
     est = np.asarray(power_w, dtype=np.float64)
-    if cfg.energy_charge == "estimate" or metered_kwh is None or not np.isfinite(metered_kwh) or tick_hours <= 0:
+    if (cfg.energy_charge == "estimate" or metered_kwh is None or not np.isfinite(metered_kwh) or metered_kwh < 0
+            or tick_hours <= 0):
         return est
     share_by = np.where(np.isfinite(est), np.maximum(est, 0.0), 0.0)
     total = float(share_by.sum())
-    if total <= 0.0 or metered_kwh < 0:
+    if total <= 0.0:
         return est
     metered_w = float(metered_kwh) * 1000.0 / float(tick_hours)
     return np.where(np.isfinite(est), share_by * (metered_w / total), est)

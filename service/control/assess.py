@@ -73,7 +73,8 @@ def assess(frame: ReadingFrame, arrays: ZoneArrays, builder: StateBuilder, comfo
     # reward eq. 2.1/A.1 on the outcome of the previous step
     occupied = col["occupancy_people"] > 0  # NaN compares false (as nan_to_num's 0 did)
     # P_t: the estimate, or the tick's metered HVAC energy shared by it (RewardConfig.energy_charge)
-    charged_w = charged_power_w(power_w, metered_hvac_kwh(frame.reading), tick_hours, reward_cfg)
+    metered = metered_hvac_kwh(frame.reading) if reward_cfg.energy_charge != "estimate" else None
+    charged_w = charged_power_w(power_w, metered, tick_hours, reward_cfg)
     rewards = reward(comfort_index, charged_w, col["supply_airflow_cfm"], arrays.floor_cfm, occupied, reward_cfg,
                      zone_air_temp_c=col["zone_air_temp_c"], summer=month in summer_months)
     dones = episode_done(comfort_index, occupied, reward_cfg)
